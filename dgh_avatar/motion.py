@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
 DEFAULT_PIVOT = (0.0, 1.50, 0.0)
@@ -196,8 +196,10 @@ class MotionRanges:
 def random_motion(frames: int = 100, fps: float = 30.0, seed: int = 0, ranges: MotionRanges | None = None,
                   pivot=DEFAULT_PIVOT, start_at_rest: bool = True, amplitude: float = 1.0) -> HeadMotion:
     """Random head motion as the paper's data protocol describes: key rotations within human
-    ranges, joined by a cubic spline over irregularly spaced key times, so that speed varies
-    within a sequence (fast turns, slow drifts and stops, which excite inertia and damping).
+    ranges, joined by a C1 monotone cubic spline (PCHIP) over irregularly spaced key times, so
+    that speed varies within a sequence (fast turns, slow drifts and stops, which excite inertia
+    and damping). PCHIP never overshoots its keys, so poses stay inside the human ranges, and the
+    head eases in and out of every turning point.
 
     Keys are Euler angles (yaw, pitch, roll) drawn uniformly within ``ranges * amplitude``;
     the spline is evaluated on Euler angles, which stay far from gimbal lock in these ranges.
@@ -225,9 +227,7 @@ def random_motion(frames: int = 100, fps: float = 30.0, seed: int = 0, ranges: M
     keys = np.stack(keys)
     t = np.arange(frames) / fps
     if len(times) >= 2:
-        # Clamped ends: the head starts (and ends) with zero angular velocity.
-        spline = CubicSpline(np.asarray(times), keys, axis=0, bc_type="clamped")
-        eul = spline(t)
+        eul = PchipInterpolator(np.asarray(times), keys, axis=0)(t)
     else:
         eul = np.repeat(keys[:1], frames, 0)
     R = Rotation.from_euler("YXZ", eul, degrees=True)
