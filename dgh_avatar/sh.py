@@ -109,27 +109,29 @@ def sh_rotation_matrices(R: Tensor, degree: int) -> list[Tensor]:
     The rotated function satisfies ``f'(d) = f(R^T d)``: rotating a Gaussian by ``R`` and looking
     at it from ``R d`` gives the colour the original had from ``d``. ``M_l`` is found exactly by
     least squares on a fixed, well-conditioned set of directions (band l is closed under
-    rotation, so the fit has zero residual); this avoids hand-written Wigner-D recursions.
+    rotation, so the fit has zero residual); this avoids hand-written Wigner-D recursions. The
+    pseudo-inverse of the basis is shared, so a batch of rotations costs one matrix product.
 
-    R: Tensor  # [3, 3]
+    R: Tensor  # [3, 3] or [N, 3, 3]
+    returns: list of [2l+1, 2l+1] (or [N, 2l+1, 2l+1]) for l = 1..degree
     """
-    R64 = R.detach().to(torch.float64)
+    R64 = R.detach().to(torch.float64).cpu()
     dirs = torch.from_numpy(_fibonacci_sphere(64))
     Y = sh_basis(dirs, degree)  # [M, K]
-    Yr = sh_basis(dirs @ R64, degree)  # rows are (R^T d)^T
+    Yr = sh_basis(dirs @ R64, degree)  # [..., M, K], rows are (R^T d)^T
     mats = []
     for l in range(1, degree + 1):
         s = slice(l * l, (l + 1) * (l + 1))
-        M = torch.linalg.lstsq(Y[:, s], Yr[:, s]).solution  # Y_l(d) M = Y_l(R^T d)
-        mats.append(M)
+        # Y_l(d) M = Y_l(R^T d)  =>  M = pinv(Y_l) Y_l(R^T d); f'(d) = Y(d) M c, so c' = M c
+        mats.append(torch.linalg.pinv(Y[:, s]) @ Yr[..., s])
     return mats
 
 
 def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
-    """Rotate SH coefficients of every Gaussian by the rotation ``R``.
+    """Rotate SH coefficients by ``R`` (one rotation, or one per Gaussian).
 
     sh: Tensor  # [N, K, 3]
-    R: Tensor   # [3, 3]
+    R: Tensor   # [3, 3] or [N, 3, 3]
     """
     degree = sh_degree_from_bases(sh.shape[-2])
     if degree == 0:
@@ -137,6 +139,6 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
     out = sh.clone()
     for l, M in enumerate(sh_rotation_matrices(R, degree), start=1):
         s = slice(l * l, (l + 1) * (l + 1))
-        # f'(d) = sum_j Y_j(R^T d) c_j = sum_i Y_i(d) sum_j M_ij c_j
-        out[:, s] = torch.einsum("ij,njc->nic", M.to(sh.dtype), sh[:, s])
+        M = M.to(sh.dtype).to(sh.device)
+        out[:, s] = torch.einsum("ij,njc->nic" if M.dim() == 2 else "nij,njc->nic", M, sh[:, s])
     return out

@@ -230,3 +230,11 @@ def test_strands_to_gaussians_geometry():
     assert torch.allclose(c.base_colors(), torch.tensor([[0.8, 0.2, 0.1]] * 2), atol=1e-6)
     assert c.extras["strand"].tolist() == [0, 0] and c.extras["segment"].tolist() == [0, 1]
     assert torch.isclose(segment_scale(torch.tensor(1.0), "half_over_1.96"), torch.tensor(0.5 / 1.96))
+
+
+def test_rotate_sh_batched_matches_single():
+    c = random_cloud(8, 3)
+    Rs = torch.tensor(Rotation.random(8, random_state=7).as_matrix(), dtype=torch.float32)
+    batched = rotate_sh(c.sh, Rs)
+    for i in range(8):
+        assert torch.allclose(batched[i], rotate_sh(c.sh[i:i + 1], Rs[i])[0], atol=1e-5)

@@ -1,0 +1,728 @@
+"""Strand (hair polyline) files: read and write the formats other hair tools exchange.
+
+Formats (chosen by extension unless ``format`` is given; all binary layouts little endian):
+
+=========  ======  =====  =========================================================================
+extension  read    write  layout
+=========  ======  =====  =========================================================================
+``.data``  yes     yes    USC-HairSalon: int32 S, then per strand int32 n and n x 3 float32
+``.hair``  yes     yes    Cem Yuksel HAIR: 128-byte header, then the flagged arrays (segments u16,
+                          points f32 xyz, thickness f32, transparency f32, colour f32 rgb)
+``.bin``   yes     yes    CT2Hair: int32 S, then per strand int32 n and n x 7 float32 (xyz + 4 values
+                          that hairutil treats as unused; read and dropped, written as zeros)
+``.ply``   yes     yes    strand PLY (hapPLY / hairutil layout): ``vertex`` x y z [red green blue],
+                          ``strand`` nsegs (vertices per strand = nsegs + 1, in order), ``edge``
+``.npz``   yes     yes    this project's own: ``points`` [P, 3] f32, ``counts`` [S], optional
+                          ``colors`` [S, 3], ``thickness`` [S], ``name``, ``extra_<key>`` [S]
+``.usda``  no      yes    text USD ``BasisCurves`` (linear), per-curve widths and displayColor
+=========  ======  =====  =========================================================================
+
+Convention:
+    Positions are returned in the file's units times ``scale``; the reader keeps each strand's
+    vertex count (``Groom.strands`` is a list of ``[V_i, 3]`` float32 arrays). With ``scale=1``,
+    no ``transform`` and ``up`` in (None, '+y') the float32 coordinates are the file's bits.
+    Unit/axis options are applied in this order: ``x' = T(U(scale * x))`` where ``U`` is the
+    proper rotation taking the file's ``up`` axis to +y and ``T`` the (3x3 or affine 4x4)
+    ``transform``, which is therefore expressed in the y-up frame. Per-point thickness and colour
+    in a file are averaged per strand (``Groom.colors`` [S, 3] in 0..1, ``Groom.thickness`` [S]
+    diameters, multiplied by the same scale as the positions, ``|det|^(1/3)`` of the linear map).
+    A file with no thickness/colour gets :class:`Groom`'s defaults (metres, not scaled). For
+    ``.hair`` files without thickness/colour arrays the header defaults apply to every strand, as
+    the format specifies. Integer PLY colours are divided by the type's maximum (uchar -> /255);
+    colours are stored without any sRGB/linear conversion.
+
+Every problem with a file's content raises :class:`StrandFormatError` naming the file. Sizes are
+checked against the file length before anything is allocated, so a corrupt count cannot trigger a
+huge allocation or a long loop. Writers go through :func:`dgh_avatar.io_utils.atomic_write`.
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import struct
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from dgh_avatar.groom import Groom, GroomError
+from dgh_avatar.io_utils import atomic_write
+
+__all__ = [
+    "STRAND_EXTENSIONS",
+    "STRAND_WRITE_EXTENSIONS",
+    "StrandFormatError",
+    "read_strands",
+    "strands_info",
+    "write_strands",
+]
+
+#: Formats that :func:`read_strands` reads (and :func:`write_strands` writes).
+STRAND_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz")
+#: Formats that :func:`write_strands` writes (``.usda`` is write-only).
+STRAND_WRITE_EXTENSIONS: tuple[str, ...] = STRAND_EXTENSIONS + (".usda",)
+
+UpAxis = Literal["+y", "-y", "+z", "-z"]
+
+_HAIR_MAGIC = b"HAIR"
+_HAIR_HEADER_BYTES = 128
+_HAIR_SEGMENTS, _HAIR_POINTS, _HAIR_THICKNESS, _HAIR_TRANSPARENCY, _HAIR_COLORS = 1, 2, 4, 8, 16
+_BIN_FLOATS_PER_POINT = 7
+_PLY_HEADER_MAX_BYTES = 1 << 20
+
+# Proper rotations (det +1) taking the file's up axis to +y.
+_UP_ROTATIONS = {
+    "+y": np.eye(3),
+    "-y": np.diag([1.0, -1.0, -1.0]),  # 180 degrees about x
+    "+z": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),  # -90 degrees about x: (x, y, z) -> (x, z, -y)
+    "-z": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # +90 degrees about x: (x, y, z) -> (x, -z, y)
+}
+
+
+class StrandFormatError(ValueError):
+    """A strand file that cannot be read or written as asked; ``path`` and ``problem`` say why."""
+
+    def __init__(self, path: str | os.PathLike, problem: str):
+        super().__init__(str(path), problem)
+        self.path = str(path)
+        self.problem = problem
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.problem}"
+
+
+@dataclass
+class _RawStrands:
+    """What a parser found, before validation and unit conversion."""
+
+    format: str
+    counts: np.ndarray  # [S] int64
+    points: np.ndarray  # [P, 3] float32, P = counts.sum()
+    point_colors: np.ndarray | None = None  # [P, 3]
+    point_thickness: np.ndarray | None = None  # [P]
+    point_transparency: np.ndarray | None = None  # [P]
+    colors: np.ndarray | None = None  # [S, 3]
+    thickness: np.ndarray | None = None  # [S]
+    extras: dict[str, np.ndarray] = field(default_factory=dict)  # [S]
+    name: str | None = None
+    has_colors: bool = False  # per point or per strand values stored in the file
+    has_thickness: bool = False
+    meta: dict = field(default_factory=dict)  # JSON-serialisable header facts for strands_info
+
+
+# ---------------------------------------------------------------------------------------- helpers
+def _resolve_format(path: Path, format: str | None, allowed: tuple[str, ...]) -> str:
+    ext = format if format is not None else path.suffix
+    ext = ext.lower()
+    if ext and not ext.startswith("."):
+        ext = "." + ext
+    if ext not in allowed:
+        what = f"format {format!r}" if format is not None else f"extension {path.suffix!r}"
+        extra = " (.usda is write-only)" if ext == ".usda" else ""
+        raise StrandFormatError(path, f"unknown strand {what}{extra}; expected one of {', '.join(allowed)}")
+    return ext[1:]
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}es" if word.endswith("x") else f"{n} {word}s"
+
+
+def _read_counted_strands(path: Path, buf: bytes, floats_per_point: int, fmt: str) -> _RawStrands:
+    """int32 S, then S x (int32 n, n x floats_per_point float32): .data and .bin."""
+    size = len(buf)
+    if size < 4:
+        raise StrandFormatError(path, f"file has {size} bytes, too short for the int32 strand count")
+    (S,) = struct.unpack_from("<i", buf, 0)
+    if S < 0:
+        raise StrandFormatError(path, f"negative strand count {S}")
+    if S == 0:
+        raise StrandFormatError(path, "the file holds 0 strands (empty groom)")
+    # Each strand needs at least its int32 vertex count: bound S by the file size before looping.
+    if 4 + 4 * S > size:
+        raise StrandFormatError(path, f"truncated: strand count {S} needs at least {4 + 4 * S} bytes, "
+                                      f"the file has {size}")
+    stride = 4 * floats_per_point
+    counts = np.empty(S, np.int64)
+    offsets = np.empty(S, np.int64)
+    off = 4
+    for i in range(S):
+        if off + 4 > size:
+            raise StrandFormatError(path, f"truncated: file ends before the vertex count of strand {i} "
+                                          f"(offset {off}, {size} bytes)")
+        (n,) = struct.unpack_from("<i", buf, off)
+        off += 4
+        if n < 0:
+            raise StrandFormatError(path, f"strand {i} has a negative vertex count {n}")
+        end = off + n * stride
+        if end > size:
+            raise StrandFormatError(path, f"truncated: strand {i} declares {n} vertices ({n * stride} bytes "
+                                          f"from offset {off}), the file has {size} bytes")
+        counts[i], offsets[i] = n, off
+        off = end
+    if off != size:
+        raise StrandFormatError(path, f"{size - off} unexpected bytes after the last strand "
+                                      f"(is this really a {fmt} file?)")
+    parts = [np.frombuffer(buf, "<f4", int(n) * floats_per_point, int(o)).reshape(-1, floats_per_point)
+             for n, o in zip(counts, offsets)]
+    allp = np.concatenate(parts) if parts else np.zeros((0, floats_per_point), np.float32)
+    points = np.ascontiguousarray(allp[:, :3], dtype=np.float32)
+    meta = {}
+    if floats_per_point > 3:
+        meta["extra_values_nonzero"] = bool(np.any(allp[:, 3:] != 0))
+    return _RawStrands(fmt, counts, points, meta=meta)
+
+
+def _read_data(path: Path, buf: bytes) -> _RawStrands:
+    return _read_counted_strands(path, buf, 3, "data")
+
+
+def _read_bin(path: Path, buf: bytes) -> _RawStrands:
+    return _read_counted_strands(path, buf, _BIN_FLOATS_PER_POINT, "bin")
+
+
+def _read_hair(path: Path, buf: bytes) -> _RawStrands:
+    size = len(buf)
+    if size < _HAIR_HEADER_BYTES:
+        raise StrandFormatError(path, f"file has {size} bytes, too short for the 128-byte HAIR header")
+    if buf[:4] != _HAIR_MAGIC:
+        raise StrandFormatError(path, f"wrong magic {bytes(buf[:4])!r}, expected b'HAIR'")
+    S, P, flags, dseg = struct.unpack_from("<4I", buf, 4)
+    dthick, dtransp = struct.unpack_from("<2f", buf, 20)
+    dcolor = struct.unpack_from("<3f", buf, 28)
+    info = bytes(buf[40:128]).split(b"\0", 1)[0].decode("latin-1")
+    meta = {"flags": int(flags), "default_segments": int(dseg), "default_thickness": float(dthick),
+            "default_transparency": float(dtransp), "default_color": [float(c) for c in dcolor], "info": info}
+    if not flags & _HAIR_POINTS:
+        raise StrandFormatError(path, f"HAIR flags {flags:#x} have no points array (bit 1)")
+    if S == 0:
+        raise StrandFormatError(path, "the file holds 0 strands (empty groom)")
+    has_seg = bool(flags & _HAIR_SEGMENTS)
+    layout = [("segments", 2 * S if has_seg else 0), ("points", 12 * P),
+              ("thickness", 4 * P if flags & _HAIR_THICKNESS else 0),
+              ("transparency", 4 * P if flags & _HAIR_TRANSPARENCY else 0),
+              ("colors", 12 * P if flags & _HAIR_COLORS else 0)]
+    need = _HAIR_HEADER_BYTES + sum(n for _, n in layout)
+    if need > size:
+        raise StrandFormatError(path, f"truncated: header declares {S} strands and {P} points "
+                                      f"(flags {flags:#x}), which need {need} bytes; the file has {size}")
+    if need < size:
+        raise StrandFormatError(path, f"{size - need} unexpected bytes after the HAIR arrays "
+                                      f"({S} strands, {P} points, flags {flags:#x})")
+    off = _HAIR_HEADER_BYTES
+    arrays: dict[str, np.ndarray] = {}
+    for name, nbytes in layout:
+        if nbytes:
+            dt = "<u2" if name == "segments" else "<f4"
+            arrays[name] = np.frombuffer(buf, dt, nbytes // np.dtype(dt).itemsize, off)
+            off += nbytes
+    if has_seg:
+        counts = arrays["segments"].astype(np.int64) + 1
+        total = int(counts.sum())
+        if total != P:
+            raise StrandFormatError(path, f"header point_count {P} disagrees with the segments array, "
+                                          f"which sums to {total} points")
+    else:
+        if S * (dseg + 1) != P:
+            raise StrandFormatError(path, f"no segments array: {S} strands x ({dseg} default segments + 1) = "
+                                          f"{S * (dseg + 1)} points, but the header point_count is {P}")
+        counts = np.full(S, dseg + 1, np.int64)
+    raw = _RawStrands("hair", counts, arrays["points"].reshape(-1, 3).astype(np.float32), meta=meta)
+    if "thickness" in arrays:
+        raw.point_thickness, raw.has_thickness = arrays["thickness"], True
+    else:
+        raw.thickness = np.full(S, dthick, np.float32)
+    if "colors" in arrays:
+        raw.point_colors, raw.has_colors = arrays["colors"].reshape(-1, 3), True
+    else:
+        raw.colors = np.tile(np.asarray(dcolor, np.float32), (S, 1))
+    if "transparency" in arrays:
+        raw.point_transparency = arrays["transparency"]
+    elif dtransp != 0:
+        raw.extras["transparency"] = np.full(S, dtransp, np.float32)
+    return raw
+
+
+# ------------------------------------------------------------------------------------------ PLY
+_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+              "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _check_ply_sizes(path: Path, buf: bytes) -> None:
+    """Parse the PLY header ourselves and check the element counts against the file size, because
+    plyfile allocates ``count`` rows before reading them."""
+    end = buf.find(b"end_header", 0, _PLY_HEADER_MAX_BYTES)
+    if not buf.startswith(b"ply") or end < 0:
+        raise StrandFormatError(path, "not a PLY file (no 'ply' magic or no 'end_header' in the first MiB)")
+    nl = buf.find(b"\n", end)
+    data_start = len(buf) if nl < 0 else nl + 1
+    lines = buf[:end].decode("latin-1").splitlines()
+    fmt = None
+    elements: list[list] = []  # [name, count, fixed_bytes, n_values]
+    for ln in lines[1:]:
+        tok = ln.split()
+        if not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        try:
+            if tok[0] == "format":
+                fmt = tok[1]
+            elif tok[0] == "element":
+                count = int(tok[2])
+                if count < 0:
+                    raise StrandFormatError(path, f"PLY element {tok[1]!r} has a negative count {count}")
+                elements.append([tok[1], count, 0, 0])
+            elif tok[0] == "property" and elements:
+                # a list property costs at least its length field (an empty list)
+                t = tok[2] if tok[1] == "list" else tok[1]
+                elements[-1][2] += _PLY_SIZES.get(t, 1)
+                elements[-1][3] += 1
+        except (IndexError, ValueError) as e:
+            raise StrandFormatError(path, f"malformed PLY header line {ln!r}") from e
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise StrandFormatError(path, f"unknown PLY format {fmt!r}")
+    avail = len(buf) - data_start
+    if fmt == "ascii":
+        # every value is at least one character plus one separator (the very last maybe not)
+        need = sum(2 * count * nval for _, count, _, nval in elements) - 1
+    else:
+        need = sum(count * nbytes for _, count, nbytes, _ in elements)
+    if need > avail:
+        desc = ", ".join(f"{name} {count}" for name, count, _, _ in elements)
+        raise StrandFormatError(path, f"truncated: PLY header declares {desc}, which needs at least {need} "
+                                      f"data bytes; the file has {avail}")
+
+
+def _ply_colors(path: Path, data: np.ndarray) -> np.ndarray | None:
+    names = data.dtype.names or ()
+    for trio in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
+        if all(t in names for t in trio):
+            cols = np.stack([np.asarray(data[t]) for t in trio], axis=1)
+            if cols.dtype.kind in "iu":
+                return (cols.astype(np.float64) / np.iinfo(cols.dtype).max).astype(np.float32)
+            if cols.dtype.kind == "f":
+                return cols.astype(np.float32)
+            raise StrandFormatError(path, f"colour properties {trio} have unsupported type {cols.dtype}")
+    return None
+
+
+def _read_ply(path: Path, buf: bytes) -> _RawStrands:
+    import io
+
+    from plyfile import PlyData, PlyParseError
+
+    _check_ply_sizes(path, buf)
+    try:
+        ply = PlyData.read(io.BytesIO(buf))
+    except (PlyParseError, ValueError, IndexError, EOFError, UnicodeDecodeError) as e:
+        raise StrandFormatError(path, f"cannot parse PLY: {e}") from e
+    names = [el.name for el in ply.elements]
+    if "vertex" not in names:
+        raise StrandFormatError(path, f"strand PLY needs a 'vertex' element; found {names}")
+    if "strand" not in names:
+        raise StrandFormatError(path, f"strand PLY needs a 'strand' element with 'nsegs'; found {names} "
+                                      "(a 3DGS PLY? use dgh_avatar.adapters.ply)")
+    v = ply["vertex"].data
+    vnames = v.dtype.names or ()
+    for axis in "xyz":
+        if axis not in vnames:
+            raise StrandFormatError(path, f"vertex element lacks property {axis!r} (has {list(vnames)})")
+    st = ply["strand"].data
+    if "nsegs" not in (st.dtype.names or ()):
+        raise StrandFormatError(path, f"strand element lacks property 'nsegs' (has {list(st.dtype.names or ())})")
+    nsegs = np.asarray(st["nsegs"])
+    if nsegs.dtype.kind not in "iu":
+        raise StrandFormatError(path, f"strand 'nsegs' must be an integer property, got {nsegs.dtype}")
+    S, P = len(nsegs), len(v)
+    if S == 0:
+        raise StrandFormatError(path, "the file holds 0 strands (empty groom)")
+    counts = nsegs.astype(np.int64) + 1
+    if (counts < 1).any():
+        i = int(np.argmax(counts < 1))
+        raise StrandFormatError(path, f"strand {i} has a negative nsegs {int(nsegs[i])}")
+    if int(counts.sum()) != P:
+        raise StrandFormatError(path, f"sum(nsegs + 1) over {S} strands is {int(counts.sum())}, "
+                                      f"but the vertex element has {P} vertices")
+    points = np.stack([np.asarray(v[a], dtype=np.float32) for a in "xyz"], axis=1)
+    raw = _RawStrands("ply", counts, points, meta={"binary": ply.text is False, "comments": list(ply.comments)})
+    pc = _ply_colors(path, v)
+    if pc is not None:
+        raw.point_colors, raw.has_colors = pc, True
+    else:
+        sc = _ply_colors(path, st)
+        if sc is not None:
+            raw.colors, raw.has_colors = sc, True
+    if "thickness" in vnames:
+        raw.point_thickness, raw.has_thickness = np.asarray(v["thickness"], np.float32), True
+    elif "thickness" in (st.dtype.names or ()):
+        raw.thickness, raw.has_thickness = np.asarray(st["thickness"], np.float32), True
+    return raw
+
+
+# ------------------------------------------------------------------------------------------ NPZ
+def _read_npz(path: Path, buf: bytes) -> _RawStrands:
+    import io
+
+    try:
+        with np.load(io.BytesIO(buf), allow_pickle=False) as z:
+            arrs = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        raise StrandFormatError(path, f"cannot read npz: {e}") from e
+    if "points" not in arrs:
+        raise StrandFormatError(path, f"npz lacks 'points' (has {sorted(arrs)})")
+    pts = arrs["points"]
+    if pts.dtype.kind not in "fiu":
+        raise StrandFormatError(path, f"'points' has non-numeric dtype {pts.dtype}")
+    if "counts" in arrs:
+        counts = arrs["counts"]
+        if counts.ndim != 1 or counts.dtype.kind not in "iu":
+            raise StrandFormatError(path, f"'counts' must be a 1-D integer array, got {counts.dtype} "
+                                          f"{list(counts.shape)}")
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise StrandFormatError(path, f"'points' must be [P, 3], got {list(pts.shape)}")
+        counts = counts.astype(np.int64)
+        if (counts < 0).any():
+            i = int(np.argmax(counts < 0))
+            raise StrandFormatError(path, f"strand {i} has a negative vertex count {int(counts[i])}")
+        if int(counts.sum()) != len(pts):
+            raise StrandFormatError(path, f"sum(counts) = {int(counts.sum())} but 'points' has {len(pts)} rows")
+    elif pts.ndim == 3 and pts.shape[2] == 3:  # dense [S, V, 3]
+        counts = np.full(pts.shape[0], pts.shape[1], np.int64)
+        pts = pts.reshape(-1, 3)
+    else:
+        raise StrandFormatError(path, f"npz needs 'counts' with flat [P, 3] points, or dense [S, V, 3] points; "
+                                      f"got points {list(pts.shape)}")
+    S = len(counts)
+    if S == 0:
+        raise StrandFormatError(path, "the file holds 0 strands (empty groom)")
+    raw = _RawStrands("npz", counts, np.ascontiguousarray(pts, np.float32))
+    if "colors" in arrs:
+        c = arrs["colors"]
+        if c.shape != (S, 3):
+            raise StrandFormatError(path, f"'colors' must be [{S}, 3], got {list(c.shape)}")
+        raw.colors, raw.has_colors = c.astype(np.float32), True
+    if "thickness" in arrs:
+        t = arrs["thickness"]
+        if t.shape != (S,):
+            raise StrandFormatError(path, f"'thickness' must be [{S}], got {list(t.shape)}")
+        raw.thickness, raw.has_thickness = t.astype(np.float32), True
+    if "name" in arrs:
+        raw.name = str(arrs["name"])
+    for k, val in arrs.items():
+        if k.startswith("extra_"):
+            if val.ndim < 1 or val.shape[0] != S:
+                raise StrandFormatError(path, f"{k!r} must have {S} rows, got {list(val.shape)}")
+            raw.extras[k[len("extra_"):]] = val
+    return raw
+
+
+_READERS = {"data": _read_data, "hair": _read_hair, "bin": _read_bin, "ply": _read_ply, "npz": _read_npz}
+
+
+# ------------------------------------------------------------------------------------- validation
+def _validate(path: Path, raw: _RawStrands) -> None:
+    counts = raw.counts
+    short = counts < 2
+    if short.any():
+        i = int(np.argmax(short))
+        raise StrandFormatError(path, f"strand {i} has {_plural(int(counts[i]), 'vertex')}; a strand needs "
+                                      f"at least 2 ({int(short.sum())} such strands)")
+    bad = ~np.isfinite(raw.points).all(axis=1)
+    if bad.any():
+        p = int(np.argmax(bad))
+        i = int(np.searchsorted(np.cumsum(counts), p, side="right"))
+        raise StrandFormatError(path, f"strand {i} has non-finite coordinates (NaN or Inf) at vertex "
+                                      f"{p - int(counts[:i].sum())}")
+
+
+def _per_strand_mean(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Average per-point values per strand; float64 sums so that constant strands stay exact."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    v = values.astype(np.float64)
+    sums = np.add.reduceat(v, starts, axis=0)
+    c = counts.astype(np.float64).reshape((-1,) + (1,) * (v.ndim - 1))
+    return (sums / c).astype(np.float32)
+
+
+def _normalise_up(up: str | None) -> str:
+    if up is None:
+        return "+y"
+    u = up.strip().lower()
+    if len(u) == 1:
+        u = "+" + u
+    if u not in _UP_ROTATIONS:
+        raise ValueError(f"up must be one of {sorted(_UP_ROTATIONS)}, got {up!r}")
+    return u
+
+
+def _unit_map(scale: float, transform: np.ndarray | None, up: str | None) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(A [3,3], t [3], thickness factor) of ``x' = A x + t``; None when it is the identity."""
+    scale = float(scale)
+    if not math.isfinite(scale) or scale == 0:
+        raise ValueError(f"scale must be finite and non-zero, got {scale}")
+    R = _UP_ROTATIONS[_normalise_up(up)]
+    A = scale * R
+    t = np.zeros(3)
+    if transform is not None:
+        T = np.asarray(transform, dtype=np.float64)
+        if T.shape == (4, 4):
+            if not np.allclose(T[3], [0, 0, 0, 1]):
+                raise ValueError(f"transform must be affine (last row 0 0 0 1), got last row {T[3].tolist()}")
+            L, tt = T[:3, :3], T[:3, 3]
+        elif T.shape == (3, 3):
+            L, tt = T, np.zeros(3)
+        else:
+            raise ValueError(f"transform must be 3x3 or 4x4, got shape {list(T.shape)}")
+        if not np.isfinite(T).all():
+            raise ValueError("transform has non-finite entries")
+        A, t = L @ A, tt
+    det = float(np.linalg.det(A))
+    if det == 0:
+        raise ValueError("the combined scale/up/transform map is singular")
+    if np.array_equal(A, np.eye(3)) and not t.any():
+        return None
+    return A, t, abs(det) ** (1.0 / 3.0)
+
+
+def _to_groom(path: Path, raw: _RawStrands, scale: float, transform, up) -> Groom:
+    _validate(path, raw)
+    counts = raw.counts
+    colors = raw.colors if raw.point_colors is None else _per_strand_mean(raw.point_colors, counts)
+    thickness = raw.thickness if raw.point_thickness is None else _per_strand_mean(raw.point_thickness, counts)
+    extras = dict(raw.extras)
+    if raw.point_transparency is not None:
+        extras["transparency"] = _per_strand_mean(raw.point_transparency, counts)
+    points = raw.points
+    m = _unit_map(scale, transform, up)
+    if m is not None:
+        A, t, factor = m
+        points = (points.astype(np.float64) @ A.T + t).astype(np.float32)
+        if thickness is not None:
+            thickness = (np.asarray(thickness, np.float64) * factor).astype(np.float32)
+    strands = np.split(points, np.cumsum(counts)[:-1])
+    name = raw.name if raw.name else path.stem
+    try:
+        return Groom(strands, colors, thickness, name, extras)
+    except GroomError as e:
+        raise StrandFormatError(path, str(e)) from e
+
+
+def _load_raw(path: str | os.PathLike, format: str | None) -> tuple[Path, _RawStrands]:
+    path = Path(path)
+    fmt = _resolve_format(path, format, STRAND_EXTENSIONS)
+    buf = path.read_bytes()
+    if not buf:
+        raise StrandFormatError(path, "file is empty")
+    return path, _READERS[fmt](path, buf)
+
+
+# -------------------------------------------------------------------------------------- public API
+def read_strands(path: str | os.PathLike, format: str | None = None, scale: float = 1.0,
+                 transform: np.ndarray | None = None, up: UpAxis | None = None) -> Groom:
+    """Read a strand file into a :class:`Groom` (variable vertex counts kept).
+
+    Args:
+        path: the file; its extension picks the format unless ``format`` is given.
+        format: one of ``data hair bin ply npz`` (with or without a dot).
+        scale: multiplies positions and file thickness (``0.001`` for millimetre files -> metres).
+        transform: ``[3, 3]`` or affine ``[4, 4]`` matrix applied after scaling and the up-axis turn.
+        up: the file's up axis (``'+y' '-y' '+z' '-z'``), rotated to +y by a proper rotation about x.
+
+    Raises:
+        StrandFormatError: the file's content is not a valid groom of that format.
+        FileNotFoundError: no such file. ValueError: invalid ``scale``/``transform``/``up``.
+    """
+    path, raw = _load_raw(path, format)
+    return _to_groom(path, raw, scale, transform, up)
+
+
+def strands_info(path: str | os.PathLike, format: str | None = None) -> dict:
+    """JSON-serialisable summary of a strand file, in the file's own units."""
+    path, raw = _load_raw(path, format)
+    g = _to_groom(path, raw, 1.0, None, None)
+    counts = g.vertex_counts
+    lengths = g.strand_lengths()
+    lo, hi = g.bounds()
+    info = {
+        "path": str(path),
+        "format": raw.format,
+        "file_bytes": path.stat().st_size,
+        "name": g.name,
+        "strands": g.num_strands,
+        "points": g.num_points,
+        "vertices_per_strand": {"min": int(counts.min()), "max": int(counts.max()), "mean": float(counts.mean())},
+        "mean_length": float(lengths.mean()),
+        "min_length": float(lengths.min()),
+        "max_length": float(lengths.max()),
+        "bounds": {"min": [float(x) for x in lo], "max": [float(x) for x in hi]},
+        "has_colors": raw.has_colors,
+        "has_thickness": raw.has_thickness,
+        "extras": sorted(g.extras),
+    }
+    if raw.meta:
+        info["header"] = raw.meta
+    return info
+
+
+def write_strands(path: str | os.PathLike, groom: Groom, format: str | None = None, binary: bool = True) -> Path:
+    """Write ``groom`` atomically in the format of ``path``'s extension (or ``format``).
+
+    ``binary`` applies to ``.ply`` only (False writes ASCII PLY). Positions are written as they are
+    in the groom (no unit conversion). Returns the path written.
+    """
+    path = Path(path)
+    fmt = _resolve_format(path, format, STRAND_WRITE_EXTENSIONS)
+    writer = {"data": _write_data, "hair": _write_hair, "bin": _write_bin, "ply": _write_ply,
+              "npz": _write_npz, "usda": _write_usda}[fmt]
+    with atomic_write(path) as tmp:
+        writer(path, tmp, groom, binary)
+    return path
+
+
+# ----------------------------------------------------------------------------------------- writers
+def _counted_bytes(path: Path, groom: Groom, floats_per_point: int) -> bytes:
+    counts = groom.vertex_counts
+    if counts.max() > np.iinfo(np.int32).max or groom.num_strands > np.iinfo(np.int32).max:
+        raise StrandFormatError(path, "too many strands or vertices for int32 counts")
+    parts = [struct.pack("<i", groom.num_strands)]
+    for s in groom.strands:
+        parts.append(struct.pack("<i", len(s)))
+        if floats_per_point == 3:
+            parts.append(np.ascontiguousarray(s, "<f4").tobytes())
+        else:
+            row = np.zeros((len(s), floats_per_point), "<f4")
+            row[:, :3] = s
+            parts.append(row.tobytes())
+    return b"".join(parts)
+
+
+def _write_data(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
+    tmp.write_bytes(_counted_bytes(path, groom, 3))
+
+
+def _write_bin(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
+    tmp.write_bytes(_counted_bytes(path, groom, _BIN_FLOATS_PER_POINT))
+
+
+def _write_hair(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
+    counts = groom.vertex_counts
+    if counts.max() - 1 > 0xFFFF:
+        i = int(np.argmax(counts - 1 > 0xFFFF))
+        raise StrandFormatError(path, f"strand {i} has {int(counts[i])} vertices; HAIR stores at most 65536")
+    S, P = groom.num_strands, groom.num_points
+    if P > 0xFFFFFFFF:
+        raise StrandFormatError(path, f"{P} points do not fit the HAIR u32 point count")
+    flags = _HAIR_SEGMENTS | _HAIR_POINTS | _HAIR_THICKNESS | _HAIR_COLORS
+    transp = groom.extras.get("transparency")
+    if transp is not None:
+        flags |= _HAIR_TRANSPARENCY
+    dseg = int(counts[0] - 1) if (counts == counts[0]).all() else 0
+    dcolor = groom.colors.mean(0)
+    info = b"Written by dgh-avatar".ljust(88, b"\0")
+    header = (_HAIR_MAGIC + struct.pack("<4I", S, P, flags, dseg)
+              + struct.pack("<2f", float(groom.thickness.mean()), 0.0)
+              + struct.pack("<3f", *map(float, dcolor)) + info)
+    assert len(header) == _HAIR_HEADER_BYTES
+    parts = [header, (counts - 1).astype("<u2").tobytes(), groom.flat_points().astype("<f4").tobytes(),
+             np.repeat(groom.thickness, counts).astype("<f4").tobytes()]
+    if transp is not None:
+        parts.append(np.repeat(np.asarray(transp, np.float32), counts).astype("<f4").tobytes())
+    parts.append(np.repeat(groom.colors, counts, axis=0).astype("<f4").tobytes())
+    tmp.write_bytes(b"".join(parts))
+
+
+def _uchar_colors(colors: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(np.nan_to_num(colors.astype(np.float64)) * 255.0), 0, 255).astype(np.uint8)
+
+
+def _write_ply(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
+    from plyfile import PlyData, PlyElement
+
+    counts = groom.vertex_counts
+    P = groom.num_points
+    pts = groom.flat_points()
+    col = np.repeat(_uchar_colors(groom.colors), counts, axis=0)
+    vert = np.empty(P, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                              ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vert["x"], vert["y"], vert["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    vert["red"], vert["green"], vert["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    nsegs_t = "<u2" if counts.max() - 1 <= 0xFFFF else "<u4"
+    strand = np.empty(groom.num_strands, dtype=[("nsegs", nsegs_t), ("thickness", "<f4")])
+    strand["nsegs"] = counts - 1
+    strand["thickness"] = groom.thickness
+    # Edges (i, i + 1) within each strand: every vertex except each strand's last one starts an edge.
+    starts_edge = np.ones(P, bool)
+    starts_edge[np.cumsum(counts) - 1] = False
+    v1 = np.nonzero(starts_edge)[0]
+    if P > np.iinfo(np.int32).max:
+        raise StrandFormatError(path, f"{P} vertices do not fit int32 edge indices")
+    edge = np.empty(len(v1), dtype=[("vertex1", "<i4"), ("vertex2", "<i4")])
+    edge["vertex1"], edge["vertex2"] = v1, v1 + 1
+    ply = PlyData([PlyElement.describe(vert, "vertex"), PlyElement.describe(strand, "strand"),
+                   PlyElement.describe(edge, "edge")],
+                  text=not binary, byte_order="<", comments=[f"dgh-avatar strands {groom.name}"])
+    with open(tmp, "wb") as f:
+        ply.write(f)
+
+
+def _write_npz(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
+    arrays = {"points": groom.flat_points().astype(np.float32), "counts": groom.vertex_counts,
+              "colors": groom.colors.astype(np.float32), "thickness": groom.thickness.astype(np.float32),
+              "name": np.array(groom.name)}
+    for k, v in groom.extras.items():
+        v = np.asarray(v)
+        if v.dtype == object:
+            raise StrandFormatError(path, f"extra {k!r} is an object array; npz stores plain arrays only")
+        arrays[f"extra_{k}"] = v
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def _usd_name(name: str) -> str:
+    n = re.sub(r"[^A-Za-z0-9_]", "_", name) or "groom"
+    return "_" + n if n[0].isdigit() else n
+
+
+def _fmt_floats(a: np.ndarray) -> list[str]:
+    # %.9g round-trips float32
+    return [f"{float(x):.9g}" for x in np.asarray(a, np.float32).reshape(-1)]
+
+
+def _tuples(a: np.ndarray) -> str:
+    f = _fmt_floats(a)
+    return ", ".join(f"({f[i]}, {f[i + 1]}, {f[i + 2]})" for i in range(0, len(f), 3))
+
+
+def _write_usda(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
+    name = _usd_name(groom.name)
+    lo, hi = groom.bounds()
+    counts = ", ".join(str(int(c)) for c in groom.vertex_counts)
+    widths = ", ".join(_fmt_floats(groom.thickness))
+    text = f"""#usda 1.0
+(
+    defaultPrim = "{name}"
+    doc = "Hair strands written by dgh-avatar"
+    metersPerUnit = 1
+    upAxis = "Y"
+)
+
+def Xform "{name}"
+{{
+    def BasisCurves "strands"
+    {{
+        uniform token type = "linear"
+        uniform token wrap = "nonperiodic"
+        int[] curveVertexCounts = [{counts}]
+        point3f[] points = [{_tuples(groom.flat_points())}]
+        float3[] extent = [{_tuples(np.stack([lo, hi]))}]
+        float[] widths = [{widths}] (
+            interpolation = "uniform"
+        )
+        color3f[] primvars:displayColor = [{_tuples(groom.colors)}] (
+            interpolation = "uniform"
+        )
+    }}
+}}
+"""
+    tmp.write_text(text, encoding="utf-8")

@@ -1,0 +1,168 @@
+"""The SDK surface: hair layers driven by head poses, and avatars made of layers.
+
+Convention:
+    A layer is anything with ``reset()`` and ``step(pose: HeadPose) -> LayerFrame``; it keeps
+    its own temporal state (a learned hair layer's recurrent state lives inside it), so frames
+    must be stepped in order. :class:`LayeredAvatar` merges the body and every layer into one
+    :class:`~dgh_avatar.gaussians.GaussianCloud` per frame with an int32 ``extras["layer"]``
+    (ids in the order body = 0, then the layers as given).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, NamedTuple, Protocol
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from .gaussians import LAYER_KEY, GaussianCloud, merge_layers
+from .groom import Groom
+from .motion import HeadMotion, HeadPose
+from .rotation import matrix_to_quat, quat_multiply
+from .sh import rotate_sh
+from .strand_gaussians import LengthRule, strands_to_gaussians
+
+HEAD_WEIGHT_KEY = "head_weight"
+"""Per-Gaussian skinning weight of the head (1 follows the head pose, 0 stays with the torso)."""
+
+
+class LayerFrame(NamedTuple):
+    strands: np.ndarray | None  # [S, V, 3] hair positions this frame (None for non-hair layers)
+    gaussians: GaussianCloud
+
+
+class Layer(Protocol):
+    def reset(self) -> None: ...
+
+    def step(self, pose: HeadPose) -> LayerFrame: ...
+
+
+class RigidHairLayer:
+    """The canonical groom rigidly attached to the head: the paper's lower-bound baseline, and
+    the hair layer to use before a learned model is available."""
+
+    def __init__(self, groom: Groom, radius: float = 2.5e-4, length_rule: LengthRule = "half",
+                 opacity: float = 0.9, sh_degree: int = 0):
+        if not groom.is_uniform:
+            groom = groom.resample(int(np.median(groom.vertex_counts)))
+        self.groom = groom
+        self._canonical = groom.points.astype(np.float32)
+        self._kw = dict(radius=radius, length_rule=length_rule, opacity=opacity, sh_degree=sh_degree)
+        self._colors = torch.from_numpy(groom.colors)
+
+    def reset(self) -> None:  # stateless
+        pass
+
+    def step(self, pose: HeadPose) -> LayerFrame:
+        pts = pose.apply(self._canonical).astype(np.float32)
+        return LayerFrame(pts, strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw))
+
+
+def skin_head(cloud: GaussianCloud, pose: HeadPose, weights: np.ndarray | None = None) -> GaussianCloud:
+    """Move the head part of a body cloud: each Gaussian gets the rotation ``slerp(I, R, w)``
+    about the pivot and the translation ``w t``, with ``w`` its head weight (``extras
+    ["head_weight"]`` unless given). Means, orientations and SH follow; ``w = 0`` rows are untouched."""
+    w = np.asarray(cloud.extras.get(HEAD_WEIGHT_KEY) if weights is None else weights, np.float64)
+    if w is None or w.shape != (len(cloud),):
+        raise ValueError(f"skin_head needs a head weight per Gaussian ({len(cloud)}), got {None if w is None else w.shape}")
+    moving = np.nonzero(w > 0)[0]
+    if len(moving) == 0:
+        return cloud
+    rv = pose.rotvec
+    Rw = torch.from_numpy(Rotation.from_rotvec(w[moving, None] * rv[None]).as_matrix()).float()  # [M, 3, 3]
+    tw = torch.from_numpy(w[moving, None] * pose.translation[None]).float()
+    pivot = torch.from_numpy(pose.pivot).float()
+    idx = torch.from_numpy(moving)
+    means, quats, sh = cloud.means.clone(), cloud.quats.clone(), cloud.sh
+    means[idx] = torch.einsum("mij,mj->mi", Rw, cloud.means[idx] - pivot) + pivot + tw
+    q = cloud.quats[idx]
+    n = q.norm(dim=-1, keepdim=True)
+    quats[idx] = quat_multiply(matrix_to_quat(Rw), q / n.clamp_min(1e-12)) * n
+    if cloud.sh_degree > 0:
+        sh = sh.clone()
+        sh[idx] = rotate_sh(cloud.sh[idx], Rw)
+    normals = None
+    if cloud.normals is not None:
+        normals = cloud.normals.clone()
+        normals[idx] = torch.einsum("mij,mj->mi", Rw, cloud.normals[idx])
+    return GaussianCloud(means, quats, cloud.log_scales, cloud.logit_opacities, sh, dict(cloud.extras), normals)
+
+
+@dataclass
+class ExportRecord:
+    directory: Path
+    files: list[Path]
+    manifest: Path
+    seconds: float
+
+
+class LayeredAvatar:
+    """A body GaussianCloud plus named layers (hair, ...), driven by head poses.
+
+    The body's head and neck follow the pose through :func:`skin_head` when the body cloud has
+    ``extras["head_weight"]``; otherwise the body stays still and only the layers move.
+    """
+
+    def __init__(self, body: GaussianCloud, layers: Mapping[str, Layer] | None = None):
+        self.body = body
+        self.layers: dict[str, Layer] = dict(layers or {})
+        self.layer_ids = {"body": 0, **{name: i + 1 for i, name in enumerate(self.layers)}}
+
+    def reset(self) -> None:
+        for layer in self.layers.values():
+            layer.reset()
+
+    def step(self, pose: HeadPose) -> tuple[GaussianCloud, dict[str, LayerFrame]]:
+        body = skin_head(self.body, pose) if HEAD_WEIGHT_KEY in self.body.extras else self.body
+        frames = {name: layer.step(pose) for name, layer in self.layers.items()}
+        parts = [("body", body)] + [(name, f.gaussians) for name, f in frames.items()]
+        merged, _ = merge_layers(parts, self.layer_ids)
+        return merged, frames
+
+    def frame(self, pose: HeadPose) -> GaussianCloud:
+        """One merged cloud for this pose (advances the layers' state by one frame)."""
+        return self.step(pose)[0]
+
+    def export_sequence(self, motion: HeadMotion, directory: str | os.PathLike, prefix: str = "frame",
+                        writer: Callable[[Path, GaussianCloud], None] | None = None,
+                        progress: bool = False, drop_extras: tuple[str, ...] = ("strand", "segment", HEAD_WEIGHT_KEY)) -> ExportRecord:
+        """Write one Inria-layout PLY per frame (``layer`` id as an extra property) and a
+        ``manifest.json``. Extras used only internally are dropped so that files stay small
+        and open in any 3DGS viewer. ``writer`` defaults to :func:`dgh_avatar.adapters.write_ply`
+        (imported lazily: the core never imports the adapters at module level)."""
+        if writer is None:
+            from .adapters.ply import write_ply as writer  # noqa: N813
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        self.reset()
+        files = []
+        it = range(len(motion))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="export", unit="frame")
+        for i in it:
+            cloud = self.frame(motion[i])
+            cloud.extras = {k: v for k, v in cloud.extras.items() if k not in drop_extras}
+            path = out / f"{prefix}_{i:05d}.ply"
+            writer(path, cloud)
+            files.append(path)
+        seconds = time.perf_counter() - t0
+        from .io_utils import atomic_write
+
+        manifest = out / "manifest.json"
+        info = {
+            "frames": [p.name for p in files], "fps": motion.fps, "layers": self.layer_ids,
+            "layer_property": LAYER_KEY, "gaussians_per_frame": len(cloud) if files else 0,
+            "sh_degree": cloud.sh_degree if files else 0, "pivot": motion.pivot.tolist(),
+            "format": "3DGS PLY (Inria layout), one file per frame",
+        }
+        with atomic_write(manifest) as tmp:
+            tmp.write_text(json.dumps(info, indent=2))
+        return ExportRecord(out, files, manifest, seconds)
