@@ -181,8 +181,9 @@ _BRACES = re.compile(r"([{}])")
 class _Tokens:
     """Hierarchy tokens with their line numbers; braces are tokens of their own."""
 
-    def __init__(self, path: Path, lines: list[str], first_line: int):
+    def __init__(self, path: Path, lines: list[str], first_line: int, end: str):
         self.path = path
+        self.end = end  # what follows the hierarchy, for messages
         self.items: list[tuple[str, int, bool]] = []  # (token, line, last on its line)
         for n, line in enumerate(lines, first_line):
             toks = _BRACES.sub(r" \1 ", line).split()
@@ -200,7 +201,8 @@ class _Tokens:
 
     def next(self, what: str) -> tuple[str, int, bool]:
         if self.i >= len(self.items):
-            raise BvhError(f"{self.path}:{self.last_line}: file ends in the hierarchy, expected {what}")
+            raise BvhError(f"{self.path}:{self.last_line + 1}: unbalanced braces or truncated hierarchy: "
+                           f"{self.end} reached, expected {what}")
         tok = self.items[self.i]
         self.i += 1
         return tok
@@ -359,7 +361,8 @@ def parse_bvh(path: str | os.PathLike) -> BvhSkeleton:
     path = Path(path)
     lines = _LINE_SPLIT.split(_read_text(path))
     motion_at = next((i for i, ln in enumerate(lines) if ln.strip().upper() == "MOTION"), None)
-    tk = _Tokens(path, lines if motion_at is None else lines[:motion_at], 1)
+    tk = _Tokens(path, lines if motion_at is None else lines[:motion_at], 1,
+                 "end of file" if motion_at is None else "MOTION")
     joints = _parse_hierarchy(tk)
     if motion_at is None:
         raise BvhError(f"{path}:{len(lines)}: no MOTION section")

@@ -314,12 +314,12 @@ BAD = {
     "not_bvh": ("ply\nformat ascii 1.0\n", "not a BVH file"),
     "no_root": ("HIERARCHY\nMOTION\nFrames: 1\nFrame Time: 0.1\n1\n", "no ROOT"),
     "unclosed_brace": (GOOD.replace("        }\n      }\n    }\n  }\n}\n", "        }\n      }\n    }\n  }\n"),
-                       r"MOTION inside joint 'Hips': unbalanced"),
+                       r":25: unbalanced braces.*MOTION reached, expected '\}' closing joint 'Hips' \(opened at line 2\)"),
     "extra_brace": (GOOD.replace("}\nMOTION", "}\n}\nMOTION"), r":\d+: unbalanced braces"),
     "missing_open": (GOOD.replace("JOINT Spine\n  {", "JOINT Spine"), r"expected '\{' after joint 'Spine'"),
     "joint_without_name": (GOOD.replace("JOINT Spine", "JOINT"), "JOINT without a name"),
     "missing_offset": (GOOD.replace("    OFFSET 0 20 0\n", ""), "no OFFSET"),
-    "bad_offset": (GOOD.replace("OFFSET 0 20 0", "OFFSET 0 x 0"), r":9: expected a number"),
+    "bad_offset": (GOOD.replace("OFFSET 0 20 0", "OFFSET 0 x 0"), r":8: expected a number"),
     "nan_offset": (GOOD.replace("OFFSET 0 20 0", "OFFSET 0 nan 0"), "not finite"),
     "channel_count": (GOOD.replace("CHANNELS 3 Zrotation Xrotation Yrotation\n    JOINT",
                                    "CHANNELS 4 Zrotation Xrotation Yrotation\n    JOINT"), "unknown channel 'JOINT'"),
@@ -338,11 +338,11 @@ BAD = {
     "frame_time_nan": (GOOD.replace("Frame Time: 0.03333333", "Frame Time: nan"), "must be a positive"),
     "frame_time_text": (GOOD.replace("Frame Time: 0.03333333", "Frame Time: fast"), "not a number"),
     "truncated_frames": (GOOD.replace("Frames: 2", "Frames: 3"), "truncated: 'Frames: 3' but the file holds only 2"),
-    "truncated_line": (GOOD.rstrip("\n").rsplit(" ", 3)[0] + "\n", r":31: truncated frame: 12 values"),
-    "long_line": (GOOD.rstrip("\n") + " 7\n", r":31: too many values: 16"),
-    "non_numeric": (GOOD.rstrip("\n").rsplit(" ", 1)[0] + " abc\n", r":31: non-numeric value 'abc' \(column 15: Head.Yrotation\)"),
-    "nan_value": (GOOD.rstrip("\n").rsplit(" ", 1)[0] + " nan\n", r":31: non-finite value nan"),
-    "inf_value": (GOOD.replace("\n0 100 0", "\n0 inf 0", 1), r":30: non-finite value inf \(column 2: Hips.Yposition\)"),
+    "truncated_line": (GOOD.rstrip("\n").rsplit(" ", 3)[0] + "\n", r":30: truncated frame: 12 values"),
+    "long_line": (GOOD.rstrip("\n") + " 7\n", r":30: too many values: 16"),
+    "non_numeric": (GOOD.rstrip("\n").rsplit(" ", 1)[0] + " abc\n", r":30: non-numeric value 'abc' \(column 15: Head.Yrotation\)"),
+    "nan_value": (GOOD.rstrip("\n").rsplit(" ", 1)[0] + " nan\n", r":30: non-finite value nan"),
+    "inf_value": (GOOD.replace("\n0 100 0", "\n0 inf 0", 1), r":29: non-finite value inf \(column 2: Hips.Yposition\)"),
 }
 
 
@@ -377,7 +377,7 @@ def test_binary_and_missing_files(tmp_path):
 
 def test_extra_frames_warn_and_are_ignored(tmp_path):
     p = write(tmp_path, GOOD.replace("Frames: 2", "Frames: 1"))
-    with pytest.warns(BvhWarning, match=r"t\.bvh:31: 'Frames: 1' but 2 frame lines"):
+    with pytest.warns(BvhWarning, match=r"t\.bvh:30: 'Frames: 1' but 2 frame lines"):
         s = parse_bvh(p)
     assert s.frames == 1 and s.motion.shape == (1, 15)
 
