@@ -28,7 +28,7 @@ import math
 import os
 import re
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -399,22 +399,26 @@ def parse_bvh(path: str | os.PathLike) -> BvhSkeleton:
         warnings.warn(f"{path}:{data[frames][0]}: 'Frames: {frames}' but {len(data)} frame lines; "
                       f"ignoring the {len(data) - frames} extra lines", BvhWarning, stacklevel=2)
         data = data[:frames]
-    rows = [ln.split() for _, ln in data]
-    for (n, _), row in zip(data, rows):
-        if len(row) != C:
-            kind = "truncated frame" if len(row) < C else "too many values"
-            raise BvhError(f"{path}:{n}: {kind}: {len(row)} values, the hierarchy has {C} channels")
-    try:
-        motion = np.array(rows, dtype=np.float64).reshape(frames, C)
-    except ValueError:
-        for (n, _), row in zip(data, rows):
-            for k, v in enumerate(row):
-                try:
-                    float(v)
-                except ValueError:
-                    raise BvhError(f"{path}:{n}: non-numeric value {v!r} (column {k + 1}: "
-                                   f"{_column_name(joints, k)})") from None
-        raise
+    # Converted in chunks so that the temporary strings stay small for long captures.
+    motion = np.empty((frames, C), np.float64)
+    for a in range(0, frames, 4096):
+        chunk = data[a:a + 4096]
+        rows = [ln.split() for _, ln in chunk]
+        for (n, _), row in zip(chunk, rows):
+            if len(row) != C:
+                kind = "truncated frame" if len(row) < C else "too many values"
+                raise BvhError(f"{path}:{n}: {kind}: {len(row)} values, the hierarchy has {C} channels")
+        try:
+            motion[a:a + len(chunk)] = np.array(rows, dtype=np.float64)
+        except ValueError:
+            for (n, _), row in zip(chunk, rows):
+                for k, v in enumerate(row):
+                    try:
+                        float(v)
+                    except ValueError:
+                        raise BvhError(f"{path}:{n}: non-numeric value {v!r} (column {k + 1}: "
+                                       f"{_column_name(joints, k)})") from None
+            raise
     bad = ~np.isfinite(motion)
     if bad.any():
         f, k = np.argwhere(bad)[0]

@@ -276,11 +276,10 @@ def _read_elements(h: _Header, wanted: list[str]) -> dict[str, np.ndarray]:
                             f"({nbytes} bytes) but only {max(left, 0)} bytes remain in the file: truncated "
                             f"data or a corrupt count")
             if el.name in remaining:
-                f.seek(offset)
-                arr = np.fromfile(f, dtype=dt, count=el.count) if el.count else np.empty(0, dt)
-                if len(arr) != el.count:  # pragma: no cover - size was checked; a file shrinking under us
-                    raise h.err(f"element {el.name!r}: read {len(arr)} of {el.count} rows (file truncated)")
-                out[el.name] = arr
+                # A read-only map: callers copy what they keep, so no view of the file outlives the read,
+                # and the data are never copied twice (np.fromfile would be ~3x slower here).
+                out[el.name] = (np.memmap(f, dtype=dt, mode="r", offset=offset, shape=(el.count,))
+                                if el.count else np.empty(0, dt))
                 remaining.discard(el.name)
             offset += nbytes
     return out
@@ -399,35 +398,37 @@ def _inria_layout(h: _Header, vertex: _Element) -> _Layout:
     return _Layout(_SH_REST_COUNTS[n_rest], rest, bool(normals), extras)
 
 
-def _columns(arr: np.ndarray, names: list[str]) -> np.ndarray:
-    """Fields ``names`` of a structured array as a contiguous float32 ``[N, len(names)]`` array."""
+def _fields(arr: np.ndarray, names: list[str]) -> np.ndarray:
+    """Fields ``names`` of a structured array as a float32 ``[N, len(names)]`` array.
+
+    When they are consecutive native float32 fields (the Inria case) this is a strided *view* of ``arr``
+    (no copy); otherwise a float32 copy, converting byte order and doubles.
+    """
     n = len(arr)
-    out = np.empty((n, len(names)), np.float32)
     fields = arr.dtype.fields
-    # Runs of consecutive float32 fields (the whole Inria block, usually) are copied as one strided 2-D view.
-    raw = arr.view(np.uint8).reshape(n, arr.dtype.itemsize) if n else None
-    j = 0
-    while j < len(names):
-        dt, off = fields[names[j]][:2]
-        k = j + 1
-        if dt.kind == "f" and dt.itemsize == 4 and raw is not None:
-            while (k < len(names) and fields[names[k]][0] == dt and fields[names[k]][1] == off + 4 * (k - j)):
-                k += 1
-            block = raw[:, off: off + 4 * (k - j)].view(dt)
-            out[:, j:k] = block
-        else:
-            out[:, j] = arr[names[j]]
-        j = k
+    f32 = np.dtype("=f4")
+    dt0, off0 = fields[names[0]][:2]
+    if n and all(fields[nm][0] == f32 and fields[nm][1] == off0 + 4 * j for j, nm in enumerate(names)):
+        return arr.view(np.uint8).reshape(n, arr.dtype.itemsize)[:, off0: off0 + 4 * len(names)].view(f32)
+    out = np.empty((n, len(names)), np.float32)
+    for j, nm in enumerate(names):
+        out[:, j] = arr[nm]
     return out
 
 
 def _nonfinite_rows(*arrays: np.ndarray) -> np.ndarray:
+    """Rows with a NaN/Inf in any of ``arrays`` (all ``[N, ...]``)."""
     n = len(arrays[0])
-    ok = np.ones(n, bool)
+    bad = np.zeros(n, bool)
     for a in arrays:
         a = a.reshape(n, -1)
-        ok &= np.isfinite(a).all(1)
-    return np.flatnonzero(~ok)
+        # A row sum is NaN/Inf whenever a value is (and, rarely, when finite values overflow): a cheap
+        # filter, confirmed by the exact test on the few candidate rows.
+        with np.errstate(over="ignore", invalid="ignore"):
+            cand = np.flatnonzero(~np.isfinite(a.sum(1)))
+        if len(cand):
+            bad[cand[~np.isfinite(a[cand]).all(1)]] = True
+    return np.flatnonzero(bad)
 
 
 def _cloud_from_columns(h: _Header | Path, means, quats, log_scales, opac, sh, normals, extras: dict,
@@ -468,20 +469,18 @@ def _read_inria(h: _Header, nonfinite: _NonFinite) -> GaussianCloud:
     arr = _read_elements(h, ["vertex"])["vertex"]
     n = len(arr)
     k = (lay.degree + 1) ** 2
-    names = _BASE_NAMES + lay.rest + (_NORMAL_NAMES if lay.has_normals else [])
-    cols = _columns(arr, names)
-    means = cols[:, 0:3]
-    f_dc = cols[:, 3:6]
-    opac = cols[:, 6]
-    log_scales = cols[:, 7:10]
-    quats = cols[:, 10:14]
-    # channel-major file order [N, 3, K-1] -> coefficient-major [N, K, 3]
+    means = np.array(_fields(arr, ["x", "y", "z"]))
+    quats = np.array(_fields(arr, ["rot_0", "rot_1", "rot_2", "rot_3"]))
+    log_scales = np.array(_fields(arr, ["scale_0", "scale_1", "scale_2"]))
+    opac = np.array(_fields(arr, ["opacity"])[:, 0])
     sh = np.empty((n, k, 3), np.float32)
-    sh[:, 0] = f_dc
+    sh[:, 0] = _fields(arr, ["f_dc_0", "f_dc_1", "f_dc_2"])
     if k > 1:
-        sh[:, 1:] = cols[:, 14: 14 + 3 * (k - 1)].reshape(n, 3, k - 1).transpose(0, 2, 1)
-    normals = cols[:, 14 + 3 * (k - 1): 17 + 3 * (k - 1)] if lay.has_normals else None
-    extras = {name: _native(np.ascontiguousarray(arr[name])) for name in lay.extras}
+        # channel-major file order [N, 3, K-1] -> coefficient-major [N, K, 3]
+        sh[:, 1:] = _fields(arr, lay.rest).reshape(n, 3, k - 1).transpose(0, 2, 1)
+    normals = np.array(_fields(arr, _NORMAL_NAMES)) if lay.has_normals else None
+    extras = {name: np.array(_native(arr[name]), copy=True) for name in lay.extras}
+    del arr  # drop the file mapping
     return _cloud_from_columns(h, means, quats, log_scales, opac, sh, normals, extras, nonfinite)
 
 
@@ -599,7 +598,7 @@ def _read_compressed(h: _Header, nonfinite: _NonFinite) -> GaussianCloud:
         rest = ((u - 0.5) * 8.0).astype(np.float32)
         sh[:, 1:] = rest.reshape(n, 3, k - 1).transpose(0, 2, 1)
     known = set(_PACKED_NAMES)
-    extras = {p.name: _native(np.ascontiguousarray(vx[p.name])) for p in vertex_el.props if p.name not in known}
+    extras = {p.name: np.array(_native(vx[p.name]), copy=True) for p in vertex_el.props if p.name not in known}
     f32 = np.float32
     return _cloud_from_columns(h, means.astype(f32), quats.astype(f32), log_scales.astype(f32),
                                opac.astype(f32), sh, None, extras, nonfinite)
@@ -687,7 +686,8 @@ def write_ply(path: str | os.PathLike, cloud: GaussianCloud, binary: bool = True
         sh = _t2np(cloud.sh)
         block[:, 6:9] = sh[:, 0]
         if nrest:
-            block[:, 9: 9 + nrest] = sh[:, 1:].transpose(0, 2, 1).reshape(n, nrest)
+            for c in range(3):  # coefficient-major -> channel-major: all R coefficients, then G, then B
+                block[:, 9 + c * (k - 1): 9 + (c + 1) * (k - 1)] = sh[:, 1:, c]
         o = 9 + nrest
         block[:, o] = _t2np(cloud.logit_opacities)
         block[:, o + 1: o + 4] = _t2np(cloud.log_scales)

@@ -126,8 +126,10 @@ def _resolve_format(path: Path, format: str | None, allowed: tuple[str, ...]) ->
     return ext[1:]
 
 
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}" if n == 1 else f"{n} {word}es" if word.endswith("x") else f"{n} {word}s"
+def _short_strand(path: Path, i: int, n: int, how_many: int | None = None) -> StrandFormatError:
+    more = f" ({how_many} such strands)" if how_many and how_many > 1 else ""
+    return StrandFormatError(path, f"strand {i} has {n} {'vertex' if n == 1 else 'vertices'}; "
+                                   f"a strand needs at least 2{more}")
 
 
 def _read_counted_strands(path: Path, buf: bytes, floats_per_point: int, fmt: str) -> _RawStrands:
@@ -156,6 +158,8 @@ def _read_counted_strands(path: Path, buf: bytes, floats_per_point: int, fmt: st
         off += 4
         if n < 0:
             raise StrandFormatError(path, f"strand {i} has a negative vertex count {n}")
+        if n < 2:  # fail fast: a file of empty strands would otherwise loop over all of them
+            raise _short_strand(path, i, n)
         end = off + n * stride
         if end > size:
             raise StrandFormatError(path, f"truncated: strand {i} declares {n} vertices ({n * stride} bytes "
@@ -175,15 +179,16 @@ def _read_counted_strands(path: Path, buf: bytes, floats_per_point: int, fmt: st
     return _RawStrands(fmt, counts, points, meta=meta)
 
 
-def _read_data(path: Path, buf: bytes) -> _RawStrands:
-    return _read_counted_strands(path, buf, 3, "data")
+def _read_data(path: Path) -> _RawStrands:
+    return _read_counted_strands(path, path.read_bytes(), 3, "data")
 
 
-def _read_bin(path: Path, buf: bytes) -> _RawStrands:
-    return _read_counted_strands(path, buf, _BIN_FLOATS_PER_POINT, "bin")
+def _read_bin(path: Path) -> _RawStrands:
+    return _read_counted_strands(path, path.read_bytes(), _BIN_FLOATS_PER_POINT, "bin")
 
 
-def _read_hair(path: Path, buf: bytes) -> _RawStrands:
+def _read_hair(path: Path) -> _RawStrands:
+    buf = path.read_bytes()
     size = len(buf)
     if size < _HAIR_HEADER_BYTES:
         raise StrandFormatError(path, f"file has {size} bytes, too short for the 128-byte HAIR header")
@@ -246,52 +251,119 @@ def _read_hair(path: Path, buf: bytes) -> _RawStrands:
 
 
 # ------------------------------------------------------------------------------------------ PLY
-_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
-              "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 
 
-def _check_ply_sizes(path: Path, buf: bytes) -> None:
-    """Parse the PLY header ourselves and check the element counts against the file size, because
-    plyfile allocates ``count`` rows before reading them."""
-    end = buf.find(b"end_header", 0, _PLY_HEADER_MAX_BYTES)
-    if not buf.startswith(b"ply") or end < 0:
+@dataclass
+class _PlyElementHeader:
+    name: str
+    count: int
+    props: list[tuple[str, str, str | None]] = field(default_factory=list)  # (name, value type, list count type)
+
+
+@dataclass
+class _PlyHeader:
+    format: str
+    elements: list[_PlyElementHeader]
+    comments: list[str]
+    data_start: int
+
+
+def _parse_ply_header(path: Path, head: bytes) -> _PlyHeader:
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
         raise StrandFormatError(path, "not a PLY file (no 'ply' magic or no 'end_header' in the first MiB)")
-    nl = buf.find(b"\n", end)
-    data_start = len(buf) if nl < 0 else nl + 1
-    lines = buf[:end].decode("latin-1").splitlines()
-    fmt = None
-    elements: list[list] = []  # [name, count, fixed_bytes, n_values]
-    for ln in lines[1:]:
+    nl = head.find(b"\n", end)
+    fmt, elements, comments = None, [], []
+    for ln in head[:end].decode("latin-1").splitlines()[1:]:
         tok = ln.split()
-        if not tok or tok[0] in ("comment", "obj_info"):
+        if not tok:
             continue
         try:
-            if tok[0] == "format":
+            if tok[0] in ("comment", "obj_info"):
+                comments.append(ln.split(None, 1)[1] if len(tok) > 1 else "")
+            elif tok[0] == "format":
                 fmt = tok[1]
             elif tok[0] == "element":
                 count = int(tok[2])
                 if count < 0:
                     raise StrandFormatError(path, f"PLY element {tok[1]!r} has a negative count {count}")
-                elements.append([tok[1], count, 0, 0])
+                elements.append(_PlyElementHeader(tok[1], count))
             elif tok[0] == "property" and elements:
-                # a list property costs at least its length field (an empty list)
-                t = tok[2] if tok[1] == "list" else tok[1]
-                elements[-1][2] += _PLY_SIZES.get(t, 1)
-                elements[-1][3] += 1
-        except (IndexError, ValueError) as e:
+                if tok[1] == "list":
+                    elements[-1].props.append((tok[4], _PLY_TYPES[tok[3]], _PLY_TYPES[tok[2]]))
+                else:
+                    elements[-1].props.append((tok[2], _PLY_TYPES[tok[1]], None))
+            else:
+                raise ValueError(ln)
+        except (IndexError, ValueError, KeyError) as e:
             raise StrandFormatError(path, f"malformed PLY header line {ln!r}") from e
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise StrandFormatError(path, f"unknown PLY format {fmt!r}")
-    avail = len(buf) - data_start
-    if fmt == "ascii":
+    return _PlyHeader(fmt, elements, comments, len(head) if nl < 0 else nl + 1)
+
+
+def _check_ply_sizes(path: Path, hdr: _PlyHeader, size: int) -> None:
+    """Element counts against the file size, before anything is allocated (plyfile allocates
+    ``count`` rows up front)."""
+    avail = size - hdr.data_start
+    if hdr.format == "ascii":
         # every value is at least one character plus one separator (the very last maybe not)
-        need = sum(2 * count * nval for _, count, _, nval in elements) - 1
+        need = sum(2 * el.count * len(el.props) for el in hdr.elements) - 1
     else:
-        need = sum(count * nbytes for _, count, nbytes, _ in elements)
+        # a list property costs at least its length field (an empty list)
+        need = sum(el.count * sum(np.dtype(lt or vt).itemsize for _, vt, lt in el.props) for el in hdr.elements)
     if need > avail:
-        desc = ", ".join(f"{name} {count}" for name, count, _, _ in elements)
+        desc = ", ".join(f"{el.name} {el.count}" for el in hdr.elements)
         raise StrandFormatError(path, f"truncated: PLY header declares {desc}, which needs at least {need} "
                                       f"data bytes; the file has {avail}")
+
+
+def _read_ascii_scalar_ply(path: Path, hdr: _PlyHeader) -> dict[str, np.ndarray]:
+    """ASCII PLY whose elements have only scalar properties: the values are one token stream, so
+    numpy parses each element at once (plyfile parses ASCII row by row in Python)."""
+    tokens = path.read_bytes()[hdr.data_start:].split()
+    need = sum(el.count * len(el.props) for el in hdr.elements)
+    if len(tokens) != need:
+        what = "truncated" if len(tokens) < need else "unexpected trailing values"
+        raise StrandFormatError(path, f"{what}: the PLY header declares {need} values, the file holds {len(tokens)}")
+    out, pos = {}, 0
+    for el in hdr.elements:
+        n = el.count * len(el.props)
+        cols = np.array(tokens[pos:pos + n], dtype=bytes).reshape(el.count, len(el.props))
+        pos += n
+        data = np.empty(el.count, dtype=[(name, vt) for name, vt, _ in el.props])
+        for j, (name, vt, _) in enumerate(el.props):
+            try:
+                # via float64 for floats (as plyfile), exact integer parsing for integer types
+                col = cols[:, j].astype(np.float64 if vt[0] == "f" else np.int64)
+                if vt[0] in "iu" and col.size:
+                    info = np.iinfo(vt)
+                    if col.min() < info.min or col.max() > info.max:
+                        raise ValueError(f"values {col.min()}..{col.max()} do not fit {np.dtype(vt).name}")
+                data[name] = col
+            except (ValueError, OverflowError) as e:
+                raise StrandFormatError(path, f"malformed value in PLY element {el.name!r} property {name!r}: {e}") from e
+        out[el.name] = data
+    return out
+
+
+def _read_ply_elements(path: Path, hdr: _PlyHeader) -> dict[str, np.ndarray]:
+    if hdr.format == "ascii" and all(lt is None for el in hdr.elements for _, _, lt in el.props):
+        return _read_ascii_scalar_ply(path, hdr)
+    from plyfile import PlyData, PlyParseError
+
+    try:
+        # memory-mapped for binary files without list properties (plyfile's fast path); copied out
+        # so that no map keeps the file open
+        ply = PlyData.read(str(path))
+        out = {el.name: np.array(el.data) for el in ply.elements}
+    except (PlyParseError, ValueError, IndexError, EOFError, UnicodeDecodeError) as e:
+        raise StrandFormatError(path, f"cannot parse PLY: {e}") from e
+    del ply
+    return out
 
 
 def _ply_colors(path: Path, data: np.ndarray) -> np.ndarray | None:
@@ -307,28 +379,25 @@ def _ply_colors(path: Path, data: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def _read_ply(path: Path, buf: bytes) -> _RawStrands:
-    import io
-
-    from plyfile import PlyData, PlyParseError
-
-    _check_ply_sizes(path, buf)
-    try:
-        ply = PlyData.read(io.BytesIO(buf))
-    except (PlyParseError, ValueError, IndexError, EOFError, UnicodeDecodeError) as e:
-        raise StrandFormatError(path, f"cannot parse PLY: {e}") from e
-    names = [el.name for el in ply.elements]
+def _read_ply(path: Path) -> _RawStrands:
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(_PLY_HEADER_MAX_BYTES)
+    hdr = _parse_ply_header(path, head)
+    _check_ply_sizes(path, hdr, size)
+    els = _read_ply_elements(path, hdr)
+    names = list(els)
     if "vertex" not in names:
         raise StrandFormatError(path, f"strand PLY needs a 'vertex' element; found {names}")
     if "strand" not in names:
         raise StrandFormatError(path, f"strand PLY needs a 'strand' element with 'nsegs'; found {names} "
                                       "(a 3DGS PLY? use dgh_avatar.adapters.ply)")
-    v = ply["vertex"].data
+    v = els["vertex"]
     vnames = v.dtype.names or ()
     for axis in "xyz":
         if axis not in vnames:
             raise StrandFormatError(path, f"vertex element lacks property {axis!r} (has {list(vnames)})")
-    st = ply["strand"].data
+    st = els["strand"]
     if "nsegs" not in (st.dtype.names or ()):
         raise StrandFormatError(path, f"strand element lacks property 'nsegs' (has {list(st.dtype.names or ())})")
     nsegs = np.asarray(st["nsegs"])
@@ -345,7 +414,7 @@ def _read_ply(path: Path, buf: bytes) -> _RawStrands:
         raise StrandFormatError(path, f"sum(nsegs + 1) over {S} strands is {int(counts.sum())}, "
                                       f"but the vertex element has {P} vertices")
     points = np.stack([np.asarray(v[a], dtype=np.float32) for a in "xyz"], axis=1)
-    raw = _RawStrands("ply", counts, points, meta={"binary": ply.text is False, "comments": list(ply.comments)})
+    raw = _RawStrands("ply", counts, points, meta={"ply_format": hdr.format, "comments": hdr.comments})
     pc = _ply_colors(path, v)
     if pc is not None:
         raw.point_colors, raw.has_colors = pc, True
@@ -354,18 +423,16 @@ def _read_ply(path: Path, buf: bytes) -> _RawStrands:
         if sc is not None:
             raw.colors, raw.has_colors = sc, True
     if "thickness" in vnames:
-        raw.point_thickness, raw.has_thickness = np.asarray(v["thickness"], np.float32), True
+        raw.point_thickness, raw.has_thickness = np.array(v["thickness"], np.float32), True
     elif "thickness" in (st.dtype.names or ()):
-        raw.thickness, raw.has_thickness = np.asarray(st["thickness"], np.float32), True
+        raw.thickness, raw.has_thickness = np.array(st["thickness"], np.float32), True
     return raw
 
 
 # ------------------------------------------------------------------------------------------ NPZ
-def _read_npz(path: Path, buf: bytes) -> _RawStrands:
-    import io
-
+def _read_npz(path: Path) -> _RawStrands:
     try:
-        with np.load(io.BytesIO(buf), allow_pickle=False) as z:
+        with np.load(path, allow_pickle=False) as z:
             arrs = {k: z[k] for k in z.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
         raise StrandFormatError(path, f"cannot read npz: {e}") from e
@@ -426,8 +493,7 @@ def _validate(path: Path, raw: _RawStrands) -> None:
     short = counts < 2
     if short.any():
         i = int(np.argmax(short))
-        raise StrandFormatError(path, f"strand {i} has {_plural(int(counts[i]), 'vertex')}; a strand needs "
-                                      f"at least 2 ({int(short.sum())} such strands)")
+        raise _short_strand(path, i, int(counts[i]), int(short.sum()))
     bad = ~np.isfinite(raw.points).all(axis=1)
     if bad.any():
         p = int(np.argmax(bad))
@@ -511,10 +577,9 @@ def _to_groom(path: Path, raw: _RawStrands, scale: float, transform, up) -> Groo
 def _load_raw(path: str | os.PathLike, format: str | None) -> tuple[Path, _RawStrands]:
     path = Path(path)
     fmt = _resolve_format(path, format, STRAND_EXTENSIONS)
-    buf = path.read_bytes()
-    if not buf:
+    if path.stat().st_size == 0:
         raise StrandFormatError(path, "file is empty")
-    return path, _READERS[fmt](path, buf)
+    return path, _READERS[fmt](path)
 
 
 # -------------------------------------------------------------------------------------- public API

@@ -51,44 +51,64 @@ def _structured(cloud: GaussianCloud) -> np.ndarray:
     return np.ascontiguousarray(mat).view([(nm, "<f4") for nm in names])[:, 0]
 
 
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+def _cloud_from_plyfile(v) -> GaussianCloud:
+    """What a plyfile-based loader does (as in Inria's ``load_ply``): stack the named columns."""
+    d = v.data
+    names = d.dtype.names
+    n_rest = sum(nm.startswith("f_rest_") for nm in names)
+    k = n_rest // 3 + 1
+    col = lambda *nms: np.stack([np.asarray(d[nm], np.float32) for nm in nms], 1)  # noqa: E731
+    sh = np.empty((len(d), k, 3), np.float32)
+    sh[:, 0] = col("f_dc_0", "f_dc_1", "f_dc_2")
+    if k > 1:
+        sh[:, 1:] = col(*[f"f_rest_{i}" for i in range(n_rest)]).reshape(len(d), 3, k - 1).transpose(0, 2, 1)
+    return GaussianCloud(torch.from_numpy(col("x", "y", "z")), torch.from_numpy(col("rot_0", "rot_1", "rot_2", "rot_3")),
+                         torch.from_numpy(col("scale_0", "scale_1", "scale_2")),
+                         torch.from_numpy(np.asarray(d["opacity"], np.float32)), torch.from_numpy(sh))
 
 
 def bench_ply(n: int = 1_000_000, degree: int = 3, tmpdir: str | Path | None = None, repeats: int = 3) -> list[dict]:
-    """Time our write/read and plyfile's PlyData.write/PlyData.read of the same rows (binary little endian)."""
+    """Time our write/read against plyfile's PlyData.write/PlyData.read of the same structured array.
+
+    Baselines (binary little endian, the same file bytes): ``plyfile_write_*`` writes a ready structured
+    array; ``plyfile_read_*`` is ``PlyData.read(path)`` (memory-mapped, its fast path) plus copying the vertex
+    data into memory (with ``mmap=False`` plyfile 1.1 reads value by value, ~200x slower). Two
+    context rows add what a plyfile user also has to do: ``plyfile_write_from_cloud_*`` (GaussianCloud ->
+    structured array -> write) and ``plyfile_read_to_cloud_*`` (read -> GaussianCloud). Each measurement is
+    the best of ``repeats`` rounds, the rounds interleaved so that disk-cache noise hits every variant alike.
+    """
     cloud = _cloud(n, degree)
     arr = _structured(cloud)
     lab = _label(n)
     params = {"n": n, "sh_degree": degree, "bytes": int(arr.nbytes), "repeats": repeats}
+    best: dict[str, float] = {}
     with tempfile.TemporaryDirectory(dir=tmpdir) as d:
         ours, theirs = Path(d) / "ours.ply", Path(d) / "plyfile.ply"
-
-        def pf_write():
-            PlyData([PlyElement.describe(arr, "vertex")]).write(str(theirs))
-
-        def pf_read():
-            v = PlyData.read(str(theirs))["vertex"]
-            return v.data
-
-        t_w = _best(lambda: write_ply(ours, cloud), repeats)
-        t_pw = _best(pf_write, repeats)
-        t_r = _best(lambda: read_ply(ours), repeats)
-        t_pr = _best(pf_read, repeats)
-        # sanity: both files hold the same bytes after the header
+        ops = {
+            "ply_write": lambda: write_ply(ours, cloud),
+            "plyfile_write": lambda: PlyData([PlyElement.describe(arr, "vertex")]).write(str(theirs)),
+            "plyfile_write_from_cloud": lambda: PlyData([PlyElement.describe(_structured(cloud), "vertex")]).write(
+                str(theirs)),
+            "ply_read": lambda: read_ply(ours),
+            "plyfile_read": lambda: np.array(PlyData.read(str(theirs))["vertex"].data),
+            "plyfile_read_to_cloud": lambda: _cloud_from_plyfile(PlyData.read(str(theirs))["vertex"]),
+        }
+        for _ in range(repeats):
+            for name, fn in ops.items():
+                t = time.perf_counter()
+                fn()
+                best[name] = min(best.get(name, float("inf")), time.perf_counter() - t)
+        # sanity: our file holds exactly plyfile's rows, and reading it back gives the same cloud
         assert np.array_equal(PlyData.read(str(ours))["vertex"].data, arr)
+        back = read_ply(ours)
+        assert torch.equal(back.sh, cloud.sh) and torch.equal(back.means, cloud.means)
     rows = []
-    for op, ours_s, base_s in (("write", t_w, t_pw), ("read", t_r, t_pr)):
-        base_name = f"plyfile_{op}_{lab}"
-        rows.append({"name": f"ply_{op}_{lab}", "params": dict(params), "seconds": ours_s, "per_second": n / ours_s,
-                     "baseline": base_name, "ratio": base_s / ours_s})
-        rows.append({"name": base_name, "params": dict(params), "seconds": base_s, "per_second": n / base_s,
-                     "baseline": None, "ratio": None})
+    baselines = {"ply_write": "plyfile_write", "ply_read": "plyfile_read"}
+    for name, secs in best.items():
+        base = baselines.get(name)
+        rows.append({"name": f"{name}_{lab}", "params": dict(params), "seconds": secs, "per_second": n / secs,
+                     "baseline": f"{base}_{lab}" if base else None,
+                     "ratio": best[base] / secs if base else None})
     return rows
 
 

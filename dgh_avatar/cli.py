@@ -214,6 +214,37 @@ def cmd_demo(a) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- bench
+def cmd_bench(a) -> int:
+    from . import bench
+
+    if a.list:
+        print("\n".join(bench.available()))
+        return 0
+    torch_seed(a.seed)
+    report = bench.run(a.only.split(",") if a.only else None, quick=a.quick)
+    md = bench.to_markdown(report)
+    print(md)
+    _write_json(a.json, report)
+    if a.markdown:
+        from .io_utils import atomic_write
+
+        with atomic_write(a.markdown) as tmp:
+            tmp.write_text(md)
+    return 0
+
+
+def torch_seed(seed: int) -> None:
+    import random
+
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
 # ---------------------------------------------------------------------- parser
 _PLUGINS = ("dgh_avatar.sim.cli",)
 
@@ -290,6 +321,13 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--no-preview", action="store_true")
     an.add_argument("--out", required=True)
     an.set_defaults(func=cmd_animate)
+
+    b = _common(sub.add_parser("bench", help="the performance table (JSON + Markdown)"), json_out=True)
+    b.add_argument("--only", default=None, help="comma-separated benchmark groups (see --list)")
+    b.add_argument("--quick", action="store_true", help="smaller sizes, for a fast check")
+    b.add_argument("--markdown", default=None, metavar="FILE", help="also write the Markdown table")
+    b.add_argument("--list", action="store_true", help="list the benchmark groups")
+    b.set_defaults(func=cmd_bench)
 
     # Commands owned by other modules register themselves (lazily imported handlers inside).
     import importlib

@@ -302,6 +302,20 @@ def test_truncated(tmp_path, ext):
     _expect_error(p)
 
 
+def test_truncated_ascii_ply(tmp_path):
+    p = tmp_path / "g.ply"
+    write_strands(p, _groom(), binary=False)
+    lines = p.read_text().splitlines()
+    p.write_text("\n".join(lines[: len(lines) // 2]) + "\n")
+    _expect_error(p)
+
+
+def test_zero_vertex_strand(tmp_path):
+    p = tmp_path / "z.data"
+    p.write_bytes(_counted([3, 0, 2]))
+    _expect_error(p, "strand 1 has 0 vertices")
+
+
 def test_truncated_header(tmp_path):
     p = tmp_path / "g.hair"
     p.write_bytes(_hair(2, 4, segments=[1, 1])[:60])
@@ -326,9 +340,10 @@ def test_huge_hair_counts(tmp_path):
     p = tmp_path / "huge.hair"
     p.write_bytes(_hair(2**31 - 1, 4, segments=[1, 1]))
     _expect_error(p, "truncated")
-    p.write_bytes(_hair(2, 0xFFFFFFFF, segments=[1, 1]))
+    four = np.zeros((4, 3))  # the file holds 4 points whatever its header says
+    p.write_bytes(_hair(2, 0xFFFFFFFF, segments=[1, 1], points=four))
     _expect_error(p, "truncated")
-    p.write_bytes(_hair(0xFFFFFFFF, 0xFFFFFFFF, flags=0b10, dseg=0))  # no segments array
+    p.write_bytes(_hair(0xFFFFFFFF, 0xFFFFFFFF, flags=0b10, dseg=0, points=four))  # no segments array
     _expect_error(p, "truncated")
 
 
@@ -397,7 +412,7 @@ def test_non_finite(tmp_path, ext, bad):
     if ext == ".ply":
         from plyfile import PlyData
 
-        ply = PlyData.read(str(p))
+        ply = PlyData.read(str(p), mmap=False)  # a memory map would alias the file being rewritten
         ply["vertex"].data["y"][g.vertex_counts[:3].sum() + 1] = bad
         ply.write(str(p))
     elif ext == ".npz":
@@ -415,16 +430,12 @@ def test_non_finite(tmp_path, ext, bad):
 
 def test_hair_point_count_disagrees_with_segments(tmp_path):
     p = tmp_path / "bad.hair"
-    b = bytearray(_hair(2, 6, segments=[1, 2]))  # segments sum to 5 points
-    p.write_bytes(bytes(b[:-12]))  # so the file is the right size for 5 points ...
-    b5 = bytearray(b[:-12])
-    b5[8:12] = struct.pack("<I", 5)
-    p.write_bytes(bytes(b5))
-    _assert_same_geometry(read_strands(p), Groom([np.zeros((2, 3)), np.zeros((3, 3))]))
-    # ... and now a header point_count that matches the file size but not the segments
+    p.write_bytes(_hair(2, 5, segments=[1, 2]))  # consistent: 2 + 3 points
+    np.testing.assert_array_equal(read_strands(p).vertex_counts, [2, 3])
+    # a header point_count that matches the file size but not the segments sum
     p.write_bytes(_hair(2, 6, segments=[1, 2]))
     _expect_error(p, "point_count 6 disagrees")
-    # no segments array: default segments must explain the point count
+    # no segments array: the default segment count must explain the point count
     p.write_bytes(_hair(2, 5, flags=0b10, dseg=1))
     _expect_error(p, "default segments")
 

@@ -1,0 +1,57 @@
+"""Stage I coarse model (paper section 3.1, Alg. 1 lines 1-10): pose-driven, time-independent deformation.
+
+Convention:
+    Inputs are raw volumes in metres on the head-centric :class:`~dgh_avatar.volume.Grid` the model
+    was built with: ``hair_dist [B, R, R, R]`` = distance to the nearest point of the *rigidly
+    transformed* canonical hair, ``body_sdf [B, R, R, R]`` = signed distance to the posed body
+    (negative inside); ``points [B, N, 3]`` = rigidly transformed canonical hair points (world,
+    metres); ``pose [B, 6]`` = H (axis-angle, translation). The output is the displacement
+    ``[B, N, 3]`` (metres) so that the deformed hair is ``points + displacement``.
+
+    ``V = cat(E_pose(V_pose), E_hair(V_hair))`` is computed once per frame (:meth:`encode`);
+    :meth:`decode_points` then runs M on any number of points (chunk them for large grooms), which
+    is what makes the model work for any strand count.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..volume import Grid
+from .config import CoarseConfig
+from .encodings import positional_encoding, positional_encoding_dim
+from .mlp import GridModule, ImplicitMLP
+from .unet3d import UNet3D
+
+POSE_DIM = 6
+
+
+class CoarseModel(GridModule):
+    def __init__(self, cfg: CoarseConfig, grid: Grid, displacement_scale: float = 0.01):
+        super().__init__()
+        cfg.validate()
+        if tuple(grid.resolution) != (cfg.volume.resolution,) * 3:
+            raise ValueError(f"grid resolution {grid.resolution} does not match config resolution {cfg.volume.resolution}")
+        self.cfg = cfg
+        self._init_grid(grid, cfg.volume.truncation_voxels)
+        C = cfg.feature_channels
+        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope)
+        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope)
+        self.in_dim = 2 * C + positional_encoding_dim(3, cfg.pe_freqs) + POSE_DIM
+        self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
+        # network outputs are in units of a data scale (RMS displacement of the training data)
+        self.register_buffer("displacement_scale", torch.tensor(float(displacement_scale)))
+
+    def encode(self, hair_dist: Tensor, body_sdf: Tensor) -> Tensor:
+        """-> feature grid V [B, 2C, R, R, R]."""
+        return torch.cat([self.e_pose(self.normalize_volume(body_sdf)), self.e_hair(self.normalize_volume(hair_dist))], 1)
+
+    def decode_points(self, features: Tensor, points: Tensor, pose: Tensor) -> Tensor:
+        """features [B, 2C, R, R, R], points [B, N, 3], pose [B, 6] -> displacement [B, N, 3]."""
+        v = self.sample(features, points)
+        pe = positional_encoding(self.normalized_points(points), self.cfg.pe_freqs)
+        h = pose[:, None, :].expand(-1, points.shape[1], -1)
+        return self.mlp(torch.cat([v, pe, h], -1)) * self.displacement_scale
+
+    def forward(self, hair_dist: Tensor, body_sdf: Tensor, points: Tensor, pose: Tensor) -> Tensor:
+        return self.decode_points(self.encode(hair_dist, body_sdf), points, pose)

@@ -1,0 +1,237 @@
+"""Configurations of the Stage I models (coarse and fine), with the presets ``toy``, ``cpu`` and ``paper``.
+
+Convention:
+    One dataclass per stage (:class:`CoarseConfig`, :class:`FineConfig`), plain values only, so that
+    ``to_dict()`` can be stored inside every checkpoint and loaded with ``torch.load(weights_only=True)``.
+    Fields are split into *architecture* fields (they decide the parameter shapes and the meaning of
+    the inputs; a checkpoint can only be loaded into a model with the same ones) and *training*
+    fields (learning rate, steps, batch sizes; they may change on resume, e.g. to train longer).
+
+    Presets (DESIGN.md section 4):
+
+    ========  =======  ==========================  ============  ===================================
+    preset    volume   MLP hidden widths           PE freqs      points per step
+    ========  =======  ==========================  ============  ===================================
+    toy       32^3     64, 64, 64, 32              6             4096   (tests, seconds)
+    cpu       64^3     256, 256, 128, 64           8             16384  (shipped checkpoints)
+    paper     128^3    512, 512, 256, 128          10            200000 (the paper's B.1 sizes)
+    ========  =======  ==========================  ============  ===================================
+
+    All presets use the paper's U-Net (four blocks F, 2F, 4F, 8F with F = 4, 16 output channels),
+    Adam, and the paper's loss weights (lambda_p = 1, lambda_SDF = 0.01). The learning rate is the
+    paper's 1e-4 for ``cpu`` and ``paper``; ``toy`` uses 1e-3 so that tests converge in a few hundred
+    steps (a documented deviation for the test preset only).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+Preset = Literal["toy", "cpu", "paper"]
+PRESETS: tuple[str, ...] = ("toy", "cpu", "paper")
+
+
+class ConfigError(ValueError):
+    """Unknown preset, unknown or invalid config fields, or a config that does not match a checkpoint."""
+
+
+@dataclass
+class VolumeConfig:
+    """The head-centric grid: a fixed world-space cube around the head and all hair positions of the
+    training data (grown by ``padding`` times its size on every side), ``resolution`` voxels per axis.
+    Distances fed to the U-Nets are clamped to ``truncation_voxels`` voxels and divided by it."""
+
+    resolution: int = 32
+    padding: float = 0.05
+    truncation_voxels: float = 6.0
+
+
+@dataclass
+class _Stage1Base:
+    preset: str = "toy"
+    volume: VolumeConfig = field(default_factory=VolumeConfig)
+    unet_base: int = 4  # F
+    unet_levels: int = 4
+    feature_channels: int = 16  # U-Net output channels
+    pe_freqs: int = 6  # NeRF frequencies of the position encoding E(p)
+    mlp_hidden: tuple[int, ...] = (64, 64, 64, 32)
+    mlp_skips: tuple[int, ...] = (2,)  # hidden layers whose input is concatenated with the MLP input
+    leaky_slope: float = 0.2
+    # training
+    lr: float = 1e-3
+    points_per_step: int = 4096
+    frames_per_step: int = 1
+    steps: int = 300
+    log_every: int = 10
+    save_every: int = 100
+    grad_clip: float = 1.0  # max gradient norm (0 disables)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["kind"] = self.kind  # type: ignore[attr-defined]
+        return _lists(d)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        d = dict(d)
+        kind = d.pop("kind", cls.kind)  # type: ignore[attr-defined]
+        if kind != cls.kind:  # type: ignore[attr-defined]
+            raise ConfigError(f"config is for the {kind!r} stage, expected {cls.kind!r}")  # type: ignore[attr-defined]
+        names = {f.name for f in dataclasses.fields(cls) if f.init}
+        unknown = set(d) - names
+        if unknown:
+            raise ConfigError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        vol = d.pop("volume", {})
+        vol = vol if isinstance(vol, VolumeConfig) else VolumeConfig(**vol)
+        for k in ("mlp_hidden", "mlp_skips"):
+            if k in d:
+                d[k] = tuple(int(v) for v in d[k])
+        cfg = cls(volume=vol, **d)
+        cfg.validate()
+        return cfg
+
+    def replace(self, **changes):
+        vol = changes.pop("volume", None)
+        out = dataclasses.replace(self, **changes)
+        if vol is not None:
+            out.volume = vol if isinstance(vol, VolumeConfig) else dataclasses.replace(self.volume, **vol)
+        out.validate()
+        return out
+
+    def arch_dict(self) -> dict[str, Any]:
+        d = self.to_dict()
+        return {k: d[k] for k in self.arch_fields()}
+
+    @classmethod
+    def arch_fields(cls) -> tuple[str, ...]:
+        return ("kind", "volume", "unet_base", "unet_levels", "feature_channels", "pe_freqs", "mlp_hidden",
+                "mlp_skips", "leaky_slope") + cls._extra_arch
+
+    kind: ClassVar[str] = ""
+    _extra_arch: ClassVar[tuple[str, ...]] = ()
+
+    def validate(self) -> None:
+        r = self.volume.resolution
+        if r % (2 ** self.unet_levels):
+            raise ConfigError(f"volume resolution {r} must be divisible by 2**unet_levels = {2 ** self.unet_levels}")
+        if self.unet_base < 1 or self.feature_channels < 1 or self.pe_freqs < 0:
+            raise ConfigError("unet_base and feature_channels must be >= 1, pe_freqs >= 0")
+        if not self.mlp_hidden:
+            raise ConfigError("mlp_hidden needs at least one hidden layer")
+        if any(s <= 0 or s >= len(self.mlp_hidden) for s in self.mlp_skips):
+            raise ConfigError(f"mlp_skips {self.mlp_skips} must index hidden layers 1..{len(self.mlp_hidden) - 1}")
+        if self.lr <= 0 or self.points_per_step < 1 or self.frames_per_step < 1 or self.steps < 0:
+            raise ConfigError("lr, points_per_step and frames_per_step must be positive, steps >= 0")
+        if self.volume.truncation_voxels <= 0 or self.volume.padding < 0:
+            raise ConfigError("volume.truncation_voxels must be > 0 and volume.padding >= 0")
+
+
+@dataclass
+class CoarseConfig(_Stage1Base):
+    """Coarse stage: E_hair(rigid hair) ++ E_pose(posed body SDF) -> sampled features, with E(p) and
+    the pose H -> MLP M -> displacement of each rigidly transformed hair point."""
+
+    kind: ClassVar[str] = "coarse"
+    lambda_point: float = 1.0
+    lambda_sdf: float = 0.01  # 0 gives the "trained without the SDF loss" ablation
+
+    def validate(self) -> None:
+        super().validate()
+        if self.lambda_point < 0 or self.lambda_sdf < 0:
+            raise ConfigError("loss weights must be >= 0")
+
+
+@dataclass
+class FineConfig(_Stage1Base):
+    """Fine stage: E_hair shared over frames t-2 and t-1, cross-attention in latent space (queries
+    from t-2, keys and values from t-1) at the encoder level whose resolution is at most
+    ``attention_resolution``, decoded to V_flow; MLP D* on sampled V_flow and E_pose(V_pose^t)
+    features, the pose H^t, E(previous flow / flow scale) and E(p) -> flow of each hair point."""
+
+    kind: ClassVar[str] = "fine"
+    use_attention: bool = True  # False: the "w/o attention" ablation (only V^{t-1} is encoded)
+    attention_resolution: int = 8
+    attention_heads: int = 2
+    attention_dim: int = 32
+    flow_pe_freqs: int = 2
+    pose_features: bool = True  # sample E_pose(V_pose^t) for D* (the appendix keeps E_pose in the fine stage)
+    # training
+    input_noise: float = 0.3  # std of noise added to the t-1 state, in units of the data's flow scale
+    t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
+
+    _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",
+                   "pose_features")
+
+    def validate(self) -> None:
+        super().validate()
+        if self.attention_dim % self.attention_heads:
+            raise ConfigError("attention_dim must be divisible by attention_heads")
+        if self.input_noise < 0 or not (0 <= self.t1_probability <= 1):
+            raise ConfigError("input_noise must be >= 0 and t1_probability in [0, 1]")
+
+    def attention_level(self) -> int:
+        """Encoder level (1-based) where cross-attention runs: the first whose resolution is <= attention_resolution."""
+        r = self.volume.resolution
+        for lvl in range(1, self.unet_levels + 1):
+            if r // 2 ** lvl <= self.attention_resolution:
+                return lvl
+        return self.unet_levels
+
+
+def _lists(d):
+    if isinstance(d, dict):
+        return {k: _lists(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_lists(v) for v in d]
+    return d
+
+
+_PRESET_VALUES: dict[str, dict[str, Any]] = {
+    "toy": dict(volume=VolumeConfig(32), pe_freqs=6, mlp_hidden=(64, 64, 64, 32), mlp_skips=(2,), lr=1e-3,
+                points_per_step=4096, steps=300, log_every=10, save_every=100),
+    "cpu": dict(volume=VolumeConfig(64), pe_freqs=8, mlp_hidden=(256, 256, 128, 64), mlp_skips=(2,), lr=1e-4,
+                points_per_step=16384, steps=4000, log_every=25, save_every=250),
+    "paper": dict(volume=VolumeConfig(128), pe_freqs=10, mlp_hidden=(512, 512, 256, 128), mlp_skips=(2,), lr=1e-4,
+                  points_per_step=200_000, steps=200_000, log_every=100, save_every=2000),
+}
+_FINE_PRESET_VALUES: dict[str, dict[str, Any]] = {
+    "toy": dict(attention_resolution=8, attention_dim=16, attention_heads=2, flow_pe_freqs=2),
+    "cpu": dict(attention_resolution=8, attention_dim=32, attention_heads=2, flow_pe_freqs=4),
+    "paper": dict(attention_resolution=8, attention_dim=64, attention_heads=4, flow_pe_freqs=10),
+}
+
+
+def preset(name: str, kind: Literal["coarse", "fine"] = "coarse", **overrides):
+    """The config of stage ``kind`` for preset ``name`` (``toy``, ``cpu``, ``paper``), with overrides."""
+    if name not in _PRESET_VALUES:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    values = dict(_PRESET_VALUES[name])
+    values["volume"] = dataclasses.replace(values["volume"])
+    if kind == "coarse":
+        cls = CoarseConfig
+    elif kind == "fine":
+        cls = FineConfig
+        values.update(_FINE_PRESET_VALUES[name])
+    else:
+        raise ConfigError(f"unknown stage {kind!r}; expected 'coarse' or 'fine'")
+    cfg = cls(preset=name, **values)
+    return cfg.replace(**overrides) if overrides else (cfg.validate() or cfg)
+
+
+def config_from_dict(d: dict[str, Any]):
+    kind = d.get("kind")
+    if kind == "coarse":
+        return CoarseConfig.from_dict(d)
+    if kind == "fine":
+        return FineConfig.from_dict(d)
+    raise ConfigError(f"config has unknown kind {kind!r}")
+
+
+def check_same_architecture(saved: dict[str, Any], cfg) -> None:
+    """Raise :class:`ConfigError` naming every architecture field where ``saved`` (a checkpoint's
+    config dict) differs from ``cfg``."""
+    want = cfg.arch_dict()
+    diffs = [f"{k}: checkpoint {saved.get(k)!r} vs requested {want[k]!r}" for k in want if saved.get(k) != want[k]]
+    if diffs:
+        raise ConfigError("checkpoint was made with a different model configuration:\n  " + "\n  ".join(diffs))
