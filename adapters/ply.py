@@ -46,7 +46,7 @@ import torch
 from dgh_avatar.gaussians import GaussianCloud
 from dgh_avatar.io_utils import atomic_write
 
-__all__ = ["PlyError", "read_ply", "read_compressed_ply", "write_ply", "ply_info"]
+__all__ = ["PlyError", "ply_info", "read_compressed_ply", "read_ply", "write_ply"]
 
 C0 = 0.28209479177387814
 """SH DC constant (colour = C0 * f_dc + 0.5)."""
@@ -157,7 +157,7 @@ def _parse_header(path: str | os.PathLike) -> _Header:
     def err(msg: str) -> PlyError:
         return PlyError(f"{path}: {msg}")
 
-    if not (head.startswith(b"ply\n") or head.startswith(b"ply\r\n")):
+    if not head.startswith((b"ply\n", b"ply\r\n")):
         raise err("not a PLY file (it does not start with the 'ply' magic line)")
     m = re.search(rb"(?:^|\n)end_header[ \t]*(\r?\n|$)", head)
     if m is None or m.end() > HEADER_CAP:
@@ -165,8 +165,6 @@ def _parse_header(path: str | os.PathLike) -> _Header:
             raise err(f"no 'end_header' in the first {HEADER_CAP // 1024} KiB: the header is larger than the "
                       f"{HEADER_CAP // 1024} KiB cap or the file is corrupt")
         raise err("header has no 'end_header' line (truncated or corrupt file)")
-    if m.group(1) == b"" and m.end() < len(head):  # pragma: no cover - regex '$' only matches at the end
-        raise err("header has no 'end_header' line")
     try:
         text = head[: m.end()].decode("ascii")
     except UnicodeDecodeError as e:
@@ -407,7 +405,7 @@ def _fields(arr: np.ndarray, names: list[str]) -> np.ndarray:
     n = len(arr)
     fields = arr.dtype.fields
     f32 = np.dtype("=f4")
-    dt0, off0 = fields[names[0]][:2]
+    off0 = fields[names[0]][1]
     if n and all(fields[nm][0] == f32 and fields[nm][1] == off0 + 4 * j for j, nm in enumerate(names)):
         return arr.view(np.uint8).reshape(n, arr.dtype.itemsize)[:, off0: off0 + 4 * len(names)].view(f32)
     out = np.empty((n, len(names)), np.float32)
@@ -421,7 +419,7 @@ def _nonfinite_rows(*arrays: np.ndarray) -> np.ndarray:
     n = len(arrays[0])
     bad = np.zeros(n, bool)
     for a in arrays:
-        a = a.reshape(n, -1)
+        a = a.reshape(n, int(np.prod(a.shape[1:])))
         # A row sum is NaN/Inf whenever a value is (and, rarely, when finite values overflow): a cheap
         # filter, confirmed by the exact test on the few candidate rows.
         with np.errstate(over="ignore", invalid="ignore"):
@@ -657,6 +655,11 @@ def _t2np(t: torch.Tensor | None) -> np.ndarray | None:
     return None if t is None else t.detach().to("cpu", torch.float32).numpy()
 
 
+WRITE_CHUNK_ROWS = 1 << 16
+"""Rows packed per write: a reused ~16 MiB buffer instead of one file-sized array (fresh memory is slow to
+touch, and a 1M-Gaussian file is ~250 MB)."""
+
+
 def write_ply(path: str | os.PathLike, cloud: GaussianCloud, binary: bool = True) -> None:
     """Write ``cloud`` in the Inria layout (``binary=False``: the same layout as ASCII).
 
@@ -665,6 +668,8 @@ def write_ply(path: str | os.PathLike, cloud: GaussianCloud, binary: bool = True
     (bool -> uchar; int64/uint64 -> int/uint with a range check; float16 -> float). Binary files are
     ``binary_little_endian 1.0`` with one ``vertex`` element. The file is written to a temporary and
     renamed into place. ASCII floats use 9 significant digits (float32 round-trips exactly).
+    Problems with the cloud (an extra that has no PLY type, clashes with a 3DGS name, or is out of
+    range) raise :class:`PlyError` before anything is written.
     """
     path = Path(path)
     n = len(cloud)
@@ -676,52 +681,53 @@ def write_ply(path: str | os.PathLike, cloud: GaussianCloud, binary: bool = True
     nf = len(names)
     extras = {name: _extra_column(path, name, v, n) for name, v in cloud.extras.items()}
     dtype = np.dtype([(nm, "<f4") for nm in names] + [(nm, a.dtype.newbyteorder("<")) for nm, a in extras.items()])
-    arr = np.empty(n, dtype)
-    if n:
-        # the float block is the first nf*4 bytes of each row: fill it through one strided [N, nf] view
-        block = arr.view(np.uint8).reshape(n, dtype.itemsize)[:, : 4 * nf].view("<f4")
-        block[:, 0:3] = _t2np(cloud.means)
-        normals = _t2np(cloud.normals)
-        block[:, 3:6] = 0.0 if normals is None else normals
-        sh = _t2np(cloud.sh)
-        block[:, 6:9] = sh[:, 0]
-        if nrest:
-            for c in range(3):  # coefficient-major -> channel-major: all R coefficients, then G, then B
-                block[:, 9 + c * (k - 1): 9 + (c + 1) * (k - 1)] = sh[:, 1:, c]
+    means, normals, sh = _t2np(cloud.means), _t2np(cloud.normals), _t2np(cloud.sh)
+    opac, log_scales, quats = _t2np(cloud.logit_opacities), _t2np(cloud.log_scales), _t2np(cloud.quats)
+
+    def rows(s: int, e: int, buf: np.ndarray) -> np.ndarray:
+        """Rows s:e packed into ``buf``."""
+        arr = buf[: e - s]
+        # the float block is the first nf*4 bytes of each row: fill it through one strided [m, nf] view
+        block = arr.view(np.uint8).reshape(e - s, dtype.itemsize)[:, : 4 * nf].view("<f4")
+        block[:, 0:3] = means[s:e]
+        block[:, 3:6] = 0.0 if normals is None else normals[s:e]
+        block[:, 6:9] = sh[s:e, 0]
+        for c in range(3 if nrest else 0):  # coefficient-major -> channel-major: all R, then G, then B
+            block[:, 9 + c * (k - 1): 9 + (c + 1) * (k - 1)] = sh[s:e, 1:, c]
         o = 9 + nrest
-        block[:, o] = _t2np(cloud.logit_opacities)
-        block[:, o + 1: o + 4] = _t2np(cloud.log_scales)
-        block[:, o + 4: o + 8] = _t2np(cloud.quats)
+        block[:, o] = opac[s:e]
+        block[:, o + 1: o + 4] = log_scales[s:e]
+        block[:, o + 4: o + 8] = quats[s:e]
         for nm, a in extras.items():
-            arr[nm] = a
+            arr[nm] = a[s:e]
+        return arr
+
     fmt = "binary_little_endian" if binary else "ascii"
     header = ["ply", f"format {fmt} 1.0", f"element vertex {n}"]
     header += [f"property float {nm}" for nm in names]
     header += [f"property {_WRITE_TYPES[a.dtype.kind + str(a.dtype.itemsize)]} {nm}" for nm, a in extras.items()]
     header += ["end_header"]
     head = ("\n".join(header) + "\n").encode("ascii")
-    with atomic_write(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(head)
+    step = WRITE_CHUNK_ROWS
+    buf = np.empty(min(n, step), dtype)
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
+        f.write(head)
+        for s in range(0, n, step):
+            chunk = rows(s, min(n, s + step), buf)
             if binary:
-                arr.tofile(f)
+                chunk.tofile(f)
             else:
-                _write_ascii_rows(f, arr)
+                _write_ascii_rows(f, chunk)
 
 
 def _write_ascii_rows(f, arr: np.ndarray) -> None:
-    fmts = []
-    cols = []
+    fmts, cols = [], []
     for nm in arr.dtype.names:
         dt = arr.dtype.fields[nm][0]
         fmts.append("%.9g" if dt.kind == "f" and dt.itemsize == 4 else "%.17g" if dt.kind == "f" else "%d")
         cols.append(arr[nm].tolist())
     line = " ".join(fmts) + "\n"
-    step = 65536
-    n = len(arr)
-    for s in range(0, n, step):
-        rows = zip(*(c[s: s + step] for c in cols))
-        f.write("".join(line % r for r in rows).encode("ascii"))
+    f.write("".join(line % r for r in zip(*cols)).encode("ascii"))
 
 
 # ====================================================================== info
@@ -747,7 +753,7 @@ def ply_info(path: str | os.PathLike) -> dict:
         "compressed": compressed,
         "properties": vertex.names,
         "bounds": {"min": [float(v) for v in lo], "max": [float(v) for v in hi]},
-        "nonfinite_rows": int(len(bad)),
+        "nonfinite_rows": len(bad),
         "nonfinite_examples": [int(i) for i in bad[:NONFINITE_EXAMPLES]],
         "extras": list(cloud.extras),
     }

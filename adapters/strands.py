@@ -724,11 +724,46 @@ def _write_ply(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
         raise StrandFormatError(path, f"{P} vertices do not fit int32 edge indices")
     edge = np.empty(len(v1), dtype=[("vertex1", "<i4"), ("vertex2", "<i4")])
     edge["vertex1"], edge["vertex2"] = v1, v1 + 1
+    comment = f"dgh-avatar strands {groom.name}".replace("\n", " ")
+    if not binary:
+        # plyfile writes ASCII row by row through np.savetxt (minutes for a full groom)
+        _write_ascii_ply(tmp, [("vertex", vert), ("strand", strand), ("edge", edge)], comment)
+        return
     ply = PlyData([PlyElement.describe(vert, "vertex"), PlyElement.describe(strand, "strand"),
-                   PlyElement.describe(edge, "edge")],
-                  text=not binary, byte_order="<", comments=[f"dgh-avatar strands {groom.name}"])
+                   PlyElement.describe(edge, "edge")], text=False, byte_order="<", comments=[comment])
     with open(tmp, "wb") as f:
         ply.write(f)
+
+
+_PLY_TYPE_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+                   "f4": "float", "f8": "double"}
+
+
+def _format_rows(row: str, columns: list[np.ndarray], sep: str = "", chunk: int = 1 << 16):
+    """Yield text for ``row % (c0[i], c1[i], ...)`` over all rows, joined by ``sep``, in chunks
+    (one %-format per chunk instead of one per value)."""
+    n = len(columns[0]) if columns else 0
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        vals = [x for r in zip(*(c[a:b].tolist() for c in columns)) for x in r]
+        text = (row + sep) * (b - a) % tuple(vals)
+        # every chunk but the last keeps its trailing separator, which joins it to the next one
+        yield text if b < n or not sep else text[: len(text) - len(sep)]
+
+
+def _write_ascii_ply(tmp: Path, elements: list[tuple[str, np.ndarray]], comment: str) -> None:
+    lines = ["ply", "format ascii 1.0", f"comment {comment}"]
+    for name, data in elements:
+        lines.append(f"element {name} {len(data)}")
+        lines += [f"property {_PLY_TYPE_NAMES[data.dtype[k].str[1:]]} {k}" for k in data.dtype.names]
+    lines.append("end_header")
+    with open(tmp, "w", encoding="ascii", newline="\n") as f:
+        f.write("\n".join(lines) + "\n")
+        for _, data in elements:
+            names = data.dtype.names
+            row = " ".join("%.9g" if data.dtype[k].kind == "f" else "%d" for k in names) + "\n"
+            for text in _format_rows(row, [data[k] for k in names]):
+                f.write(text)
 
 
 def _write_npz(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
@@ -749,21 +784,21 @@ def _usd_name(name: str) -> str:
     return "_" + n if n[0].isdigit() else n
 
 
-def _fmt_floats(a: np.ndarray) -> list[str]:
+def _floats(a: np.ndarray) -> str:
     # %.9g round-trips float32
-    return [f"{float(x):.9g}" for x in np.asarray(a, np.float32).reshape(-1)]
+    return "".join(_format_rows("%.9g", [np.asarray(a, np.float32).reshape(-1)], ", "))
 
 
 def _tuples(a: np.ndarray) -> str:
-    f = _fmt_floats(a)
-    return ", ".join(f"({f[i]}, {f[i + 1]}, {f[i + 2]})" for i in range(0, len(f), 3))
+    a = np.asarray(a, np.float32).reshape(-1, 3)
+    return "".join(_format_rows("(%.9g, %.9g, %.9g)", [a[:, 0], a[:, 1], a[:, 2]], ", "))
 
 
 def _write_usda(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
     name = _usd_name(groom.name)
     lo, hi = groom.bounds()
-    counts = ", ".join(str(int(c)) for c in groom.vertex_counts)
-    widths = ", ".join(_fmt_floats(groom.thickness))
+    counts = ", ".join(map(str, groom.vertex_counts.tolist()))
+    widths = _floats(groom.thickness)
     text = f"""#usda 1.0
 (
     defaultPrim = "{name}"

@@ -4,7 +4,8 @@ Rows follow the ``dgh bench`` schema: ``{"name", "params", "seconds", "per_secon
 ``seconds`` is the best of ``repeats`` runs; ``per_second`` is Gaussians per second; ``ratio`` is
 ``baseline seconds / our seconds`` (a speed-up: > 1 means ours is faster), ``None`` on baseline rows.
 
-Run: ``python benchmarks/bench_ply.py [--n 1000000] [--degree 3] [--repeats 3]`` (prints JSON).
+``run(quick)`` is the ``dgh bench`` entry point. Run alone (prints JSON):
+``python benchmarks/bench_ply.py [--n 1000000] [--degree 3] [--repeats 3]``.
 """
 from __future__ import annotations
 
@@ -57,7 +58,10 @@ def _cloud_from_plyfile(v) -> GaussianCloud:
     names = d.dtype.names
     n_rest = sum(nm.startswith("f_rest_") for nm in names)
     k = n_rest // 3 + 1
-    col = lambda *nms: np.stack([np.asarray(d[nm], np.float32) for nm in nms], 1)  # noqa: E731
+
+    def col(*nms: str) -> np.ndarray:
+        return np.stack([np.asarray(d[nm], np.float32) for nm in nms], 1)
+
     sh = np.empty((len(d), k, 3), np.float32)
     sh[:, 0] = col("f_dc_0", "f_dc_1", "f_dc_2")
     if k > 1:
@@ -110,6 +114,11 @@ def bench_ply(n: int = 1_000_000, degree: int = 3, tmpdir: str | Path | None = N
                      "baseline": f"{base}_{lab}" if base else None,
                      "ratio": best[base] / secs if base else None})
     return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Entry point for ``dgh bench``: 1M Gaussians at SH degree 3 (quick: 100k, one round)."""
+    return bench_ply(100_000, 3, repeats=1) if quick else bench_ply(1_000_000, 3, repeats=3)
 
 
 def main(argv=None) -> None:

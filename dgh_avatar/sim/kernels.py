@@ -92,6 +92,20 @@ def rest_frames(rest, out_local):
 
 
 @numba.njit(cache=True, inline="always")
+def _fix_length(x, p, i, L):
+    """Move x[p, i] along its edge so that |x[p, i] - x[p, i-1]| = L (follow-the-leader)."""
+    dx = x[p, i, 0] - x[p, i - 1, 0]
+    dy = x[p, i, 1] - x[p, i - 1, 1]
+    dz = x[p, i, 2] - x[p, i - 1, 2]
+    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+    if ln > _EPS:
+        f = L / ln
+        x[p, i, 0] = x[p, i - 1, 0] + dx * f
+        x[p, i, 1] = x[p, i - 1, 1] + dy * f
+        x[p, i, 2] = x[p, i - 1, 2] + dz * f
+
+
+@numba.njit(cache=True, inline="always")
 def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv):
     """Posed body SDF = min(head part in the head frame, torso in the world).
 
@@ -128,10 +142,203 @@ def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo,
     return best, nx, ny, nz, part
 
 
+@numba.njit(cache=True)
+def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
+               Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
+               friction, margin, strict_length, collide_in_solve,
+               has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
+    """All substeps of one frame for strand ``p`` (see :func:`step_frame`)."""
+    S, V = x.shape[0], x.shape[1]
+    nsub = Rs.shape[0] - 1
+    gx, gy, gz = gravity[0], gravity[1], gravity[2]
+    xp = np.empty((V, 3))
+    lam_s = np.zeros(V)
+    lam_b = np.zeros((V, 3))
+    F = np.empty((3, 3))
+    bad = False
+    for s in range(nsub):
+        R = Rs[s + 1]
+        T = Ts[s + 1]
+        # 1. kinematic root and second vertex follow the head
+        for a in range(2):
+            ax, ay, az = anchors[p, a, 0], anchors[p, a, 1], anchors[p, a, 2]
+            for c in range(3):
+                xp[a, c] = x[p, a, c]
+                x[p, a, c] = R[c, 0] * ax + R[c, 1] * ay + R[c, 2] * az + T[c]
+        # 2. predict
+        for i in range(2, V):
+            v0 = v[p, i, 0] + gx * h
+            v1 = v[p, i, 1] + gy * h
+            v2 = v[p, i, 2] + gz * h
+            sp = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            if sp > max_velocity:
+                f = max_velocity / sp
+                v0 *= f
+                v1 *= f
+                v2 *= f
+            xp[i, 0] = x[p, i, 0]
+            xp[i, 1] = x[p, i, 1]
+            xp[i, 2] = x[p, i, 2]
+            x[p, i, 0] += v0 * h
+            x[p, i, 1] += v1 * h
+            x[p, i, 2] += v2 * h
+        # 3. constraints, Gauss-Seidel from root to tip
+        for i in range(V):
+            lam_s[i] = 0.0
+            lam_b[i, 0] = 0.0
+            lam_b[i, 1] = 0.0
+            lam_b[i, 2] = 0.0
+        for it in range(iterations):
+            for r in range(3):
+                for c in range(3):
+                    F[r, c] = R[r, c]
+            dx = x[p, 1, 0] - x[p, 0, 0]
+            dy = x[p, 1, 1] - x[p, 0, 1]
+            dz = x[p, 1, 2] - x[p, 0, 2]
+            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+            have = ln > _EPS  # a zero-length root edge: the first real edge starts the transport
+            if have:
+                px, py, pz = dx / ln, dy / ln, dz / ln
+            else:
+                px, py, pz = 0.0, 1.0, 0.0
+            for k in range(1, V - 1):
+                a = k
+                b = k + 1
+                wa = inv_mass[p, a]
+                wb = inv_mass[p, b]
+                wsum = wa + wb
+                if wsum <= 0.0:
+                    continue
+                # stretch: C = |x_b - x_a| - L
+                dx = x[p, b, 0] - x[p, a, 0]
+                dy = x[p, b, 1] - x[p, a, 1]
+                dz = x[p, b, 2] - x[p, a, 2]
+                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if ln > _EPS:
+                    C = ln - rest_len[p, k]
+                    dl = (-C - stretch_alpha * lam_s[k]) / (wsum + stretch_alpha)
+                    lam_s[k] += dl
+                    f = dl / ln
+                    x[p, b, 0] += wb * f * dx
+                    x[p, b, 1] += wb * f * dy
+                    x[p, b, 2] += wb * f * dz
+                    x[p, a, 0] -= wa * f * dx
+                    x[p, a, 1] -= wa * f * dy
+                    x[p, a, 2] -= wa * f * dz
+                # bend: C = (x_b - x_a) - F e_local (the rest edge carried by the transported frame)
+                ab = alpha_bend[p, k]
+                if ab >= 0.0:
+                    e0, e1, e2 = rest_local[p, k, 0], rest_local[p, k, 1], rest_local[p, k, 2]
+                    t0 = F[0, 0] * e0 + F[0, 1] * e1 + F[0, 2] * e2
+                    t1 = F[1, 0] * e0 + F[1, 1] * e1 + F[1, 2] * e2
+                    t2 = F[2, 0] * e0 + F[2, 1] * e1 + F[2, 2] * e2
+                    den = wsum + ab
+                    for c in range(3):
+                        t = t0 if c == 0 else (t1 if c == 1 else t2)
+                        Cc = x[p, b, c] - x[p, a, c] - t
+                        dl = (-Cc - ab * lam_b[k, c]) / den
+                        lam_b[k, c] += dl
+                        x[p, b, c] += wb * dl
+                        x[p, a, c] -= wa * dl
+                # keep x_b out of the body (no friction here; friction acts once per substep below)
+                if collide_in_solve and (has_head or has_torso):
+                    sdf, nx, ny, nz, part = _body_sdf(x[p, b, 0], x[p, b, 1], x[p, b, 2], R, T, has_head,
+                                                      hvol, hlo, hinv, has_torso, tvol, tlo, tinv)
+                    if sdf < margin:
+                        pen = margin - sdf
+                        x[p, b, 0] += pen * nx
+                        x[p, b, 1] += pen * ny
+                        x[p, b, 2] += pen * nz
+                # carry the frame to edge k
+                dx = x[p, b, 0] - x[p, a, 0]
+                dy = x[p, b, 1] - x[p, a, 1]
+                dz = x[p, b, 2] - x[p, a, 2]
+                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if ln > _EPS:
+                    dx /= ln
+                    dy /= ln
+                    dz /= ln
+                    if have:
+                        _transport(F, px, py, pz, dx, dy, dz)
+                    px, py, pz = dx, dy, dz
+                    have = True
+        # 4. exact lengths (follow-the-leader) and body collision with friction, root to tip
+        Rp = Rs[s]
+        Tp = Ts[s]
+        for i in range(2, V):
+            L = rest_len[p, i - 1]
+            if strict_length:
+                _fix_length(x, p, i, L)
+            if has_head or has_torso:
+                sdf, nx, ny, nz, part = _body_sdf(x[p, i, 0], x[p, i, 1], x[p, i, 2], R, T, has_head, hvol,
+                                                  hlo, hinv, has_torso, tvol, tlo, tinv)
+                if sdf < margin:
+                    pen = margin - sdf
+                    x[p, i, 0] += pen * nx
+                    x[p, i, 1] += pen * ny
+                    x[p, i, 2] += pen * nz
+                    if strict_length:
+                        # slide back onto the length sphere; keep that unless it re-enters the body
+                        # deeper than the margin (an edge pointing into the body: then the length gives way)
+                        q0, q1, q2 = x[p, i, 0], x[p, i, 1], x[p, i, 2]
+                        _fix_length(x, p, i, L)
+                        sdf2, _a, _b, _c, _d = _body_sdf(x[p, i, 0], x[p, i, 1], x[p, i, 2], R, T, has_head,
+                                                         hvol, hlo, hinv, has_torso, tvol, tlo, tinv)
+                        if sdf2 < 0.0:
+                            x[p, i, 0], x[p, i, 1], x[p, i, 2] = q0, q1, q2
+                    if friction > 0.0:
+                        # displacement relative to the body surface over this substep
+                        mx = x[p, i, 0] - xp[i, 0]
+                        my = x[p, i, 1] - xp[i, 1]
+                        mz = x[p, i, 2] - xp[i, 2]
+                        if part == 0:
+                            # the head-surface point under x moved from Rp h + Tp to R h + T
+                            qx = x[p, i, 0] - T[0]
+                            qy = x[p, i, 1] - T[1]
+                            qz = x[p, i, 2] - T[2]
+                            h0 = R[0, 0] * qx + R[1, 0] * qy + R[2, 0] * qz
+                            h1 = R[0, 1] * qx + R[1, 1] * qy + R[2, 1] * qz
+                            h2 = R[0, 2] * qx + R[1, 2] * qy + R[2, 2] * qz
+                            mx -= x[p, i, 0] - (Rp[0, 0] * h0 + Rp[0, 1] * h1 + Rp[0, 2] * h2 + Tp[0])
+                            my -= x[p, i, 1] - (Rp[1, 0] * h0 + Rp[1, 1] * h1 + Rp[1, 2] * h2 + Tp[1])
+                            mz -= x[p, i, 2] - (Rp[2, 0] * h0 + Rp[2, 1] * h1 + Rp[2, 2] * h2 + Tp[2])
+                        dn = mx * nx + my * ny + mz * nz
+                        tx = mx - dn * nx
+                        ty = my - dn * ny
+                        tz = mz - dn * nz
+                        tl = np.sqrt(tx * tx + ty * ty + tz * tz)
+                        if tl > _EPS:
+                            f = min(1.0, friction * pen / tl)
+                            x[p, i, 0] -= f * tx
+                            x[p, i, 1] -= f * ty
+                            x[p, i, 2] -= f * tz
+        # 5. velocities from positions, then damping (tip to root: parents still undamped)
+        inv_h = 1.0 / h
+        for i in range(V):
+            for c in range(3):
+                v[p, i, c] = (x[p, i, c] - xp[i, c]) * inv_h
+        for i in range(V - 1, 1, -1):
+            for c in range(3):
+                vi = v[p, i, c]
+                vi -= internal_factor * (vi - v[p, i - 1, c])
+                v[p, i, c] = vi * air_factor
+        # 6. guard: stop this strand at the first non-finite value (reported through status)
+        for i in range(V):
+            if not (np.isfinite(x[p, i, 0]) and np.isfinite(x[p, i, 1]) and np.isfinite(x[p, i, 2])):
+                bad = True
+                break
+        if bad:
+            break
+    if bad:
+        status[p] = 1
+    else:
+        status[p] = 0
+
+
 @numba.njit(cache=True, parallel=True)
 def step_frame(x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
                Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
-               friction, margin, strict_length,
+               friction, margin, strict_length, collide_in_solve,
                has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
     """Advance every strand by ``Rs.shape[0] - 1`` substeps of length ``h``.
 
@@ -143,179 +350,6 @@ def step_frame(x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
     Rs, Ts: [n+1, 3, 3], [n+1, 3] head transform (x -> R x + T) at the start and the end of each substep
     status: [S] int32 out: 0 ok, 1 non-finite values were met (the caller raises)
     """
-    S, V = x.shape[0], x.shape[1]
-    nsub = Rs.shape[0] - 1
-    gx, gy, gz = gravity[0], gravity[1], gravity[2]
-    for p in numba.prange(S):
-        xp = np.empty((V, 3))
-        lam_s = np.zeros(V)
-        lam_b = np.zeros((V, 3))
-        F = np.empty((3, 3))
-        bad = False
-        for s in range(nsub):
-            R = Rs[s + 1]
-            T = Ts[s + 1]
-            # 1. kinematic root and second vertex follow the head
-            for a in range(2):
-                ax, ay, az = anchors[p, a, 0], anchors[p, a, 1], anchors[p, a, 2]
-                for c in range(3):
-                    xp[a, c] = x[p, a, c]
-                    x[p, a, c] = R[c, 0] * ax + R[c, 1] * ay + R[c, 2] * az + T[c]
-            # 2. predict
-            for i in range(2, V):
-                v0 = v[p, i, 0] + gx * h
-                v1 = v[p, i, 1] + gy * h
-                v2 = v[p, i, 2] + gz * h
-                sp = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-                if sp > max_velocity:
-                    f = max_velocity / sp
-                    v0 *= f
-                    v1 *= f
-                    v2 *= f
-                xp[i, 0] = x[p, i, 0]
-                xp[i, 1] = x[p, i, 1]
-                xp[i, 2] = x[p, i, 2]
-                x[p, i, 0] += v0 * h
-                x[p, i, 1] += v1 * h
-                x[p, i, 2] += v2 * h
-            # 3. constraints, Gauss-Seidel from root to tip
-            for i in range(V):
-                lam_s[i] = 0.0
-                lam_b[i, 0] = 0.0
-                lam_b[i, 1] = 0.0
-                lam_b[i, 2] = 0.0
-            for it in range(iterations):
-                for r in range(3):
-                    for c in range(3):
-                        F[r, c] = R[r, c]
-                dx = x[p, 1, 0] - x[p, 0, 0]
-                dy = x[p, 1, 1] - x[p, 0, 1]
-                dz = x[p, 1, 2] - x[p, 0, 2]
-                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                have = ln > _EPS  # a zero-length root edge: the first real edge starts the transport
-                if have:
-                    px, py, pz = dx / ln, dy / ln, dz / ln
-                else:
-                    px, py, pz = 0.0, 1.0, 0.0
-                for k in range(1, V - 1):
-                    a = k
-                    b = k + 1
-                    wa = inv_mass[p, a]
-                    wb = inv_mass[p, b]
-                    wsum = wa + wb
-                    if wsum <= 0.0:
-                        continue
-                    # stretch: C = |x_b - x_a| - L
-                    dx = x[p, b, 0] - x[p, a, 0]
-                    dy = x[p, b, 1] - x[p, a, 1]
-                    dz = x[p, b, 2] - x[p, a, 2]
-                    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                    if ln > _EPS:
-                        C = ln - rest_len[p, k]
-                        dl = (-C - stretch_alpha * lam_s[k]) / (wsum + stretch_alpha)
-                        lam_s[k] += dl
-                        f = dl / ln
-                        x[p, b, 0] += wb * f * dx
-                        x[p, b, 1] += wb * f * dy
-                        x[p, b, 2] += wb * f * dz
-                        x[p, a, 0] -= wa * f * dx
-                        x[p, a, 1] -= wa * f * dy
-                        x[p, a, 2] -= wa * f * dz
-                    # bend: C = (x_b - x_a) - F e_local (the rest edge carried by the transported frame)
-                    ab = alpha_bend[p, k]
-                    if ab >= 0.0:
-                        e0, e1, e2 = rest_local[p, k, 0], rest_local[p, k, 1], rest_local[p, k, 2]
-                        t0 = F[0, 0] * e0 + F[0, 1] * e1 + F[0, 2] * e2
-                        t1 = F[1, 0] * e0 + F[1, 1] * e1 + F[1, 2] * e2
-                        t2 = F[2, 0] * e0 + F[2, 1] * e1 + F[2, 2] * e2
-                        den = wsum + ab
-                        for c in range(3):
-                            t = t0 if c == 0 else (t1 if c == 1 else t2)
-                            Cc = x[p, b, c] - x[p, a, c] - t
-                            dl = (-Cc - ab * lam_b[k, c]) / den
-                            lam_b[k, c] += dl
-                            x[p, b, c] += wb * dl
-                            x[p, a, c] -= wa * dl
-                    # carry the frame to edge k
-                    dx = x[p, b, 0] - x[p, a, 0]
-                    dy = x[p, b, 1] - x[p, a, 1]
-                    dz = x[p, b, 2] - x[p, a, 2]
-                    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                    if ln > _EPS:
-                        dx /= ln
-                        dy /= ln
-                        dz /= ln
-                        if have:
-                            _transport(F, px, py, pz, dx, dy, dz)
-                        px, py, pz = dx, dy, dz
-                        have = True
-            # 4. exact lengths (follow-the-leader) and body collision with friction, root to tip
-            Rp = Rs[s]
-            Tp = Ts[s]
-            for i in range(2, V):
-                if strict_length:
-                    dx = x[p, i, 0] - x[p, i - 1, 0]
-                    dy = x[p, i, 1] - x[p, i - 1, 1]
-                    dz = x[p, i, 2] - x[p, i - 1, 2]
-                    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                    L = rest_len[p, i - 1]
-                    if ln > _EPS:
-                        f = L / ln
-                        x[p, i, 0] = x[p, i - 1, 0] + dx * f
-                        x[p, i, 1] = x[p, i - 1, 1] + dy * f
-                        x[p, i, 2] = x[p, i - 1, 2] + dz * f
-                if has_head or has_torso:
-                    sdf, nx, ny, nz, part = _body_sdf(x[p, i, 0], x[p, i, 1], x[p, i, 2], R, T, has_head, hvol,
-                                                      hlo, hinv, has_torso, tvol, tlo, tinv)
-                    if sdf < margin:
-                        pen = margin - sdf
-                        x[p, i, 0] += pen * nx
-                        x[p, i, 1] += pen * ny
-                        x[p, i, 2] += pen * nz
-                        if friction > 0.0:
-                            # displacement relative to the body surface over this substep
-                            mx = x[p, i, 0] - xp[i, 0]
-                            my = x[p, i, 1] - xp[i, 1]
-                            mz = x[p, i, 2] - xp[i, 2]
-                            if part == 0:
-                                # the head-surface point under x moved from Rp h + Tp to R h + T
-                                qx = x[p, i, 0] - T[0]
-                                qy = x[p, i, 1] - T[1]
-                                qz = x[p, i, 2] - T[2]
-                                h0 = R[0, 0] * qx + R[1, 0] * qy + R[2, 0] * qz
-                                h1 = R[0, 1] * qx + R[1, 1] * qy + R[2, 1] * qz
-                                h2 = R[0, 2] * qx + R[1, 2] * qy + R[2, 2] * qz
-                                mx -= x[p, i, 0] - (Rp[0, 0] * h0 + Rp[0, 1] * h1 + Rp[0, 2] * h2 + Tp[0])
-                                my -= x[p, i, 1] - (Rp[1, 0] * h0 + Rp[1, 1] * h1 + Rp[1, 2] * h2 + Tp[1])
-                                mz -= x[p, i, 2] - (Rp[2, 0] * h0 + Rp[2, 1] * h1 + Rp[2, 2] * h2 + Tp[2])
-                            dn = mx * nx + my * ny + mz * nz
-                            tx = mx - dn * nx
-                            ty = my - dn * ny
-                            tz = mz - dn * nz
-                            tl = np.sqrt(tx * tx + ty * ty + tz * tz)
-                            if tl > _EPS:
-                                f = min(1.0, friction * pen / tl)
-                                x[p, i, 0] -= f * tx
-                                x[p, i, 1] -= f * ty
-                                x[p, i, 2] -= f * tz
-            # 5. velocities from positions, then damping (tip to root: parents still undamped)
-            inv_h = 1.0 / h
-            for i in range(V):
-                for c in range(3):
-                    v[p, i, c] = (x[p, i, c] - xp[i, c]) * inv_h
-            for i in range(V - 1, 1, -1):
-                for c in range(3):
-                    vi = v[p, i, c]
-                    vi -= internal_factor * (vi - v[p, i - 1, c])
-                    v[p, i, c] = vi * air_factor
-            # 6. guard: stop this strand at the first non-finite value (reported through status)
-            for i in range(V):
-                if not (np.isfinite(x[p, i, 0]) and np.isfinite(x[p, i, 1]) and np.isfinite(x[p, i, 2])):
-                    bad = True
-                    break
-            if bad:
-                break
-        if bad:
-            status[p] = 1
-        else:
-            status[p] = 0
+    # the parallel loop stays tiny: numba's parfor passes are slow on large bodies
+    for p in numba.prange(x.shape[0]):
+        _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, collide_in_solve, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)

@@ -241,7 +241,7 @@ class HairSimulator:
                    self._alpha_bend(h), Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
                    float(cfg.stretch_compliance) / (h * h), int(cfg.iterations), air, internal,
                    float(cfg.max_velocity), float(cfg.friction), float(cfg.collision_margin),
-                   bool(cfg.strict_length), *cargs, status)
+                   bool(cfg.strict_length), True, *cargs, status)
         if status.any():
             bad = np.nonzero(status)[0]
             raise SimulationError(f"simulation produced non-finite positions on {bad.size} strands "

@@ -1,0 +1,129 @@
+"""Stage I fine model (paper section 3.1, Alg. 1 lines 11-20; appendix B.1): temporal flow refinement.
+
+Convention:
+    Inputs (raw, metres, on the model's head-centric grid): ``hair_prev2``, ``hair_prev1``
+    ``[B, R, R, R]`` distance volumes of the hair at frames t-2 and t-1; ``body_sdf [B, R, R, R]``
+    the posed body at frame t; ``points [B, N, 3]`` hair points at frame t-1; ``pose [B, 6]`` H^t;
+    ``prev_flow [B, N, 3]`` the flow of those points from t-2 to t-1 (zero at t = 1). Output: the
+    flow ``[B, N, 3]`` (metres) so that ``P^t = P^{t-1} + flow``.
+
+    E_hair is shared over both frames. Cross-attention runs in latent space at encoder level
+    ``cfg.attention_level()`` (the first whose resolution is at most ``cfg.attention_resolution``:
+    8^3 = 512 tokens by default, where full attention is cheap): queries from the t-2 encoding,
+    keys and values from the t-1 encoding (the appendix's Q, K, V = V^{t-2}, V^{t-1}, V^{t-1}). The
+    result is added to the t-1 features of that level (a residual whose output projection starts at
+    zero, so training starts from the "w/o attention" model) and the t-1 encoder continues from the
+    fused features; decoding with the t-1 skips gives V_flow. With ``use_attention=False`` only
+    V^{t-1} is encoded ("Ours w/o atten.").
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..volume import Grid
+from .coarse import POSE_DIM
+from .config import FineConfig
+from .encodings import positional_encoding, positional_encoding_dim
+from .mlp import GridModule, ImplicitMLP
+from .unet3d import UNet3D
+
+
+def _token_coords(shape: tuple[int, int, int], device, dtype) -> Tensor:
+    """Voxel-centre coordinates in [-1, 1] of a [D, H, W] feature grid -> [D*H*W, 3]."""
+    axes = [(torch.arange(n, device=device, dtype=dtype) + 0.5) / n * 2 - 1 for n in shape]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+class LatentCrossAttention(nn.Module):
+    """Multi-head cross-attention between two feature grids of the same shape.
+
+    query_grid, context_grid: [B, C, D, H, W] -> context_grid + attention output, [B, C, D, H, W].
+    Positions enter through a fixed NeRF encoding of the voxel-centre coordinates, projected and
+    added to queries and keys (attention itself is permutation invariant)."""
+
+    def __init__(self, channels: int, dim: int = 32, heads: int = 2, pos_freqs: int = 4):
+        super().__init__()
+        if dim % heads:
+            raise ValueError("dim must be divisible by heads")
+        self.channels, self.dim, self.heads, self.pos_freqs = channels, dim, heads, pos_freqs
+        self.norm_q = nn.LayerNorm(channels)
+        self.norm_kv = nn.LayerNorm(channels)
+        self.to_q = nn.Linear(channels, dim)
+        self.to_k = nn.Linear(channels, dim)
+        self.to_v = nn.Linear(channels, dim)
+        self.pos = nn.Linear(positional_encoding_dim(3, pos_freqs), dim)
+        self.out = nn.Linear(dim, channels)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, query_grid: Tensor, context_grid: Tensor) -> Tensor:
+        if query_grid.shape != context_grid.shape:
+            raise ValueError(f"query and context grids differ: {list(query_grid.shape)} vs {list(context_grid.shape)}")
+        B, C, D, H, W = context_grid.shape
+        q_tok = self.norm_q(query_grid.flatten(2).transpose(1, 2))  # [B, N, C]
+        kv_tok = self.norm_kv(context_grid.flatten(2).transpose(1, 2))
+        pos = self.pos(positional_encoding(_token_coords((D, H, W), q_tok.device, q_tok.dtype), self.pos_freqs))
+        q = self.to_q(q_tok) + pos
+        k = self.to_k(kv_tok) + pos
+        v = self.to_v(kv_tok)
+
+        def heads(x):  # [B, N, dim] -> [B, heads, N, dim/heads]
+            return x.view(B, -1, self.heads, self.dim // self.heads).transpose(1, 2)
+
+        a = F.scaled_dot_product_attention(heads(q), heads(k), heads(v))
+        a = self.out(a.transpose(1, 2).reshape(B, -1, self.dim))  # [B, N, C]
+        return context_grid + a.transpose(1, 2).reshape(B, C, D, H, W)
+
+
+class FineModel(GridModule):
+    def __init__(self, cfg: FineConfig, grid: Grid, flow_scale: float = 0.005):
+        super().__init__()
+        cfg.validate()
+        if tuple(grid.resolution) != (cfg.volume.resolution,) * 3:
+            raise ValueError(f"grid resolution {grid.resolution} does not match config resolution {cfg.volume.resolution}")
+        self.cfg = cfg
+        self._init_grid(grid, cfg.volume.truncation_voxels)
+        C = cfg.feature_channels
+        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope)
+        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope) if cfg.pose_features else None
+        self.attention_level = cfg.attention_level()
+        self.attention = (LatentCrossAttention(self.e_hair.level_channels(self.attention_level), cfg.attention_dim,
+                                               cfg.attention_heads) if cfg.use_attention else None)
+        self.in_dim = (C * (2 if cfg.pose_features else 1) + POSE_DIM + positional_encoding_dim(3, cfg.flow_pe_freqs)
+                       + positional_encoding_dim(3, cfg.pe_freqs))
+        self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
+        self.register_buffer("flow_scale", torch.tensor(float(flow_scale)))
+
+    def encode(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """-> (V_flow [B, C, R, R, R], E_pose(V_pose^t) [B, C, R, R, R] or None)."""
+        x1 = self.normalize_volume(hair_prev1)
+        if self.attention is not None:
+            if hair_prev2 is None:
+                raise ValueError("the attention model needs the t-2 hair volume (pass the t-1 volume at t = 1)")
+            q = self.e_hair.encode(self.normalize_volume(hair_prev2), stop_at=self.attention_level)[-1]
+            vflow = self.e_hair(x1, inject=(self.attention_level, lambda _lvl, h: self.attention(q, h)))
+        else:
+            vflow = self.e_hair(x1)
+        vpose = None
+        if self.e_pose is not None:
+            if body_sdf is None:
+                raise ValueError("this fine model samples pose features: body_sdf is required")
+            vpose = self.e_pose(self.normalize_volume(body_sdf))
+        return vflow, vpose
+
+    def decode_points(self, vflow: Tensor, vpose: Tensor | None, points: Tensor, pose: Tensor, prev_flow: Tensor) -> Tensor:
+        """-> flow [B, N, 3] (metres) for points at t-1."""
+        feats = [self.sample(vflow, points)]
+        if vpose is not None:
+            feats.append(self.sample(vpose, points))
+        h = pose[:, None, :].expand(-1, points.shape[1], -1)
+        fl = positional_encoding(prev_flow / self.flow_scale, self.cfg.flow_pe_freqs)
+        pe = positional_encoding(self.normalized_points(points), self.cfg.pe_freqs)
+        return self.mlp(torch.cat(feats + [h, fl, pe], -1)) * self.flow_scale
+
+    def forward(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None, points: Tensor,
+                pose: Tensor, prev_flow: Tensor) -> Tensor:
+        vflow, vpose = self.encode(hair_prev2, hair_prev1, body_sdf)
+        return self.decode_points(vflow, vpose, points, pose, prev_flow)
