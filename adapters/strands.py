@@ -1,6 +1,7 @@
 """Strand (hair polyline) files: read and write the formats other hair tools exchange.
 
-Formats (chosen by extension unless ``format`` is given; all binary layouts little endian):
+Formats (chosen by extension, case-insensitive, unless ``format`` is given; the binary layouts are
+little endian; PLY is read in any of its three encodings and written binary little endian or ASCII):
 
 =========  ======  =====  =========================================================================
 extension  read    write  layout
@@ -65,7 +66,7 @@ STRAND_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz")
 #: Formats that :func:`write_strands` writes (``.usda`` is write-only).
 STRAND_WRITE_EXTENSIONS: tuple[str, ...] = STRAND_EXTENSIONS + (".usda",)
 
-UpAxis = Literal["+y", "-y", "+z", "-z"]
+UpAxis = Literal["+y", "-y", "+z", "-z", "+x", "-x"]
 
 _HAIR_MAGIC = b"HAIR"
 _HAIR_HEADER_BYTES = 128
@@ -79,19 +80,24 @@ _UP_ROTATIONS = {
     "-y": np.diag([1.0, -1.0, -1.0]),  # 180 degrees about x
     "+z": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),  # -90 degrees about x: (x, y, z) -> (x, z, -y)
     "-z": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # +90 degrees about x: (x, y, z) -> (x, -z, y)
+    # beyond the four usual ones: the CT2Hair test groom hangs along -x
+    "+x": np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]),  # +90 degrees about z: (x, y, z) -> (-y, x, z)
+    "-x": np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]]),  # -90 degrees about z: (x, y, z) -> (y, -x, z)
 }
 
 
 class StrandFormatError(ValueError):
     """A strand file that cannot be read or written as asked; ``path`` and ``problem`` say why."""
 
-    def __init__(self, path: str | os.PathLike, problem: str):
+    def __init__(self, path: str | os.PathLike, problem: str | None = None):
+        if problem is None:  # StrandFormatError("message") also works, without a path
+            path, problem = "", str(path)
         super().__init__(str(path), problem)
         self.path = str(path)
         self.problem = problem
 
     def __str__(self) -> str:
-        return f"{self.path}: {self.problem}"
+        return f"{self.path}: {self.problem}" if self.path else self.problem
 
 
 @dataclass
@@ -322,31 +328,47 @@ def _check_ply_sizes(path: Path, hdr: _PlyHeader, size: int) -> None:
 
 
 def _read_ascii_scalar_ply(path: Path, hdr: _PlyHeader) -> dict[str, np.ndarray]:
-    """ASCII PLY whose elements have only scalar properties: the values are one token stream, so
-    numpy parses each element at once (plyfile parses ASCII row by row in Python)."""
-    tokens = path.read_bytes()[hdr.data_start:].split()
-    need = sum(el.count * len(el.props) for el in hdr.elements)
-    if len(tokens) != need:
-        what = "truncated" if len(tokens) < need else "unexpected trailing values"
-        raise StrandFormatError(path, f"{what}: the PLY header declares {need} values, the file holds {len(tokens)}")
-    out, pos = {}, 0
+    """ASCII PLY whose elements have only scalar properties, one row per line (as plyfile expects):
+    each element's lines go to numpy's C parser at once (plyfile parses ASCII row by row in Python,
+    about ten times slower)."""
+    import io
+
+    buf = path.read_bytes()
+    body = np.frombuffer(buf, np.uint8, offset=hdr.data_start)
+    ends = np.flatnonzero(body == 10) + hdr.data_start + 1  # one past each newline
+    if len(buf) > hdr.data_start and buf[-1:] != b"\n":
+        ends = np.append(ends, len(buf))  # last line without a newline
+    out, line = {}, 0
     for el in hdr.elements:
-        n = el.count * len(el.props)
-        cols = np.array(tokens[pos:pos + n], dtype=bytes).reshape(el.count, len(el.props))
-        pos += n
+        names = [name for name, _, _ in el.props]
         data = np.empty(el.count, dtype=[(name, vt) for name, vt, _ in el.props])
-        for j, (name, vt, _) in enumerate(el.props):
+        if el.count:
+            if line + el.count > len(ends):
+                raise StrandFormatError(path, f"truncated: PLY element {el.name!r} declares {el.count} rows, "
+                                              f"the file has {max(len(ends) - line, 0)} lines left for it")
+            start = hdr.data_start if line == 0 else int(ends[line - 1])
+            stop = int(ends[line + el.count - 1])
             try:
-                # via float64 for floats (as plyfile), exact integer parsing for integer types
-                col = cols[:, j].astype(np.float64 if vt[0] == "f" else np.int64)
-                if vt[0] in "iu" and col.size:
+                with np.errstate(all="ignore"):
+                    vals = np.loadtxt(io.BytesIO(buf[start:stop]), dtype=np.float64, ndmin=2, comments=None)
+            except ValueError as e:
+                raise StrandFormatError(path, f"malformed rows in PLY element {el.name!r}: {e}") from e
+            if vals.shape != (el.count, len(names)):
+                raise StrandFormatError(path, f"PLY element {el.name!r}: expected {el.count} rows of {len(names)} "
+                                              f"values, found {list(vals.shape)} (blank or broken lines?)")
+            for j, (name, vt, _) in enumerate(el.props):
+                col = vals[:, j]
+                if vt[0] in "iu":
                     info = np.iinfo(vt)
-                    if col.min() < info.min or col.max() > info.max:
-                        raise ValueError(f"values {col.min()}..{col.max()} do not fit {np.dtype(vt).name}")
+                    if (col != np.round(col)).any() or col.min() < info.min or col.max() > info.max:
+                        raise StrandFormatError(path, f"PLY element {el.name!r} property {name!r}: values are not "
+                                                      f"all integers in the range of {np.dtype(vt).name}")
                 data[name] = col
-            except (ValueError, OverflowError) as e:
-                raise StrandFormatError(path, f"malformed value in PLY element {el.name!r} property {name!r}: {e}") from e
+            line += el.count
         out[el.name] = data
+    rest = buf[int(ends[line - 1]) if line else hdr.data_start:]
+    if rest.strip():
+        raise StrandFormatError(path, f"unexpected data after the last PLY element ({len(rest)} bytes)")
     return out
 
 
@@ -466,13 +488,13 @@ def _read_npz(path: Path) -> _RawStrands:
     raw = _RawStrands("npz", counts, np.ascontiguousarray(pts, np.float32))
     if "colors" in arrs:
         c = arrs["colors"]
-        if c.shape != (S, 3):
-            raise StrandFormatError(path, f"'colors' must be [{S}, 3], got {list(c.shape)}")
+        if c.shape != (S, 3) or c.dtype.kind not in "fiu":
+            raise StrandFormatError(path, f"'colors' must be numeric [{S}, 3], got {c.dtype} {list(c.shape)}")
         raw.colors, raw.has_colors = c.astype(np.float32), True
     if "thickness" in arrs:
         t = arrs["thickness"]
-        if t.shape != (S,):
-            raise StrandFormatError(path, f"'thickness' must be [{S}], got {list(t.shape)}")
+        if t.shape != (S,) or t.dtype.kind not in "fiu":
+            raise StrandFormatError(path, f"'thickness' must be numeric [{S}], got {t.dtype} {list(t.shape)}")
         raw.thickness, raw.has_thickness = t.astype(np.float32), True
     if "name" in arrs:
         raw.name = str(arrs["name"])
@@ -522,7 +544,10 @@ def _normalise_up(up: str | None) -> str:
     return u
 
 
-def _unit_map(scale: float, transform: np.ndarray | None, up: str | None) -> tuple[np.ndarray, np.ndarray, float] | None:
+_UnitMap = tuple[np.ndarray, np.ndarray, float]  # (A [3, 3], t [3], thickness factor)
+
+
+def _unit_map(scale: float, transform: np.ndarray | None, up: str | None) -> _UnitMap | None:
     """(A [3,3], t [3], thickness factor) of ``x' = A x + t``; None when it is the identity."""
     scale = float(scale)
     if not math.isfinite(scale) or scale == 0:
@@ -551,7 +576,7 @@ def _unit_map(scale: float, transform: np.ndarray | None, up: str | None) -> tup
     return A, t, abs(det) ** (1.0 / 3.0)
 
 
-def _to_groom(path: Path, raw: _RawStrands, scale: float, transform, up) -> Groom:
+def _to_groom(path: Path, raw: _RawStrands, unit_map: _UnitMap | None) -> Groom:
     _validate(path, raw)
     counts = raw.counts
     colors = raw.colors if raw.point_colors is None else _per_strand_mean(raw.point_colors, counts)
@@ -560,9 +585,8 @@ def _to_groom(path: Path, raw: _RawStrands, scale: float, transform, up) -> Groo
     if raw.point_transparency is not None:
         extras["transparency"] = _per_strand_mean(raw.point_transparency, counts)
     points = raw.points
-    m = _unit_map(scale, transform, up)
-    if m is not None:
-        A, t, factor = m
+    if unit_map is not None:
+        A, t, factor = unit_map
         points = (points.astype(np.float64) @ A.T + t).astype(np.float32)
         if thickness is not None:
             thickness = (np.asarray(thickness, np.float64) * factor).astype(np.float32)
@@ -592,20 +616,22 @@ def read_strands(path: str | os.PathLike, format: str | None = None, scale: floa
         format: one of ``data hair bin ply npz`` (with or without a dot).
         scale: multiplies positions and file thickness (``0.001`` for millimetre files -> metres).
         transform: ``[3, 3]`` or affine ``[4, 4]`` matrix applied after scaling and the up-axis turn.
-        up: the file's up axis (``'+y' '-y' '+z' '-z'``), rotated to +y by a proper rotation about x.
+        up: the file's up axis (``'+y' '-y' '+z' '-z'``, also ``'+x' '-x'``), turned to +y by a proper
+            rotation (about x for the z and -y cases, about z for the x cases).
 
     Raises:
         StrandFormatError: the file's content is not a valid groom of that format.
         FileNotFoundError: no such file. ValueError: invalid ``scale``/``transform``/``up``.
     """
+    unit_map = _unit_map(scale, transform, up)  # argument errors before any file work
     path, raw = _load_raw(path, format)
-    return _to_groom(path, raw, scale, transform, up)
+    return _to_groom(path, raw, unit_map)
 
 
 def strands_info(path: str | os.PathLike, format: str | None = None) -> dict:
     """JSON-serialisable summary of a strand file, in the file's own units."""
     path, raw = _load_raw(path, format)
-    g = _to_groom(path, raw, 1.0, None, None)
+    g = _to_groom(path, raw, None)
     counts = g.vertex_counts
     lengths = g.strand_lengths()
     lo, hi = g.bounds()
@@ -745,7 +771,8 @@ def _format_rows(row: str, columns: list[np.ndarray], sep: str = "", chunk: int 
     n = len(columns[0]) if columns else 0
     for a in range(0, n, chunk):
         b = min(n, a + chunk)
-        vals = [x for r in zip(*(c[a:b].tolist() for c in columns)) for x in r]
+        # float64 holds every float32 and every PLY integer exactly; "%d" formats integral floats
+        vals = np.column_stack([np.asarray(c[a:b], np.float64) for c in columns]).ravel().tolist()
         text = (row + sep) * (b - a) % tuple(vals)
         # every chunk but the last keeps its trailing separator, which joins it to the next one
         yield text if b < n or not sep else text[: len(text) - len(sep)]
@@ -797,6 +824,8 @@ def _tuples(a: np.ndarray) -> str:
 def _write_usda(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
     name = _usd_name(groom.name)
     lo, hi = groom.bounds()
+    r = 0.5 * float(np.max(groom.thickness))  # extent includes the curve widths (as UsdGeom computes it)
+    lo, hi = lo - r, hi + r
     counts = ", ".join(map(str, groom.vertex_counts.tolist()))
     widths = _floats(groom.thickness)
     text = f"""#usda 1.0

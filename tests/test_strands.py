@@ -215,14 +215,23 @@ def test_up_axis(tmp_path):
     np.testing.assert_allclose(read_strands(p, up="-z").strands[0][1], [1, -3, 2])
     np.testing.assert_allclose(read_strands(p, up="-y").strands[0][1], [1, -2, -3])
     np.testing.assert_array_equal(read_strands(p, up="+y").strands[0], s)
+    np.testing.assert_allclose(read_strands(p, up="+x").strands[0][1], [-2, 1, 3])  # x -> y
+    np.testing.assert_allclose(read_strands(p, up="-x").strands[0][1], [2, -1, 3])
     with pytest.raises(ValueError):
-        read_strands(p, up="+x")
+        read_strands(p, up="up")
+
+
+def test_real_groom_hangs_along_minus_x():
+    # the CT2Hair bangs are not y-up: roots-to-tips run along -x, so up='+x' makes them hang down -y
+    g = read_strands(_real("data"), scale=0.001, up="+x")
+    d = np.stack([s[-1] - s[0] for s in g.strands]).mean(0)
+    assert d[1] < -0.05 and abs(d[0]) < 0.01 and abs(d[2]) < 0.01
 
 
 def test_up_axis_is_a_rotation(tmp_path):
     g = _groom()
     p = write_strands(tmp_path / "g.npz", g)
-    for up in ("+z", "-z", "-y"):
+    for up in ("+z", "-z", "-y", "+x", "-x"):
         h = read_strands(p, up=up)
         np.testing.assert_allclose(h.strand_lengths(), g.strand_lengths(), rtol=1e-5)
         np.testing.assert_allclose(h.thickness, g.thickness, rtol=1e-6)
@@ -528,8 +537,8 @@ def test_usda(tmp_path):
 
 
 def test_usda_opens_in_usd(tmp_path):
-    pxr = pytest.importorskip("pxr", reason="usd-core (pxr) is not installed; the text checks cover .usda")
-    from pxr import Usd, UsdGeom  # noqa: F401
+    pytest.importorskip("pxr", reason="usd-core (pxr) is not installed; the text checks cover .usda")
+    from pxr import Usd, UsdGeom
 
     g = _groom()
     p = write_strands(tmp_path / "g.usda", g)
@@ -538,4 +547,56 @@ def test_usda_opens_in_usd(tmp_path):
     curves = UsdGeom.BasisCurves(stage.GetPrimAtPath(f"/{stage.GetDefaultPrim().GetName()}/strands"))
     assert list(curves.GetCurveVertexCountsAttr().Get()) == g.vertex_counts.tolist()
     assert len(curves.GetPointsAttr().Get()) == g.num_points
-    del pxr
+
+
+# ------------------------------------------------------------------------------------ PLY variants
+def test_ply_big_endian_and_per_vertex_attributes(tmp_path):
+    from plyfile import PlyData, PlyElement
+
+    v = np.zeros(5, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("thickness", "f4"),
+                           ("red", "u2"), ("green", "u2"), ("blue", "u2")])
+    v["y"] = np.arange(5)
+    v["thickness"] = [1, 3, 2, 2, 2]
+    v["red"] = 65535
+    st = np.array([(1,), (2,)], dtype=[("nsegs", "i4")])
+    p = tmp_path / "be.ply"
+    PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(st, "strand")], byte_order=">").write(str(p))
+    g = read_strands(p, scale=0.5)
+    np.testing.assert_array_equal(g.vertex_counts, [2, 3])
+    np.testing.assert_array_equal(g.strands[1][:, 1], [1.0, 1.5, 2.0])
+    np.testing.assert_allclose(g.thickness, [1.0, 1.0])  # per-vertex means 2 and 2, times 0.5
+    np.testing.assert_array_equal(g.colors, [[1, 0, 0], [1, 0, 0]])
+    assert strands_info(p)["has_thickness"] is True
+
+
+def test_ascii_ply_with_list_property_uses_plyfile(tmp_path):
+    p = tmp_path / "l.ply"
+    p.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+                 "element strand 2\nproperty uchar nsegs\nelement face 1\nproperty list uchar int vertex_indices\n"
+                 "end_header\n0 0 0\n0 1 0\n1 0 0\n1 1 0\n1\n1\n3 0 1 2\n")
+    g = read_strands(p)
+    np.testing.assert_array_equal(g.vertex_counts, [2, 2])
+    p.write_text(p.read_text().replace("3 0 1 2\n", "3 0 1\n"))
+    _expect_error(p)
+
+
+def test_ascii_ply_broken_rows(tmp_path):
+    base = _ply(4, [1, 1]).decode()
+    p = tmp_path / "b.ply"
+    p.write_text(base + "7 7 7\n")
+    _expect_error(p, "after the last PLY element")
+    p.write_text(base.replace("0.5 0.5 0.5\n", "0.5 0.5\n", 1))
+    _expect_error(p)
+    p.write_text(base.replace("0.5 0.5 0.5\n", "0.5 zz 0.5\n", 1))
+    _expect_error(p)
+    p.write_text(base.replace("\n1\n1\n", "\n1\n70000\n"))
+    _expect_error(p, "nsegs")
+
+
+def test_error_type():
+    e = StrandFormatError("/x/y.hair", "bad")
+    assert isinstance(e, ValueError) and str(e) == "/x/y.hair: bad" and e.problem == "bad"
+    import pickle
+
+    assert str(pickle.loads(pickle.dumps(e))) == str(e)
+    assert str(StrandFormatError("just a message")) == "just a message"

@@ -35,8 +35,8 @@ class CoarseModel(GridModule):
         self.cfg = cfg
         self._init_grid(grid, cfg.volume.truncation_voxels)
         C = cfg.feature_channels
-        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope)
-        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope)
+        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level)
+        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level)
         self.in_dim = 2 * C + positional_encoding_dim(3, cfg.pe_freqs) + POSE_DIM
         self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
         # network outputs are in units of a data scale (RMS displacement of the training data)

@@ -9,15 +9,20 @@ Convention:
 
     Presets (DESIGN.md section 4):
 
-    ========  =======  ==========================  ============  ===================================
-    preset    volume   MLP hidden widths           PE freqs      points per step
-    ========  =======  ==========================  ============  ===================================
-    toy       32^3     64, 64, 64, 32              6             4096   (tests, seconds)
-    cpu       64^3     256, 256, 128, 64           8             16384  (shipped checkpoints)
-    paper     128^3    512, 512, 256, 128          10            200000 (the paper's B.1 sizes)
-    ========  =======  ==========================  ============  ===================================
+    ========  =======  ========  ==========================  ========  ===================================
+    preset    volume   features  MLP hidden widths           PE freqs  points per step
+    ========  =======  ========  ==========================  ========  ===================================
+    toy       32^3     16^3      64, 64, 64, 32              6         4096   (tests, seconds)
+    cpu       64^3     32^3      256, 256, 128, 64           8         16384  (shipped checkpoints)
+    paper     128^3    128^3     512, 512, 256, 128          10        200000 (the paper's B.1 sizes)
+    ========  =======  ========  ==========================  ========  ===================================
 
-    All presets use the paper's U-Net (four blocks F, 2F, 4F, 8F with F = 4, 16 output channels),
+    All presets use the paper's U-Net encoder (four blocks F, 2F, 4F, 8F with F = 4, 16 output
+    channels). ``toy`` and ``cpu`` leave out the last, full-resolution decoder block and sample the
+    feature grid at R/2 (``unet_output_level = 1``): on CPU that block costs about 80% of the U-Net's
+    time (oneDNN has no fast path for 3D convolutions with 4-5 input channels), and the exact point
+    position still reaches the MLPs through E(p). The ``paper`` preset decodes to full resolution.
+    All presets use
     Adam, and the paper's loss weights (lambda_p = 1, lambda_SDF = 0.01). The learning rate is the
     paper's 1e-4 for ``cpu`` and ``paper``; ``toy`` uses 1e-3 so that tests converge in a few hundred
     steps (a documented deviation for the test preset only).
@@ -53,6 +58,7 @@ class _Stage1Base:
     volume: VolumeConfig = field(default_factory=VolumeConfig)
     unet_base: int = 4  # F
     unet_levels: int = 4
+    unet_output_level: int = 0  # 0: features at the volume resolution (paper); 1: at R/2 (CPU presets)
     feature_channels: int = 16  # U-Net output channels
     pe_freqs: int = 6  # NeRF frequencies of the position encoding E(p)
     mlp_hidden: tuple[int, ...] = (64, 64, 64, 32)
@@ -105,7 +111,7 @@ class _Stage1Base:
 
     @classmethod
     def arch_fields(cls) -> tuple[str, ...]:
-        return ("kind", "volume", "unet_base", "unet_levels", "feature_channels", "pe_freqs", "mlp_hidden",
+        return ("kind", "volume", "unet_base", "unet_levels", "unet_output_level", "feature_channels", "pe_freqs", "mlp_hidden",
                 "mlp_skips", "leaky_slope") + cls._extra_arch
 
     kind: ClassVar[str] = ""
@@ -115,6 +121,8 @@ class _Stage1Base:
         r = self.volume.resolution
         if r % (2 ** self.unet_levels):
             raise ConfigError(f"volume resolution {r} must be divisible by 2**unet_levels = {2 ** self.unet_levels}")
+        if not 0 <= self.unet_output_level < self.unet_levels:
+            raise ConfigError(f"unet_output_level must be in [0, {self.unet_levels - 1}]")
         if self.unet_base < 1 or self.feature_channels < 1 or self.pe_freqs < 0:
             raise ConfigError("unet_base and feature_channels must be >= 1, pe_freqs >= 0")
         if not self.mlp_hidden:
@@ -188,9 +196,9 @@ def _lists(d):
 
 
 _PRESET_VALUES: dict[str, dict[str, Any]] = {
-    "toy": dict(volume=VolumeConfig(32), pe_freqs=6, mlp_hidden=(64, 64, 64, 32), mlp_skips=(2,), lr=1e-3,
+    "toy": dict(volume=VolumeConfig(32), unet_output_level=1, pe_freqs=6, mlp_hidden=(64, 64, 64, 32), mlp_skips=(2,), lr=1e-3,
                 points_per_step=4096, steps=300, log_every=10, save_every=100),
-    "cpu": dict(volume=VolumeConfig(64), pe_freqs=8, mlp_hidden=(256, 256, 128, 64), mlp_skips=(2,), lr=1e-4,
+    "cpu": dict(volume=VolumeConfig(64), unet_output_level=1, pe_freqs=8, mlp_hidden=(256, 256, 128, 64), mlp_skips=(2,), lr=1e-4,
                 points_per_step=16384, steps=4000, log_every=25, save_every=250),
     "paper": dict(volume=VolumeConfig(128), pe_freqs=10, mlp_hidden=(512, 512, 256, 128), mlp_skips=(2,), lr=1e-4,
                   points_per_step=200_000, steps=200_000, log_every=100, save_every=2000),

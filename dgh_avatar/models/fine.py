@@ -86,8 +86,8 @@ class FineModel(GridModule):
         self.cfg = cfg
         self._init_grid(grid, cfg.volume.truncation_voxels)
         C = cfg.feature_channels
-        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope)
-        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope) if cfg.pose_features else None
+        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level)
+        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level) if cfg.pose_features else None
         self.attention_level = cfg.attention_level()
         self.attention = (LatentCrossAttention(self.e_hair.level_channels(self.attention_level), cfg.attention_dim,
                                                cfg.attention_heads) if cfg.use_attention else None)

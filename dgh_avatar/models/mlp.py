@@ -79,10 +79,13 @@ class GridModule(nn.Module):
         return 2.0 * (points - lo) / (hi - lo) - 1.0
 
     def sample(self, volume: Tensor, points: Tensor) -> Tensor:
-        """Trilinear features of ``volume [B, C, R, R, R]`` at world ``points [B, N, 3]`` -> [B, N, C]."""
+        """Trilinear features of ``volume [B, C, r, r, r]`` at world ``points [B, N, 3]`` -> [B, N, C].
+        The feature grid spans the same box as the input grid at its own resolution ``r`` (the
+        U-Net may stop decoding at R/2)."""
         from ..volume import sample_features
 
-        return sample_features(volume, self.grid, points, padding_mode="border")
+        grid = Grid(self.grid_min.cpu().numpy(), self.grid_max.cpu().numpy(), tuple(int(s) for s in volume.shape[2:]))
+        return sample_features(volume, grid, points, padding_mode="border")
 
 
 def pose_vector(rotvec: np.ndarray | Tensor, translation: np.ndarray | Tensor) -> Tensor:

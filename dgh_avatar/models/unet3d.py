@@ -2,7 +2,8 @@
 
 Convention:
     Input ``[B, C_in, R, R, R]`` (any spatial size divisible by ``2 ** levels``), output
-    ``[B, C_out, R, R, R]``: a feature grid at the input resolution, so that features can be
+    ``[B, C_out, R, R, R]``: a feature grid at the input resolution (or at ``R / 2 ** output_level``
+    when the last decoder blocks are left out, a CPU saving: see :mod:`dgh_avatar.models.config`), so that features can be
     sampled at hair points with :func:`dgh_avatar.volume.sample_features`. Encoder block ``i``
     (``i = 1..levels``) halves the resolution and has ``base * 2 ** (i - 1)`` filters
     (F, 2F, 4F, 8F for the paper's four blocks with F = 4); the decoder mirrors it with transposed
@@ -57,11 +58,14 @@ class UpBlock(nn.Module):
 
 class UNet3D(nn.Module):
     def __init__(self, in_channels: int = 1, out_channels: int = 16, base: int = 4, levels: int = 4,
-                 slope: float = 0.2):
+                 slope: float = 0.2, output_level: int = 0):
         super().__init__()
         if levels < 1:
             raise ValueError("UNet3D needs at least one level")
+        if not 0 <= output_level < levels:
+            raise ValueError(f"output_level must be in [0, {levels - 1}], got {output_level}")
         self.in_channels, self.out_channels, self.base, self.levels = in_channels, out_channels, base, levels
+        self.output_level = output_level
         chans = [base * 2 ** i for i in range(levels)]  # F, 2F, 4F, 8F
         self.channels = chans
         self.down = nn.ModuleList(DownBlock(cin, cout, slope) for cin, cout in zip([in_channels] + chans[:-1], chans))
@@ -69,8 +73,10 @@ class UNet3D(nn.Module):
         skips = [in_channels] + chans[:-1]
         outs = chans[:-1][::-1] + [chans[0]]
         ins = [chans[-1]] + outs[:-1]
-        self.up = nn.ModuleList(UpBlock(ci, cs, co, slope) for ci, cs, co in zip(ins, skips[::-1], outs))
-        self.head = nn.Conv3d(chans[0], out_channels, 1)
+        n_up = levels - output_level
+        self.up = nn.ModuleList(UpBlock(ci, cs, co, slope)
+                                for ci, cs, co in list(zip(ins, skips[::-1], outs))[:n_up])
+        self.head = nn.Conv3d(outs[n_up - 1] if n_up > 0 else chans[-1], out_channels, 1)
 
     def level_channels(self, level: int) -> int:
         """Channels of encoder level ``level`` (1-based: level 1 has F channels at R/2)."""
@@ -104,9 +110,13 @@ class UNet3D(nn.Module):
         if len(feats) != self.levels + 1:
             raise ValueError(f"decode needs {self.levels + 1} feature levels, got {len(feats)}")
         h = feats[-1]
-        for blk, skip in zip(self.up, feats[-2::-1]):
+        for blk, skip in zip(self.up, feats[-2::-1][:len(self.up)]):
             h = blk(h, skip)
         return self.head(h)
 
-    def forward(self, x: Tensor, inject: tuple[int, Inject] | None = None) -> Tensor:  # [B,Cin,R,R,R] -> [B,Cout,R,R,R]
+    @property
+    def output_stride(self) -> int:
+        return 2 ** self.output_level
+
+    def forward(self, x: Tensor, inject: tuple[int, Inject] | None = None) -> Tensor:  # [B,Cin,R,R,R] -> [B,Cout,R/s,R/s,R/s]
         return self.decode(self.encode(x, inject=inject))

@@ -61,17 +61,27 @@ def _transport(F, ax, ay, az, bx, by, bz):
 
 
 @numba.njit(cache=True)
-def rest_frames(rest, out_local):
+def rest_frames(rest, out_local, out_d0):
     """Rest edge vectors in the Bishop frame of the previous edge.
 
-    rest: [S, V, 3] canonical strands (head frame); out_local: [S, V-1, 3].
-    Edge 0's frame is the head frame (identity); edge k's frame is edge k-1's transported by
-    the minimal rotation between their directions. Zero-length edges keep the previous frame."""
+    rest: [S, V, 3] canonical strands (head frame); out_local: [S, V-1, 3]; out_d0: [S, 3] the first
+    non-degenerate rest edge direction, where the transport starts (edge 0 unless it has zero length).
+    Edge 0's frame is the head frame (identity); edge k's frame is edge k-1's carried by the minimal
+    rotation between their directions, so every frame maps d0 to its edge's direction. Zero-length
+    edges keep the previous frame."""
     S, V = rest.shape[0], rest.shape[1]
-    for p in numba.prange(S):
+    for p in range(S):
+        dx, dy, dz = 0.0, 1.0, 0.0
+        for k in range(V - 1):
+            ex = rest[p, k + 1, 0] - rest[p, k, 0]
+            ey = rest[p, k + 1, 1] - rest[p, k, 1]
+            ez = rest[p, k + 1, 2] - rest[p, k, 2]
+            ln = np.sqrt(ex * ex + ey * ey + ez * ez)
+            if ln > _EPS:
+                dx, dy, dz = ex / ln, ey / ln, ez / ln
+                break
+        out_d0[p, 0], out_d0[p, 1], out_d0[p, 2] = dx, dy, dz
         F = np.eye(3)
-        dx, dy, dz = 0.0, 0.0, 0.0
-        have = False
         for k in range(V - 1):
             ex = rest[p, k + 1, 0] - rest[p, k, 0]
             ey = rest[p, k + 1, 1] - rest[p, k, 1]
@@ -85,10 +95,8 @@ def rest_frames(rest, out_local):
                 ex /= ln
                 ey /= ln
                 ez /= ln
-                if have and k > 0:
-                    _transport(F, dx, dy, dz, ex, ey, ez)
+                _transport(F, dx, dy, dz, ex, ey, ez)
                 dx, dy, dz = ex, ey, ez
-                have = True
 
 
 @numba.njit(cache=True, inline="always")
@@ -143,10 +151,10 @@ def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo,
 
 
 @numba.njit(cache=True)
-def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
-               Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
-               friction, margin, strict_length, collide_in_solve,
-               has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
+def _strand(p, x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
+           Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
+           friction, margin, strict_length,
+           has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
     """All substeps of one frame for strand ``p`` (see :func:`step_frame`)."""
     S, V = x.shape[0], x.shape[1]
     nsub = Rs.shape[0] - 1
@@ -155,6 +163,10 @@ def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
     lam_s = np.zeros(V)
     lam_b = np.zeros((V, 3))
     F = np.empty((3, 3))
+    Rr = np.empty((3, 3))
+    M = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    dl3 = np.empty(3)
     bad = False
     for s in range(nsub):
         R = Rs[s + 1]
@@ -192,15 +204,10 @@ def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
             for r in range(3):
                 for c in range(3):
                     F[r, c] = R[r, c]
-            dx = x[p, 1, 0] - x[p, 0, 0]
-            dy = x[p, 1, 1] - x[p, 0, 1]
-            dz = x[p, 1, 2] - x[p, 0, 2]
-            ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-            have = ln > _EPS  # a zero-length root edge: the first real edge starts the transport
-            if have:
-                px, py, pz = dx / ln, dy / ln, dz / ln
-            else:
-                px, py, pz = 0.0, 1.0, 0.0
+            # the frame of edge 0 is the head's; it maps the rest direction d0 to the head-rotated one
+            px = R[0, 0] * d0[p, 0] + R[0, 1] * d0[p, 1] + R[0, 2] * d0[p, 2]
+            py = R[1, 0] * d0[p, 0] + R[1, 1] * d0[p, 1] + R[1, 2] * d0[p, 2]
+            pz = R[2, 0] * d0[p, 0] + R[2, 1] * d0[p, 1] + R[2, 2] * d0[p, 2]
             for k in range(1, V - 1):
                 a = k
                 b = k + 1
@@ -225,30 +232,50 @@ def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
                     x[p, a, 0] -= wa * f * dx
                     x[p, a, 1] -= wa * f * dy
                     x[p, a, 2] -= wa * f * dz
-                # bend: C = (x_b - x_a) - F e_local (the rest edge carried by the transported frame)
+                # bend: C = e_k - M e_{k-1}, M = (L_k / L_{k-1}) F Rrel F^T with F the transported frame
+                # of edge k-1 and Rrel the rest turn from edge k-1 to edge k in that frame (lagged, so C
+                # is linear in the three vertices; momentum-conserving: the weights sum to zero)
                 ab = alpha_bend[p, k]
-                if ab >= 0.0:
-                    e0, e1, e2 = rest_local[p, k, 0], rest_local[p, k, 1], rest_local[p, k, 2]
-                    t0 = F[0, 0] * e0 + F[0, 1] * e1 + F[0, 2] * e2
-                    t1 = F[1, 0] * e0 + F[1, 1] * e1 + F[1, 2] * e2
-                    t2 = F[2, 0] * e0 + F[2, 1] * e1 + F[2, 2] * e2
-                    den = wsum + ab
+                Lp = rest_len[p, k - 1]
+                if ab >= 0.0 and Lp > _EPS and rest_len[p, k] > _EPS:
+                    sc = rest_len[p, k] / Lp
+                    o = k - 1
+                    wo = inv_mass[p, o]
+                    # Rrel = minimal rotation d0 -> c_k (both in rest-local coordinates)
+                    ck0 = rest_local[p, k, 0] / rest_len[p, k]
+                    ck1 = rest_local[p, k, 1] / rest_len[p, k]
+                    ck2 = rest_local[p, k, 2] / rest_len[p, k]
+                    for r in range(3):
+                        for c in range(3):
+                            Rr[r, c] = 1.0 if r == c else 0.0
+                    _transport(Rr, d0[p, 0], d0[p, 1], d0[p, 2], ck0, ck1, ck2)
+                    # M = sc * F Rr F^T
+                    for r in range(3):
+                        for c in range(3):
+                            acc = 0.0
+                            for q in range(3):
+                                acc += Rr[r, q] * F[c, q]
+                            tmp[r, c] = acc  # Rr F^T
+                    for r in range(3):
+                        for c in range(3):
+                            acc = 0.0
+                            for q in range(3):
+                                acc += F[r, q] * tmp[q, c]
+                            M[r, c] = sc * acc
+                    u0 = x[p, a, 0] - x[p, o, 0]
+                    u1 = x[p, a, 1] - x[p, o, 1]
+                    u2 = x[p, a, 2] - x[p, o, 2]
+                    den = wb + wa * (1.0 + sc) * (1.0 + sc) + wo * sc * sc + ab
                     for c in range(3):
-                        t = t0 if c == 0 else (t1 if c == 1 else t2)
-                        Cc = x[p, b, c] - x[p, a, c] - t
-                        dl = (-Cc - ab * lam_b[k, c]) / den
-                        lam_b[k, c] += dl
-                        x[p, b, c] += wb * dl
-                        x[p, a, c] -= wa * dl
-                # keep x_b out of the body (no friction here; friction acts once per substep below)
-                if collide_in_solve and (has_head or has_torso):
-                    sdf, nx, ny, nz, part = _body_sdf(x[p, b, 0], x[p, b, 1], x[p, b, 2], R, T, has_head,
-                                                      hvol, hlo, hinv, has_torso, tvol, tlo, tinv)
-                    if sdf < margin:
-                        pen = margin - sdf
-                        x[p, b, 0] += pen * nx
-                        x[p, b, 1] += pen * ny
-                        x[p, b, 2] += pen * nz
+                        Cc = x[p, b, c] - x[p, a, c] - (M[c, 0] * u0 + M[c, 1] * u1 + M[c, 2] * u2)
+                        dlc = (-Cc - ab * lam_b[k, c]) / den
+                        lam_b[k, c] += dlc
+                        dl3[c] = dlc
+                    for c in range(3):
+                        mt = M[0, c] * dl3[0] + M[1, c] * dl3[1] + M[2, c] * dl3[2]  # (M^T dl)_c
+                        x[p, b, c] += wb * dl3[c]
+                        x[p, a, c] -= wa * (dl3[c] + mt)
+                        x[p, o, c] += wo * mt
                 # carry the frame to edge k
                 dx = x[p, b, 0] - x[p, a, 0]
                 dy = x[p, b, 1] - x[p, a, 1]
@@ -258,10 +285,8 @@ def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
                     dx /= ln
                     dy /= ln
                     dz /= ln
-                    if have:
-                        _transport(F, px, py, pz, dx, dy, dz)
+                    _transport(F, px, py, pz, dx, dy, dz)
                     px, py, pz = dx, dy, dz
-                    have = True
         # 4. exact lengths (follow-the-leader) and body collision with friction, root to tip
         Rp = Rs[s]
         Tp = Ts[s]
@@ -274,25 +299,18 @@ def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
                                                   hlo, hinv, has_torso, tvol, tlo, tinv)
                 if sdf < margin:
                     pen = margin - sdf
+                    # the contact plane (linearised body surface, offset by the margin): n . y >= pb
+                    pb = nx * x[p, i, 0] + ny * x[p, i, 1] + nz * x[p, i, 2] + pen
                     x[p, i, 0] += pen * nx
                     x[p, i, 1] += pen * ny
                     x[p, i, 2] += pen * nz
-                    if strict_length:
-                        # slide back onto the length sphere; keep that unless it re-enters the body
-                        # deeper than the margin (an edge pointing into the body: then the length gives way)
-                        q0, q1, q2 = x[p, i, 0], x[p, i, 1], x[p, i, 2]
-                        _fix_length(x, p, i, L)
-                        sdf2, _a, _b, _c, _d = _body_sdf(x[p, i, 0], x[p, i, 1], x[p, i, 2], R, T, has_head,
-                                                         hvol, hlo, hinv, has_torso, tvol, tlo, tinv)
-                        if sdf2 < 0.0:
-                            x[p, i, 0], x[p, i, 1], x[p, i, 2] = q0, q1, q2
                     if friction > 0.0:
-                        # displacement relative to the body surface over this substep
+                        # Coulomb friction on the displacement relative to the body surface this substep
                         mx = x[p, i, 0] - xp[i, 0]
                         my = x[p, i, 1] - xp[i, 1]
                         mz = x[p, i, 2] - xp[i, 2]
                         if part == 0:
-                            # the head-surface point under x moved from Rp h + Tp to R h + T
+                            # the head-surface point under x moved from Rp q + Tp to R q + T
                             qx = x[p, i, 0] - T[0]
                             qy = x[p, i, 1] - T[1]
                             qz = x[p, i, 2] - T[2]
@@ -312,6 +330,32 @@ def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
                             x[p, i, 0] -= f * tx
                             x[p, i, 1] -= f * ty
                             x[p, i, 2] -= f * tz
+                    if strict_length:
+                        # back onto the length sphere around the parent, staying on the free side of the
+                        # contact plane: the nearest point of the circle (sphere ∩ plane) when needed
+                        cx, cy, cz = x[p, i - 1, 0], x[p, i - 1, 1], x[p, i - 1, 2]
+                        dx = x[p, i, 0] - cx
+                        dy = x[p, i, 1] - cy
+                        dz = x[p, i, 2] - cz
+                        ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+                        hc = nx * cx + ny * cy + nz * cz - pb  # parent height above the plane
+                        if ln > _EPS and hc + L * (nx * dx + ny * dy + nz * dz) / ln >= 0.0:
+                            f = L / ln  # the plain length fix stays outside
+                            x[p, i, 0] = cx + dx * f
+                            x[p, i, 1] = cy + dy * f
+                            x[p, i, 2] = cz + dz * f
+                        elif -L < hc < L:
+                            dn = dx * nx + dy * ny + dz * nz
+                            ux = dx - dn * nx
+                            uy = dy - dn * ny
+                            uz = dz - dn * nz
+                            ul = np.sqrt(ux * ux + uy * uy + uz * uz)
+                            if ul > _EPS:
+                                r = np.sqrt(L * L - hc * hc) / ul
+                                x[p, i, 0] = cx - hc * nx + r * ux
+                                x[p, i, 1] = cy - hc * ny + r * uy
+                                x[p, i, 2] = cz - hc * nz + r * uz
+                        # else: the parent is deeper than a segment: the length gives way this substep
         # 5. velocities from positions, then damping (tip to root: parents still undamped)
         inv_h = 1.0 / h
         for i in range(V):
@@ -336,10 +380,10 @@ def _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
 
 
 @numba.njit(cache=True, parallel=True)
-def step_frame(x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
-               Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
-               friction, margin, strict_length, collide_in_solve,
-               has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
+def step_frame(x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
+           Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
+           friction, margin, strict_length,
+           has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
     """Advance every strand by ``Rs.shape[0] - 1`` substeps of length ``h``.
 
     x, v: [S, V, 3] float64 state (updated in place)
@@ -352,4 +396,4 @@ def step_frame(x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend,
     """
     # the parallel loop stays tiny: numba's parfor passes are slow on large bodies
     for p in numba.prange(x.shape[0]):
-        _strand(p, x, v, anchors, rest_local, rest_len, inv_mass, alpha_bend, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, collide_in_solve, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)
+        _strand(p, x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)

@@ -166,7 +166,8 @@ class HairSimulator:
         S, V = pts.shape[:2]
         self.rest_len = np.linalg.norm(np.diff(pts, axis=1), axis=-1)  # [S, V-1]
         self.rest_local = np.zeros((S, V - 1, 3))
-        rest_frames(self.rest, self.rest_local)
+        self.d0 = np.zeros((S, 3))
+        rest_frames(self.rest, self.rest_local, self.d0)
         # vertex masses per unit linear density: half of each adjacent segment (floored for zero-length ones)
         seg = self.rest_len
         floor = np.maximum(seg.mean(1, keepdims=True) * 1e-3, 1e-7)
@@ -237,11 +238,11 @@ class HairSimulator:
         cargs = self.collider.kernel_args() if self.collider is not None else (
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3),
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3))
-        step_frame(self.x, self.v, self.anchors, self.rest_local, self.rest_len, self.inv_mass,
+        step_frame(self.x, self.v, self.anchors, self.d0, self.rest_local, self.rest_len, self.inv_mass,
                    self._alpha_bend(h), Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
                    float(cfg.stretch_compliance) / (h * h), int(cfg.iterations), air, internal,
                    float(cfg.max_velocity), float(cfg.friction), float(cfg.collision_margin),
-                   bool(cfg.strict_length), True, *cargs, status)
+                   bool(cfg.strict_length), *cargs, status)
         if status.any():
             bad = np.nonzero(status)[0]
             raise SimulationError(f"simulation produced non-finite positions on {bad.size} strands "

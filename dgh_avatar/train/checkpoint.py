@@ -1,0 +1,108 @@
+"""Stage I checkpoints: model weights, config, optimiser, step and RNG state in one file.
+
+Convention:
+    A checkpoint is a ``torch.save`` dict of tensors and plain Python values only, so it loads
+    with ``torch.load(..., weights_only=True)`` (no pickled code is ever executed)::
+
+        {"format": "dgh-stage1", "version": 1, "kind": "coarse" | "fine",
+         "config": CoarseConfig/FineConfig.to_dict(), "model": state_dict, "optimizer": state_dict | None,
+         "step": int, "rng": [per-rank RNG state] | None, "meta": {...}, "metrics": {...}}
+
+    ``meta`` holds what inference needs besides the weights: the head-centric grid, the training
+    groom's hash, strand and vertex counts and bounding-box diagonal, the settled canonical groom
+    (``canonical``, a float32 tensor), and a record of the data and run. Writes are atomic (a
+    temporary file renamed over the target), so a kill during a save leaves the previous file.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..io_utils import atomic_write
+from ..models.config import ConfigError, check_same_architecture, config_from_dict
+from ..volume import Grid
+
+FORMAT = "dgh-stage1"
+VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """Missing, corrupt or incompatible checkpoint."""
+
+
+def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: dict, optimizer: dict | None = None,
+                    step: int = 0, rng: list | None = None, meta: dict | None = None, metrics: dict | None = None) -> Path:
+    path = Path(path)
+    obj = {"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "model": model,
+           "optimizer": optimizer, "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {}}
+    with atomic_write(path) as tmp:
+        torch.save(obj, tmp)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[str, Any]:
+    """Read and validate a checkpoint (``weights_only=True``); ``kind`` checks the stage."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # corrupt, truncated, or not a torch file
+        raise CheckpointError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a dgh Stage I checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
+    if int(ck.get("version", 0)) > VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {ck['version']} is newer than this dgh-avatar ({VERSION})")
+    for key in ("kind", "config", "model", "meta"):
+        if key not in ck:
+            raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
+    if kind is not None and ck["kind"] != kind:
+        raise CheckpointError(f"{path}: this is a {ck['kind']!r} checkpoint, expected a {kind!r} one")
+    try:
+        config_from_dict(ck["config"])
+    except (ConfigError, TypeError) as e:
+        raise CheckpointError(f"{path}: checkpoint config is invalid: {e}") from e
+    ck["path"] = str(path)
+    return ck
+
+
+def check_compatible(ck: dict, cfg) -> None:
+    """Raise :class:`CheckpointError` if ``cfg`` has another architecture than the checkpoint."""
+    try:
+        check_same_architecture(ck["config"], cfg)
+    except ConfigError as e:
+        raise CheckpointError(f"{ck.get('path', 'checkpoint')}: {e}\n(start a new run with another --out, or use the "
+                              f"checkpoint's preset {ck['config'].get('preset')!r})") from e
+
+
+def build_model(ck: dict):
+    """The model of a loaded checkpoint (eval mode, weights loaded)."""
+    from ..models.coarse import CoarseModel
+    from ..models.fine import FineModel
+
+    cfg = config_from_dict(ck["config"])
+    meta = ck["meta"]
+    if "grid" not in meta:
+        raise CheckpointError(f"{ck.get('path', 'checkpoint')}: meta has no grid")
+    grid = Grid.from_dict(meta["grid"])
+    model = CoarseModel(cfg, grid) if cfg.kind == "coarse" else FineModel(cfg, grid)
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{ck.get('path', 'checkpoint')}: weights do not fit the config: {e}") from e
+    model.eval()
+    return model
+
+
+# ---------------------------------------------------------------------- RNG state
+def rng_state(np_rng) -> dict:
+    """torch + numpy Generator state as plain values (weights_only-loadable)."""
+    return {"torch": torch.get_rng_state(), "numpy": np_rng.bit_generator.state}
+
+
+def restore_rng(state: dict, np_rng) -> None:
+    torch.set_rng_state(state["torch"])
+    np_rng.bit_generator.state = state["numpy"]
