@@ -148,8 +148,8 @@ def _rigid_animation(out: Path, groom, body_gaussians, motion, preview: bool, pr
         mid = rec.files[len(rec.files) // 2]
         cloud = read_ply(mid)
         lo, hi = cloud.bounds()
-        target = [0.0, 1.55, 0.0]
-        cams = [Camera.orbit(target, 1.1, az, 10, width=320, height=320, fov_y_deg=40) for az in (0, 60, 180)]
+        target = [0.0, 1.45, 0.0]
+        cams = [Camera.orbit(target, 1.4, az, 10, width=320, height=320, fov_y_deg=40) for az in (0, 60, 180)]
         import numpy as np
 
         img = np.concatenate([render_preview(cloud, c) for c in cams], axis=1)

@@ -78,7 +78,7 @@ class LatentCrossAttention(nn.Module):
 
 
 class FineModel(GridModule):
-    def __init__(self, cfg: FineConfig, grid: Grid, flow_scale: float = 0.005):
+    def __init__(self, cfg: FineConfig, grid: Grid, flow_scale: float = 0.005, anchor_scale: float = 0.01):
         super().__init__()
         cfg.validate()
         if tuple(grid.resolution) != (cfg.volume.resolution,) * 3:
@@ -92,9 +92,11 @@ class FineModel(GridModule):
         self.attention = (LatentCrossAttention(self.e_hair.level_channels(self.attention_level), cfg.attention_dim,
                                                cfg.attention_heads) if cfg.use_attention else None)
         self.in_dim = (C * (2 if cfg.pose_features else 1) + POSE_DIM + positional_encoding_dim(3, cfg.flow_pe_freqs)
-                       + positional_encoding_dim(3, cfg.pe_freqs))
+                       + positional_encoding_dim(3, cfg.pe_freqs)
+                       + (positional_encoding_dim(3, cfg.flow_pe_freqs) if cfg.anchor != "none" else 0))
         self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
         self.register_buffer("flow_scale", torch.tensor(float(flow_scale)))
+        self.register_buffer("anchor_scale", torch.tensor(float(anchor_scale)))
 
     def encode(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """-> (V_flow [B, C, R, R, R], E_pose(V_pose^t) [B, C, R, R, R] or None)."""
@@ -113,17 +115,24 @@ class FineModel(GridModule):
             vpose = self.e_pose(self.normalize_volume(body_sdf))
         return vflow, vpose
 
-    def decode_points(self, vflow: Tensor, vpose: Tensor | None, points: Tensor, pose: Tensor, prev_flow: Tensor) -> Tensor:
-        """-> flow [B, N, 3] (metres) for points at t-1."""
+    def decode_points(self, vflow: Tensor, vpose: Tensor | None, points: Tensor, pose: Tensor, prev_flow: Tensor,
+                      anchor: Tensor | None = None) -> Tensor:
+        """-> flow [B, N, 3] (metres) for points at t-1; ``anchor [B, N, 3]`` is the offset to the
+        anchor position at t (required unless ``cfg.anchor == "none"``)."""
         feats = [self.sample(vflow, points)]
         if vpose is not None:
             feats.append(self.sample(vpose, points))
         h = pose[:, None, :].expand(-1, points.shape[1], -1)
         fl = positional_encoding(prev_flow / self.flow_scale, self.cfg.flow_pe_freqs)
         pe = positional_encoding(self.normalized_points(points), self.cfg.pe_freqs)
-        return self.mlp(torch.cat(feats + [h, fl, pe], -1)) * self.flow_scale
+        parts = feats + [h, fl, pe]
+        if self.cfg.anchor != "none":
+            if anchor is None:
+                raise ValueError(f"this fine model needs the {self.cfg.anchor!r} anchor offsets")
+            parts.append(positional_encoding(anchor / self.anchor_scale, self.cfg.flow_pe_freqs))
+        return self.mlp(torch.cat(parts, -1)) * self.flow_scale
 
     def forward(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None, points: Tensor,
-                pose: Tensor, prev_flow: Tensor) -> Tensor:
+                pose: Tensor, prev_flow: Tensor, anchor: Tensor | None = None) -> Tensor:
         vflow, vpose = self.encode(hair_prev2, hair_prev1, body_sdf)
-        return self.decode_points(vflow, vpose, points, pose, prev_flow)
+        return self.decode_points(vflow, vpose, points, pose, prev_flow, anchor)

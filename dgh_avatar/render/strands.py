@@ -62,7 +62,7 @@ class HairShading:
     hue_variation: float = 0.04  # std of the per-strand per-channel log tint
     width: float = 5e-4  # ribbon width in metres (a wisp; real hairs are thinner than a pixel)
     min_width_px: float = 0.75  # never thinner than this (output pixels), so strands do not break up
-    shadow_absorption: float = 0.55  # optical depth per unit of projected hair coverage
+    shadow_absorption: float = 2.0  # optical depth per unit of projected ribbon coverage (a ribbon stands for a wisp)
     shadow_bias_voxels: float = 1.0  # look up the hair shadow this far towards the light
 
 

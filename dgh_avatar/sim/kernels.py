@@ -18,99 +18,51 @@ _EPS = 1e-12
 
 
 @numba.njit(cache=True, inline="always")
-def _transport(F, ax, ay, az, bx, by, bz):
-    """Parallel transport: F <- Rot(a -> b) @ F, the minimal rotation taking unit a to unit b."""
-    c = ax * bx + ay * by + az * bz
-    vx = ay * bz - az * by
-    vy = az * bx - ax * bz
-    vz = ax * by - ay * bx
-    if c > 1.0 - 1e-12:
-        return
-    if c < -1.0 + 1e-9:
-        # half turn about an axis perpendicular to a: R = 2 u u^T - I
-        if abs(ax) < 0.9:
-            ux, uy, uz = 0.0, -az, ay  # a x e_x
-        else:
-            ux, uy, uz = az, 0.0, -ax  # a x e_y
-        nrm = np.sqrt(ux * ux + uy * uy + uz * uz)
-        ux /= nrm
-        uy /= nrm
-        uz /= nrm
-        for j in range(3):
-            f0, f1, f2 = F[0, j], F[1, j], F[2, j]
-            d = 2.0 * (ux * f0 + uy * f1 + uz * f2)
-            F[0, j] = d * ux - f0
-            F[1, j] = d * uy - f1
-            F[2, j] = d * uz - f2
-        return
-    k = 1.0 / (1.0 + c)
-    # R = I + [v]x + k [v]x^2 ; apply to each column of F
-    for j in range(3):
-        f0, f1, f2 = F[0, j], F[1, j], F[2, j]
-        # w = v x f
-        w0 = vy * f2 - vz * f1
-        w1 = vz * f0 - vx * f2
-        w2 = vx * f1 - vy * f0
-        # v x w
-        u0 = vy * w2 - vz * w1
-        u1 = vz * w0 - vx * w2
-        u2 = vx * w1 - vy * w0
-        F[0, j] = f0 + w0 + k * u0
-        F[1, j] = f1 + w1 + k * u1
-        F[2, j] = f2 + w2 + k * u2
-
-
-@numba.njit(cache=True)
-def rest_frames(rest, out_local, out_d0):
-    """Rest edge vectors in the Bishop frame of the previous edge.
-
-    rest: [S, V, 3] canonical strands (head frame); out_local: [S, V-1, 3]; out_d0: [S, 3] the first
-    non-degenerate rest edge direction, where the transport starts (edge 0 unless it has zero length).
-    Edge 0's frame is the head frame (identity); edge k's frame is edge k-1's carried by the minimal
-    rotation between their directions, so every frame maps d0 to its edge's direction. Zero-length
-    edges keep the previous frame."""
-    S, V = rest.shape[0], rest.shape[1]
-    for p in range(S):
-        dx, dy, dz = 0.0, 1.0, 0.0
-        for k in range(V - 1):
-            ex = rest[p, k + 1, 0] - rest[p, k, 0]
-            ey = rest[p, k + 1, 1] - rest[p, k, 1]
-            ez = rest[p, k + 1, 2] - rest[p, k, 2]
-            ln = np.sqrt(ex * ex + ey * ey + ez * ez)
-            if ln > _EPS:
-                dx, dy, dz = ex / ln, ey / ln, ez / ln
-                break
-        out_d0[p, 0], out_d0[p, 1], out_d0[p, 2] = dx, dy, dz
-        F = np.eye(3)
-        for k in range(V - 1):
-            ex = rest[p, k + 1, 0] - rest[p, k, 0]
-            ey = rest[p, k + 1, 1] - rest[p, k, 1]
-            ez = rest[p, k + 1, 2] - rest[p, k, 2]
-            # local = F^T e
-            out_local[p, k, 0] = F[0, 0] * ex + F[1, 0] * ey + F[2, 0] * ez
-            out_local[p, k, 1] = F[0, 1] * ex + F[1, 1] * ey + F[2, 1] * ez
-            out_local[p, k, 2] = F[0, 2] * ex + F[1, 2] * ey + F[2, 2] * ez
-            ln = np.sqrt(ex * ex + ey * ey + ez * ez)
-            if ln > _EPS:
-                ex /= ln
-                ey /= ln
-                ez /= ln
-                _transport(F, dx, dy, dz, ex, ey, ez)
-                dx, dy, dz = ex, ey, ez
-
-
-@numba.njit(cache=True, inline="always")
-def _fix_length(x, p, i, L):
-    """Move x[p, i] along its edge so that |x[p, i] - x[p, i-1]| = L (follow-the-leader)."""
-    dx = x[p, i, 0] - x[p, i - 1, 0]
-    dy = x[p, i, 1] - x[p, i - 1, 1]
-    dz = x[p, i, 2] - x[p, i - 1, 2]
-    ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-    if ln > _EPS:
-        f = L / ln
-        x[p, i, 0] = x[p, i - 1, 0] + dx * f
-        x[p, i, 1] = x[p, i - 1, 1] + dy * f
-        x[p, i, 2] = x[p, i - 1, 2] + dz * f
+def _extract_rotation(A, qs, p, j, iters, Q):
+    """Rotation part of ``A`` (Mueller et al. 2016, "A robust method to extract the rotational part
+    of deformations"), warm-started from and written back to the quaternion ``qs[p, j]`` (wxyz);
+    the matrix goes to ``Q``. Robust for degenerate (e.g. collinear) windows: the twist about a
+    straight window's axis simply keeps its previous value."""
+    qw, qx, qy, qz = qs[p, j, 0], qs[p, j, 1], qs[p, j, 2], qs[p, j, 3]
+    for itr in range(iters + 1):
+        Q[0, 0] = 1.0 - 2.0 * (qy * qy + qz * qz)
+        Q[0, 1] = 2.0 * (qx * qy - qw * qz)
+        Q[0, 2] = 2.0 * (qx * qz + qw * qy)
+        Q[1, 0] = 2.0 * (qx * qy + qw * qz)
+        Q[1, 1] = 1.0 - 2.0 * (qx * qx + qz * qz)
+        Q[1, 2] = 2.0 * (qy * qz - qw * qx)
+        Q[2, 0] = 2.0 * (qx * qz - qw * qy)
+        Q[2, 1] = 2.0 * (qy * qz + qw * qx)
+        Q[2, 2] = 1.0 - 2.0 * (qx * qx + qy * qy)
+        if itr == iters:
+            break
+        # omega = sum_c Q[:, c] x A[:, c] / |sum_c Q[:, c] . A[:, c]|
+        o0 = 0.0
+        o1 = 0.0
+        o2 = 0.0
+        dd = 0.0
+        for c in range(3):
+            o0 += Q[1, c] * A[2, c] - Q[2, c] * A[1, c]
+            o1 += Q[2, c] * A[0, c] - Q[0, c] * A[2, c]
+            o2 += Q[0, c] * A[1, c] - Q[1, c] * A[0, c]
+            dd += Q[0, c] * A[0, c] + Q[1, c] * A[1, c] + Q[2, c] * A[2, c]
+        dd = abs(dd) + 1e-30
+        o0 /= dd
+        o1 /= dd
+        o2 /= dd
+        wn = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        if wn < 1e-12:
+            break
+        sh = np.sin(0.5 * wn) / wn
+        dw, dx, dy, dz = np.cos(0.5 * wn), o0 * sh, o1 * sh, o2 * sh
+        # q <- dq * q
+        nw = dw * qw - dx * qx - dy * qy - dz * qz
+        nx = dw * qx + dx * qw + dy * qz - dz * qy
+        ny = dw * qy - dx * qz + dy * qw + dz * qx
+        nz = dw * qz + dx * qy - dy * qx + dz * qw
+        nq = np.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        qw, qx, qy, qz = nw / nq, nx / nq, ny / nq, nz / nq
+    qs[p, j, 0], qs[p, j, 1], qs[p, j, 2], qs[p, j, 3] = qw, qx, qy, qz
 
 
 @numba.njit(cache=True, inline="always")
@@ -151,22 +103,31 @@ def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo,
 
 
 @numba.njit(cache=True)
-def _strand(p, x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
-           Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
-           friction, margin, strict_length,
-           has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
+def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters,
+            Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
+            friction, margin, strict_length,
+            has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
     """All substeps of one frame for strand ``p`` (see :func:`step_frame`)."""
-    S, V = x.shape[0], x.shape[1]
+    V = x.shape[1]
     nsub = Rs.shape[0] - 1
     gx, gy, gz = gravity[0], gravity[1], gravity[2]
     xp = np.empty((V, 3))
-    lam_s = np.zeros(V)
     lam_b = np.zeros((V, 3))
-    F = np.empty((3, 3))
-    Rr = np.empty((3, 3))
-    M = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    dl3 = np.empty(3)
+    W = min(window, V)
+    nreg = V - W + 1
+    lam = np.zeros((nreg, W, 3))
+    A = np.empty((3, 3))
+    Q = np.empty((3, 3))
+    # tridiagonal stretch solve
+    en = np.zeros((V, 3))
+    dg = np.zeros(V)
+    od = np.zeros(V)
+    rh = np.zeros(V)
+    cp = np.zeros(V)
+    # contact planes found this substep (for the length post-stabilisation)
+    cn = np.zeros((V, 3))
+    cb = np.zeros(V)
+    hit = np.zeros(V, np.bool_)
     bad = False
     for s in range(nsub):
         R = Rs[s + 1]
@@ -194,113 +155,131 @@ def _strand(p, x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
             x[p, i, 0] += v0 * h
             x[p, i, 1] += v1 * h
             x[p, i, 2] += v2 * h
-        # 3. constraints, Gauss-Seidel from root to tip
-        for i in range(V):
-            lam_s[i] = 0.0
-            lam_b[i, 0] = 0.0
-            lam_b[i, 1] = 0.0
-            lam_b[i, 2] = 0.0
+        for j in range(nreg):
+            for i in range(W):
+                lam[j, i, 0] = 0.0
+                lam[j, i, 1] = 0.0
+                lam[j, i, 2] = 0.0
         for it in range(iterations):
-            for r in range(3):
+            # 3a. shape: chain shape matching (Rungjiratananon et al. 2012), Gauss-Seidel over the
+            #     overlapping windows of W vertices from root to tip. Each window's goal is its rest
+            #     shape moved by the best-fit rigid motion (centroid + rotation, the rotation found by
+            #     Mueller et al. 2016's iteration warm-started from the last substep). Because that
+            #     rotation minimises the window's misfit, pulling to the goal follows the gradient of
+            #     a true elastic energy (envelope theorem): stable, shape- and chirality-preserving.
+            if alpha_shape[p] >= 0.0:
+                for j in range(nreg):
+                    # weighted centroids (kinematic vertices weigh a lot: they anchor the root window)
+                    mt = 0.0
+                    c0 = 0.0
+                    c1 = 0.0
+                    c2 = 0.0
+                    r0 = 0.0
+                    r1 = 0.0
+                    r2 = 0.0
+                    for i in range(j, j + W):
+                        m = sm_mass[p, i]
+                        mt += m
+                        c0 += m * x[p, i, 0]
+                        c1 += m * x[p, i, 1]
+                        c2 += m * x[p, i, 2]
+                        r0 += m * rest[p, i, 0]
+                        r1 += m * rest[p, i, 1]
+                        r2 += m * rest[p, i, 2]
+                    c0 /= mt
+                    c1 /= mt
+                    c2 /= mt
+                    r0 /= mt
+                    r1 /= mt
+                    r2 /= mt
+                    # A = sum m (x - c)(x0 - c0)^T
+                    for r in range(3):
+                        for c in range(3):
+                            A[r, c] = 0.0
+                    for i in range(j, j + W):
+                        m = sm_mass[p, i]
+                        e0 = m * (x[p, i, 0] - c0)
+                        e1 = m * (x[p, i, 1] - c1)
+                        e2 = m * (x[p, i, 2] - c2)
+                        f0 = rest[p, i, 0] - r0
+                        f1 = rest[p, i, 1] - r1
+                        f2 = rest[p, i, 2] - r2
+                        A[0, 0] += e0 * f0
+                        A[0, 1] += e0 * f1
+                        A[0, 2] += e0 * f2
+                        A[1, 0] += e1 * f0
+                        A[1, 1] += e1 * f1
+                        A[1, 2] += e1 * f2
+                        A[2, 0] += e2 * f0
+                        A[2, 1] += e2 * f1
+                        A[2, 2] += e2 * f2
+                    _extract_rotation(A, qs, p, j, rot_iters, Q)
+                    al = alpha_shape[p]
+                    for i in range(j, j + W):
+                        w = inv_mass[p, i]
+                        if w <= 0.0:
+                            continue
+                        f0 = rest[p, i, 0] - r0
+                        f1 = rest[p, i, 1] - r1
+                        f2 = rest[p, i, 2] - r2
+                        # per-vertex compliance alpha / m (mass-independent response), over h^2 already
+                        at = al * w
+                        ii = i - j
+                        for c in range(3):
+                            g = Q[c, 0] * f0 + Q[c, 1] * f1 + Q[c, 2] * f2 + (c0 if c == 0 else (c1 if c == 1 else c2))
+                            Cc = x[p, i, c] - g
+                            dl = (-Cc - at * lam[j, ii, c]) / (w + at)
+                            lam[j, ii, c] += dl
+                            x[p, i, c] += w * dl
+            # 3b. stretch: all segment lengths at once, one Newton step of the tridiagonal system
+            #     (J W J^T + alpha) dlam = -C (Thomas algorithm), as in Deul et al. 2018 for rods
+            for j in range(1, V - 1):
+                dx = x[p, j + 1, 0] - x[p, j, 0]
+                dy = x[p, j + 1, 1] - x[p, j, 1]
+                dz = x[p, j + 1, 2] - x[p, j, 2]
+                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if ln > _EPS:
+                    en[j, 0], en[j, 1], en[j, 2] = dx / ln, dy / ln, dz / ln
+                else:
+                    en[j, 0], en[j, 1], en[j, 2] = 0.0, 0.0, 0.0
+                dg[j] = inv_mass[p, j] + inv_mass[p, j + 1] + stretch_alpha + 1e-12
+                rh[j] = -(ln - rest_len[p, j]) if ln > _EPS else 0.0
+                if j > 1:
+                    od[j] = -inv_mass[p, j] * (en[j - 1, 0] * en[j, 0] + en[j - 1, 1] * en[j, 1]
+                                               + en[j - 1, 2] * en[j, 2])
+            # forward sweep
+            cp[1] = 0.0
+            for j in range(1, V - 1):
+                if j > 1:
+                    m = dg[j] - od[j] * cp[j - 1]
+                    rh[j] = (rh[j] - od[j] * rh[j - 1]) / m
+                    cp[j] = od[j + 1] / m if j + 1 < V - 1 else 0.0
+                else:
+                    rh[j] = rh[j] / dg[j]
+                    cp[j] = od[j + 1] / dg[j] if j + 1 < V - 1 else 0.0
+            # back substitution: rh becomes dlam
+            for j in range(V - 3, 0, -1):
+                rh[j] -= cp[j] * rh[j + 1]
+            for i in range(2, V):
+                w = inv_mass[p, i]
+                l1 = rh[i - 1]
+                l2 = rh[i] if i < V - 1 else 0.0
                 for c in range(3):
-                    F[r, c] = R[r, c]
-            # the frame of edge 0 is the head's; it maps the rest direction d0 to the head-rotated one
-            px = R[0, 0] * d0[p, 0] + R[0, 1] * d0[p, 1] + R[0, 2] * d0[p, 2]
-            py = R[1, 0] * d0[p, 0] + R[1, 1] * d0[p, 1] + R[1, 2] * d0[p, 2]
-            pz = R[2, 0] * d0[p, 0] + R[2, 1] * d0[p, 1] + R[2, 2] * d0[p, 2]
-            for k in range(1, V - 1):
-                a = k
-                b = k + 1
-                wa = inv_mass[p, a]
-                wb = inv_mass[p, b]
-                wsum = wa + wb
-                if wsum <= 0.0:
-                    continue
-                # stretch: C = |x_b - x_a| - L
-                dx = x[p, b, 0] - x[p, a, 0]
-                dy = x[p, b, 1] - x[p, a, 1]
-                dz = x[p, b, 2] - x[p, a, 2]
-                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                if ln > _EPS:
-                    C = ln - rest_len[p, k]
-                    dl = (-C - stretch_alpha * lam_s[k]) / (wsum + stretch_alpha)
-                    lam_s[k] += dl
-                    f = dl / ln
-                    x[p, b, 0] += wb * f * dx
-                    x[p, b, 1] += wb * f * dy
-                    x[p, b, 2] += wb * f * dz
-                    x[p, a, 0] -= wa * f * dx
-                    x[p, a, 1] -= wa * f * dy
-                    x[p, a, 2] -= wa * f * dz
-                # bend: C = e_k - M e_{k-1}, M = (L_k / L_{k-1}) F Rrel F^T with F the transported frame
-                # of edge k-1 and Rrel the rest turn from edge k-1 to edge k in that frame (lagged, so C
-                # is linear in the three vertices; momentum-conserving: the weights sum to zero)
-                ab = alpha_bend[p, k]
-                Lp = rest_len[p, k - 1]
-                if ab >= 0.0 and Lp > _EPS and rest_len[p, k] > _EPS:
-                    sc = rest_len[p, k] / Lp
-                    o = k - 1
-                    wo = inv_mass[p, o]
-                    # Rrel = minimal rotation d0 -> c_k (both in rest-local coordinates)
-                    ck0 = rest_local[p, k, 0] / rest_len[p, k]
-                    ck1 = rest_local[p, k, 1] / rest_len[p, k]
-                    ck2 = rest_local[p, k, 2] / rest_len[p, k]
-                    for r in range(3):
-                        for c in range(3):
-                            Rr[r, c] = 1.0 if r == c else 0.0
-                    _transport(Rr, d0[p, 0], d0[p, 1], d0[p, 2], ck0, ck1, ck2)
-                    # M = sc * F Rr F^T
-                    for r in range(3):
-                        for c in range(3):
-                            acc = 0.0
-                            for q in range(3):
-                                acc += Rr[r, q] * F[c, q]
-                            tmp[r, c] = acc  # Rr F^T
-                    for r in range(3):
-                        for c in range(3):
-                            acc = 0.0
-                            for q in range(3):
-                                acc += F[r, q] * tmp[q, c]
-                            M[r, c] = sc * acc
-                    u0 = x[p, a, 0] - x[p, o, 0]
-                    u1 = x[p, a, 1] - x[p, o, 1]
-                    u2 = x[p, a, 2] - x[p, o, 2]
-                    den = wb + wa * (1.0 + sc) * (1.0 + sc) + wo * sc * sc + ab
-                    for c in range(3):
-                        Cc = x[p, b, c] - x[p, a, c] - (M[c, 0] * u0 + M[c, 1] * u1 + M[c, 2] * u2)
-                        dlc = (-Cc - ab * lam_b[k, c]) / den
-                        lam_b[k, c] += dlc
-                        dl3[c] = dlc
-                    for c in range(3):
-                        mt = M[0, c] * dl3[0] + M[1, c] * dl3[1] + M[2, c] * dl3[2]  # (M^T dl)_c
-                        x[p, b, c] += wb * dl3[c]
-                        x[p, a, c] -= wa * (dl3[c] + mt)
-                        x[p, o, c] += wo * mt
-                # carry the frame to edge k
-                dx = x[p, b, 0] - x[p, a, 0]
-                dy = x[p, b, 1] - x[p, a, 1]
-                dz = x[p, b, 2] - x[p, a, 2]
-                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                if ln > _EPS:
-                    dx /= ln
-                    dy /= ln
-                    dz /= ln
-                    _transport(F, px, py, pz, dx, dy, dz)
-                    px, py, pz = dx, dy, dz
-        # 4. exact lengths (follow-the-leader) and body collision with friction, root to tip
+                    x[p, i, c] += w * (en[i - 1, c] * l1 - (en[i, c] * l2 if i < V - 1 else 0.0))
+        # 4. body collision with friction
         Rp = Rs[s]
         Tp = Ts[s]
         for i in range(2, V):
-            L = rest_len[p, i - 1]
-            if strict_length:
-                _fix_length(x, p, i, L)
+            hit[i] = False
             if has_head or has_torso:
                 sdf, nx, ny, nz, part = _body_sdf(x[p, i, 0], x[p, i, 1], x[p, i, 2], R, T, has_head, hvol,
                                                   hlo, hinv, has_torso, tvol, tlo, tinv)
                 if sdf < margin:
                     pen = margin - sdf
-                    # the contact plane (linearised body surface, offset by the margin): n . y >= pb
-                    pb = nx * x[p, i, 0] + ny * x[p, i, 1] + nz * x[p, i, 2] + pen
+                    hit[i] = True
+                    cn[i, 0], cn[i, 1], cn[i, 2] = nx, ny, nz
+                    # contact plane (the linearised surface offset by the margin): n . y >= cb
+                    cb[i] = nx * x[p, i, 0] + ny * x[p, i, 1] + nz * x[p, i, 2] + pen
                     x[p, i, 0] += pen * nx
                     x[p, i, 1] += pen * ny
                     x[p, i, 2] += pen * nz
@@ -330,32 +309,6 @@ def _strand(p, x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
                             x[p, i, 0] -= f * tx
                             x[p, i, 1] -= f * ty
                             x[p, i, 2] -= f * tz
-                    if strict_length:
-                        # back onto the length sphere around the parent, staying on the free side of the
-                        # contact plane: the nearest point of the circle (sphere ∩ plane) when needed
-                        cx, cy, cz = x[p, i - 1, 0], x[p, i - 1, 1], x[p, i - 1, 2]
-                        dx = x[p, i, 0] - cx
-                        dy = x[p, i, 1] - cy
-                        dz = x[p, i, 2] - cz
-                        ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                        hc = nx * cx + ny * cy + nz * cz - pb  # parent height above the plane
-                        if ln > _EPS and hc + L * (nx * dx + ny * dy + nz * dz) / ln >= 0.0:
-                            f = L / ln  # the plain length fix stays outside
-                            x[p, i, 0] = cx + dx * f
-                            x[p, i, 1] = cy + dy * f
-                            x[p, i, 2] = cz + dz * f
-                        elif -L < hc < L:
-                            dn = dx * nx + dy * ny + dz * nz
-                            ux = dx - dn * nx
-                            uy = dy - dn * ny
-                            uz = dz - dn * nz
-                            ul = np.sqrt(ux * ux + uy * uy + uz * uz)
-                            if ul > _EPS:
-                                r = np.sqrt(L * L - hc * hc) / ul
-                                x[p, i, 0] = cx - hc * nx + r * ux
-                                x[p, i, 1] = cy - hc * ny + r * uy
-                                x[p, i, 2] = cz - hc * nz + r * uz
-                        # else: the parent is deeper than a segment: the length gives way this substep
         # 5. velocities from positions, then damping (tip to root: parents still undamped)
         inv_h = 1.0 / h
         for i in range(V):
@@ -366,21 +319,56 @@ def _strand(p, x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
                 vi = v[p, i, c]
                 vi -= internal_factor * (vi - v[p, i - 1, c])
                 v[p, i, c] = vi * air_factor
-        # 6. guard: stop this strand at the first non-finite value (reported through status)
+        # 6. length post-stabilisation (positions only, velocities untouched: no energy is injected):
+        #    restore each rest length from root to tip, staying on the free side of this substep's
+        #    contact planes (the nearest point of the circle sphere ∩ plane when the plain fix would enter)
+        if strict_length:
+            for i in range(2, V):
+                L = rest_len[p, i - 1]
+                cx, cy, cz = x[p, i - 1, 0], x[p, i - 1, 1], x[p, i - 1, 2]
+                dx = x[p, i, 0] - cx
+                dy = x[p, i, 1] - cy
+                dz = x[p, i, 2] - cz
+                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if ln <= _EPS:
+                    continue
+                if not hit[i]:
+                    f = L / ln
+                    x[p, i, 0] = cx + dx * f
+                    x[p, i, 1] = cy + dy * f
+                    x[p, i, 2] = cz + dz * f
+                    continue
+                nx, ny, nz = cn[i, 0], cn[i, 1], cn[i, 2]
+                hc = nx * cx + ny * cy + nz * cz - cb[i]  # parent height above the plane
+                if hc + L * (nx * dx + ny * dy + nz * dz) / ln >= 0.0:
+                    f = L / ln
+                    x[p, i, 0] = cx + dx * f
+                    x[p, i, 1] = cy + dy * f
+                    x[p, i, 2] = cz + dz * f
+                elif -L < hc < L:
+                    dn = dx * nx + dy * ny + dz * nz
+                    ux = dx - dn * nx
+                    uy = dy - dn * ny
+                    uz = dz - dn * nz
+                    ul = np.sqrt(ux * ux + uy * uy + uz * uz)
+                    if ul > _EPS:
+                        r = np.sqrt(L * L - hc * hc) / ul
+                        x[p, i, 0] = cx - hc * nx + r * ux
+                        x[p, i, 1] = cy - hc * ny + r * uy
+                        x[p, i, 2] = cz - hc * nz + r * uz
+                # else: the parent sits deeper than a segment below the plane: the length gives way
+        # 7. guard: stop this strand at the first non-finite value (reported through status)
         for i in range(V):
             if not (np.isfinite(x[p, i, 0]) and np.isfinite(x[p, i, 1]) and np.isfinite(x[p, i, 2])):
                 bad = True
                 break
         if bad:
             break
-    if bad:
-        status[p] = 1
-    else:
-        status[p] = 0
+    status[p] = 1 if bad else 0
 
 
 @numba.njit(cache=True, parallel=True)
-def step_frame(x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
+def step_frame(x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters,
            Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
            friction, margin, strict_length,
            has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
@@ -388,7 +376,7 @@ def step_frame(x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
 
     x, v: [S, V, 3] float64 state (updated in place)
     anchors: [S, 2, 3] head-frame positions of the root and the vertex after it (kinematic)
-    rest_local: [S, V-1, 3] rest edges in the transported frame (see :func:`rest_frames`)
+    rest_dir: [S, V-1, 3] unit rest edge directions in the head frame (0 for zero-length edges)
     rest_len: [S, V-1]; inv_mass: [S, V] (0 for the kinematic vertices); alpha_bend: [S, V-1]
         bending compliance per edge (already divided by h^2)
     Rs, Ts: [n+1, 3, 3], [n+1, 3] head transform (x -> R x + T) at the start and the end of each substep
@@ -396,4 +384,4 @@ def step_frame(x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend,
     """
     # the parallel loop stays tiny: numba's parfor passes are slow on large bodies
     for p in numba.prange(x.shape[0]):
-        _strand(p, x, v, anchors, d0, rest_local, rest_len, inv_mass, alpha_bend, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)
+        _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)

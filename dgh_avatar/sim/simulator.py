@@ -40,7 +40,7 @@ from ..groom import Groom
 from ..motion import DEFAULT_PIVOT, HeadMotion, HeadPose
 from .collider import BodyCollider
 from .config import SimConfig, SimulationError
-from .kernels import rest_frames, step_frame
+from .kernels import step_frame
 
 SEQUENCE_FORMAT = "dgh-sequence/1"
 
@@ -165,18 +165,20 @@ class HairSimulator:
         self.pivot = body_collider.pivot.copy() if body_collider is not None else np.asarray(DEFAULT_PIVOT, np.float64)
         S, V = pts.shape[:2]
         self.rest_len = np.linalg.norm(np.diff(pts, axis=1), axis=-1)  # [S, V-1]
-        self.rest_local = np.zeros((S, V - 1, 3))
-        self.d0 = np.zeros((S, 3))
-        rest_frames(self.rest, self.rest_local, self.d0)
-        # vertex masses per unit linear density: half of each adjacent segment (floored for zero-length ones)
         seg = self.rest_len
         floor = np.maximum(seg.mean(1, keepdims=True) * 1e-3, 1e-7)
+        # vertex masses per unit linear density: half of each adjacent segment (floored for zero-length ones)
         mass = np.zeros((S, V))
         mass[:, :-1] += seg / 2
         mass[:, 1:] += seg / 2
         mass = np.maximum(mass, floor)
         self.inv_mass = 1.0 / mass
         self.inv_mass[:, :2] = 0.0
+        # shape-matching weights: the kinematic vertices anchor the root window
+        self.sm_mass = mass.copy()
+        self.sm_mass[:, :2] = mass.max(1, keepdims=True) * 1e3
+        self.window = int(min(self.config.shape_window, V))
+        self.mean_seg = np.maximum(seg.mean(1), 1e-9)
         self.anchors = np.ascontiguousarray(pts[:, :2])
         self._alpha_cache: tuple[float, np.ndarray] | None = None
         self.x = np.empty_like(self.rest)
@@ -238,7 +240,7 @@ class HairSimulator:
         cargs = self.collider.kernel_args() if self.collider is not None else (
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3),
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3))
-        step_frame(self.x, self.v, self.anchors, self.d0, self.rest_local, self.rest_len, self.inv_mass,
+        step_frame(self.x, self.v, self.anchors, self.rest_dir, self.rest_len, self.inv_mass,
                    self._alpha_bend(h), Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
                    float(cfg.stretch_compliance) / (h * h), int(cfg.iterations), air, internal,
                    float(cfg.max_velocity), float(cfg.friction), float(cfg.collision_margin),

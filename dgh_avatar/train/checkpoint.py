@@ -40,6 +40,10 @@ def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: 
            "optimizer": optimizer, "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {}}
     with atomic_write(path) as tmp:
         torch.save(obj, tmp)
+        # mkstemp makes 0600 files; checkpoints are data to share (and to ship in the package)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
     return path
 
 

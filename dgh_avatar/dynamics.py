@@ -1,0 +1,301 @@
+"""Stage I inference: learned hair dynamics, streamed frame by frame.
+
+Convention:
+    :class:`HairDynamics` holds a coarse model, optionally a fine model, the canonical groom
+    (settled, head frame, ``[S, V, 3]``, any strand count: the models are implicit functions of
+    position) and the body. ``reset()`` starts a sequence; ``step(pose)`` returns the hair of the
+    next frame ``[S, V, 3]`` float32 (world, metres). As the paper (section 3.3): at t = 0 the
+    coarse model alone; at t = 1 the fine model with V^{t-2} = V^{t-1} (self-attention over the
+    t = 0 result) and previous flow 0; after that the fine model recurrently on its own outputs.
+    Without a fine model every frame is the coarse model's (the "coarse only" ablation).
+
+    ``projection`` (optional, off by default, reported separately in the evaluation): after the
+    network, pin the roots to the head, push points out of the body along the SDF gradient and
+    restore every segment's rest length from root to tip (follow-the-leader), a few rounds.
+    ``"output"`` projects only what is returned; ``"state"`` also feeds the projected points back
+    into the recurrence.
+
+    ``timings`` after each step: seconds spent on the volumes (hair distance + body SDF), the
+    U-Net encoders, the per-point MLP, and the projection.
+"""
+from __future__ import annotations
+
+import os
+import time
+from typing import Literal
+
+import numpy as np
+import torch
+
+from .groom import Groom
+from .motion import HeadMotion, HeadPose
+from .models.mlp import pose_vector
+from .models.volumes import BodyLike, body_sdf, body_sdf_volume, hair_distance_volume
+
+Projection = Literal["none", "output", "state"]
+
+
+class DynamicsError(ValueError):
+    """Incompatible checkpoints, grooms or inputs."""
+
+
+def default_body():
+    """The body the shipped checkpoints were trained with (the toy avatar's collider when
+    :mod:`dgh_avatar.toy` provides one, else the analytic test body)."""
+    try:
+        from .toy import toy_body  # type: ignore[attr-defined]
+
+        body = toy_body()
+        if hasattr(body, "sdf"):
+            return body
+    except ImportError:
+        pass
+    from .sim.analytic import analytic_collider
+
+    return analytic_collider(voxel_size=0.006)
+
+
+class HairDynamics:
+    def __init__(self, coarse, fine=None, canonical: np.ndarray | Groom | None = None, body: BodyLike | None = None,
+                 meta: dict | None = None, projection: Projection = "none", chunk: int = 65536,
+                 resample: bool = False, device: str | torch.device = "cpu"):
+        self.coarse = coarse.eval()
+        self.fine = fine.eval() if fine is not None else None
+        self.meta = meta or {}
+        self.device = torch.device(device)
+        self.coarse.to(self.device)
+        if self.fine is not None:
+            self.fine.to(self.device)
+            if not np.allclose(self.fine.grid.min, self.coarse.grid.min) or not np.allclose(self.fine.grid.max, self.coarse.grid.max):
+                raise DynamicsError("coarse and fine checkpoints use different head-centric grids (trained on different data)")
+        self.body = body if body is not None else default_body()
+        self.chunk = int(chunk)
+        if projection not in ("none", "output", "state"):
+            raise DynamicsError(f"projection must be 'none', 'output' or 'state', got {projection!r}")
+        self.projection: Projection = projection
+        self.grid = self.coarse.grid
+        self.truncation = float(self.coarse.truncation)
+        if canonical is None:
+            canonical = self.meta.get("canonical")
+            if canonical is None:
+                raise DynamicsError("no canonical groom given and the checkpoint does not carry one")
+            canonical = np.asarray(canonical, np.float32)
+        self.set_groom(canonical, resample=resample)
+        self.timings: dict[str, float] = {}
+        self.reset()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_checkpoints(cls, coarse_ckpt: str | os.PathLike, fine_ckpt: str | os.PathLike | None = None,
+                         groom: np.ndarray | Groom | None = None, body: BodyLike | None = None, **kw) -> "HairDynamics":
+        """Load the coarse (and fine) checkpoints; ``groom`` defaults to the training groom stored in the coarse checkpoint."""
+        from .train.checkpoint import build_model, load_checkpoint
+
+        ck = load_checkpoint(coarse_ckpt, "coarse")
+        coarse = build_model(ck)
+        fine = None
+        if fine_ckpt is not None:
+            fk = load_checkpoint(fine_ckpt, "fine")
+            if fk["meta"].get("groom_hash") != ck["meta"].get("groom_hash"):
+                raise DynamicsError(f"{fine_ckpt} was trained on groom {fk['meta'].get('groom_hash')}, {coarse_ckpt} on "
+                                    f"{ck['meta'].get('groom_hash')}: use checkpoints of the same training data")
+            fine = build_model(fk)
+        return cls(coarse, fine, groom, body, meta=ck["meta"], **kw)
+
+    def set_groom(self, groom: np.ndarray | Groom, resample: bool = False) -> None:
+        """The canonical (settled, head-frame) groom to animate; any number of strands."""
+        if isinstance(groom, Groom):
+            if not groom.is_uniform:
+                if not resample:
+                    raise DynamicsError("the groom's strands have different vertex counts; pass resample=True")
+                groom = groom.resample(int(self.meta.get("num_vertices", int(np.median(groom.vertex_counts)))))
+            pts = groom.points
+        else:
+            pts = np.asarray(groom, np.float32)
+        if pts.ndim != 3 or pts.shape[-1] != 3 or pts.shape[0] == 0 or pts.shape[1] < 2:
+            raise DynamicsError(f"groom must be [S, V>=2, 3], got {list(pts.shape)}")
+        if not np.isfinite(pts).all():
+            raise DynamicsError("groom contains NaN or inf")
+        want_v = self.meta.get("num_vertices")
+        if want_v is not None and pts.shape[1] != int(want_v):
+            if not resample:
+                raise DynamicsError(f"the checkpoints were trained on strands of {want_v} vertices, the groom has {pts.shape[1]}; "
+                                    f"resample it (Groom.resample({want_v})) or pass resample=True")
+            pts = Groom.from_points(pts).resample(int(want_v)).points
+        inside = ~self.grid.contains(pts.reshape(-1, 3))
+        if inside.mean() > 0.05:
+            raise DynamicsError(f"{inside.mean():.0%} of the groom lies outside the checkpoint's head-centric grid "
+                                f"{self.grid.min.round(3).tolist()}..{self.grid.max.round(3).tolist()}: another avatar or units?")
+        self.canonical = np.ascontiguousarray(pts, np.float32)
+        self.rest_len = np.linalg.norm(np.diff(self.canonical.astype(np.float64), axis=1), axis=-1)  # [S, V-1]
+
+    @property
+    def num_strands(self) -> int:
+        return int(self.canonical.shape[0])
+
+    # ------------------------------------------------------------------ streaming
+    def reset(self) -> None:
+        self.t = 0
+        self._prev1: np.ndarray | None = None  # P^{t-1} [N, 3]
+        self._prev2: np.ndarray | None = None
+        self._flow: np.ndarray | None = None
+
+    def _check_pose(self, pose: HeadPose) -> None:
+        if not isinstance(pose, HeadPose):
+            raise DynamicsError(f"step expects a HeadPose, got {type(pose).__name__}")
+        if not (np.isfinite(pose.rotation).all() and np.isfinite(pose.translation).all()):
+            raise DynamicsError("pose has NaN or inf")
+
+    @torch.no_grad()
+    def _coarse(self, pose: HeadPose, tm: dict) -> np.ndarray:
+        rigid = pose.apply(self.canonical).reshape(-1, 3).astype(np.float32)
+        t0 = time.perf_counter()
+        hv = hair_distance_volume(rigid, self.grid, self.truncation)
+        bv = body_sdf_volume(self.body, self.grid, pose)
+        tm["volumes"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        f = lambda a: torch.from_numpy(a)[None].to(self.device)  # noqa: E731
+        feats = self.coarse.encode(f(hv), f(bv))
+        tm["encode"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pv = pose_vector(pose.rotvec, pose.translation)[None].to(self.device)
+        out = np.empty_like(rigid)
+        for s in range(0, rigid.shape[0], self.chunk):
+            p = torch.from_numpy(rigid[s:s + self.chunk])[None].to(self.device)
+            out[s:s + self.chunk] = (p + self.coarse.decode_points(feats, p, pv))[0].cpu().numpy()
+        tm["points"] += time.perf_counter() - t0
+        return out
+
+    @torch.no_grad()
+    def _fine(self, pose: HeadPose, tm: dict) -> tuple[np.ndarray, np.ndarray]:
+        p1, p2, flow = self._prev1, self._prev2, self._flow
+        t0 = time.perf_counter()
+        hv1 = hair_distance_volume(p1, self.grid, self.truncation)
+        hv2 = hv1 if p2 is None else hair_distance_volume(p2, self.grid, self.truncation)
+        bv = body_sdf_volume(self.body, self.grid, pose) if self.fine.e_pose is not None else None
+        tm["volumes"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        f = lambda a: None if a is None else torch.from_numpy(a)[None].to(self.device)  # noqa: E731
+        vflow, vpose = self.fine.encode(f(hv2), f(hv1), f(bv))
+        tm["encode"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pv = pose_vector(pose.rotvec, pose.translation)[None].to(self.device)
+        anchor = None
+        mode = self.fine.cfg.anchor
+        if mode == "rigid":
+            anchor = pose.apply(self.canonical).reshape(-1, 3).astype(np.float32) - p1
+        tm["points"] += time.perf_counter() - t0
+        if mode == "coarse":
+            anchor = self._coarse(pose, tm) - p1
+        t0 = time.perf_counter()
+        new_flow = np.empty_like(p1)
+        for s in range(0, p1.shape[0], self.chunk):
+            p = torch.from_numpy(p1[s:s + self.chunk])[None].to(self.device)
+            fl = torch.from_numpy(flow[s:s + self.chunk])[None].to(self.device)
+            an = None if anchor is None else torch.from_numpy(np.ascontiguousarray(anchor[s:s + self.chunk]))[None].to(self.device)
+            new_flow[s:s + self.chunk] = self.fine.decode_points(vflow, vpose, p, pv, fl, an)[0].cpu().numpy()
+        tm["points"] += time.perf_counter() - t0
+        return p1 + new_flow, new_flow
+
+    def step(self, pose: HeadPose) -> np.ndarray:
+        """Hair of the next frame [S, V, 3] float32 (world)."""
+        self._check_pose(pose)
+        tm = {"volumes": 0.0, "encode": 0.0, "points": 0.0, "projection": 0.0}
+        S, V = self.canonical.shape[:2]
+        if self.t == 0 or self.fine is None:
+            pts = self._coarse(pose, tm)
+            flow = np.zeros_like(pts)
+            if self.fine is not None:  # t = 1 uses the t = 0 result for both past frames
+                self._prev2 = None
+        else:
+            pts, flow = self._fine(pose, tm)
+        out = pts
+        if self.projection != "none":
+            t0 = time.perf_counter()
+            out = self.project(pts.reshape(S, V, 3), pose).reshape(-1, 3)
+            tm["projection"] += time.perf_counter() - t0
+            if self.projection == "state":
+                flow = flow + (out - pts) if self._prev1 is not None else flow
+                pts = out
+        if not np.isfinite(pts).all():
+            raise DynamicsError(f"the model produced non-finite positions at frame {self.t}")
+        self._prev2 = None if self.t == 0 else self._prev1
+        self._prev1 = np.ascontiguousarray(pts, np.float32)
+        self._flow = np.ascontiguousarray(flow, np.float32)
+        self.t += 1
+        self.timings = tm
+        return np.ascontiguousarray(out.reshape(S, V, 3), np.float32)
+
+    def run(self, motion: HeadMotion, progress: bool = False) -> np.ndarray:
+        """A whole motion from a reset -> [T, S, V, 3]."""
+        self.reset()
+        it = range(len(motion))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="hair dynamics", unit="frame")
+        return np.stack([self.step(motion[i]) for i in it])
+
+    # ------------------------------------------------------------------ projection
+    def project(self, points: np.ndarray, pose: HeadPose, rounds: int = 2, margin: float = 1e-3) -> np.ndarray:
+        """Roots pinned to the head, points pushed out of the body, segment lengths restored."""
+        x = np.asarray(points, np.float64).copy()  # [S, V, 3]
+        roots = pose.apply(self.canonical[:, 0].astype(np.float64))
+        for _ in range(rounds):
+            x[:, 0] = roots
+            flat = x.reshape(-1, 3)
+            d = body_sdf(self.body, flat, pose).astype(np.float64)
+            inside = d < margin
+            if inside.any():
+                n = _sdf_gradient(self.body, flat[inside], pose)
+                flat[inside] += (margin - d[inside])[:, None] * n
+                x = flat.reshape(x.shape)
+            x = restore_lengths(x, self.rest_len)
+        return x.astype(np.float32)
+
+
+def _sdf_gradient(body: BodyLike, points: np.ndarray, pose: HeadPose, h: float = 1e-3) -> np.ndarray:
+    """Unit SDF gradient by central differences (works for any body with an sdf)."""
+    g = np.zeros_like(points)
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = h
+        g[:, a] = body_sdf(body, points + e, pose) - body_sdf(body, points - e, pose)
+    n = np.linalg.norm(g, axis=1, keepdims=True)
+    return g / np.maximum(n, 1e-12)
+
+
+def restore_lengths(points: np.ndarray, rest_len: np.ndarray) -> np.ndarray:
+    """Follow-the-leader: from root to tip, keep each segment's direction and set its rest length.
+    points [S, V, 3], rest_len [S, V-1] -> [S, V, 3]."""
+    x = np.asarray(points, np.float64).copy()
+    for i in range(1, x.shape[1]):
+        d = x[:, i] - x[:, i - 1]
+        n = np.linalg.norm(d, axis=1, keepdims=True)
+        d = np.where(n > 1e-12, d / np.maximum(n, 1e-12), 0.0)
+        x[:, i] = x[:, i - 1] + d * rest_len[:, i - 1:i]
+    return x
+
+
+class LearnedHairLayer:
+    """A :class:`dgh_avatar.layer.Layer` driven by :class:`HairDynamics` (strands -> cylindrical Gaussians)."""
+
+    def __init__(self, dynamics: HairDynamics, colors: np.ndarray | None = None, radius: float = 2.5e-4,
+                 length_rule: str = "half", opacity: float = 0.9, sh_degree: int = 0):
+        self.dynamics = dynamics
+        S = dynamics.num_strands
+        from .groom import DEFAULT_COLOR
+
+        c = np.tile(np.asarray(DEFAULT_COLOR, np.float32), (S, 1)) if colors is None else np.asarray(colors, np.float32)
+        self._colors = torch.from_numpy(c.reshape(S, 3))
+        self._kw = dict(radius=radius, length_rule=length_rule, opacity=opacity, sh_degree=sh_degree)
+
+    def reset(self) -> None:
+        self.dynamics.reset()
+
+    def step(self, pose: HeadPose):
+        from .layer import LayerFrame
+        from .strand_gaussians import strands_to_gaussians
+
+        pts = self.dynamics.step(pose)
+        return LayerFrame(pts, strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw))

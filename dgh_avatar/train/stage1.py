@@ -1,0 +1,689 @@
+"""Stage I training loops: the coarse model (pose -> displacement) and the fine model (flow).
+
+Convention:
+    Training data (:class:`Stage1Data`) is a canonical groom in the head frame (the settled groom
+    the sequences start from, ``[S, V, 3]``), the body (anything with ``sdf(points, pose)``) and
+    sequences of simulated world positions ``[T, S, V, 3]`` with their head poses. Each step draws
+    ``frames_per_step`` random frames and ``points_per_step`` random hair points spread over them
+    (the paper: one frame, 200k points), builds the head-centric volumes on the fly, and takes one
+    Adam step at the config's learning rate (paper: 1e-4).
+
+    Coarse loss (paper eq. 2 and section 3.3): ``lambda_p * mean ||p_hat - p_gt||^2 + lambda_SDF *
+    mean relu(-SDF_body(p_hat))`` with ``p_hat = rigid + M(...)``, lambda_p = 1, lambda_SDF = 0.01,
+    metres; the body SDF at ``p_hat`` is the trilinear sample of the posed body volume
+    (differentiable). Fine loss: ``mean ||flow_hat - (P^t - P^{t-1})||^2``.
+
+    Fine-stage training samples (t-2, t-1, t) triples of ground-truth frames (teacher forcing, as
+    the paper), plus a share ``t1_probability`` of the t = 1 case that inference starts with
+    (t-2 := t-1, previous flow 0). Noise of ``input_noise`` times the data's flow scale is added to
+    the t-1 state, and the target flow is taken from the noisy state, so that the recurrent
+    inference learns to correct its own drift (the "training noise" of learned simulators,
+    Sanchez-Gonzalez et al. 2020; a deviation from the paper, which does not say how it keeps the
+    recurrence stable).
+
+    Runs are resumable: a checkpoint (see :mod:`dgh_avatar.train.checkpoint`) is written every
+    ``save_every`` steps, at the end and on Ctrl-C, with the optimiser and the per-rank RNG state,
+    so that a resumed run draws the same batches as an uninterrupted one. The metrics log (JSONL,
+    one line per ``log_every`` steps) is cut back to the checkpoint's step on resume, and a loss
+    curve PNG is drawn from it. Under ``torchrun`` (``WORLD_SIZE`` > 1) the model is wrapped in
+    DistributedDataParallel over gloo; each rank draws its own batches, rank 0 writes the files,
+    and the run ends by checking that all replicas hold the same parameters.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from ..motion import HeadMotion, HeadPose
+from ..models.config import CoarseConfig, FineConfig, preset
+from ..models.mlp import count_parameters, pose_vector
+from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_distance_volume, head_grid
+from ..volume import Grid, sample_features
+from .checkpoint import (CheckpointError, build_model, check_compatible, load_checkpoint, restore_rng, rng_state,
+                         save_checkpoint)
+
+Kind = Literal["coarse", "fine"]
+
+
+class DataError(ValueError):
+    """Empty, inconsistent or mismatched training data."""
+
+
+# ---------------------------------------------------------------------- data
+@dataclass
+class Sequence:
+    positions: np.ndarray  # [T, S, V, 3] world hair positions (frame 0 = the settled start state)
+    rotvecs: np.ndarray  # [T, 3] head rotation (axis-angle, radians)
+    translations: np.ndarray  # [T, 3]
+    pivot: np.ndarray  # [3]
+    fps: float = 30.0
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        self.positions = np.asarray(self.positions, np.float32)
+        self.rotvecs = np.asarray(self.rotvecs, np.float64).reshape(-1, 3)
+        self.translations = np.asarray(self.translations, np.float64).reshape(-1, 3)
+        self.pivot = np.asarray(self.pivot, np.float64).reshape(3)
+        p = self.positions
+        if p.ndim != 4 or p.shape[-1] != 3:
+            raise DataError(f"sequence {self.name!r}: positions must be [T, S, V, 3], got {list(p.shape)}")
+        if self.rotvecs.shape[0] != p.shape[0] or self.translations.shape[0] != p.shape[0]:
+            raise DataError(f"sequence {self.name!r}: {p.shape[0]} frames but {self.rotvecs.shape[0]} poses")
+        if not (np.isfinite(self.rotvecs).all() and np.isfinite(self.translations).all()):
+            raise DataError(f"sequence {self.name!r}: head poses contain NaN or inf")
+        if not np.isfinite(p).all():
+            raise DataError(f"sequence {self.name!r}: hair positions contain NaN or inf")
+
+    def __len__(self) -> int:
+        return int(self.positions.shape[0])
+
+    def pose(self, t: int) -> HeadPose:
+        return HeadPose(Rotation.from_rotvec(self.rotvecs[t]).as_matrix(), self.translations[t], self.pivot)
+
+    def motion(self) -> HeadMotion:
+        return HeadMotion(self.rotvecs, self.translations, self.pivot, self.fps)
+
+
+def groom_hash(canonical: np.ndarray) -> str:
+    c = np.ascontiguousarray(np.asarray(canonical, np.float32))
+    h = hashlib.sha256(np.asarray(c.shape, np.int64).tobytes() + c.tobytes())
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class Stage1Data:
+    canonical: np.ndarray  # [S, V, 3] settled groom in the head frame
+    sequences: list[Sequence]
+    body: BodyLike
+    name: str = "data"
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.canonical = np.asarray(self.canonical, np.float32)
+        if self.canonical.ndim != 3 or self.canonical.shape[-1] != 3 or self.canonical.shape[1] < 2:
+            raise DataError(f"canonical groom must be [S, V>=2, 3], got {list(self.canonical.shape)}")
+        if not np.isfinite(self.canonical).all():
+            raise DataError("canonical groom contains NaN or inf")
+        if len(self.sequences) == 0:
+            raise DataError(f"dataset {self.name!r} has no sequences")
+        for s in self.sequences:
+            if s.positions.shape[1:] != self.canonical.shape:
+                raise DataError(f"sequence {s.name!r} has hair {list(s.positions.shape[1:])}, the canonical groom is "
+                                f"{list(self.canonical.shape)}: the data come from another groom")
+
+    @property
+    def groom_hash(self) -> str:
+        return groom_hash(self.canonical)
+
+    @property
+    def num_frames(self) -> int:
+        return sum(len(s) for s in self.sequences)
+
+    def bbox_diagonal(self) -> float:
+        c = self.canonical.reshape(-1, 3)
+        return float(np.linalg.norm(c.max(0) - c.min(0)))
+
+    def rigid(self, seq: int, t: int) -> np.ndarray:
+        """[S, V, 3] canonical groom rigidly attached to the head at frame t."""
+        return self.sequences[seq].pose(t).apply(self.canonical).astype(np.float32)
+
+    def summary(self) -> dict:
+        S, V = self.canonical.shape[:2]
+        return {"name": self.name, "sequences": len(self.sequences), "frames": self.num_frames, "strands": S,
+                "vertices": V, "groom_hash": self.groom_hash, "body": describe_body(self.body), **self.extra}
+
+
+def load_geometry_data(root: str | os.PathLike, split: str = "train", limit: int | None = None) -> Stage1Data:
+    """Read a geometry dataset written by ``dgh dataset geometry`` (:mod:`dgh_avatar.data.geometry`)."""
+    try:
+        from ..data.geometry import GeometryDataset
+    except ImportError as e:  # pragma: no cover - the dataset module ships with the package
+        raise DataError(f"the geometry dataset reader is not available: {e}") from e
+    ds = GeometryDataset(root)
+    ids = list(ds.sequences(split))
+    if limit is not None:
+        ids = ids[:limit]
+    if not ids:
+        raise DataError(f"{root}: no {split!r} sequences")
+    seqs = []
+    for sid in ids:
+        r = ds.load(sid)
+        get = (lambda k: r[k]) if isinstance(r, dict) else (lambda k: getattr(r, k))
+        seqs.append(Sequence(get("positions"), get("rotvecs"), get("translations"), get("pivot"),
+                             float(get("fps")) if _has(r, "fps") else 30.0, str(sid)))
+    canonical = _first_attr(ds, ("canonical", "settled", "canonical_points"))
+    if canonical is None:
+        raise DataError(f"{root}: the dataset has no canonical (settled) groom")
+    if callable(canonical):
+        canonical = canonical()
+    canonical = getattr(canonical, "points", canonical)
+    body = _first_attr(ds, ("collider", "body_collider", "body"))
+    if callable(body) and not hasattr(body, "sdf"):
+        body = body()
+    if body is None:
+        raise DataError(f"{root}: the dataset does not say which body it was simulated with")
+    return Stage1Data(np.asarray(canonical, np.float32), seqs, body, name=Path(root).name,
+                      extra={"root": str(root), "split": split})
+
+
+def _has(r, k) -> bool:
+    return (k in r) if isinstance(r, dict) else hasattr(r, k)
+
+
+def _first_attr(obj, names):
+    for n in names:
+        v = getattr(obj, n, None)
+        if v is not None:
+            return v
+    return None
+
+
+# ---------------------------------------------------------------------- synthetic data (tests, smoke runs)
+def synthetic_data(num_sequences: int = 4, frames: int = 40, num_strands: int = 300, num_vertices: int = 16,
+                   seed: int = 0, style: str = "straight", length: float = 0.25, dynamics: Literal["spring", "xpbd"] = "spring",
+                   amplitude: float = 1.0, fps: float = 30.0) -> Stage1Data:
+    """Small data sets without the dataset pipeline, on the analytic test body (sphere head on
+    capsule shoulders, :mod:`dgh_avatar.sim.analytic`).
+
+    ``dynamics="spring"`` (instant; for tests): each vertex follows a damped spring towards a
+    pose-dependent target, where tips partly keep their world position (a gravity-like sag) and
+    roots follow the head exactly, which gives lag, overshoot and settling. ``"xpbd"`` runs the
+    real simulator (settled groom, body collisions; seconds to minutes)."""
+    from ..motion import random_motion
+    from ..sim.analytic import analytic_collider, make_strands
+
+    strands = make_strands(num_strands, num_vertices, length, style, seed=seed)
+    body = analytic_collider(voxel_size=0.006)
+    motions = [random_motion(frames, fps=fps, seed=seed * 1000 + i + 1, amplitude=amplitude) for i in range(num_sequences)]
+    seqs = []
+    if dynamics == "xpbd":
+        from ..sim import HairSimulator, SimConfig
+
+        sim = HairSimulator(strands, body, SimConfig(settle_frames=80))
+        canonical = sim.settle()
+        for i, m in enumerate(motions):
+            r = sim.simulate(m, progress=False)
+            seqs.append(Sequence(r.positions, m.rotvecs, m.translations, m.pivot, fps, f"synthetic_{i:03d}"))
+    elif dynamics == "spring":
+        canonical = strands.astype(np.float32)
+        seg = np.linalg.norm(np.diff(canonical, axis=1), axis=-1)
+        u = np.concatenate([np.zeros((canonical.shape[0], 1)), np.cumsum(seg, 1)], 1)
+        u = (u / np.maximum(u[:, -1:], 1e-9))[..., None]  # [S, V, 1] arc parameter 0 (root) .. 1 (tip)
+        sag, k, beta = 0.35 * u ** 2, 1.0 - 0.75 * u, 0.85 * u
+        for i, m in enumerate(motions):
+            out = np.empty((len(m),) + canonical.shape, np.float32)
+            y = v = None
+            for t in range(len(m)):
+                pose = m[t]
+                x = pose.apply(canonical).astype(np.float64)
+                target = (1 - sag) * x + sag * (canonical + pose.translation)
+                if y is None:
+                    y, v = target, np.zeros_like(target)
+                else:
+                    v = beta * v + k * (target - y)
+                    y = y + v
+                out[t] = y
+            seqs.append(Sequence(out, m.rotvecs, m.translations, m.pivot, fps, f"synthetic_{i:03d}"))
+    else:
+        raise ValueError(f"unknown synthetic dynamics {dynamics!r}")
+    return Stage1Data(canonical, seqs, body, name=f"synthetic-{dynamics}-{style}",
+                      extra={"synthetic": dynamics, "seed": seed})
+
+
+def split_data(data: Stage1Data, test_sequences: int) -> tuple[Stage1Data, Stage1Data]:
+    """First sequences for training, the last ``test_sequences`` held out (the paper: 90 / 10)."""
+    if not 0 < test_sequences < len(data.sequences):
+        raise DataError(f"cannot hold out {test_sequences} of {len(data.sequences)} sequences")
+    a = dataclasses.replace(data, sequences=data.sequences[:-test_sequences], extra={**data.extra, "split": "train"})
+    b = dataclasses.replace(data, sequences=data.sequences[-test_sequences:], extra={**data.extra, "split": "test"})
+    return a, b
+
+
+# ---------------------------------------------------------------------- volumes and scales
+class VolumeMaker:
+    """Hair distance and posed-body SDF volumes on one grid (numpy, metres)."""
+
+    def __init__(self, grid: Grid, body: BodyLike, truncation_voxels: float):
+        self.grid, self.body = grid, body
+        self.truncation = float(truncation_voxels * np.max(grid.size))
+
+    def hair(self, points: np.ndarray) -> np.ndarray:  # [..., 3] -> [R, R, R]
+        return hair_distance_volume(points, self.grid, self.truncation)
+
+    def body_sdf(self, pose: HeadPose) -> np.ndarray:  # -> [R, R, R]
+        return body_sdf_volume(self.body, self.grid, pose)
+
+
+def data_grid(data: Stage1Data, resolution: int, padding: float, max_points: int = 400_000, seed: int = 0) -> Grid:
+    """The head-centric cube around every hair position of the data (ground truth and rigid)."""
+    rng = np.random.default_rng(seed)
+    frames = [(i, t) for i, s in enumerate(data.sequences) for t in range(len(s))]
+    take = frames if len(frames) <= 64 else [frames[j] for j in rng.choice(len(frames), 64, replace=False)]
+    pts = [data.sequences[i].positions[t].reshape(-1, 3) for i, t in take] + [data.rigid(i, t).reshape(-1, 3) for i, t in take]
+    # hull of all frames too, so that no frame's extreme strand is left out of the box
+    lo = np.min([s.positions.reshape(-1, 3).min(0) for s in data.sequences], 0)
+    hi = np.max([s.positions.reshape(-1, 3).max(0) for s in data.sequences], 0)
+    p = np.concatenate(pts + [lo[None], hi[None]])
+    if p.shape[0] > max_points:
+        p = np.concatenate([p[rng.choice(p.shape[0], max_points, replace=False)], lo[None], hi[None]])
+    return head_grid(p, data.sequences[0].pivot, resolution, padding)
+
+
+def data_scales(data: Stage1Data, seed: int = 0, max_frames: int = 64) -> dict[str, float]:
+    """RMS displacement from the rigid groom and RMS per-frame flow (metres): the output scales of
+    the networks (so that their raw outputs are of order one)."""
+    rng = np.random.default_rng(seed)
+    frames = [(i, t) for i, s in enumerate(data.sequences) for t in range(1, len(s))]
+    if not frames:
+        raise DataError("sequences need at least 2 frames")
+    pick = [frames[j] for j in rng.choice(len(frames), min(max_frames, len(frames)), replace=False)]
+    disp, flow = [], []
+    for i, t in pick:
+        s = data.sequences[i]
+        disp.append(np.mean(np.sum((s.positions[t] - data.rigid(i, t)) ** 2, -1)))
+        flow.append(np.mean(np.sum((s.positions[t] - s.positions[t - 1]) ** 2, -1)))
+    d, f = math.sqrt(float(np.mean(disp))), math.sqrt(float(np.mean(flow)))
+    return {"displacement_scale": max(d, 1e-4), "flow_scale": max(f, 1e-5)}
+
+
+# ---------------------------------------------------------------------- batches
+def _pick_frames(data: Stage1Data, rng: np.random.Generator, n: int, min_t: int) -> list[tuple[int, int]]:
+    lens = np.array([max(len(s) - min_t, 0) for s in data.sequences])
+    if lens.sum() == 0:
+        raise DataError(f"no frames with t >= {min_t} in the data")
+    flat = rng.integers(0, int(lens.sum()), size=n)
+    cum = np.cumsum(lens)
+    seq = np.searchsorted(cum, flat, side="right")
+    t = flat - np.concatenate([[0], cum[:-1]])[seq] + min_t
+    return [(int(a), int(b)) for a, b in zip(seq, t)]
+
+
+def _subset(rng: np.random.Generator, total: int, n: int) -> np.ndarray:
+    return rng.choice(total, n, replace=total < n)
+
+
+def coarse_batch(data: Stage1Data, vm: VolumeMaker, cfg: CoarseConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    B = cfg.frames_per_step
+    n = max(cfg.points_per_step // B, 1)
+    hair, body, pts, gt, pose = [], [], [], [], []
+    for i, t in _pick_frames(data, rng, B, 0):
+        s = data.sequences[i]
+        p = s.pose(t)
+        rigid = data.rigid(i, t).reshape(-1, 3)
+        idx = _subset(rng, rigid.shape[0], n)
+        hair.append(vm.hair(rigid))
+        body.append(vm.body_sdf(p))
+        pts.append(rigid[idx])
+        gt.append(s.positions[t].reshape(-1, 3)[idx])
+        pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
+    f = lambda xs: torch.from_numpy(np.stack(xs)).float()  # noqa: E731
+    return {"hair": f(hair), "body": f(body), "points": f(pts), "gt": f(gt), "pose": torch.stack(pose)}
+
+
+def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator,
+               flow_scale: float, coarse=None) -> dict[str, torch.Tensor]:
+    B = cfg.frames_per_step
+    n = max(cfg.points_per_step // B, 1)
+    keys = ("hair2", "hair1", "body", "points", "prev_flow", "target", "pose") + (("anchor",) if cfg.anchor != "none" else ())
+    out: dict[str, list] = {k: [] for k in keys}
+    min_t = 1 if any(len(s) == 2 for s in data.sequences) else 2
+    for i, t in _pick_frames(data, rng, B, min_t):
+        s = data.sequences[i]
+        t1_case = t == 1 or rng.random() < cfg.t1_probability
+        if t1_case:
+            t = 1 if len(s) > 1 else t
+        p1 = s.positions[t - 1].reshape(-1, 3).astype(np.float64)
+        noise = rng.normal(0.0, cfg.input_noise * flow_scale, p1.shape) if cfg.input_noise > 0 else 0.0
+        p1n = (p1 + noise).astype(np.float32)
+        if t1_case:  # inference at t = 1: V^{t-2} = V^{t-1}, previous flow 0
+            p2 = p1n
+            prev = np.zeros_like(p1n)
+        else:
+            p2 = s.positions[t - 2].reshape(-1, 3)
+            prev = p1n - p2
+        idx = _subset(rng, p1n.shape[0], n)
+        hv1 = vm.hair(p1n)
+        out["hair1"].append(hv1)
+        out["hair2"].append(hv1 if t1_case else vm.hair(p2))
+        out["body"].append(vm.body_sdf(s.pose(t)))
+        out["points"].append(p1n[idx])
+        out["prev_flow"].append(prev[idx])
+        out["target"].append(s.positions[t].reshape(-1, 3)[idx] - p1n[idx])
+        out["pose"].append(pose_vector(s.rotvecs[t], s.translations[t]).numpy())
+        if cfg.anchor == "rigid":
+            out["anchor"].append(data.rigid(i, t).reshape(-1, 3)[idx] - p1n[idx])
+        elif cfg.anchor == "coarse":
+            if coarse is None:
+                raise ValueError("a fine model with the 'coarse' anchor is trained with a coarse model (coarse_checkpoint)")
+            rigid = data.rigid(i, t).reshape(-1, 3)
+            c = coarse_predict(coarse, vm, rigid, out["body"][-1], s.pose(t), idx)
+            out["anchor"].append(c - p1n[idx])
+    return {k: torch.from_numpy(np.stack(v)).float() for k, v in out.items()}
+
+
+@torch.no_grad()
+def coarse_predict(coarse, vm: VolumeMaker, rigid: np.ndarray, body_volume: np.ndarray, pose: HeadPose,
+                   idx: np.ndarray | None = None) -> np.ndarray:
+    """Coarse-model positions of the rigid points ``rigid [N, 3]`` (or of ``rigid[idx]``) -> [n, 3]."""
+    hv = torch.from_numpy(vm.hair(rigid))[None]
+    feats = coarse.encode(hv, torch.from_numpy(np.asarray(body_volume, np.float32))[None])
+    p = torch.from_numpy(np.ascontiguousarray(rigid if idx is None else rigid[idx], np.float32))[None]
+    pv = pose_vector(pose.rotvec, pose.translation)[None]
+    return (p + coarse.decode_points(feats, p, pv))[0].numpy()
+
+
+def sdf_at(body_volume: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
+    """Trilinear body SDF of ``body_volume [B, R, R, R]`` at ``points [B, N, 3]`` -> [B, N] (differentiable)."""
+    return sample_features(body_volume[:, None], grid, points, padding_mode="border")[..., 0]
+
+
+def coarse_loss(model, batch: dict, cfg: CoarseConfig, grid: Grid) -> tuple[torch.Tensor, dict[str, float]]:
+    disp = model(batch["hair"], batch["body"], batch["points"], batch["pose"])
+    p_hat = batch["points"] + disp
+    point = (p_hat - batch["gt"]).square().sum(-1).mean()
+    sdf = sdf_at(batch["body"], grid, p_hat)
+    sdf_pen = torch.relu(-sdf).mean()
+    loss = cfg.lambda_point * point + (cfg.lambda_sdf * sdf_pen if cfg.lambda_sdf > 0 else 0.0)
+    with torch.no_grad():
+        rigid = (batch["points"] - batch["gt"]).square().sum(-1).mean()
+        stats = {"loss": loss.item(), "point": point.item(), "sdf": sdf_pen.item(),
+                 "penetration": (sdf < 0).float().mean().item(), "rigid_point": rigid.item()}
+    return loss, stats
+
+
+def fine_loss(model, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+    flow = model(batch["hair2"], batch["hair1"], batch["body"], batch["points"], batch["pose"], batch["prev_flow"],
+                 batch.get("anchor"))
+    loss = (flow - batch["target"]).square().sum(-1).mean()
+    with torch.no_grad():
+        zero = batch["target"].square().sum(-1).mean()
+        const = (batch["prev_flow"] - batch["target"]).square().sum(-1).mean()
+    return loss, {"loss": loss.item(), "flow": loss.item(), "zero_flow": zero.item(), "constant_velocity": const.item()}
+
+
+# ---------------------------------------------------------------------- distributed helpers
+def _dist_env() -> tuple[int, int]:
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def _init_dist(world: int) -> bool:
+    if world <= 1:
+        return False
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return True
+
+
+def _gather(obj, world: int) -> list:
+    if world <= 1:
+        return [obj]
+    import torch.distributed as dist
+
+    out = [None] * world
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def _replica_difference(model: torch.nn.Module, world: int) -> float:
+    """Largest absolute difference of any parameter between rank 0 and the other ranks."""
+    if world <= 1:
+        return 0.0
+    import torch.distributed as dist
+
+    flat = torch.cat([p.detach().reshape(-1) for p in model.parameters()]).double()
+    ref = flat.clone()
+    dist.broadcast(ref, 0)
+    diff = (flat - ref).abs().max()
+    dist.all_reduce(diff, op=dist.ReduceOp.MAX)
+    return float(diff)
+
+
+# ---------------------------------------------------------------------- the loop
+@dataclass
+class TrainResult:
+    kind: str
+    checkpoint: str
+    steps: int
+    start_step: int
+    seconds: float
+    seconds_per_step: float
+    parameters: int
+    last: dict[str, float]
+    log: str | None
+    plot: str | None
+    world_size: int = 1
+    replica_max_difference: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by a kill
+    path.write_text("".join(s + "\n" for s in keep))
+
+
+def plot_log(log: str | os.PathLike, png: str | os.PathLike, title: str = "") -> None:
+    """Loss curve PNG from a metrics JSONL (training loss and the trivial baseline)."""
+    from .plotting import line_plot
+
+    rows = [json.loads(x) for x in Path(log).read_text().splitlines() if x.strip()]
+    rows = [r for r in rows if "step" in r and "loss" in r]
+    if not rows:
+        return
+    steps = [r["step"] for r in rows]
+    series = {"loss": (steps, [r["loss"] for r in rows])}
+    for k, name in (("rigid_point", "rigid baseline"), ("zero_flow", "zero flow"), ("constant_velocity", "constant velocity")):
+        if k in rows[0]:
+            series[name] = (steps, [r.get(k, float("nan")) for r in rows])
+    line_plot(series, png, title=title, xlabel="step", ylabel="loss (m^2)", log_y=True)
+
+
+def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, out: str | os.PathLike, *,
+                 seed: int = 0, resume: bool = True, progress: bool = True, log: str | os.PathLike | None = None,
+                 plot: str | os.PathLike | None = None, stop_after: int | None = None,
+                 coarse_checkpoint: str | os.PathLike | None = None) -> TrainResult:
+    """Train (or continue training) a Stage I model; the checkpoint is written to ``out``.
+
+    ``resume``: continue from ``out`` when it exists (its architecture must match ``cfg`` and its
+    groom the data's); otherwise start over (the old file is replaced at the first save).
+    ``log`` / ``plot``: metrics JSONL and loss-curve PNG paths (default: next to ``out``).
+    ``stop_after``: stop after this many steps of this call (tests of kill-and-resume).
+    ``coarse_checkpoint``: the coarse model that gives the anchors of a fine model with
+    ``anchor="coarse"`` (it must come from the same groom)."""
+    if kind not in ("coarse", "fine"):
+        raise ValueError(f"kind must be 'coarse' or 'fine', got {kind!r}")
+    if cfg.kind != kind:
+        raise ValueError(f"a {cfg.kind!r} config was given for {kind!r} training")
+    out = Path(out)
+    log_path = Path(log) if log is not None else out.with_suffix(".metrics.jsonl")
+    png_path = Path(plot) if plot is not None else out.with_suffix(".loss.png")
+    rank, world = _dist_env()
+    distributed = _init_dist(world)
+    t_start = time.perf_counter()
+
+    ck = None
+    if resume and out.exists():
+        ck = load_checkpoint(out, kind)
+        check_compatible(ck, cfg)
+        if ck["meta"].get("groom_hash") != data.groom_hash:
+            raise CheckpointError(f"{out}: checkpoint was trained on groom {ck['meta'].get('groom_hash')} but the data "
+                                  f"come from groom {data.groom_hash} (a dataset from another groom)")
+    coarse = None
+    coarse_meta = None
+    if kind == "fine" and cfg.anchor == "coarse":
+        if coarse_checkpoint is None:
+            raise ValueError("a fine model with anchor='coarse' needs coarse_checkpoint")
+        cck = load_checkpoint(coarse_checkpoint, "coarse")
+        if cck["meta"].get("groom_hash") != data.groom_hash:
+            raise CheckpointError(f"{coarse_checkpoint}: coarse checkpoint was trained on another groom "
+                                  f"({cck['meta'].get('groom_hash')}, data {data.groom_hash})")
+        coarse = build_model(cck)
+        coarse_meta = {"path": str(coarse_checkpoint), "step": int(cck["step"])}
+    torch.manual_seed(seed)
+    rng = np.random.default_rng([seed, rank])
+    if ck is not None:
+        model = build_model(ck)
+        grid = model.grid
+        scales = {"displacement_scale": ck["meta"].get("displacement_scale"), "flow_scale": ck["meta"].get("flow_scale")}
+        step0 = int(ck["step"])
+    else:
+        grid = data_grid(data, cfg.volume.resolution, cfg.volume.padding, seed=seed)
+        scales = data_scales(data, seed=seed)
+        if kind == "coarse":
+            from ..models.coarse import CoarseModel
+
+            model = CoarseModel(cfg, grid, scales["displacement_scale"])
+        else:
+            from ..models.fine import FineModel
+
+            anchor_scale = scales["flow_scale"] if cfg.anchor == "coarse" else scales["displacement_scale"] + scales["flow_scale"]
+            model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale)
+        step0 = 0
+    model.train()
+    vm = VolumeMaker(grid, data.body, cfg.volume.truncation_voxels)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    if ck is not None and ck.get("optimizer"):
+        opt.load_state_dict(ck["optimizer"])
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr
+    if ck is not None and ck.get("rng"):
+        states = ck["rng"]
+        if len(states) == world:
+            restore_rng(states[rank], rng)
+        else:  # another world size: continue with fresh, still deterministic streams
+            rng = np.random.default_rng([seed, rank, step0])
+    net = model
+    if distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        net = DDP(model)
+
+    meta = dict(ck["meta"]) if ck is not None else {
+        "grid": grid.to_dict(), "groom_hash": data.groom_hash, "num_strands": int(data.canonical.shape[0]),
+        "num_vertices": int(data.canonical.shape[1]), "bbox_diagonal": data.bbox_diagonal(),
+        "canonical": torch.from_numpy(np.ascontiguousarray(data.canonical)), "pivot": data.sequences[0].pivot.tolist(),
+        "fps": float(data.sequences[0].fps), "data": _plain(data.summary()), "seed": int(seed),
+        **{k: float(v) for k, v in scales.items()},
+    }
+    if coarse_meta is not None:
+        meta["coarse_checkpoint"] = coarse_meta
+    meta["world_size"] = world
+    meta["torch"] = str(torch.__version__)
+
+    def save(step: int, last: dict) -> None:
+        states = _gather(rng_state(rng), world)
+        if rank == 0:
+            save_checkpoint(out, kind=kind, config=cfg.to_dict(), model=model.state_dict(), optimizer=opt.state_dict(),
+                            step=step, rng=states, meta=meta, metrics=last)
+
+    if rank == 0:
+        if ck is not None:
+            _truncate_log(log_path, step0)
+        elif log_path.exists():
+            log_path.unlink()
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+    end = cfg.steps if stop_after is None else min(cfg.steps, step0 + stop_after)
+    bar = None
+    if progress and rank == 0:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step0, desc=f"train {kind} ({cfg.preset})", unit="step", dynamic_ncols=True)
+    acc: dict[str, list[float]] = {}
+    last: dict[str, float] = dict(ck["metrics"]) if ck is not None and ck.get("metrics") else {}
+    step = step0
+    t_loop = time.perf_counter()
+    flow_scale = float(scales["flow_scale"])
+    try:
+        while step < end:
+            t0 = time.perf_counter()
+            if kind == "coarse":
+                batch = coarse_batch(data, vm, cfg, rng)
+                t_data = time.perf_counter() - t0
+                loss, m = coarse_loss(net, batch, cfg, grid)
+            else:
+                batch = fine_batch(data, vm, cfg, rng, flow_scale, coarse)
+                t_data = time.perf_counter() - t0
+                loss, m = fine_loss(net, batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at step {step}: {m}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            m["data_s"] = t_data
+            m["step_s"] = time.perf_counter() - t0
+            for k, v in m.items():
+                acc.setdefault(k, []).append(v)
+            if step % cfg.log_every == 0 or step == end:
+                last = {k: float(np.mean(v)) for k, v in acc.items()}
+                acc = {}
+                if rank == 0:
+                    with open(log_path, "a") as f:
+                        f.write(json.dumps({"step": step, **last, "lr": cfg.lr, "time": time.time()}) + "\n")
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{last['loss']:.3g}", s_step=f"{last['step_s']:.2f}")
+            if bar is not None:
+                bar.update(1)
+            if step % cfg.save_every == 0 and step < end:
+                save(step, last)
+    except KeyboardInterrupt:
+        save(step, last)
+        if bar is not None:
+            bar.close()
+        raise
+    if bar is not None:
+        bar.close()
+    loop_s = time.perf_counter() - t_loop
+    save(step, last)
+    diff = _replica_difference(model, world)
+    if rank == 0 and log_path.exists():
+        try:
+            plot_log(log_path, png_path, title=f"{kind} ({cfg.preset}) on {data.name}")
+        except Exception as e:  # a plot must never lose a training run
+            print(f"warning: loss plot failed: {e}")
+    done = step - step0
+    return TrainResult(kind, str(out), step, step0, time.perf_counter() - t_start, loop_s / max(done, 1),
+                       count_parameters(model), last, str(log_path), str(png_path) if png_path.exists() else None,
+                       world, diff)
+
+
+def _plain(d):
+    if isinstance(d, dict):
+        return {str(k): _plain(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_plain(v) for v in d]
+    if isinstance(d, (np.integer,)):
+        return int(d)
+    if isinstance(d, (np.floating,)):
+        return float(d)
+    if isinstance(d, (str, int, float, bool)) or d is None:
+        return d
+    return str(d)
+
+
+def default_config(kind: Kind, name: str = "toy", **overrides):
+    return preset(name, kind, **overrides)
