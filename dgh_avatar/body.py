@@ -31,15 +31,14 @@ Posed SDF (an approximation, exact away from the neck blend band):
     overlap half-height of a cap (a few cm in the neck), which collision handling never reaches.
 
 Distance computation:
-    Exact closest points on the triangles, by default from a bounding volume hierarchy searched by
-    a parallel numba kernel (``backend="numba"``; ``"open3d"`` uses ``RaycastingScene`` closest
-    points, ``"reference"`` plain numpy against every triangle, for tests), and the sign from the
-    angle-weighted pseudo-normal of the closest feature (face, edge or vertex; Baerentzen and
-    Aanaes 2005), exact for a closed oriented mesh. One query per point and no ray casting (the
-    ray-parity sign of open3d's ``compute_signed_distance`` flips when a ray grazes an edge). The
-    gradient of the SDF is ``sign * (x - closest) / |x - closest|``, the pseudo-normal on the
-    surface itself. On this project's 2-core machines the numba kernel is several times faster than
-    open3d's closest-point query, whose cost grows quickly with the distance to the surface.
+    Exact closest points on the triangles, by default from a bounding volume hierarchy searched
+    by a numba kernel, threaded for large batches (``backend="numba"``; ``"open3d"`` uses
+    ``RaycastingScene`` closest points, ``"reference"`` plain numpy against every triangle, for
+    tests). The sign comes from the angle-weighted pseudo-normal of the closest feature (face, edge
+    or vertex; Baerentzen and Aanaes 2005), exact for a closed oriented mesh: one query per point
+    and no ray casting (the ray-parity sign of open3d's ``compute_signed_distance`` flips when a ray
+    grazes an edge, and costs a second query). The gradient of the SDF is
+    ``sign * (x - closest) / |x - closest|``, the pseudo-normal on the surface itself.
 """
 from __future__ import annotations
 
@@ -236,65 +235,89 @@ def _bvh_build(tri, leaf_size):
 
 @numba.njit(cache=True, inline="always")
 def _box_d2(px, py, pz, bmin, bmax, i):
-    dx = max(bmin[i, 0] - px, 0.0, px - bmax[i, 0])
-    dy = max(bmin[i, 1] - py, 0.0, py - bmax[i, 1])
-    dz = max(bmin[i, 2] - pz, 0.0, pz - bmax[i, 2])
+    dx = max(max(bmin[i, 0] - px, px - bmax[i, 0]), 0.0)
+    dy = max(max(bmin[i, 1] - py, py - bmax[i, 1]), 0.0)
+    dz = max(max(bmin[i, 2] - pz, pz - bmax[i, 2]), 0.0)
     return dx * dx + dy * dy + dz * dz
 
 
-@numba.njit(cache=True, parallel=True)
-def _bvh_closest(pts, tri, bmin, bmax, child, start, count, order, out_f, out_b, out_c):
-    """Closest triangle and barycentrics for every point (depth-first, nearer child first,
-    pruned by box distance)."""
-    for q in numba.prange(pts.shape[0]):
-        px, py, pz = pts[q, 0], pts[q, 1], pts[q, 2]
-        stack = np.empty(128, np.int64)
-        stack[0] = 0
-        top = 1
-        best = np.inf
-        bf = 0
-        bb = 0.0
-        bc = 0.0
-        while top > 0:
-            top -= 1
-            node = stack[top]
-            if _box_d2(px, py, pz, bmin, bmax, node) >= best:
-                continue
-            c = child[node]
-            if c < 0:
-                for i in range(start[node], start[node] + count[node]):
-                    f = order[i]
-                    d2, wb, wc = _closest_one(px, py, pz, tri, f)
-                    if d2 < best:
-                        best, bf, bb, bc = d2, f, wb, wc
+@numba.njit(cache=True, inline="always")
+def _bvh_query_one(px, py, pz, tri, sph, bmin, bmax, child, start, count, order):
+    """Closest triangle (face id) and barycentrics (wb, wc) of one point: depth-first, nearer child
+    first, pruned by box distance, triangles by bounding sphere before the exact test."""
+    stack = np.empty(128, np.int64)
+    stack[0] = 0
+    top = 1
+    best = np.inf
+    bf = 0
+    bb = 0.0
+    bc = 0.0
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if _box_d2(px, py, pz, bmin, bmax, node) >= best:
+            continue
+        c = child[node]
+        if c < 0:
+            for i in range(start[node], start[node] + count[node]):  # tri is in leaf order
+                sx, sy, sz = px - sph[i, 0], py - sph[i, 1], pz - sph[i, 2]
+                lb = np.sqrt(sx * sx + sy * sy + sz * sz) - sph[i, 3]
+                if lb > 0.0 and lb * lb >= best:
+                    continue
+                d2, wb, wc = _closest_one(px, py, pz, tri, i)
+                if d2 < best:
+                    best, bf, bb, bc = d2, order[i], wb, wc
+        else:
+            d0 = _box_d2(px, py, pz, bmin, bmax, c)
+            d1 = _box_d2(px, py, pz, bmin, bmax, c + 1)
+            if d0 <= d1:  # push the farther child first so that the nearer one is searched first
+                if d1 < best:
+                    stack[top] = c + 1
+                    top += 1
+                if d0 < best:
+                    stack[top] = c
+                    top += 1
             else:
-                d0 = _box_d2(px, py, pz, bmin, bmax, c)
-                d1 = _box_d2(px, py, pz, bmin, bmax, c + 1)
-                if d0 <= d1:  # push the farther child first so that the nearer one is searched first
-                    if d1 < best:
-                        stack[top] = c + 1
-                        top += 1
-                    if d0 < best:
-                        stack[top] = c
-                        top += 1
-                else:
-                    if d0 < best:
-                        stack[top] = c
-                        top += 1
-                    if d1 < best:
-                        stack[top] = c + 1
-                        top += 1
-        out_f[q] = bf
-        out_b[q] = bb
-        out_c[q] = bc
+                if d0 < best:
+                    stack[top] = c
+                    top += 1
+                if d1 < best:
+                    stack[top] = c + 1
+                    top += 1
+    return bf, bb, bc
+
+
+@numba.njit(cache=True, nogil=True)
+def _bvh_closest(pts, tri, sph, bmin, bmax, child, start, count, order, out_f, out_b, out_c):
+    for q in range(pts.shape[0]):
+        out_f[q], out_b[q], out_c[q] = _bvh_query_one(pts[q, 0], pts[q, 1], pts[q, 2], tri, sph, bmin, bmax,
+                                                      child, start, count, order)
+
+
+# Large batches are split over a thread pool (the kernel releases the GIL). Small ones run on the
+# calling thread: a thread team costs more than it saves there, and on a busy machine a team's
+# barrier can wait a whole time slice for a descheduled worker.
+_PARALLEL_MIN_POINTS = 20000
+_EXECUTOR: tuple[int, object] | None = None  # (pid, ThreadPoolExecutor)
+
+
+def _executor():
+    global _EXECUTOR
+    # a forked child (e.g. a DataLoader worker) inherits the pool without its threads: make a new one
+    if _EXECUTOR is None or _EXECUTOR[0] != os.getpid():
+        from concurrent.futures import ThreadPoolExecutor
+
+        _EXECUTOR = (os.getpid(), ThreadPoolExecutor(max_workers=min(os.cpu_count() or 1, 8),
+                                                     thread_name_prefix="dgh-sdf"))
+    return _EXECUTOR[1]
 
 
 # ---------------------------------------------------------------------- one closed mesh
 class TriangleMeshSDF:
     """Signed distance to one closed, outward-oriented triangle mesh (see the module docstring).
 
-    ``backend``: ``"numba"`` (a bounding volume hierarchy searched by a parallel numba kernel; the
-    default), ``"open3d"`` (``RaycastingScene.compute_closest_points``), or ``"reference"`` (plain
+    ``backend``: ``"numba"`` (a bounding volume hierarchy searched by a numba kernel; the default),
+    ``"open3d"`` (``RaycastingScene.compute_closest_points``), or ``"reference"`` (plain
     numpy against every triangle; for tests, slow). All three are exact and share the sign rule.
     """
 
@@ -346,10 +369,23 @@ class TriangleMeshSDF:
     # ------------------------------------------------------------------ closest points
     def _closest_numba(self, p: np.ndarray):
         if self._bvh is None:
-            self._bvh = _bvh_build(self._tri, 4)
+            bvh = _bvh_build(self._tri, 4)
+            tri = np.ascontiguousarray(self._tri[bvh[-1]])  # triangles in leaf order
+            cen = tri.mean(1)
+            rad = np.linalg.norm(tri - cen[:, None], axis=2).max(1)
+            self._bvh = (tri, np.ascontiguousarray(np.concatenate([cen, rad[:, None]], 1))) + bvh
         n = p.shape[0]
         f, wb, wc = np.empty(n, np.int64), np.empty(n), np.empty(n)
-        _bvh_closest(np.ascontiguousarray(p - self._origin), self._tri, *self._bvh, f, wb, wc)
+        q = np.ascontiguousarray(p - self._origin)
+        workers = min(os.cpu_count() or 1, 8, n // (_PARALLEL_MIN_POINTS // 2))
+        if workers <= 1:
+            _bvh_closest(q, *self._bvh, f, wb, wc)
+        else:
+            cuts = np.linspace(0, n, workers + 1).astype(np.int64)
+            jobs = [_executor().submit(_bvh_closest, q[a:b], *self._bvh, f[a:b], wb[a:b], wc[a:b])
+                    for a, b in zip(cuts[:-1], cuts[1:])]
+            for j in jobs:
+                j.result()
         return f, wb, wc
 
     def _closest_open3d(self, p: np.ndarray):
@@ -360,7 +396,8 @@ class TriangleMeshSDF:
             scene.add_triangles(o3d.core.Tensor((self.vertices - self._origin).astype(np.float32)),
                                 o3d.core.Tensor(self.faces.astype(np.uint32)))
             self._scene, self._pid = scene, os.getpid()
-        ans = self._scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray((p - self._origin).astype(np.float32))))
+        q = o3d.core.Tensor(np.ascontiguousarray((p - self._origin).astype(np.float32)))
+        ans = self._scene.compute_closest_points(q)
         uv = ans["primitive_uvs"].numpy().astype(np.float64)
         return ans["primitive_ids"].numpy().astype(np.int64), uv[:, 0], uv[:, 1]
 
@@ -619,22 +656,30 @@ class BodyModel:
         if p.shape[-1] != 3:
             raise BodyError(f"points must have shape [..., 3], got {list(p.shape)}")
         flat = p.reshape(-1, 3)
+        d_out = np.empty(flat.shape[0], np.float32)
+        g_out = np.empty(flat.shape, np.float32)
+        chunk = 1 << 18  # bounds the temporaries of a large query (a 128^3 grid is 2M points)
+        for s0 in range(0, flat.shape[0], chunk):
+            d_out[s0:s0 + chunk], g_out[s0:s0 + chunk] = self._sdf_flat(flat[s0:s0 + chunk], pose)
+        return d_out.reshape(p.shape[:-1]), g_out.reshape(p.shape)
+
+    def _sdf_flat(self, flat: np.ndarray, pose: HeadPose | None) -> tuple[np.ndarray, np.ndarray]:
         if pose is None:
             d, g, _ = self._sdf("whole").query(flat)
-        else:
-            head, torso = self._sdf("head"), self._sdf("torso")
-            d = np.full(flat.shape[0], np.inf)
-            g = np.zeros_like(flat)
-            if torso is not None:
-                d, g, _ = torso.query(flat)
-            if head is not None:
-                R = pose.rotation
-                local = (flat - pose.pivot - pose.translation) @ R + pose.pivot  # R^T (x - pivot - t) + pivot
-                dh, gh, _ = head.query(local)
-                take = dh < d
-                d = np.where(take, dh, d)
-                g = np.where(take[:, None], gh @ R.T, g)
-        return d.astype(np.float32).reshape(p.shape[:-1]), g.astype(np.float32).reshape(p.shape)
+            return d, g
+        head, torso = self._sdf("head"), self._sdf("torso")
+        d = np.full(flat.shape[0], np.inf)
+        g = np.zeros_like(flat)
+        if torso is not None:
+            d, g, _ = torso.query(flat)
+        if head is not None:
+            R = pose.rotation
+            local = (flat - pose.pivot - pose.translation) @ R + pose.pivot  # R^T (x - pivot - t) + pivot
+            dh, gh, _ = head.query(local)
+            take = dh < d
+            d = np.where(take, dh, d)
+            g = np.where(take[:, None], gh @ R.T, g)
+        return d, g
 
     def sdf(self, points: np.ndarray, pose: HeadPose | None = None) -> np.ndarray:
         """Signed distance (metres, negative inside) at world ``points [..., 3]`` -> ``[...]`` float32."""
@@ -645,15 +690,11 @@ class BodyModel:
         return self.sdf_and_normal(points, pose)[1]
 
     def sdf_grid(self, grid_min, grid_max, resolution: int | tuple[int, int, int],
-                 pose: HeadPose | None = None, chunk: int = 1 << 18) -> np.ndarray:
+                 pose: HeadPose | None = None) -> np.ndarray:
         """SDF at voxel centres ``[Rx, Ry, Rz]`` float32, index ``[i, j, k]`` = (x, y, z) voxel
         centred at ``grid_min + (i + 0.5, j + 0.5, k + 0.5) * (grid_max - grid_min) / R``."""
         pts = voxel_centers(grid_min, grid_max, resolution)
-        flat = pts.reshape(-1, 3)
-        out = np.empty(flat.shape[0], np.float32)
-        for s in range(0, flat.shape[0], chunk):
-            out[s:s + chunk] = self.sdf(flat[s:s + chunk], pose)
-        return out.reshape(pts.shape[:-1])
+        return self.sdf(pts, pose)
 
     # ------------------------------------------------------------------ scalp
     def head_bounds(self) -> tuple[np.ndarray, np.ndarray]:

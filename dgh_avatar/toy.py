@@ -88,14 +88,19 @@ TOY_BOUNDS = (np.array([-0.23, 1.03, -0.13]), np.array([0.23, 1.74, 0.13]))
 """A box that contains the toy body (metres)."""
 
 
-@functools.lru_cache(maxsize=4)
 def toy_body(resolution: int = 96) -> BodyModel:
     """The toy upper body as a closed mesh: :func:`toy_sdf` meshed by marching cubes with
-    ``resolution`` cubic voxels along the body's height (96 -> 7.6 mm voxels, ~11k vertices).
+    ``resolution`` cubic voxels along the body's height (96 -> 7.4 mm voxels, 13k vertices,
+    26k faces).
 
     Cached: every call with the same resolution returns the same object, whose arrays are
     read-only; copy them before editing.
     """
+    return _toy_body(int(resolution))
+
+
+@functools.lru_cache(maxsize=4)
+def _toy_body(resolution: int) -> BodyModel:
     import trimesh
     from skimage.measure import marching_cubes
 
@@ -152,7 +157,8 @@ def toy_body_gaussians(body: BodyModel | None = None, count: int = 20000, seed: 
     opacity 0.9 .. 0.99, skin colour on the head and neck, a shirt below a crew neckline, a
     darker scalp, two dark eyes, a little per-Gaussian colour noise. ``extras["head_weight"]``
     (float32) is the skinning weight interpolated from the mesh, used to move the head Gaussians.
-    Higher ``sh_degree`` adds zero view-dependent bands.
+    Higher ``sh_degree`` adds zero view-dependent bands. The colour regions are laid out for the
+    toy body's proportions (neckline heights in metres).
     """
     from .sh import num_sh_bases, rgb_to_sh0
     import torch
@@ -176,7 +182,7 @@ def toy_body_gaussians(body: BodyModel | None = None, count: int = 20000, seed: 
     x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
     # crew neckline: lower at the front
     neckline = 1.445 - 0.03 * np.clip(z / 0.06, 0.0, 1.0) * np.exp(-(x / 0.07) ** 2)
-    shirt = (y < neckline) & (np.hypot(x, z) > 0.045)
+    shirt = (y < neckline) & ~((y > 1.40) & (np.hypot(x, z) < 0.045))  # the neck itself is skin
     col = np.where(shirt[:, None], np.array(SHIRT_COLOR), np.array(SKIN_COLOR))
     scalp_v = body.scalp_mask()
     scalp = (bary * scalp_v[tri]).sum(1) > 0.5
@@ -184,7 +190,7 @@ def toy_body_gaussians(body: BodyModel | None = None, count: int = 20000, seed: 
     c, half = body.head_bounds()
     for sx in (-1.0, 1.0):
         eye = c + np.array([sx * 0.33 * half[0], 0.1 * half[1], half[2]])
-        # nearest surface point to the eye position in front of the face
+        # a ~1 cm disc around each eye position on the face (depth counts less: the face curves away)
         d = np.linalg.norm((pts - eye) * np.array([1.0, 1.0, 0.3]), axis=1)
         col = np.where((d < 0.011)[:, None] & (z > c[2])[:, None], np.array(EYE_COLOR), col)
     col = col * np.exp(rng.normal(0.0, 0.04, (count, 1))) + rng.normal(0.0, 0.01, (count, 3))
@@ -454,7 +460,8 @@ def make_groom(style: str = "straight", num_strands: int = 300, num_vertices: in
 
 def _push_out(body: BodyModel, P: np.ndarray, seg: np.ndarray, iterations: int = 6) -> np.ndarray:
     """Alternate pushing non-root vertices out of the body (to the margin, along the SDF gradient)
-    and restoring segment lengths; the last pass only pushes, so nothing stays inside."""
+    and restoring segment lengths (follow the leader), then push-only passes until every vertex is
+    at least :data:`HAIR_MARGIN` outside; lengths stay within a few per cent."""
     S, V, _ = P.shape
     target = HAIR_MARGIN + 0.0005
     x = P[:, 1:].reshape(-1, 3).copy()
@@ -478,6 +485,13 @@ def _push_out(body: BodyModel, P: np.ndarray, seg: np.ndarray, iterations: int =
             xn = P[:, 1:].reshape(-1, 3)
             sd = sd - np.linalg.norm(xn - x, axis=1)
             x = xn.copy()
+    else:
+        inside = int((body.sdf(x) < 0).sum())
+        if inside:
+            import warnings
+
+            warnings.warn(f"make_groom: {inside} hair vertices are still inside the body after {it + 1} "
+                          "collision passes", RuntimeWarning, stacklevel=3)
     P[:, 1:] = x.reshape(S, V - 1, 3)
     return P
 

@@ -28,7 +28,8 @@ def moving_strands(T=3, S=40, V=8, seed=0, phase=0.0):
 
 
 def small_config(**kw):
-    base = dict(resolution=24, train_frames=2, test_frames=2, supersample=1)
+    base = dict(resolution=24, train_frames=2, test_frames=2, supersample=1,
+                render={"shadow_grid": 16, "shadow_map": 32})  # small images: keep the shadow passes small too
     base.update(kw)
     return preset_config("toy", **base)
 

@@ -165,19 +165,24 @@ class FineConfig(_Stage1Base):
     flow_pe_freqs: int = 2
     pose_features: bool = True  # sample E_pose(V_pose^t) for D* (the appendix keeps E_pose in the fine stage)
     # per-point anchor given to D*: offset from the point at t-1 to its rigidly attached position at
-    # t ("rigid") or to the coarse model's prediction at t ("coarse"); "none" is the paper's input set
-    anchor: str = "rigid"
+    # t ("rigid") or to the coarse model's prediction at t ("coarse"); "none" is the paper's input set.
+    # With anchor_residual the flow is parameterised as anchor offset + D* output, i.e. the fine
+    # stage predicts the dynamic correction of the anchor (see the module docstring of fine.py).
+    anchor: str = "coarse"
+    anchor_residual: bool = True
     # training
     input_noise: float = 0.3  # std of noise added to the t-1 state, in units of the data's flow scale
     t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
 
     _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",
-                   "pose_features", "anchor")
+                   "pose_features", "anchor", "anchor_residual")
 
     def validate(self) -> None:
         super().validate()
         if self.anchor not in ("none", "rigid", "coarse"):
             raise ConfigError(f"anchor must be 'none', 'rigid' or 'coarse', got {self.anchor!r}")
+        if self.anchor == "none" and self.anchor_residual:
+            self.anchor_residual = False  # nothing to be residual to
         if self.attention_dim % self.attention_heads:
             raise ConfigError("attention_dim must be divisible by attention_heads")
         if self.input_noise < 0 or not (0 <= self.t1_probability <= 1):

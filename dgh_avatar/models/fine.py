@@ -15,6 +15,16 @@ Convention:
     zero, so training starts from the "w/o attention" model) and the t-1 encoder continues from the
     fused features; decoding with the t-1 skips gives V_flow. With ``use_attention=False`` only
     V^{t-1} is encoded ("Ours w/o atten.").
+
+    Anchor (``cfg.anchor``, a deviation from the paper's input set, default ``"coarse"``): D* also
+    gets ``a = A^t - P^{t-1}``, the offset from each point to its anchor at frame t, where A^t is
+    the coarse model's prediction for the current pose (``"coarse"``) or the rigidly attached
+    canonical point (``"rigid"``). With ``cfg.anchor_residual`` the flow is ``a + D*(...)``: the
+    fine stage predicts the dynamic correction (inertia, lag, damping) on top of the pose-driven
+    coarse deformation, still as a flow ``P^t = P^{t-1} + flow`` supervised by the flow MSE. A plain
+    recurrent flow (``anchor="none"``, the paper's literal D*) integrates every per-frame error;
+    with the anchor the recurrence only feeds the correction's inputs, which keeps long sequences
+    from drifting when the model is trained for CPU budgets.
 """
 from __future__ import annotations
 
@@ -78,7 +88,8 @@ class LatentCrossAttention(nn.Module):
 
 
 class FineModel(GridModule):
-    def __init__(self, cfg: FineConfig, grid: Grid, flow_scale: float = 0.005, anchor_scale: float = 0.01):
+    def __init__(self, cfg: FineConfig, grid: Grid, flow_scale: float = 0.005, anchor_scale: float = 0.01,
+                 output_scale: float | None = None):
         super().__init__()
         cfg.validate()
         if tuple(grid.resolution) != (cfg.volume.resolution,) * 3:
@@ -97,6 +108,7 @@ class FineModel(GridModule):
         self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
         self.register_buffer("flow_scale", torch.tensor(float(flow_scale)))
         self.register_buffer("anchor_scale", torch.tensor(float(anchor_scale)))
+        self.register_buffer("output_scale", torch.tensor(float(flow_scale if output_scale is None else output_scale)))
 
     def encode(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """-> (V_flow [B, C, R, R, R], E_pose(V_pose^t) [B, C, R, R, R] or None)."""
@@ -130,7 +142,8 @@ class FineModel(GridModule):
             if anchor is None:
                 raise ValueError(f"this fine model needs the {self.cfg.anchor!r} anchor offsets")
             parts.append(positional_encoding(anchor / self.anchor_scale, self.cfg.flow_pe_freqs))
-        return self.mlp(torch.cat(parts, -1)) * self.flow_scale
+        out = self.mlp(torch.cat(parts, -1)) * self.output_scale
+        return anchor + out if self.cfg.anchor_residual else out
 
     def forward(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None, points: Tensor,
                 pose: Tensor, prev_flow: Tensor, anchor: Tensor | None = None) -> Tensor:

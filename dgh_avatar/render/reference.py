@@ -81,13 +81,10 @@ def project_gaussians(
     eps2d: float = EPS2D,
 ) -> Projection:
     """EWA projection of 3D Gaussians (see the module docstring for the rules)."""
-    R = viewmat[:3, :3]
+    Wr = viewmat[:3, :3]  # W, world -> camera rotation
     t = viewmat[:3, 3]
-    mc = means @ R.T + t  # [N, 3]
+    mc = means @ Wr.T + t  # [N, 3]
     rot = quat_to_matrix(quats)  # [N, 3, 3]
-    M = rot * scales[:, None, :]
-    cov = M @ M.transpose(-1, -2)
-    cov_c = R @ cov @ R.T  # [N, 3, 3]
 
     tx, ty, tz = mc.unbind(-1)
     depth_ok = (tz > near) & (tz < far)
@@ -104,11 +101,17 @@ def project_gaussians(
     lim_y_neg = cy / fy + extra * tan_fovy
     txc = tzs * torch.maximum(torch.minimum(tx / tzs, lim_x_pos), -lim_x_neg)
     tyc = tzs * torch.maximum(torch.minimum(ty / tzs, lim_y_pos), -lim_y_neg)
-    zero = torch.zeros_like(tzs)
-    J = torch.stack([fx / tzs, zero, -fx * txc / tzs**2, zero, fy / tzs, -fy * tyc / tzs**2], -1).reshape(-1, 2, 3)
-    cov2d = J @ cov_c @ J.transpose(-1, -2)
-    cov2d = cov2d + eps2d * torch.eye(2, dtype=cov2d.dtype, device=cov2d.device)
-    a, b, c = cov2d[:, 0, 0], 0.5 * (cov2d[:, 0, 1] + cov2d[:, 1, 0]), cov2d[:, 1, 1]
+    # J = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]] (x, y clamped). cov2d = J W Sigma W^T J^T with
+    # Sigma = (R S)(R S)^T is computed as B B^T, B = J W R S ([N, 2, 3]); written with broadcasting
+    # instead of batched 3x3 matmuls, which are slow on CPU for millions of tiny matrices.
+    j0 = torch.stack([fx / tzs, torch.zeros_like(tzs), -fx * txc / tzs**2], -1)  # [N, 3]
+    j1 = torch.stack([torch.zeros_like(tzs), fy / tzs, -fy * tyc / tzs**2], -1)
+    JW = torch.stack([j0 @ Wr, j1 @ Wr], 1)  # [N, 2, 3]
+    B = (JW[:, :, :, None] * rot[:, None, :, :]).sum(2) * scales[:, None, :]  # [N, 2, 3]
+    a = (B[:, 0] * B[:, 0]).sum(-1) + eps2d
+    b = (B[:, 0] * B[:, 1]).sum(-1)
+    c = (B[:, 1] * B[:, 1]).sum(-1) + eps2d
+    cov2d = torch.stack([a, b, b, c], -1).reshape(-1, 2, 2)
     det_raw = a * c - b * b
     det = det_raw.clamp_min(DET_MIN)
     conics = torch.stack([c / det, -b / det, a / det], -1)

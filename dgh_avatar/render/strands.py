@@ -242,11 +242,6 @@ def _normalize(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), eps)
 
 
-def _srgb(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, None)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
 def strand_colors(base: np.ndarray, hair: HairShading, seed: int) -> np.ndarray:
     """Per-strand colour variation: [S, 3] linear RGB, the same for a seed in every frame."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
@@ -442,88 +437,168 @@ def render_strands(
     if st.body_shadow and bverts is not None and len(bfaces):
         body_sm = _body_shadow_map(ls, bverts, bfaces, P_l, st.shadow_map)
 
-    def body_shadow(points_world, normals=None):
+    def body_shadow(points_world):
         if body_sm is None:
             return np.ones(len(points_world))
         return _lookup_shadow_map(body_sm, ls(points_world))
 
-    flat_kind = kind.reshape(-1)
-    flat_prim = prim.reshape(-1)
-    flat_param = param.reshape(-1, 2)
-    color = np.zeros((Hs * Ws, 3))
-
-    hair_idx = np.nonzero(flat_kind == KIND_HAIR)[0]
-    if len(hair_idx):
-        seg = flat_prim[hair_idx]
-        t = flat_param[hair_idx, 0][:, None]
-        s_id = seg // (V - 1)
-        i_id = seg % (V - 1)
-        p0 = P[s_id, i_id]
-        p1 = P[s_id, i_id + 1]
-        pos = p0 + t * (p1 - p0)
-        tan_v = vertex_tangents(P)
-        T = _normalize(tan_v[s_id, i_id] * (1 - t) + tan_v[s_id, i_id + 1] * t)
-        # Per-vertex light transmittance (hair volume x body shadow map), interpolated along the segment.
-        vis_v = hair_shadow(P.reshape(-1, 3)) * body_shadow(P.reshape(-1, 3))
-        vis_v = vis_v.reshape(S, V)
-        vis = (vis_v[s_id, i_id] * (1 - t[:, 0]) + vis_v[s_id, i_id + 1] * t[:, 0])[:, None]
-        center = P[:, 0].mean(0)
-        out = pos - center
-        N = _normalize(out - (out * T).sum(-1, keepdims=True) * T)
-        Vd = _normalize(campos - pos)
-        Hh = _normalize(Ldir + Vd)
-        sc = strand_colors(base, hs, st.seed)[s_id]
-        TL = (T * Ldir).sum(-1, keepdims=True)
-        diff = hs.diffuse * np.sqrt(np.clip(1 - TL * TL, 0, 1))
-        # Light reaching the side of the head facing away from it is attenuated softly (hair is
-        # not a surface, but a groom still has a lit and an unlit side).
-        NL = (N * Ldir).sum(-1, keepdims=True)
-        facing = np.clip(0.5 + 0.8 * NL, 0.0, 1.0)
-        spec = np.zeros_like(pos)
-        for shift, strength, expo, tint in (
-            (hs.primary_shift, hs.primary_strength, hs.primary_exponent, np.asarray(hs.primary_color)[None]),
-            (hs.secondary_shift, hs.secondary_strength, hs.secondary_exponent, sc),
-        ):
-            Ts = _normalize(T + shift * N)
-            TH = (Ts * Hh).sum(-1, keepdims=True)
-            sin_th = np.sqrt(np.clip(1 - TH * TH, 0, 1))
-            spec += strength * np.power(sin_th, expo) * tint
-        direct = key[None] * vis * facing
-        color[hair_idx] = sc * (amb[None] + direct * diff) + direct * spec
-
-    body_idx = np.nonzero(flat_kind == KIND_BODY)[0]
-    if len(body_idx):
-        if st.body_mode == "holdout":
-            color[body_idx] = np.nan  # replaced by the background below
-        else:
-            f = flat_prim[body_idx]
-            w0 = flat_param[body_idx, 0][:, None]
-            w1 = flat_param[body_idx, 1][:, None]
-            w2 = 1 - w0 - w1
-            tri = bfaces[f]
-            pos = w0 * bverts[tri[:, 0]] + w1 * bverts[tri[:, 1]] + w2 * bverts[tri[:, 2]]
-            vn = vertex_normals(bverts, bfaces)
-            n = _normalize(w0 * vn[tri[:, 0]] + w1 * vn[tri[:, 1]] + w2 * vn[tri[:, 2]])
-            vd = campos - pos
-            n = np.where((n * vd).sum(-1, keepdims=True) < 0, -n, n)  # two-sided
-            lam = np.clip((n * Ldir).sum(-1, keepdims=True), 0, None)
-            vis = (hair_shadow(pos) * body_shadow(pos + 2e-3 * n))[:, None]
-            alb = np.asarray(st.body_color, np.float64)[None]
-            color[body_idx] = alb * (amb[None] + key[None] * vis * lam)
+    # Light reaching each strand vertex (hair volume x body shadow map), interpolated along segments.
+    vis_v = (hair_shadow(P.reshape(-1, 3)) * body_shadow(P.reshape(-1, 3))).reshape(S, V)
+    hair_params = np.array([hs.diffuse, hs.primary_strength, hs.primary_exponent, hs.primary_shift,
+                            hs.secondary_strength, hs.secondary_exponent, hs.secondary_shift], np.float64)
+    color = np.zeros((Hs, Ws, 3))
+    _shade_hair(kind, prim, param, P, vertex_tangents(P), vis_v, strand_colors(base, hs, st.seed), P[:, 0].mean(0),
+                campos, Ldir, key, amb, np.asarray(hs.primary_color, np.float64), hair_params, color)
+    if bverts is not None and len(bfaces) and st.body_mode == "shaded":
+        vn = vertex_normals(bverts, bfaces)
+        # per-vertex shadows: the body mesh is fine enough, and it keeps the lookups O(vertices)
+        bvis = hair_shadow(bverts) * body_shadow(bverts + 2e-3 * vn)
+        _shade_body(kind, prim, param, bfaces, bverts, vn, bvis, campos, Ldir, key, amb,
+                    np.asarray(st.body_color, np.float64), color)
 
     # ------------------------------------------------------------------ resolve
+    out_c = np.zeros((H, W, 3), np.float32)
+    hair_cov = np.zeros((H, W), np.float32)
+    body_cov = np.zeros((H, W), np.float32)
+    depth = np.zeros((H, W), np.float32)
     bg = np.asarray(st.background, np.float64)
-    out_c = _srgb(color) if st.srgb else np.clip(color, 0, None)
-    empty = (flat_kind == KIND_NONE) | ~np.isfinite(out_c).all(1)
-    out_c[empty] = bg
-    out_c = np.clip(out_c, 0.0, 1.0).reshape(H, ss, W, ss, 3).mean((1, 3))
-    hair_cov = (kind == KIND_HAIR).reshape(H, ss, W, ss).mean((1, 3))
-    body_cov = (kind == KIND_BODY).reshape(H, ss, W, ss).mean((1, 3))
-    zc = np.where(kind != KIND_NONE, zbuf, 0.0).reshape(H, ss, W, ss).sum((1, 3))
-    n_cov = (kind != KIND_NONE).reshape(H, ss, W, ss).sum((1, 3))
-    depth = np.where(n_cov > 0, zc / np.maximum(n_cov, 1), 0.0)
-    return StrandRender(out_c.astype(np.float32), hair_cov.astype(np.float32), depth.astype(np.float32),
-                        body_cov.astype(np.float32))
+    holdout = st.body_mode == "holdout"
+    _resolve(kind, zbuf, color, ss, bg, bool(st.srgb), holdout, out_c, hair_cov, body_cov, depth)
+    return StrandRender(out_c, hair_cov, depth, body_cov)
+
+
+@njit(cache=True, inline="always")
+def _norm3(x, y, z):  # pragma: no cover - numba
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < 1e-12:
+        return 0.0, 0.0, 0.0
+    return x / n, y / n, z / n
+
+
+@njit(parallel=True, cache=True)
+def _shade_hair(kind, prim, param, P, tan_v, vis_v, colors, centre, campos, L, key, amb, tint1, hp,
+                out):  # pragma: no cover - numba
+    # Kajiya-Kay per sample: diffuse = kd sin(T, L); specular lobes (sin(T', H))^e on tangents
+    # shifted along the strand normal N (the outward direction from the roots' centre, made
+    # orthogonal to T); a soft terminator ``facing`` keeps the groom's far side from the light dim.
+    Hs, Ws = kind.shape
+    V = P.shape[1]
+    kd, s1, e1, sh1, s2, e2, sh2 = hp[0], hp[1], hp[2], hp[3], hp[4], hp[5], hp[6]
+    for y in prange(Hs):
+        for x in range(Ws):
+            if kind[y, x] != 1:
+                continue
+            seg = prim[y, x]
+            t = param[y, x, 0]
+            s = seg // (V - 1)
+            i = seg % (V - 1)
+            px = P[s, i, 0] * (1 - t) + P[s, i + 1, 0] * t
+            py = P[s, i, 1] * (1 - t) + P[s, i + 1, 1] * t
+            pz = P[s, i, 2] * (1 - t) + P[s, i + 1, 2] * t
+            tx, ty, tz = _norm3(tan_v[s, i, 0] * (1 - t) + tan_v[s, i + 1, 0] * t,
+                                tan_v[s, i, 1] * (1 - t) + tan_v[s, i + 1, 1] * t,
+                                tan_v[s, i, 2] * (1 - t) + tan_v[s, i + 1, 2] * t)
+            vis = vis_v[s, i] * (1 - t) + vis_v[s, i + 1] * t
+            ox, oy, oz = px - centre[0], py - centre[1], pz - centre[2]
+            d = ox * tx + oy * ty + oz * tz
+            nx, ny, nz = _norm3(ox - d * tx, oy - d * ty, oz - d * tz)
+            vx, vy, vz = _norm3(campos[0] - px, campos[1] - py, campos[2] - pz)
+            hx, hy, hz = _norm3(L[0] + vx, L[1] + vy, L[2] + vz)
+            tl = tx * L[0] + ty * L[1] + tz * L[2]
+            diff = kd * math.sqrt(max(0.0, 1.0 - tl * tl))
+            nl = nx * L[0] + ny * L[1] + nz * L[2]
+            facing = min(1.0, max(0.0, 0.5 + 0.8 * nl))
+            ax, ay, az = _norm3(tx + sh1 * nx, ty + sh1 * ny, tz + sh1 * nz)
+            th = ax * hx + ay * hy + az * hz
+            spec1 = s1 * math.pow(math.sqrt(max(0.0, 1.0 - th * th)), e1)
+            bx, by, bz = _norm3(tx + sh2 * nx, ty + sh2 * ny, tz + sh2 * nz)
+            th = bx * hx + by * hy + bz * hz
+            spec2 = s2 * math.pow(math.sqrt(max(0.0, 1.0 - th * th)), e2)
+            for c in range(3):
+                direct = key[c] * vis * facing
+                hc = colors[s, c]
+                out[y, x, c] = hc * (amb[c] + direct * diff) + direct * (spec1 * tint1[c] + spec2 * hc)
+
+
+@njit(parallel=True, cache=True)
+def _shade_body(kind, prim, param, faces, verts, vn, vis_v, campos, L, key, amb, albedo,
+                out):  # pragma: no cover - numba
+    # Lambert with interpolated vertex normals (two-sided) and per-vertex light visibility.
+    Hs, Ws = kind.shape
+    for y in prange(Hs):
+        for x in range(Ws):
+            if kind[y, x] != 2:
+                continue
+            f = prim[y, x]
+            w0 = param[y, x, 0]
+            w1 = param[y, x, 1]
+            w2 = 1.0 - w0 - w1
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            nx, ny, nz = _norm3(w0 * vn[a, 0] + w1 * vn[b, 0] + w2 * vn[c, 0],
+                                w0 * vn[a, 1] + w1 * vn[b, 1] + w2 * vn[c, 1],
+                                w0 * vn[a, 2] + w1 * vn[b, 2] + w2 * vn[c, 2])
+            px = w0 * verts[a, 0] + w1 * verts[b, 0] + w2 * verts[c, 0]
+            py = w0 * verts[a, 1] + w1 * verts[b, 1] + w2 * verts[c, 1]
+            pz = w0 * verts[a, 2] + w1 * verts[b, 2] + w2 * verts[c, 2]
+            if nx * (campos[0] - px) + ny * (campos[1] - py) + nz * (campos[2] - pz) < 0:
+                nx, ny, nz = -nx, -ny, -nz
+            lam = max(0.0, nx * L[0] + ny * L[1] + nz * L[2])
+            vis = w0 * vis_v[a] + w1 * vis_v[b] + w2 * vis_v[c]
+            for k in range(3):
+                out[y, x, k] = albedo[k] * (amb[k] + key[k] * vis * lam)
+
+
+@njit(parallel=True, cache=True)
+def _resolve(kind, zbuf, color, ss, bg, srgb, holdout, out_c, hair_cov, body_cov, depth):  # pragma: no cover
+    # Box-filter the ss x ss samples of each pixel: display colour (sRGB-encoded, clipped) over
+    # the background, hair and body coverage, and the mean depth of the covered samples.
+    H, W = hair_cov.shape
+    inv = 1.0 / (ss * ss)
+    for y in prange(H):
+        for x in range(W):
+            r = 0.0
+            g = 0.0
+            b = 0.0
+            nh = 0
+            nb = 0
+            zs = 0.0
+            for j in range(ss):
+                for i in range(ss):
+                    yy = y * ss + j
+                    xx = x * ss + i
+                    k = kind[yy, xx]
+                    if k == 0 or (k == 2 and holdout):
+                        cr, cg, cb = bg[0], bg[1], bg[2]
+                    else:
+                        cr, cg, cb = color[yy, xx, 0], color[yy, xx, 1], color[yy, xx, 2]
+                        if srgb:
+                            cr, cg, cb = _srgb1(cr), _srgb1(cg), _srgb1(cb)
+                        cr = min(1.0, max(0.0, cr))
+                        cg = min(1.0, max(0.0, cg))
+                        cb = min(1.0, max(0.0, cb))
+                    if k == 1:
+                        nh += 1
+                    elif k == 2:
+                        nb += 1
+                    if k != 0:
+                        zs += zbuf[yy, xx]
+                    r += cr
+                    g += cg
+                    b += cb
+            out_c[y, x, 0] = min(1.0, max(0.0, r * inv))
+            out_c[y, x, 1] = min(1.0, max(0.0, g * inv))
+            out_c[y, x, 2] = min(1.0, max(0.0, b * inv))
+            hair_cov[y, x] = nh * inv
+            body_cov[y, x] = nb * inv
+            if nh + nb > 0:
+                depth[y, x] = zs / (nh + nb)
+
+
+@njit(cache=True, inline="always")
+def _srgb1(v):  # pragma: no cover - numba
+    if v <= 0.0031308:
+        return 12.92 * max(v, 0.0)
+    return 1.055 * math.pow(v, 1.0 / 2.4) - 0.055
 
 
 def _body_shadow_map(ls: _LightSpace, bverts: np.ndarray, bfaces: np.ndarray, hair_l: np.ndarray, res: int):

@@ -51,12 +51,21 @@ _EMPTY = (np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3))
 def _sdf_many(pts, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, out_d, out_n, out_part):
     for q in numba.prange(pts.shape[0]):
         d, nx, ny, nz, part = _body_sdf(pts[q, 0], pts[q, 1], pts[q, 2], R, T, has_head, hvol, hlo, hinv,
-                                        has_torso, tvol, tlo, tinv)
+                                        has_torso, tvol, tlo, tinv, np.inf)
         out_d[q] = d
         out_n[q, 0] = nx
         out_n[q, 1] = ny
         out_n[q, 2] = nz
         out_part[q] = part
+
+
+def _closed_mesh_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Signed distance to a closed mesh: the body module's exact kernel when available, else open3d."""
+    try:
+        from ..body import TriangleMeshSDF
+    except ImportError:  # pragma: no cover - body.py ships with the package
+        return mesh_sdf(vertices, faces, points)
+    return np.asarray(TriangleMeshSDF(vertices, faces).query(points)[0], np.float32)
 
 
 class BodyCollider:
@@ -173,9 +182,27 @@ class BodyCollider:
     @classmethod
     def from_body(cls, body, voxel_size: float = 0.004, torso_voxel_size: float | None = None,
                   padding: float = 0.04) -> "BodyCollider":
-        """From a :class:`dgh_avatar.body.BodyModel` (vertices, faces, head_weights, pivot)."""
-        return cls.from_mesh(body.vertices, body.faces, getattr(body, "head_weights", None),
-                             getattr(body, "pivot", DEFAULT_PIVOT), voxel_size, torso_voxel_size, padding)
+        """From a :class:`dgh_avatar.body.BodyModel`: its closed ``part_meshes()`` (head part, rigid
+        with the head; torso part, static) are voxelised once, with the body's exact mesh SDF
+        (closest point + pseudo-normal sign); the posed SDF is then the same two-part union as
+        ``BodyModel.sdf(points, pose)``. Bodies without part meshes go through :meth:`from_mesh`."""
+        pivot = getattr(body, "pivot", DEFAULT_PIVOT)
+        if not hasattr(body, "part_meshes"):
+            return cls.from_mesh(body.vertices, body.faces, getattr(body, "head_weights", None), pivot,
+                                 voxel_size, torso_voxel_size, padding)
+        tvs = torso_voxel_size or voxel_size * 1.5
+        parts = body.part_meshes()
+        out = {}
+        for name, vs in (("head", voxel_size), ("torso", tvs)):
+            if name not in parts:
+                continue
+            v, f = parts[name]
+            v = np.asarray(v, np.float64)
+            g = Grid.with_voxel_size(v.min(0) - padding, v.max(0) + padding, vs)
+            out[name] = SDFPart(_closed_mesh_sdf(v, f, g.points(np.float64).reshape(-1, 3)).reshape(g.shape), g)
+        col = cls(out.get("head"), out.get("torso"), pivot)
+        col.padding = padding
+        return col
 
     padding: float = 0.04
 

@@ -11,7 +11,7 @@ class SimulationError(RuntimeError):
     """The simulation cannot run (bad settings or input) or produced non-finite values."""
 
 
-SUBSTEP_RANGE = (4, 64)
+SUBSTEP_RANGE = (8, 64)
 """Supported substeps per frame: fewer lose stiffness and collisions, more cost time for little gain."""
 
 
@@ -29,9 +29,13 @@ class SimConfig:
     iterations: constraint iterations per substep.
     gravity: acceleration [3] (y up).
     stretch_compliance: compliance of the segment-length constraints (0 = inextensible).
-    bend_stiffness: bending stiffness over linear density, EI / rho, in m^4 / s^2. A single human hair
-        is about 1e-3 (E ~ 4 GPa, 70 um diameter): it holds its shape over a few centimetres and
-        hangs beyond (the gravity bending length (EI / rho g)^(1/3) is ~5 cm). Larger = stiffer.
+    bend_stiffness: bending stiffness over linear density, EI / rho, in m^4 / s^2, realised by the shape
+        constraints (see :mod:`dgh_avatar.sim.simulator` for the calibration and its limits). A single
+        human hair is about 1e-3 (E ~ 4 GPa, 70 um diameter: the gravity bending length
+        (EI / rho g)^(1/3) is ~5 cm). Larger = stiffer; 0 disables bending (a chain).
+    shape_window: vertices per shape-matching window (>= 3; 4 spans three segments, which fixes
+        bending and torsion, so curls keep their handedness).
+    rotation_iterations: warm-started rotation-extraction iterations per window and substep.
     damping: air drag on world velocities, 1/s (velocity decays as exp(-damping t)).
     internal_damping: damping of each vertex's velocity relative to its parent, 1/s (damps
         bending oscillation without slowing rigid motion).
@@ -39,12 +43,12 @@ class SimConfig:
     collision_margin: hair vertices are kept this far outside the body surface (metres), about a
         hair wisp's radius.
     max_velocity: speed clamp in m/s; a guard against explosions under extreme input.
-    strict_length: after the XPBD iterations, restore each segment's exact rest length from root
-        to tip (follow-the-leader). The residual after XPBD is small, so the root bias of
-        follow-the-leader stays negligible, and lengths hold to float precision at every frame.
+    strict_length: after each substep, restore every segment's rest length from root to tip
+        (positions only: a post-stabilisation that injects no energy; the direct stretch solve leaves
+        a residual of ~0.1-1 %, this removes it), so lengths hold to float precision at every frame.
     settle_frames: frames of still head used by :meth:`HairSimulator.settle`.
     settle_damping: air drag during settling (1/s; high, to reach rest quickly).
-    settle_tolerance: settling stops early when no vertex moved more than this (metres) in a frame.
+    settle_tolerance: settling stops early when 99% of the vertices moved less than this (metres) in a frame.
     """
 
     fps: float = 30.0
@@ -53,15 +57,17 @@ class SimConfig:
     gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
     stretch_compliance: float = 0.0
     bend_stiffness: float = 2e-3
+    shape_window: int = 4
+    rotation_iterations: int = 1
     damping: float = 0.8
     internal_damping: float = 6.0
     friction: float = 0.3
     collision_margin: float = 0.002
     max_velocity: float = 25.0
     strict_length: bool = True
-    settle_frames: int = 150
+    settle_frames: int = 200
     settle_damping: float = 8.0
-    settle_tolerance: float = 2e-5
+    settle_tolerance: float = 1e-4
     extra: dict = field(default_factory=dict)  # free-form notes saved with the config
 
     def __post_init__(self) -> None:
@@ -90,6 +96,10 @@ class SimConfig:
             bad(f"bend_stiffness must be finite and >= 0 (0 disables bending), got {self.bend_stiffness}")
         if not (np.isfinite(self.max_velocity) and self.max_velocity > 0):
             bad(f"max_velocity must be positive, got {self.max_velocity}")
+        if not (3 <= int(self.shape_window) <= 16):
+            bad(f"shape_window must be in [3, 16], got {self.shape_window}")
+        if not (1 <= int(self.rotation_iterations) <= 20):
+            bad(f"rotation_iterations must be in [1, 20], got {self.rotation_iterations}")
         if int(self.settle_frames) < 0:
             bad("settle_frames must be >= 0")
 

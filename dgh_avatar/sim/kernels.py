@@ -66,10 +66,30 @@ def _extract_rotation(A, qs, p, j, iters, Q):
 
 
 @numba.njit(cache=True, inline="always")
-def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv):
+def _lower_bound(vol, lo, inv, p0, p1, p2):
+    """Cheap lower bound of the extrapolated trilinear SDF: the nearest voxel value, plus the
+    distance outside the grid, minus a voxel diagonal (sampled SDF values are 1-Lipschitz)."""
+    rx, ry, rz = vol.shape
+    u = (p0 - lo[0]) * inv[0]
+    v = (p1 - lo[1]) * inv[1]
+    w = (p2 - lo[2]) * inv[2]
+    ou = max(0.0, -u, u - (rx - 1)) / inv[0]
+    ov = max(0.0, -v, v - (ry - 1)) / inv[1]
+    ow = max(0.0, -w, w - (rz - 1)) / inv[2]
+    i = min(max(int(u + 0.5), 0), rx - 1)
+    j = min(max(int(v + 0.5), 0), ry - 1)
+    k = min(max(int(w + 0.5), 0), rz - 1)
+    diag = np.sqrt(1.0 / (inv[0] * inv[0]) + 1.0 / (inv[1] * inv[1]) + 1.0 / (inv[2] * inv[2]))
+    return vol[i, j, k] + np.sqrt(ou * ou + ov * ov + ow * ow) - diag
+
+
+@numba.njit(cache=True, inline="always")
+def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, cutoff):
     """Posed body SDF = min(head part in the head frame, torso in the world).
 
-    Returns (sdf, nx, ny, nz, part) with the world-space unit normal; part 0 = head, 1 = torso, -1 none."""
+    Returns (sdf, nx, ny, nz, part) with the world-space unit normal; part 0 = head, 1 = torso, -1 none.
+    Parts whose cheap lower bound exceeds ``cutoff`` are skipped (the result is then only known to be
+    above ``cutoff``: enough for collision tests; pass inf for exact values)."""
     best = 1e30
     nx, ny, nz = 0.0, 1.0, 0.0
     part = -1
@@ -79,19 +99,21 @@ def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo,
         h0 = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
         h1 = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
         h2 = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
-        val, gx, gy, gz = _trilinear_one(hvol, hlo, hinv, h0, h1, h2, True)
-        if val < best:
-            best = val
-            nx = R[0, 0] * gx + R[0, 1] * gy + R[0, 2] * gz
-            ny = R[1, 0] * gx + R[1, 1] * gy + R[1, 2] * gz
-            nz = R[2, 0] * gx + R[2, 1] * gy + R[2, 2] * gz
-            part = 0
+        if _lower_bound(hvol, hlo, hinv, h0, h1, h2) <= cutoff:
+            val, gx, gy, gz = _trilinear_one(hvol, hlo, hinv, h0, h1, h2, True)
+            if val < best:
+                best = val
+                nx = R[0, 0] * gx + R[0, 1] * gy + R[0, 2] * gz
+                ny = R[1, 0] * gx + R[1, 1] * gy + R[1, 2] * gz
+                nz = R[2, 0] * gx + R[2, 1] * gy + R[2, 2] * gz
+                part = 0
     if has_torso:
-        val, gx, gy, gz = _trilinear_one(tvol, tlo, tinv, x0, x1, x2, True)
-        if val < best:
-            best = val
-            nx, ny, nz = gx, gy, gz
-            part = 1
+        if _lower_bound(tvol, tlo, tinv, x0, x1, x2) <= cutoff:
+            val, gx, gy, gz = _trilinear_one(tvol, tlo, tinv, x0, x1, x2, True)
+            if val < best:
+                best = val
+                nx, ny, nz = gx, gy, gz
+                part = 1
     n = np.sqrt(nx * nx + ny * ny + nz * nz)
     if n > _EPS:
         nx /= n
@@ -273,7 +295,7 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
             hit[i] = False
             if has_head or has_torso:
                 sdf, nx, ny, nz, part = _body_sdf(x[p, i, 0], x[p, i, 1], x[p, i, 2], R, T, has_head, hvol,
-                                                  hlo, hinv, has_torso, tvol, tlo, tinv)
+                                                  hlo, hinv, has_torso, tvol, tlo, tinv, margin)
                 if sdf < margin:
                     pen = margin - sdf
                     hit[i] = True

@@ -5,23 +5,32 @@ Model (per strand, all substeps of a frame in one numba thread):
 1. **Kinematic root.** The root and the vertex after it follow the head transform interpolated
    within the frame (slerp of the rotation, linear translation), which clamps the root tangent.
 2. **Prediction** with gravity and a speed clamp (``max_velocity``).
-3. **Constraints**, Gauss-Seidel from root to tip:
-   *stretch* ``C = |x_b - x_a| - L`` (compliance ``stretch_compliance``, default 0) and *bending*
-   as a vector constraint ``C = (x_b - x_a) - F_{k-1} e_k``: edge ``k`` should equal its rest
-   vector ``e_k`` expressed in the frame ``F_{k-1}`` of the previous edge, where the frames are
-   carried from the head (edge 0 is rigid with it) along the strand by parallel transport
-   (a discrete Bishop frame; the rest-local vectors come from the same transport on the canonical
-   strand). This keeps the full rest shape, including the handedness of curls and waves, and is
-   covariant under rigid motion. It is a discrete elastic rod whose twist is relaxed (the material
-   frame is the twist-free Bishop frame), which is what a rod with a clamped root and a free tip
-   reaches quasi-statically. Compliance per edge ``L^3 / bend_stiffness`` (bending energy
-   ``EI / (2 L) |dd|^2`` with masses per unit linear density), so the result does not depend on
-   the vertex count.
-4. **Exact lengths and collision.** A root-to-tip pass restores every rest length exactly (the
-   XPBD residual is small, so this follow-the-leader step barely biases the dynamics) and pushes
-   vertices out of the posed body SDF to ``collision_margin`` along its gradient, with Coulomb
-   friction on the motion relative to the (moving) body surface.
-5. **Velocities** ``(x - x_prev) / h``, internal damping (relative to the parent vertex), air drag.
+3. **Shape (bending + torsion)**: chain shape matching (Rungjiratananon et al. 2012, made for curly
+   hairstyles) as XPBD constraints. Overlapping windows of ``shape_window`` consecutive vertices
+   (default 4, i.e. three segments: enough to fix curvature *and* torsion, so a curl keeps its
+   handedness) are pulled towards their rest shape moved by the window's best-fit rigid motion;
+   the rotation comes from Mueller et al. 2016's iteration, warm-started from the previous substep.
+   Because that rotation minimises the window's misfit, the pull is the gradient of a genuine
+   elastic energy (envelope theorem), which makes the model stable for any rest shape.
+   *Why not rest edges in a frame transported from the root?* We built that first (discrete Bishop
+   frames, and a local minimal-rotation variant): the frame's dependence on upstream positions is
+   not in the constraint gradient, so the forces are not conservative, and curly strands gained
+   energy (a 24-vertex curl never came to rest); straight strands were fine.
+   Compliance per window ``SHAPE_CALIBRATION * (W - 2) * L^4 / bend_stiffness`` (L the mean segment
+   length). Caveat (as any Gauss-Seidel PBD): with one iteration per substep, global bending of
+   long strands converges slowly, so long strands come out softer than ``bend_stiffness`` says
+   (a clamped 10 cm, 24-vertex strand sags ~40x the beam-theory value; more iterations or
+   substeps make it stiffer); local shape (curls, waves) is held well.
+4. **Stretch**: every segment length at once, one Newton step of the tridiagonal system
+   ``(J W J^T + alpha) dlambda = -C`` per iteration (a direct solver, as Deul et al. 2018 do for
+   rods): no Gauss-Seidel stretch residual, no root bias.
+5. **Collision** with the posed body SDF (head part in the head frame, torso in the world; see
+   :mod:`dgh_avatar.sim.collider`): vertices are pushed out to ``collision_margin`` along the SDF
+   gradient, with Coulomb friction on the motion relative to the moving body surface.
+6. **Velocities** ``(x - x_prev) / h``, internal damping (relative to the parent vertex), air drag.
+7. **Length post-stabilisation** (``strict_length``): every rest length restored from root to tip
+   (positions only, velocities untouched, so no energy is injected; moves stay on the free side of
+   this substep's contact planes). Lengths then hold to float precision at every frame.
 
 Everything is deterministic: no random numbers, one thread per strand, fixed operation order.
 """
@@ -43,6 +52,7 @@ from .config import SimConfig, SimulationError
 from .kernels import step_frame
 
 SEQUENCE_FORMAT = "dgh-sequence/1"
+SHAPE_CALIBRATION = 0.15
 
 
 @dataclass
@@ -183,6 +193,7 @@ class HairSimulator:
         self._alpha_cache: tuple[float, np.ndarray] | None = None
         self.x = np.empty_like(self.rest)
         self.v = np.zeros_like(self.rest)
+        self.qs = np.zeros((S, V - self.window + 1, 4))
         self.pose = HeadPose.identity(self.pivot)
         self.settled: np.ndarray | None = None
         self.reset()
@@ -210,17 +221,23 @@ class HairSimulator:
             raise SimulationError(f"reset: settled points {list(start.shape)} do not match the groom {list(self.rest.shape)}")
         self.x = np.ascontiguousarray(pose.apply(start).astype(np.float64))
         self.v = np.zeros_like(self.x)
+        self.qs[:] = Rotation.from_matrix(pose.rotation).as_quat(scalar_first=True)
         self.pose = pose
 
-    def _alpha_bend(self, h: float) -> np.ndarray:
+    def _alpha_shape(self, h: float) -> np.ndarray:
+        """Per-strand shape compliance over h^2 (-1 disables). A window of W vertices resists bending
+        like a rod of stiffness B = EI / rho when alpha = SHAPE_CALIBRATION * (W - 2) * L^4 / B
+        (L the mean segment length); the constant is fitted on the small-deflection cantilever
+        (see tests/test_sim.py::test_cantilever_matches_beam_theory)."""
         B = self.config.bend_stiffness
-        if self._alpha_cache is not None and self._alpha_cache[0] == (h, B):
+        key = (h, B)
+        if self._alpha_cache is not None and self._alpha_cache[0] == key:
             return self._alpha_cache[1]
-        if B <= 0:
-            a = np.full_like(self.rest_len, -1.0)  # disabled
+        if B <= 0 or self.window < 3:
+            a = np.full(self.num_strands, -1.0)
         else:
-            a = self.rest_len ** 3 / B / (h * h)
-        self._alpha_cache = ((h, B), np.ascontiguousarray(a))
+            a = SHAPE_CALIBRATION * (self.window - 2) * self.mean_seg ** 4 / B / (h * h)
+        self._alpha_cache = (key, np.ascontiguousarray(a))
         return self._alpha_cache[1]
 
     # ------------------------------------------------------------------ stepping
@@ -240,8 +257,8 @@ class HairSimulator:
         cargs = self.collider.kernel_args() if self.collider is not None else (
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3),
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3))
-        step_frame(self.x, self.v, self.anchors, self.rest_dir, self.rest_len, self.inv_mass,
-                   self._alpha_bend(h), Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
+        step_frame(self.x, self.v, self.qs, self.anchors, self.rest, self.rest_len, self.inv_mass, self.sm_mass,
+                   self._alpha_shape(h), self.window, int(cfg.rotation_iterations), Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
                    float(cfg.stretch_compliance) / (h * h), int(cfg.iterations), air, internal,
                    float(cfg.max_velocity), float(cfg.friction), float(cfg.collision_margin),
                    bool(cfg.strict_length), *cargs, status)
@@ -257,7 +274,7 @@ class HairSimulator:
         """Let the canonical (gravity-free) groom hang under gravity with the head still.
 
         Runs up to ``frames`` (default ``config.settle_frames``) with the strong ``settle_damping``,
-        stopping early once no vertex moves more than ``tolerance`` metres per frame. Stores and
+        stopping early once 99% of the vertices move less than ``tolerance`` metres per frame. Stores and
         returns the settled shape in the head's canonical frame [S, V, 3] float32; later
         :meth:`reset` calls start from it."""
         cfg = self.config
@@ -275,7 +292,8 @@ class HairSimulator:
             before = self.x.copy()
             self.step(pose, damping=cfg.settle_damping)
             self.settle_frames_used += 1
-            if np.abs(self.x - before).max() < tol:
+            # robust stop: a few tips sliding on the shoulders must not keep the whole groom settling
+            if np.percentile(np.linalg.norm(self.x - before, axis=-1), 99) < tol:
                 break
         R, T = _pose_rt(pose)
         head_frame = (self.x - T) @ R  # R^T (x - T)

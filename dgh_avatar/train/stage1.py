@@ -297,6 +297,20 @@ def data_scales(data: Stage1Data, seed: int = 0, max_frames: int = 64) -> dict[s
     return {"displacement_scale": max(d, 1e-4), "flow_scale": max(f, 1e-5)}
 
 
+def residual_scales(data: Stage1Data, coarse, vm: "VolumeMaker", seed: int = 0, max_frames: int = 16) -> dict[str, float]:
+    """RMS of ``C^t - P^{t-1}`` (anchor offsets) and ``P^t - C^t`` (what the fine stage corrects), with C the coarse model."""
+    rng = np.random.default_rng(seed + 7)
+    frames = [(i, t) for i, s in enumerate(data.sequences) for t in range(1, len(s))]
+    pick = [frames[j] for j in rng.choice(len(frames), min(max_frames, len(frames)), replace=False)]
+    a, r = [], []
+    for i, t in pick:
+        s = data.sequences[i]
+        c = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(s.pose(t)), s.pose(t))
+        a.append(np.mean(np.sum((c - s.positions[t - 1].reshape(-1, 3)) ** 2, -1)))
+        r.append(np.mean(np.sum((s.positions[t].reshape(-1, 3) - c) ** 2, -1)))
+    return {"anchor_scale": max(math.sqrt(float(np.mean(a))), 1e-5), "residual_scale": max(math.sqrt(float(np.mean(r))), 1e-5)}
+
+
 # ---------------------------------------------------------------------- batches
 def _pick_frames(data: Stage1Data, rng: np.random.Generator, n: int, min_t: int) -> list[tuple[int, int]]:
     lens = np.array([max(len(s) - min_t, 0) for s in data.sequences])
@@ -549,7 +563,13 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         scales = {"displacement_scale": ck["meta"].get("displacement_scale"), "flow_scale": ck["meta"].get("flow_scale")}
         step0 = int(ck["step"])
     else:
-        grid = data_grid(data, cfg.volume.resolution, cfg.volume.padding, seed=seed)
+        if coarse is not None:  # the anchors come from the coarse model: share its grid exactly
+            if coarse.resolution != (cfg.volume.resolution,) * 3:
+                raise CheckpointError(f"{coarse_checkpoint}: coarse volumes are {coarse.resolution[0]}^3, this fine config "
+                                      f"uses {cfg.volume.resolution}^3; train both stages with the same preset")
+            grid = coarse.grid
+        else:
+            grid = data_grid(data, cfg.volume.resolution, cfg.volume.padding)
         scales = data_scales(data, seed=seed)
         if kind == "coarse":
             from ..models.coarse import CoarseModel
@@ -558,8 +578,11 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         else:
             from ..models.fine import FineModel
 
-            anchor_scale = scales["flow_scale"] if cfg.anchor == "coarse" else scales["displacement_scale"] + scales["flow_scale"]
-            model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale)
+            if cfg.anchor == "coarse":
+                scales.update(residual_scales(data, coarse, VolumeMaker(grid, data.body, cfg.volume.truncation_voxels), seed))
+            anchor_scale = scales.get("anchor_scale", scales["displacement_scale"] + scales["flow_scale"])
+            output_scale = scales.get("residual_scale", scales["displacement_scale"]) if cfg.anchor_residual else scales["flow_scale"]
+            model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale, output_scale)
         step0 = 0
     model.train()
     vm = VolumeMaker(grid, data.body, cfg.volume.truncation_voxels)

@@ -1,0 +1,592 @@
+"""Geometry dataset: simulated hair sequences for Stage I (the paper's XPBD training data).
+
+Layout of a dataset folder::
+
+    manifest.json            format, config, seeds, split, groom/body hashes, versions, per-sequence status
+    canonical.npz            canonical groom [S, V, 3] (gravity-free, head frame), settled groom [S, V, 3],
+                             body mesh (vertices, faces, head_weights, pivot) and the collider's SDF grids
+    sequences/seq_00000.npz  one shard per sequence (see :class:`GeometrySequence`)
+
+Convention:
+    Every sequence starts from the settled groom placed at the first head pose, at rest; frame 0 is
+    that state. ``positions [T, S, V, 3]`` float32 world metres; head pose per frame as axis-angle
+    ``rotvecs [T, 3]`` (radians), ``translations [T, 3]`` and ``pivot [3]`` (a head point x moves to
+    ``R (x - pivot) + pivot + t``); ``head_matrices [T, 4, 4]`` the same as 4x4 transforms of the
+    head part of the body; ``torso_matrices [T, 4, 4]`` (identity: the torso is static).
+    The rigid baseline (the paper's lower bound: the canonical groom rigidly attached to the head)
+    is not stored; :meth:`GeometryDataset.rigid` computes it.
+
+Writing is resumable: shards are written atomically (a killed run leaves no half shard), a rerun with
+the same settings skips finished shards and does the rest; different settings are refused.
+Sequences can be simulated by several processes (``workers``; spawn-safe).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Literal, NamedTuple
+
+import numpy as np
+
+from ..groom import Groom
+from ..motion import HeadMotion, random_motion
+from ..sim.config import SimConfig
+
+FORMAT = "dgh-geometry-dataset/1"
+Split = Literal["train", "test", "all"]
+
+
+class GeometryDatasetError(ValueError):
+    """A geometry dataset folder or shard is missing, inconsistent or was written with other settings."""
+
+
+# ---------------------------------------------------------------------- configuration
+@dataclass
+class GeometryDatasetConfig:
+    """What a geometry dataset contains. Saved in ``manifest.json``; a resumed run must match it.
+
+    style: toy groom style (``dgh_avatar.toy.make_groom``) when no groom file is given.
+    num_strands: strands of the toy groom; for a groom file, an upper bound (evenly spaced guide
+        strands are kept when the file has more). num_vertices: vertices per strand (resampled).
+    num_sequences x frames at fps: the motion sequences (paper: 100 x 100 at 30 fps).
+    test_fraction: share of sequences in the test split (paper: 10 of 100), drawn with ``seed``.
+    motion_amplitude: scale of the random head-motion ranges (``dgh_avatar.motion.MotionRanges``).
+    voxel_size: collider SDF voxel size of the head part (the torso's is 1.5x).
+    """
+
+    preset: str = "toy"
+    style: str = "straight"
+    num_strands: int = 300
+    num_vertices: int = 16
+    num_sequences: int = 4
+    frames: int = 30
+    fps: float = 30.0
+    seed: int = 0
+    test_fraction: float = 0.1
+    motion_amplitude: float = 1.0
+    voxel_size: float = 0.006
+    groom_path: str | None = None
+    body_path: str | None = None
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.sim, dict):
+            self.sim = SimConfig.from_dict(self.sim)
+        if self.num_sequences < 1 or self.frames < 1 or self.num_strands < 1 or self.num_vertices < 2:
+            raise GeometryDatasetError("num_sequences, frames, num_strands must be >= 1 and num_vertices >= 2")
+        if not 0.0 <= self.test_fraction < 1.0:
+            raise GeometryDatasetError(f"test_fraction must be in [0, 1), got {self.test_fraction}")
+        if not (self.fps > 0 and self.voxel_size > 0):
+            raise GeometryDatasetError("fps and voxel_size must be positive")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["sim"] = self.sim.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GeometryDatasetConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise GeometryDatasetError(f"unknown dataset settings {sorted(unknown)}")
+        return cls(**d)
+
+
+PRESETS: dict[str, dict] = {
+    # tests and quick looks: seconds
+    "toy": dict(num_strands=300, num_vertices=16, num_sequences=4, frames=30, voxel_size=0.006),
+    # the shipped checkpoint's data: ~2k guide strands x 24 (DESIGN.md presets); 100 x 100 as the paper
+    "cpu": dict(num_strands=2000, num_vertices=24, num_sequences=100, frames=100, voxel_size=0.004),
+    # the paper's scale (GPU users; the simulator still runs on CPU: hours)
+    "paper": dict(num_strands=150000, num_vertices=24, num_sequences=100, frames=100, voxel_size=0.004),
+}
+
+
+def preset_config(name: str = "toy", **overrides) -> GeometryDatasetConfig:
+    """A preset with overrides (``None`` values are ignored)."""
+    if name not in PRESETS:
+        raise GeometryDatasetError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    kw = dict(PRESETS[name], preset=name)
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    return GeometryDatasetConfig(**kw)
+
+
+def split_sequences(num_sequences: int, test_fraction: float, seed: int) -> dict[str, list[int]]:
+    """Deterministic train/test split (a permutation drawn with ``seed``)."""
+    n_test = int(round(num_sequences * test_fraction))
+    if test_fraction > 0 and num_sequences > 1:
+        n_test = max(1, n_test)
+    n_test = min(n_test, num_sequences - 1) if num_sequences > 1 else 0
+    perm = np.random.default_rng([seed, 7919]).permutation(num_sequences)
+    test = sorted(int(i) for i in perm[:n_test])
+    train = sorted(int(i) for i in perm[n_test:])
+    return {"train": train, "test": test}
+
+
+def sequence_seed(seed: int, index: int) -> int:
+    """Motion seed of sequence ``index`` (independent streams per sequence)."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def shard_name(index: int) -> str:
+    return f"sequences/seq_{index:05d}.npz"
+
+
+# ---------------------------------------------------------------------- small helpers
+def _hash_arrays(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _versions() -> dict:
+    import numba
+    import scipy
+
+    from .. import __version__
+
+    return {"dgh_avatar": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "numba": numba.__version__}
+
+
+def npz_array_header(path: str | os.PathLike, name: str) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype of array ``name`` in an npz, read from its header only (no data)."""
+    with zipfile.ZipFile(path) as zf:
+        with zf.open(name + ".npy") as f:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+            else:
+                shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+    return tuple(shape), dtype
+
+
+def _write_json_atomic(path: Path, obj: dict) -> None:
+    from ..io_utils import atomic_write
+
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False))
+
+
+def _load_groom(cfg: GeometryDatasetConfig, groom: Groom | None) -> Groom:
+    if groom is None and cfg.groom_path:
+        from dgh_avatar.adapters.strands import read_strands  # lazy: adapters may import dgh_avatar
+
+        groom = read_strands(cfg.groom_path)
+    if groom is None:
+        from ..toy import make_groom
+
+        return make_groom(cfg.style, cfg.num_strands, cfg.num_vertices, seed=cfg.seed)
+    if groom.num_strands > cfg.num_strands:
+        groom = groom.select(np.linspace(0, groom.num_strands - 1, cfg.num_strands).round().astype(int))
+    if not groom.is_uniform or groom.vertex_counts[0] != cfg.num_vertices:
+        groom = groom.resample(cfg.num_vertices)
+    return groom
+
+
+def _load_body(cfg: GeometryDatasetConfig, body=None):
+    if body is not None:
+        return body
+    if cfg.body_path:
+        from ..body import BodyModel
+
+        return BodyModel.load(cfg.body_path)
+    from ..toy import toy_body
+
+    return toy_body()
+
+
+# ---------------------------------------------------------------------- worker (spawn-safe)
+_WORKER: dict = {}
+
+
+def _worker_init(root: str, threads: int) -> None:
+    if threads > 0:
+        import numba
+
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    _WORKER.clear()
+    _WORKER.update(_build_simulator(Path(root)))
+
+
+def _build_simulator(root: Path) -> dict:
+    from ..sim import BodyCollider, HairSimulator
+
+    manifest = json.loads((root / "manifest.json").read_text())
+    cfg = GeometryDatasetConfig.from_dict(manifest["config"])
+    with np.load(root / "canonical.npz", allow_pickle=False) as z:
+        canonical = z["canonical"]
+        settled = z["settled"]
+        collider = BodyCollider.from_arrays(z)
+    sim = HairSimulator(canonical, collider, cfg.sim)
+    sim.settled = settled
+    return {"root": root, "cfg": cfg, "sim": sim, "manifest": manifest}
+
+
+def _simulate_one(index: int) -> dict:
+    """Simulate sequence ``index`` and write its shard atomically (runs in a worker or in-process)."""
+    from ..io_utils import atomic_write
+
+    w = _WORKER
+    cfg: GeometryDatasetConfig = w["cfg"]
+    sim = w["sim"]
+    seed = sequence_seed(cfg.seed, index)
+    motion = random_motion(cfg.frames, cfg.fps, seed=seed, pivot=sim.pivot, amplitude=cfg.motion_amplitude)
+    res = sim.simulate(motion, progress=False)
+    split = "test" if index in set(w["manifest"]["split"]["test"]) else "train"
+    arrays = res.to_arrays()
+    arrays.update(seq_id=np.int64(index), seed=np.int64(seed), split=np.asarray(split))
+    path = w["root"] / shard_name(index)
+    with atomic_write(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    P = res.positions
+    L = np.linalg.norm(np.diff(P, axis=2), axis=-1)
+    rest = sim.rest_len[None].astype(np.float32)
+    len_err = float(np.max(np.abs(L - rest) / np.maximum(rest, 1e-9))) if P.shape[2] > 1 else 0.0
+    return {"id": index, "seconds": res.seconds, "max_length_error": len_err}
+
+
+# ---------------------------------------------------------------------- writer
+def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig | None = None,
+                           groom: Groom | None = None, body=None, workers: int = 1, resume: bool = True,
+                           progress: bool = True) -> dict:
+    """Simulate ``config.num_sequences`` sequences into ``out`` (see the module docstring).
+
+    groom: a :class:`Groom` (default: ``config.groom_path`` or the toy ``config.style`` groom).
+    body: a :class:`~dgh_avatar.body.BodyModel` (default: ``config.body_path`` or the toy body).
+    resume: continue a dataset with the same settings (finished shards are kept); ``False`` starts
+        over (removes the old shards). Returns a summary dict (also what ``--json`` reports).
+    """
+    from ..sim import BodyCollider, HairSimulator
+
+    t_start = time.perf_counter()
+    cfg = config or preset_config("toy")
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "sequences").mkdir(exist_ok=True)
+    mpath, cpath = root / "manifest.json", root / "canonical.npz"
+    for stale in list(root.glob(".*.tmp*")) + list((root / "sequences").glob(".*.tmp*")):
+        stale.unlink()  # leftovers of a killed writer (atomic_write temporaries)
+
+    groom = _load_groom(cfg, groom)
+    body = _load_body(cfg, body)
+    groom_hash = groom.content_hash()
+    body_hash = _hash_arrays(np.asarray(body.vertices, np.float32), np.asarray(body.faces, np.int64),
+                             np.asarray(body.head_weights, np.float32))
+    fingerprint = _hash_arrays(np.frombuffer(json.dumps(cfg.to_dict(), sort_keys=True).encode(), np.uint8),
+                               np.frombuffer((groom_hash + body_hash).encode(), np.uint8))
+
+    old = None
+    if mpath.exists():
+        try:
+            old = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            raise GeometryDatasetError(f"{mpath}: unreadable manifest ({e}); remove the folder or use another --out")
+        if resume and old.get("fingerprint") != fingerprint:
+            raise GeometryDatasetError(
+                f"{mpath}: this folder holds a dataset with other settings (config, groom or body differ); "
+                "use another --out, or --no-resume to overwrite it")
+    if not resume:
+        for f in (root / "sequences").glob("seq_*.npz"):
+            f.unlink()
+        for f in (mpath, cpath):
+            if f.exists():
+                f.unlink()
+        old = None
+
+    split = split_sequences(cfg.num_sequences, cfg.test_fraction, cfg.seed)
+    seeds = [sequence_seed(cfg.seed, i) for i in range(cfg.num_sequences)]
+
+    # canonical state: settle once (or reuse the settled groom of the run being resumed)
+    t0 = time.perf_counter()
+    settle_seconds = 0.0
+    if cpath.exists() and old is not None:
+        with np.load(cpath, allow_pickle=False) as z:
+            settled = z["settled"]
+        settle_info = old.get("settle", {})
+    else:
+        collider = BodyCollider.from_body(body, voxel_size=cfg.voxel_size)
+        collider_seconds = time.perf_counter() - t0
+        sim = HairSimulator(groom, collider, cfg.sim)
+        t1 = time.perf_counter()
+        settled = sim.settle(progress=progress)
+        settle_seconds = time.perf_counter() - t1
+        settle_info = {"frames": int(sim.settle_frames_used), "seconds": settle_seconds,
+                       "collider_seconds": collider_seconds}
+        from ..io_utils import atomic_write
+
+        arrays = dict(canonical=groom.points.astype(np.float32), settled=settled.astype(np.float32),
+                      colors=groom.colors, thickness=groom.thickness,
+                      body_vertices=np.asarray(body.vertices, np.float32), body_faces=np.asarray(body.faces, np.int32),
+                      body_head_weights=np.asarray(body.head_weights, np.float32),
+                      body_pivot=np.asarray(body.pivot, np.float64), **collider.to_arrays())
+        with atomic_write(cpath) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+
+    manifest = {
+        "format": FORMAT,
+        "config": cfg.to_dict(),
+        "fingerprint": fingerprint,
+        "groom": {"hash": groom_hash, "name": groom.name, "num_strands": int(groom.num_strands),
+                  "num_vertices": int(cfg.num_vertices), "bbox_diagonal": float(groom.bbox_diagonal())},
+        "body": {"hash": body_hash, "name": getattr(body, "name", "body"), "pivot": np.asarray(body.pivot).tolist()},
+        "split": split,
+        "sequences": [{"id": i, "file": shard_name(i), "seed": seeds[i],
+                       "split": "test" if i in set(split["test"]) else "train"} for i in range(cfg.num_sequences)],
+        "shapes": {"positions": [cfg.frames, int(groom.num_strands), int(cfg.num_vertices), 3]},
+        "settle": settle_info,
+        "versions": _versions(),
+        "created": (old or {}).get("created", time.strftime("%Y-%m-%dT%H:%M:%S")),
+        "complete": False,
+    }
+    _write_json_atomic(mpath, manifest)
+
+    expect = tuple(manifest["shapes"]["positions"])
+    done, todo = [], []
+    for i in range(cfg.num_sequences):
+        p = root / shard_name(i)
+        ok = False
+        if p.exists():
+            try:
+                shape, dtype = npz_array_header(p, "positions")
+                ok = shape == expect and dtype == np.float32
+            except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+                ok = False
+            if not ok:
+                p.unlink()  # damaged or foreign: redo it
+        (done if ok else todo).append(i)
+
+    stats: list[dict] = []
+    t_sim = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.num_sequences, initial=len(done), desc="geometry dataset", unit="seq")
+    try:
+        if todo and workers <= 1:
+            _WORKER.clear()
+            _WORKER.update(_build_simulator(root))
+            for i in todo:
+                stats.append(_simulate_one(i))
+                if bar is not None:
+                    bar.update(1)
+        elif todo:
+            import multiprocessing as mp
+
+            threads = max(1, (os.cpu_count() or 1) // workers)
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(str(root), threads)) as pool:
+                for st in pool.imap_unordered(_simulate_one, todo):
+                    stats.append(st)
+                    if bar is not None:
+                        bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    sim_seconds = time.perf_counter() - t_sim
+
+    by_id = {st["id"]: st for st in stats}
+    for entry in manifest["sequences"]:
+        st = by_id.get(entry["id"])
+        if st is not None:
+            entry["seconds"] = st["seconds"]
+    manifest["complete"] = True
+    _write_json_atomic(mpath, manifest)
+    frames_done = len(todo) * max(cfg.frames - 1, 0)
+    return {
+        "root": str(root),
+        "preset": cfg.preset,
+        "sequences": cfg.num_sequences,
+        "written": len(todo),
+        "skipped": len(done),
+        "frames": cfg.frames,
+        "strands": int(groom.num_strands),
+        "vertices": int(cfg.num_vertices),
+        "workers": int(workers),
+        "settle_seconds": settle_seconds,
+        "simulate_seconds": sim_seconds,
+        "simulated_frames_per_second": (frames_done / sim_seconds) if frames_done and sim_seconds > 0 else None,
+        "max_length_error": max((st["max_length_error"] for st in stats), default=None),
+        "seconds": time.perf_counter() - t_start,
+    }
+
+
+# ---------------------------------------------------------------------- reader
+class GeometrySequence(NamedTuple):
+    seq_id: int
+    split: str
+    seed: int
+    positions: np.ndarray  # [T, S, V, 3] float32
+    rotvecs: np.ndarray  # [T, 3]
+    translations: np.ndarray  # [T, 3]
+    pivot: np.ndarray  # [3]
+    fps: float
+    head_matrices: np.ndarray  # [T, 4, 4]
+    torso_matrices: np.ndarray  # [T, 4, 4]
+
+    def motion(self) -> HeadMotion:
+        return HeadMotion(self.rotvecs, self.translations, self.pivot, self.fps)
+
+
+class GeometryDataset:
+    """Reader of a geometry dataset folder (see the module docstring); validates as it goes and
+    names the offending file in every error.
+
+    ``sequences(split)`` lists ids; ``load(id)`` returns a :class:`GeometrySequence`;
+    ``rigid(id)`` the rigid baseline; ``canonical`` / ``settled`` the groom ``[S, V, 3]``.
+    """
+
+    def __init__(self, root: str | os.PathLike, check_shards: bool = True) -> None:
+        self.root = Path(root)
+        mpath = self.root / "manifest.json"
+        if not mpath.exists():
+            raise GeometryDatasetError(f"{mpath}: no manifest; not a geometry dataset folder")
+        try:
+            self.manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            raise GeometryDatasetError(f"{mpath}: unreadable manifest: {e}") from e
+        if self.manifest.get("format") != FORMAT:
+            raise GeometryDatasetError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
+        for key in ("config", "split", "sequences", "shapes"):
+            if key not in self.manifest:
+                raise GeometryDatasetError(f"{mpath}: manifest lacks {key!r}")
+        self.config = GeometryDatasetConfig.from_dict(self.manifest["config"])
+        self.shape = tuple(self.manifest["shapes"]["positions"])
+        cpath = self.root / "canonical.npz"
+        if not cpath.exists():
+            raise GeometryDatasetError(f"{cpath}: missing (the dataset was never settled; rerun the writer)")
+        try:
+            with np.load(cpath, allow_pickle=False) as z:
+                self.canonical = z["canonical"]
+                self.settled = z["settled"]
+                self._canonical_arrays = {k: z[k] for k in z.files if k not in ("canonical", "settled")}
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+            raise GeometryDatasetError(f"{cpath}: cannot read: {e}") from e
+        if self.canonical.shape != self.shape[1:] or self.settled.shape != self.shape[1:]:
+            raise GeometryDatasetError(f"{cpath}: groom {list(self.canonical.shape)} / settled "
+                                       f"{list(self.settled.shape)} do not match the manifest {list(self.shape[1:])}")
+        self._entries = {int(e["id"]): e for e in self.manifest["sequences"]}
+        if check_shards:
+            missing = [e["file"] for e in self._entries.values() if not (self.root / e["file"]).exists()]
+            if missing:
+                raise GeometryDatasetError(
+                    f"{self.root / missing[0]}: missing shard ({len(missing)} of {len(self._entries)} missing; "
+                    "the dataset is incomplete: rerun `dgh dataset geometry` with the same --out to resume)")
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __iter__(self) -> Iterator[GeometrySequence]:
+        for i in self.sequences("all"):
+            yield self.load(i)
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.manifest.get("complete"))
+
+    def sequences(self, split: Split = "all") -> list[int]:
+        if split == "all":
+            return sorted(self._entries)
+        if split not in ("train", "test"):
+            raise GeometryDatasetError(f"split must be 'train', 'test' or 'all', got {split!r}")
+        return list(self.manifest["split"][split])
+
+    def path(self, seq_id: int) -> Path:
+        if int(seq_id) not in self._entries:
+            raise GeometryDatasetError(f"{self.root}: no sequence {seq_id} (has {len(self)})")
+        return self.root / self._entries[int(seq_id)]["file"]
+
+    def load(self, seq_id: int) -> GeometrySequence:
+        path = self.path(seq_id)
+        if not path.exists():
+            raise GeometryDatasetError(f"{path}: missing shard (rerun the writer with the same --out to resume)")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                need = ("positions", "rotvecs", "translations", "pivot", "fps", "head_matrices")
+                missing = [k for k in need if k not in z]
+                if missing:
+                    raise GeometryDatasetError(f"{path}: shard lacks {missing}")
+                arr = {k: z[k] for k in z.files if k != "sim_config"}
+        except GeometryDatasetError:
+            raise
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as e:
+            raise GeometryDatasetError(f"{path}: damaged shard ({e}); delete it and rerun the writer to redo it") from e
+        pos = arr["positions"]
+        if pos.shape != self.shape or pos.dtype != np.float32:
+            raise GeometryDatasetError(f"{path}: positions {list(pos.shape)} {pos.dtype}, manifest says "
+                                       f"{list(self.shape)} float32")
+        T = self.shape[0]
+        for k, shp in (("rotvecs", (T, 3)), ("translations", (T, 3)), ("pivot", (3,)), ("head_matrices", (T, 4, 4))):
+            if arr[k].shape != shp:
+                raise GeometryDatasetError(f"{path}: {k} has shape {list(arr[k].shape)}, expected {list(shp)}")
+        if "seq_id" in arr and int(arr["seq_id"]) != int(seq_id):
+            raise GeometryDatasetError(f"{path}: holds sequence {int(arr['seq_id'])}, expected {seq_id}")
+        torso = arr.get("torso_matrices", np.tile(np.eye(4, dtype=np.float32), (T, 1, 1)))
+        e = self._entries[int(seq_id)]
+        return GeometrySequence(int(seq_id), str(e.get("split", "train")), int(e.get("seed", -1)), pos,
+                                arr["rotvecs"], arr["translations"], arr["pivot"], float(arr["fps"]),
+                                arr["head_matrices"], torso)
+
+    def motion(self, seq_id: int) -> HeadMotion:
+        return self.load(seq_id).motion()
+
+    def rigid(self, seq_id: int, source: Literal["canonical", "settled"] = "canonical") -> np.ndarray:
+        """The rigid baseline ``[T, S, V, 3]``: the canonical (default, the paper's lower bound) or the
+        settled groom rigidly attached to the head for this sequence's poses."""
+        from ..sim import rigid_sequence
+
+        pts = self.canonical if source == "canonical" else self.settled
+        return rigid_sequence(pts, self.motion(seq_id))
+
+    def groom(self, settled: bool = False) -> Groom:
+        pts = self.settled if settled else self.canonical
+        a = self._canonical_arrays
+        return Groom.from_points(pts, colors=a.get("colors"), thickness=a.get("thickness"),
+                                 name=self.manifest.get("groom", {}).get("name", "groom"))
+
+    def body(self):
+        """The body as a :class:`~dgh_avatar.body.BodyModel`."""
+        from ..body import BodyModel
+
+        a = self._canonical_arrays
+        return BodyModel(a["body_vertices"], a["body_faces"], a["body_pivot"], a["body_head_weights"],
+                         self.manifest.get("body", {}).get("name", "body"))
+
+    def collider(self):
+        from ..sim import BodyCollider
+
+        return BodyCollider.from_arrays(self._canonical_arrays)
+
+    def __repr__(self) -> str:
+        return (f"GeometryDataset({str(self.root)!r}, sequences={len(self)}, shape={list(self.shape)}, "
+                f"complete={self.complete})")
+
+
+__all__ = [
+    "FORMAT",
+    "GeometryDataset",
+    "GeometryDatasetConfig",
+    "GeometryDatasetError",
+    "GeometrySequence",
+    "PRESETS",
+    "npz_array_header",
+    "preset_config",
+    "sequence_seed",
+    "shard_name",
+    "split_sequences",
+    "write_geometry_dataset",
+]

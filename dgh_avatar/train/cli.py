@@ -1,0 +1,227 @@
+"""``dgh train coarse|fine`` and ``dgh eval deformation``.
+
+``register(subparsers)`` adds the ``train`` and ``eval`` commands to the ``dgh`` parser; other
+stages add their own subcommands through :func:`train_subparsers` / :func:`eval_subparsers`
+(e.g. ``train appearance``, ``eval appearance``). Heavy imports happen inside the handlers so that
+``dgh --help`` stays fast. This module also runs on its own (``python -m dgh_avatar.train.cli
+train coarse ...``), which is what ``torchrun`` needs::
+
+    torchrun --nproc_per_node=2 -m dgh_avatar.train.cli train coarse --data DATA --preset cpu --out c.pt
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+from pathlib import Path
+
+_TRAIN_SUB: argparse._SubParsersAction | None = None
+_EVAL_SUB: argparse._SubParsersAction | None = None
+
+
+def train_subparsers() -> argparse._SubParsersAction:
+    """The ``dgh train`` subparsers object (after :func:`register`), for other stages to extend."""
+    if _TRAIN_SUB is None:
+        raise RuntimeError("dgh_avatar.train.cli.register() has not been called")
+    return _TRAIN_SUB
+
+
+def eval_subparsers() -> argparse._SubParsersAction:
+    if _EVAL_SUB is None:
+        raise RuntimeError("dgh_avatar.train.cli.register() has not been called")
+    return _EVAL_SUB
+
+
+def _write_json(path: str | None, data: dict) -> None:
+    if not path:
+        return
+    from ..io_utils import atomic_write
+
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=str))
+
+
+def _set_threads(n: int | None) -> None:
+    import torch
+
+    if n:
+        torch.set_num_threads(int(n))
+        os.environ.setdefault("NUMBA_NUM_THREADS", str(n))
+
+
+def _load_data(spec: str, split: str, seed: int, test_sequences: int, limit: int | None, style: str):
+    """``DIR`` (a geometry dataset) or ``synthetic[:spring|xpbd]`` (small built-in data for smoke runs)."""
+    from .stage1 import load_geometry_data, split_data, synthetic_data
+
+    if spec.startswith("synthetic"):
+        dyn = spec.split(":", 1)[1] if ":" in spec else "spring"
+        data = synthetic_data(num_sequences=max(8, test_sequences + 2), frames=40, seed=seed, dynamics=dyn, style=style)
+        tr, te = split_data(data, test_sequences)
+        return tr if split == "train" else te
+    if not Path(spec).exists():
+        raise SystemExit(f"dgh: dataset {spec} does not exist (make one with `dgh dataset geometry`)")
+    return load_geometry_data(spec, split, limit)
+
+
+def _config(kind: str, a):
+    from ..models.config import preset
+
+    over = {}
+    if a.steps is not None:
+        over["steps"] = a.steps
+    if a.lr is not None:
+        over["lr"] = a.lr
+    if a.points is not None:
+        over["points_per_step"] = a.points
+    if a.frames is not None:
+        over["frames_per_step"] = a.frames
+    if a.save_every is not None:
+        over["save_every"] = a.save_every
+    if kind == "coarse" and a.no_sdf:
+        over["lambda_sdf"] = 0.0
+    if kind == "fine":
+        if a.no_attention:
+            over["use_attention"] = False
+        if a.anchor is not None:
+            over["anchor"] = a.anchor
+    return preset(a.preset, kind, **over)
+
+
+def cmd_train(a) -> int:
+    _set_threads(a.threads)
+    from .checkpoint import CheckpointError
+    from .stage1 import DataError, train_stage1
+
+    kind = a.stage
+    try:
+        cfg = _config(kind, a)
+        data = _load_data(a.data, "train", a.seed, a.test_sequences, a.limit_sequences, a.style)
+        res = train_stage1(kind, data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet,
+                           log=a.log, plot=a.plot, coarse_checkpoint=getattr(a, "coarse", None))
+    except (CheckpointError, DataError, ValueError) as e:
+        print(f"dgh train {kind}: {e}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        info = res.to_dict()
+        info["config"] = cfg.to_dict()
+        info["data"] = data.summary()
+        print(f"{kind}: step {res.steps} ({res.steps - res.start_step} this run, {res.seconds_per_step:.3f} s/step), "
+              f"loss {res.last.get('loss', float('nan')):.4g}; checkpoint {res.checkpoint}")
+        _write_json(a.json, info)
+    return 0
+
+
+def cmd_eval_deformation(a) -> int:
+    _set_threads(a.threads)
+    from ..eval.deformation import Checkpoints, evaluate_deformation, write_reports
+
+    runs = {}
+    if a.spec:
+        spec = json.loads(Path(a.spec).read_text())
+        for name, s in spec["grooms"].items():
+            test = _load_data(s["data"], s.get("split", "test"), a.seed, a.test_sequences, s.get("limit"), a.style)
+            runs[name] = (test, Checkpoints(**{k: s.get(k) for k in ("coarse", "fine", "coarse_no_sdf", "fine_no_attention", "fine_no_sdf")}))
+    else:
+        if not a.data or not a.coarse:
+            print("dgh eval deformation: give --data and --coarse (and --fine ...), or --spec FILE", file=sys.stderr)
+            return 2
+        test = _load_data(a.data, a.split, a.seed, a.test_sequences, a.limit_sequences, a.style)
+        runs[a.name or test.name] = (test, Checkpoints(a.coarse, a.fine, a.coarse_no_sdf, a.fine_no_attention, a.fine_no_sdf))
+    report = evaluate_deformation(runs, chamfer_every=a.chamfer_every, max_sequences=a.max_sequences, progress=not a.quiet)
+    command = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("dgh") else None
+    paths = write_reports(report, a.out, command=command or a.command_note, json_path=a.json)
+    a_ = report["methods"]
+    for m, v in a_.items():
+        print(f"{m:15s} l2 {v['l2']:.4f}  chamfer {v['chamfer']:.4f}  flow {v['flow']:.5f}  penetration {v['penetration']:.2%}")
+    if report["ratios"]:
+        print("full / rigid: " + ", ".join(f"{k.split('_')[1]} {v:.2f}" for k, v in report["ratios"].items()))
+    print("wrote " + ", ".join(paths.values()))
+    return 0
+
+
+def _common(p: argparse.ArgumentParser, json_out: bool = True) -> None:
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    if json_out:
+        p.add_argument("--json", metavar="FILE", help="also write the reported numbers as JSON")
+    p.add_argument("--threads", type=int, default=None, help="torch / numba threads (default: all cores; torchrun sets 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", metavar="DIR", help="geometry dataset (`dgh dataset geometry`), or 'synthetic[:spring|xpbd]'")
+    p.add_argument("--test-sequences", type=int, default=2, help="held-out sequences of synthetic data (default 2)")
+    p.add_argument("--limit-sequences", type=int, default=None, help="use only the first N sequences of the split")
+    p.add_argument("--style", default="straight", help="groom style of synthetic data (default straight)")
+
+
+def _train_parser(sub, stage: str, help_: str) -> argparse.ArgumentParser:
+    p = sub.add_parser(stage, help=help_, description=help_)
+    _data_args(p)
+    p.add_argument("--preset", default="cpu", choices=["toy", "cpu", "paper"], help="model/training preset (default cpu)")
+    p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
+    p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's; paper 1e-4)")
+    p.add_argument("--points", type=int, default=None, help="hair points per step (paper 200k)")
+    p.add_argument("--frames", type=int, default=None, help="frames per step")
+    p.add_argument("--save-every", type=int, default=None, help="checkpoint interval in steps")
+    p.add_argument("--fresh", action="store_true", help="start over even if --out exists")
+    p.add_argument("--log", metavar="JSONL", help="metrics log (default: next to --out)")
+    p.add_argument("--plot", metavar="PNG", help="loss curve (default: next to --out)")
+    _common(p)
+    p.set_defaults(func=cmd_train, stage=stage)
+    return p
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``train {coarse,fine}`` and ``eval {deformation}`` to the ``dgh`` parser."""
+    global _TRAIN_SUB, _EVAL_SUB
+    t = subparsers.add_parser("train", help="train the models (coarse, fine, ...); resumable, torchrun-compatible",
+                              description="Train the DGH models. Checkpoints are resumed when --out exists.")
+    _TRAIN_SUB = t.add_subparsers(dest="train_command", metavar="STAGE")
+    t.set_defaults(func=lambda a: (t.print_help(), 2)[1])
+    c = _train_parser(_TRAIN_SUB, "coarse", "Stage I coarse model: pose-driven deformation (U-Nets + MLP M)")
+    c.add_argument("--no-sdf", action="store_true", help="train without the SDF penetration loss (ablation)")
+    f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
+    f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")
+    f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,
+                   help="per-point anchor input of D* (default: the preset's, 'rigid'; 'none' is the paper's input set)")
+    f.add_argument("--coarse", metavar="CKPT", help="coarse checkpoint (needed with --anchor coarse)")
+
+    e = subparsers.add_parser("eval", help="evaluations: the paper's tables as JSON + Markdown (+ plots)",
+                              description="Evaluate trained models on held-out data.")
+    _EVAL_SUB = e.add_subparsers(dest="eval_command", metavar="WHAT")
+    e.set_defaults(func=lambda a: (e.print_help(), 2)[1])
+    d = _EVAL_SUB.add_parser("deformation", help="Stage I: L2, Chamfer, flow error, penetration (paper Tables 2, 3, Fig. 6)",
+                             description="Evaluate rigid, coarse, full, no_attention, no_sdf (and xpbd) on held-out sequences.")
+    _data_args(d)
+    d.add_argument("--split", default="test", help="dataset split (default test)")
+    d.add_argument("--name", help="groom name in the report (default: the dataset's)")
+    d.add_argument("--coarse", metavar="CKPT")
+    d.add_argument("--fine", metavar="CKPT")
+    d.add_argument("--coarse-no-sdf", metavar="CKPT")
+    d.add_argument("--fine-no-attention", metavar="CKPT")
+    d.add_argument("--fine-no-sdf", metavar="CKPT")
+    d.add_argument("--spec", metavar="JSON", help='several grooms: {"grooms": {NAME: {"data": DIR, "coarse": ..., "fine": ...}}}')
+    d.add_argument("--out", default="results", metavar="DIR", help="where deformation.md / .json / _flow.png go (default results)")
+    d.add_argument("--chamfer-every", type=int, default=5, help="Chamfer on every N-th frame (default 5)")
+    d.add_argument("--max-sequences", type=int, default=None, help="evaluate only the first N test sequences")
+    d.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
+    _common(d)
+    d.set_defaults(func=cmd_eval_deformation)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m dgh_avatar.train.cli", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    register(sub)
+    a = p.parse_args(argv)
+    if not hasattr(a, "func"):
+        p.print_help()
+        return 2
+    return int(a.func(a) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""Stage I training, checkpoints, streaming inference, evaluation and the CLI on small synthetic data."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dgh_avatar.dynamics import DynamicsError, HairDynamics, restore_lengths
+from dgh_avatar.metrics import l2_error
+from dgh_avatar.models.config import preset
+from dgh_avatar.motion import HeadPose
+from dgh_avatar.train.checkpoint import CheckpointError, build_model, load_checkpoint
+from dgh_avatar.train.stage1 import (DataError, Stage1Data, split_data, synthetic_data, train_stage1)
+
+torch.set_num_threads(1)
+REPO = Path(__file__).resolve().parents[1]
+FAST = dict(points_per_step=2048, log_every=10, save_every=1000)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic_data(num_sequences=7, frames=24, num_strands=120, num_vertices=12, seed=2)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, data):
+    """A toy coarse model (250 steps) and fine models with and without attention (80 steps)."""
+    d = tmp_path_factory.mktemp("stage1")
+    train, test = split_data(data, 2)
+    coarse = train_stage1("coarse", train, preset("toy", "coarse", steps=250, **FAST), d / "coarse.pt", progress=False)
+    fine = train_stage1("fine", train, preset("toy", "fine", steps=80, **FAST), d / "fine.pt", progress=False,
+                        coarse_checkpoint=d / "coarse.pt")
+    fine_na = train_stage1("fine", train, preset("toy", "fine", steps=20, use_attention=False, **FAST), d / "fine_na.pt",
+                           progress=False, coarse_checkpoint=d / "coarse.pt")
+    return {"dir": d, "train": train, "test": test, "coarse": coarse, "fine": fine, "fine_na": fine_na}
+
+
+def _log(path):
+    return [json.loads(x) for x in Path(path).read_text().splitlines()]
+
+
+def test_coarse_loss_falls_and_beats_rigid_on_training_data(trained):
+    rows = _log(trained["coarse"].log)
+    first, last = np.mean([r["point"] for r in rows[:3]]), np.mean([r["point"] for r in rows[-3:]])
+    assert last < 0.6 * first
+    assert Path(trained["coarse"].plot).stat().st_size > 1000  # loss curve PNG
+    train = trained["train"]
+    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, body=train.body)
+    diag = train.bbox_diagonal()
+    err_model, err_rigid = [], []
+    for i, s in enumerate(train.sequences[:3]):
+        for t in range(4, len(s), 5):
+            dyn.reset()
+            err_model.append(l2_error(dyn.step(s.pose(t)), s.positions[t], diag))
+            err_rigid.append(l2_error(train.rigid(i, t), s.positions[t], diag))
+    assert np.mean(err_model) < 0.85 * np.mean(err_rigid)
+
+
+def test_fine_loss_below_trivial_baselines(trained):
+    rows = _log(trained["fine"].log)
+    last = rows[-1]
+    assert last["flow"] < 0.5 * last["zero_flow"]
+    assert last["flow"] < last["constant_velocity"]
+    assert rows[-1]["flow"] < rows[0]["flow"]
+
+
+def test_streaming_any_strand_count_and_projection(trained, data):
+    c, f = trained["coarse"].checkpoint, trained["fine"].checkpoint
+    test = trained["test"]
+    s = test.sequences[0]
+    dyn = HairDynamics.from_checkpoints(c, f, body=data.body)
+    assert dyn.num_strands == data.canonical.shape[0]  # the training groom travels in the checkpoint
+    out = dyn.run(s.motion())
+    assert out.shape == s.positions.shape and np.isfinite(out).all()
+    assert set(dyn.timings) == {"volumes", "encode", "points", "projection"}
+    # fewer and more strands than in training (implicit model): a subset, and a jittered copy
+    sub = HairDynamics.from_checkpoints(c, f, groom=data.canonical[:17], body=data.body)
+    assert sub.run(s.motion()).shape == (len(s), 17, 12, 3)
+    more = np.concatenate([data.canonical, data.canonical + 1e-3])
+    dense = HairDynamics.from_checkpoints(c, f, groom=more, body=data.body)
+    assert dense.step(s.pose(0)).shape == (more.shape[0], 12, 3)
+    # projection: exact rest lengths, roots on the head, fewer points inside the body
+    proj = HairDynamics.from_checkpoints(c, f, body=data.body, projection="output")
+    pp = proj.run(s.motion())
+    seg = np.linalg.norm(np.diff(pp, axis=2), axis=-1)
+    np.testing.assert_allclose(seg, np.broadcast_to(proj.rest_len, seg.shape), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(pp[5][:, 0], s.pose(5).apply(data.canonical[:, 0]), atol=1e-5)
+    inside = lambda x, t: float((data.body.sdf(x[t].reshape(-1, 3), s.pose(t)) < 0).mean())  # noqa: E731
+    assert np.mean([inside(pp, t) for t in range(len(s))]) <= np.mean([inside(out, t) for t in range(len(s))]) + 1e-9
+
+
+def test_dynamics_bad_input(trained, data):
+    c, f = trained["coarse"].checkpoint, trained["fine"].checkpoint
+    dyn = HairDynamics.from_checkpoints(c, f, body=data.body)
+    with pytest.raises(DynamicsError, match="HeadPose"):
+        dyn.step(np.zeros(3))
+    pose = HeadPose.identity()
+    pose.translation = np.array([np.nan, 0, 0])
+    with pytest.raises(DynamicsError, match="NaN"):
+        dyn.step(pose)
+    with pytest.raises(DynamicsError, match="12 vertices"):
+        HairDynamics.from_checkpoints(c, f, groom=data.canonical[:, :8], body=data.body)
+    assert HairDynamics.from_checkpoints(c, f, groom=data.canonical[:, :8], body=data.body, resample=True).canonical.shape[1] == 12
+    with pytest.raises(DynamicsError, match="outside"):
+        HairDynamics.from_checkpoints(c, f, groom=data.canonical + 5.0, body=data.body)
+    with pytest.raises(CheckpointError, match="'fine' checkpoint"):
+        HairDynamics.from_checkpoints(f, None, body=data.body)
+
+
+def test_restore_lengths():
+    x = np.array([[[0, 0, 0], [2, 0, 0], [2, 3, 0.0]]])
+    y = restore_lengths(x, np.array([[1.0, 1.0]]))
+    np.testing.assert_allclose(y, [[[0, 0, 0], [1, 0, 0], [1, 1, 0]]])
+
+
+def test_resume_continues_the_same_run(tmp_path, data):
+    cfg = preset("toy", "coarse", steps=12, points_per_step=512, log_every=3, save_every=100)
+    a = train_stage1("coarse", data, cfg, tmp_path / "a.pt", progress=False, seed=5)
+    train_stage1("coarse", data, cfg, tmp_path / "b.pt", progress=False, seed=5, stop_after=7)  # "killed" at step 7
+    assert load_checkpoint(tmp_path / "b.pt")["step"] == 7
+    b = train_stage1("coarse", data, cfg, tmp_path / "b.pt", progress=False, seed=5)
+    assert b.start_step == 7 and b.steps == 12
+    sa, sb = load_checkpoint(a.checkpoint)["model"], load_checkpoint(b.checkpoint)["model"]
+    for k in sa:
+        assert torch.allclose(sa[k], sb[k], atol=1e-6), k
+    la, lb = _log(a.log), _log(b.log)
+    assert [r["step"] for r in la] == [r["step"] for r in lb] == [3, 6, 9, 12]
+    assert la[-1]["loss"] == pytest.approx(lb[-1]["loss"], rel=1e-5)
+    # a finished run is a no-op
+    c = train_stage1("coarse", data, cfg, tmp_path / "b.pt", progress=False, seed=5)
+    assert c.steps == 12 and c.start_step == 12
+
+
+def test_checkpoint_errors(tmp_path, trained, data):
+    c = trained["coarse"].checkpoint
+    ck = torch.load(c, weights_only=True)  # loads without executing pickled code
+    assert ck["format"] == "dgh-stage1" and ck["kind"] == "coarse" and "optimizer" in ck and ck["rng"]
+    assert isinstance(build_model(load_checkpoint(c)), torch.nn.Module)
+    with pytest.raises(CheckpointError, match="different model configuration"):
+        train_stage1("coarse", trained["train"], preset("cpu", "coarse", steps=1), c, progress=False)
+    other = synthetic_data(num_sequences=3, frames=10, num_strands=50, num_vertices=12, seed=9)
+    with pytest.raises(CheckpointError, match="another groom"):
+        train_stage1("coarse", other, preset("toy", "coarse", steps=300, **FAST), c, progress=False)
+    with pytest.raises(CheckpointError, match="expected a 'fine'"):
+        load_checkpoint(c, "fine")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="cannot read"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="no such"):
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"hello": 1}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a dgh"):
+        load_checkpoint(tmp_path / "other.pt")
+
+
+def test_data_errors(data):
+    with pytest.raises(DataError, match="no sequences"):
+        Stage1Data(data.canonical, [], data.body)
+    s = data.sequences[0]
+    bad = type(s)(s.positions[:, :10], s.rotvecs, s.translations, s.pivot)
+    with pytest.raises(DataError, match="another groom"):
+        Stage1Data(data.canonical, [bad], data.body)
+    with pytest.raises(DataError, match="NaN"):
+        type(s)(s.positions, np.full_like(s.rotvecs, np.nan), s.translations, s.pivot)
+
+
+def test_evaluation_report(tmp_path, trained):
+    from dgh_avatar.eval.deformation import Checkpoints, evaluate_deformation, write_reports
+
+    d = trained["dir"]
+    ck = Checkpoints(str(d / "coarse.pt"), str(d / "fine.pt"), str(d / "coarse.pt"), str(d / "fine_na.pt"))
+    rep = evaluate_deformation({"straight": (trained["test"], ck)}, chamfer_every=6, progress=False)
+    for m in ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected"):
+        assert set(rep["methods"][m]) >= {"l2", "chamfer", "flow", "penetration"}, m
+    assert rep["methods"]["xpbd"]["l2"] == 0.0 and rep["methods"]["rigid"]["l2"] > 0
+    assert "units" in rep and "full_l2_over_rigid" in rep["ratios"]
+    paths = write_reports(rep, tmp_path, command="dgh eval deformation ...")
+    md = Path(paths["markdown"]).read_text()
+    assert "Table 2" in md and "Table 3" in md and "Ours w/o atten." in md
+    assert json.loads(Path(paths["json"]).read_text())["methods"].keys() == rep["methods"].keys()
+    assert Path(paths["plot"]).stat().st_size > 1000
+
+
+def test_cli_train_and_eval(tmp_path):
+    from dgh_avatar.train.cli import main
+
+    out = tmp_path / "c.pt"
+    rc = main(["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "3", "--points", "256",
+               "--out", str(out), "--json", str(tmp_path / "c.json"), "--quiet", "--seed", "1"])
+    assert rc == 0 and out.exists()
+    info = json.loads((tmp_path / "c.json").read_text())
+    assert info["steps"] == 3 and info["config"]["preset"] == "toy"
+    rc = main(["train", "fine", "--data", "synthetic", "--preset", "toy", "--steps", "2", "--points", "256",
+               "--coarse", str(out), "--out", str(tmp_path / "f.pt"), "--quiet", "--seed", "1"])
+    assert rc == 0
+    rc = main(["eval", "deformation", "--data", "synthetic", "--coarse", str(out), "--fine", str(tmp_path / "f.pt"),
+               "--out", str(tmp_path / "res"), "--json", str(tmp_path / "e.json"), "--quiet", "--seed", "1",
+               "--max-sequences", "1", "--chamfer-every", "20"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "e.json").read_text())
+    assert {"rigid", "coarse", "full", "xpbd"} <= set(rep["methods"])
+    assert (tmp_path / "res" / "deformation.md").exists()
+    # a mismatched resume is a clear error, not a traceback
+    assert main(["train", "coarse", "--data", "synthetic", "--preset", "cpu", "--steps", "1", "--out", str(out), "--quiet",
+                 "--seed", "1"]) == 2
+
+
+@pytest.mark.slow
+def test_torchrun_ddp_two_processes_stay_in_sync(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "dgh_avatar.train.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "4",
+           "--points", "512", "--out", str(tmp_path / "ddp.pt"), "--json", str(tmp_path / "ddp.json"), "--quiet"]
+    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    info = json.loads((tmp_path / "ddp.json").read_text())
+    assert info["world_size"] == 2 and info["steps"] == 4
+    assert info["replica_max_difference"] == 0.0
+    ck = load_checkpoint(tmp_path / "ddp.pt")
+    assert len(ck["rng"]) == 2 and ck["meta"]["world_size"] == 2
