@@ -72,3 +72,55 @@ def test_bad_file_gives_clear_error(tmp_path, capsys):
     assert main(["avatar", "info", str(bad)]) == 1
     err = capsys.readouterr().err
     assert "broken.ply" in err
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path):
+    """The README's main job on a small setting: merged PLY per frame, preview, report; the
+    hair in each frame is the canonical groom moved by that frame's head pose."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--frames", "6", "--strands", "200", "--body-gaussians", "3000"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    frames = sorted((out / "frames").glob("frame_*.ply"))
+    assert len(frames) == 6 == report["frames"]
+    assert (out / "frames" / "preview.png").stat().st_size > 1000
+    from dgh_avatar import HeadMotion
+    from dgh_avatar.adapters import read_ply, read_strands
+    from dgh_avatar.strand_gaussians import segment_frames
+
+    import torch
+
+    motion = HeadMotion.load(out / "motion.npz")
+    groom = read_strands(out / "groom.npz")
+    manifest = json.loads((out / "frames" / "manifest.json").read_text())
+    hair_id = manifest["layers"]["hair"]
+    for i in (0, 5):
+        cloud = read_ply(frames[i])
+        hair = cloud.select(cloud.extras["layer"] == hair_id)
+        moved = motion[i].apply(groom.points.astype(np.float64)).astype(np.float32)
+        mid = segment_frames(torch.from_numpy(moved))[0].reshape(-1, 3)
+        assert torch.allclose(hair.means, mid, atol=1e-5)
+        assert (cloud.extras["layer"] == 0).sum() == 3000
+
+
+@pytest.mark.parametrize("script,args", [
+    ("api_render_loop.py", ["--frames", "11"]),
+])
+def test_examples_run(tmp_path, script, args):
+    ex = Path(__file__).resolve().parents[1] / "examples" / script
+    r = subprocess.run([sys.executable, str(ex), "--out", str(tmp_path / "o"), *args], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert len(list((tmp_path / "o").glob("*.ply"))) == 2
+
+
+def test_example_convert_groom(tmp_path):
+    src = needs_shared("hair_ct2hair_bangs_100.data")
+    ex = Path(__file__).resolve().parents[1] / "examples" / "convert_groom.py"
+    r = subprocess.run([sys.executable, str(ex), str(src), str(tmp_path / "b.hair"), "--scale", "0.001", "--up", "+x"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    from dgh_avatar.adapters import read_strands
+
+    g = read_strands(tmp_path / "b.hair")
+    tips_minus_roots = np.stack([s[-1] - s[0] for s in g.strands]).mean(0)
+    assert tips_minus_roots[1] < -0.05  # hangs down in the y-up frame

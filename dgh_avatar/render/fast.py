@@ -24,6 +24,7 @@ that dtype so that numba does not promote float32 expressions to float64.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import torch
@@ -31,6 +32,13 @@ from numba import njit, prange
 from torch import Tensor
 
 from .reference import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE_SIZE, tile_ranges
+
+# numba's OpenMP pool and torch's are separate; with the default (active) wait policy the idle
+# pool keeps spinning on the cores the other needs, which on a 2-core machine more than doubles
+# wall time. Passive waiting costs a few microseconds per parallel region. setdefault: a user's
+# own setting wins; it only affects an OpenMP runtime loaded after this point (numba's is loaded
+# lazily at the first parallel kernel call).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 # A cheap test rejects a pair before the exp when sigma > log(255 o) + margin; the margin keeps
 # it conservative, so the exact test below it still decides every pair that matters.

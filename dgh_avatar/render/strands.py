@@ -26,6 +26,7 @@ Convention:
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -33,6 +34,13 @@ import numpy as np
 from numba import njit, prange
 
 from ..camera import Camera
+
+# numba's OpenMP pool and torch's are separate; with the default (active) wait policy the idle
+# pool keeps spinning on the cores the other needs, which on a 2-core machine more than doubles
+# wall time. Passive waiting costs a few microseconds per parallel region. setdefault: a user's
+# own setting wins; it only affects an OpenMP runtime loaded after this point (numba's is loaded
+# lazily at the first parallel kernel call).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 KIND_NONE, KIND_HAIR, KIND_BODY = 0, 1, 2
 
