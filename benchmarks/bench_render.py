@@ -156,12 +156,13 @@ def machine() -> dict:
             "cpus": os.cpu_count(), "loadavg": load}
 
 
-def run(quick: bool = False, repeat: int = 5, reference: bool = True) -> dict:
+def run(quick: bool = False, repeat: int = 5, reference: bool = True) -> list[dict]:
+    """The rows (``dgh bench`` calls ``run(quick)``)."""
     sizes = [256] if quick else [256, 512]
     counts = [20000] if quick else [20000, 100000]
-    rows = bench_rasterizer(sizes, counts, repeat, reference, ref_limit=80_000_000)
+    rows = bench_rasterizer(sizes, counts, repeat, reference, ref_limit=400_000_000)
     rows += bench_strands(256, 2000, max(1, repeat // 2))
-    return {"machine": machine(), "rows": rows}
+    return rows
 
 
 def main(argv=None) -> int:
@@ -173,7 +174,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     torch.manual_seed(a.seed)
-    res = run(a.quick, a.repeat, not a.no_reference)
+    res = {"machine": machine(), "rows": run(a.quick, a.repeat, not a.no_reference)}
     text = json.dumps(res, indent=2)
     print(text)
     if a.json:

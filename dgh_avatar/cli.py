@@ -246,7 +246,7 @@ def torch_seed(seed: int) -> None:
 
 
 # ---------------------------------------------------------------------- parser
-_PLUGINS = ("dgh_avatar.sim.cli",)
+_PLUGINS = ("dgh_avatar.sim.cli", "dgh_avatar.render.cli", "dgh_avatar.train.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

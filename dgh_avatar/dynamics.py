@@ -39,20 +39,19 @@ class DynamicsError(ValueError):
     """Incompatible checkpoints, grooms or inputs."""
 
 
+_DEFAULT_BODY = None
+
+
 def default_body():
-    """The body the shipped checkpoints were trained with (the toy avatar's collider when
-    :mod:`dgh_avatar.toy` provides one, else the analytic test body)."""
-    try:
-        from .toy import toy_body  # type: ignore[attr-defined]
+    """The body the shipped checkpoints were trained with: the toy avatar (:func:`dgh_avatar.toy.toy_body`)
+    as the simulator's collider (SDF grids, fast to query), built once per process (a few seconds)."""
+    global _DEFAULT_BODY
+    if _DEFAULT_BODY is None:
+        from .sim import BodyCollider
+        from .toy import toy_body
 
-        body = toy_body()
-        if hasattr(body, "sdf"):
-            return body
-    except ImportError:
-        pass
-    from .sim.analytic import analytic_collider
-
-    return analytic_collider(voxel_size=0.006)
+        _DEFAULT_BODY = BodyCollider.from_body(toy_body(), voxel_size=0.006)
+    return _DEFAULT_BODY
 
 
 class HairDynamics:

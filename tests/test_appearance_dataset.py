@@ -166,3 +166,21 @@ def test_cli_from_sequence_files(tmp_path):
     assert rep["train_images"] == 24 and rep["test_images"] == 1 and rep["resolution"] == 16
     d = AppearanceDataset(tmp_path / "out", "train")
     assert d.motion() is not None and len(d.motion()) == 1
+
+
+def test_cli_from_a_geometry_dataset(tmp_path):
+    geometry = pytest.importorskip("dgh_avatar.data.geometry")
+    cfg = geometry.preset_config("toy", num_strands=30, num_vertices=6, num_sequences=3, frames=4, test_fraction=0.34)
+    geometry.write_geometry_dataset(tmp_path / "geo", cfg, workers=1, progress=False)
+    parser = argparse.ArgumentParser()
+    ds = parser.add_subparsers(dest="command").add_parser("dataset").add_subparsers(dest="sub")
+    add_appearance_parser(ds)
+    args = parser.parse_args(["dataset", "appearance", "--out", str(tmp_path / "app"), "--preset", "toy",
+                              "--geometry", str(tmp_path / "geo"), "--resolution", "16", "--frames", "2",
+                              "--test-frames", "2", "--supersample", "1"])
+    assert args.func(args) == 0
+    d = AppearanceDataset(tmp_path / "app")
+    assert len(d) == 48 and d.manifest["body"]  # the body the hair was simulated against
+    assert d.manifest["info"]["geometry_dataset"] == str(tmp_path / "geo")
+    te = AppearanceDataset(tmp_path / "app", "test")
+    assert te.motion() is not None and len(te.motion()) == 2

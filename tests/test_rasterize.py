@@ -267,6 +267,33 @@ def test_fast_matches_reference_with_direct_colours_and_overlap():
         assert torch.allclose(a, b, rtol=1e-8, atol=1e-8 * a.abs().max().item())
 
 
+@pytest.mark.parametrize("dtype,tile", [(torch.float64, 16), (torch.float32, 16), (torch.float64, 8)])
+def test_fast_matches_reference_on_thin_hair_gaussians(dtype, tile):
+    # long thin footprints: the fast kernel only visits each Gaussian's pixel box, which must
+    # never drop a pixel the all-pairs reference keeps
+    from dgh_avatar.strand_gaussians import strands_to_gaussians
+
+    g = torch.Generator().manual_seed(14)
+    roots = torch.randn(12, 3, generator=g) * 0.1
+    steps = torch.randn(12, 1, 3, generator=g) * 0.02 + torch.tensor([0.0, -0.02, 0.0])
+    pts = roots[:, None] + torch.arange(24.0)[None, :, None] * steps
+    cloud = strands_to_gaussians(pts, radius=3e-4, sh_degree=1)
+    cam = Camera.look_at([0.0, -0.2, 1.2], [0.0, -0.2, 0.0], width=64, height=56, fov_y_deg=40)
+    res = {}
+    for b in ("reference", "fast"):
+        ps = [t.detach().clone().to(dtype).requires_grad_() for t in
+              (cloud.means, cloud.quats, cloud.scales(), cloud.opacities(), cloud.sh)]
+        o = rasterize(*ps[:4], sh=ps[4], camera=cam, backend=b, tile_size=tile)
+        _loss(o).backward()
+        res[b] = (o, [p.grad for p in ps])
+    tol = 1e-4 if dtype == torch.float32 else 1e-9
+    assert res["fast"][0].alpha.max() > 0.5
+    for a, b in zip(res["reference"][0][:3], res["fast"][0][:3]):
+        assert torch.allclose(a, b, rtol=tol, atol=tol * max(1.0, a.abs().max().item()))
+    for a, b in zip(res["reference"][1], res["fast"][1]):
+        assert torch.allclose(a, b, rtol=tol, atol=tol * a.abs().max().item())
+
+
 @pytest.mark.parametrize("backend", ["reference", "fast"])
 def test_gradcheck_float64_tiny_scene(backend):
     g = torch.Generator().manual_seed(11)

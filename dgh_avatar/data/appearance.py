@@ -534,6 +534,40 @@ def _generate_sequences(groom, body, frames: int, test_frames: int, seed: int, s
     return rigid_sequence(pts, m_train), rigid_sequence(pts, m_test), m_train, m_test
 
 
+def _from_geometry(root: str, train_frames: int, test_frames: int):
+    """Train and test sequences from a geometry dataset (``dgh dataset geometry``): the training frames
+    are spread evenly over the train-split sequences, the test frames over its first test sequence
+    (an unseen motion). Returns (train points, test points, train motion, test motion, colours, body, info)."""
+    from ..motion import HeadMotion
+    from .geometry import GeometryDataset
+
+    gd = GeometryDataset(root)
+    train_ids, test_ids = gd.sequences("train"), gd.sequences("test")
+    if not train_ids or not test_ids:
+        raise AppearanceDatasetError(f"{root}: needs train and test sequences (has {len(train_ids)} and {len(test_ids)})")
+    per = max(1, -(-max(train_frames, 1) // len(train_ids)))  # ceil
+    pts, rv, tr, picked = [], [], [], []
+    pivot, fps = None, 30.0
+    for sid in train_ids:
+        if sum(len(p) for p in pts) >= train_frames > 0:
+            break
+        seq = gd.load(sid)
+        idx = _frame_indices(seq.positions.shape[0], per)
+        pts.append(seq.positions[idx])
+        rv.append(seq.rotvecs[idx])
+        tr.append(seq.translations[idx])
+        picked += [(int(sid), int(i)) for i in idx]
+        pivot, fps = seq.pivot, seq.fps
+    train_pts = np.concatenate(pts)[: train_frames or None]
+    m_train = HeadMotion(np.concatenate(rv)[: len(train_pts)], np.concatenate(tr)[: len(train_pts)], pivot, fps)
+    seq = gd.load(test_ids[0])
+    idx = _frame_indices(seq.positions.shape[0], test_frames)
+    m_test = HeadMotion(seq.rotvecs[idx], seq.translations[idx], seq.pivot, seq.fps)
+    info = {"geometry_dataset": str(root), "train_frames_from": picked[: len(train_pts)],
+            "test_sequence": int(test_ids[0]), "test_frames_from": idx.tolist()}
+    return train_pts, seq.positions[idx], m_train, m_test, gd.groom().colors, gd.body(), info
+
+
 def _toy_body():
     """The toy body mesh when the toy module provides one, else None."""
     try:
@@ -560,11 +594,16 @@ def cmd_dataset_appearance(a) -> int:
         from ..body import BodyModel
 
         body = BodyModel.load(a.body)
-    elif a.body_mode != "none":
+    elif a.body_mode != "none" and not a.geometry:
         body = _toy_body()
     colors = None
     info = {"seed": a.seed}
-    if a.sequence:
+    if a.geometry:
+        tr, te, m_tr, m_te, colors, gbody, ginfo = _from_geometry(a.geometry, cfg.train_frames, cfg.test_frames)
+        if body is None and a.body_mode != "none":
+            body = gbody  # the body the hair was simulated against
+        info.update(ginfo)
+    elif a.sequence:
         tr, m_tr = _load_sequence(a.sequence)
         if not a.test_sequence:
             print("dgh dataset appearance: --sequence needs --test-sequence (an unseen motion)", file=sys.stderr)
@@ -618,6 +657,8 @@ def add_appearance_parser(dataset_subparsers) -> None:
                     "an unseen test motion from a rising orbit (0-45 degrees elevation).")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="resolution and frame counts")
+    p.add_argument("--geometry", default=None, help="geometry dataset folder (dgh dataset geometry): render its "
+                                                     "train sequences and its first test sequence")
     p.add_argument("--sequence", default=None, help="training sequence npz (from dgh simulate); default: simulate")
     p.add_argument("--test-sequence", default=None, help="test sequence npz (an unseen motion)")
     p.add_argument("--groom", default=None, help="strand file (colours; and the groom to simulate)")

@@ -73,6 +73,7 @@ class GeometryDatasetConfig:
     motion_amplitude: float = 1.0
     voxel_size: float = 0.006
     groom_path: str | None = None
+    groom_scale: float = 1.0
     body_path: str | None = None
     sim: SimConfig = field(default_factory=SimConfig)
 
@@ -183,7 +184,7 @@ def _load_groom(cfg: GeometryDatasetConfig, groom: Groom | None) -> Groom:
     if groom is None and cfg.groom_path:
         from dgh_avatar.adapters.strands import read_strands  # lazy: adapters may import dgh_avatar
 
-        groom = read_strands(cfg.groom_path)
+        groom = read_strands(cfg.groom_path, scale=cfg.groom_scale) if cfg.groom_scale != 1.0 else read_strands(cfg.groom_path)
     if groom is None:
         from ..toy import make_groom
 

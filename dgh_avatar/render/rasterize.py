@@ -181,7 +181,12 @@ def rasterize(
         acc, alpha = composite_gsplat(means, quats, scales, opacities, feats, viewmat, K, W, H,
                                       camera.near, camera.far, eps2d, tile_size, return_depth)
     else:
-        proj = project_gaussians(means, quats, scales, viewmat, K, W, H, camera.near, camera.far, eps2d)
+        if which == "fast":
+            from .fast import project_fast
+
+            proj = project_fast(means, quats, scales, viewmat, K, W, H, camera.near, camera.far, eps2d)
+        else:
+            proj = project_gaussians(means, quats, scales, viewmat, K, W, H, camera.near, camera.far, eps2d)
         feats = [rgb]
         if lab is not None:
             feats.append(lab)

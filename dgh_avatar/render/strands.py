@@ -50,8 +50,8 @@ class LightRig:
     """The fixed light set-up: a directional key light and ambient light (linear RGB)."""
 
     key_direction: tuple[float, float, float] = (0.45, 0.75, 0.55)  # towards the light
-    key_color: tuple[float, float, float] = (1.25, 1.2, 1.12)
-    ambient: tuple[float, float, float] = (0.22, 0.23, 0.26)
+    key_color: tuple[float, float, float] = (1.1, 1.06, 1.0)
+    ambient: tuple[float, float, float] = (0.14, 0.145, 0.16)
 
 
 @dataclass
@@ -59,11 +59,11 @@ class HairShading:
     """Kajiya-Kay parameters (Scheuermann's two shifted lobes)."""
 
     diffuse: float = 0.85
-    primary_strength: float = 0.30
+    primary_strength: float = 0.45
     primary_exponent: float = 90.0
     primary_shift: float = -0.10  # along the strand normal; primary moves towards the tip
     primary_color: tuple[float, float, float] = (1.0, 0.97, 0.92)
-    secondary_strength: float = 0.55
+    secondary_strength: float = 0.6
     secondary_exponent: float = 22.0
     secondary_shift: float = 0.12  # secondary lobe, tinted by the hair colour
     color_variation: float = 0.18  # std of the per-strand log brightness

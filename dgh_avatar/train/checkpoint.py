@@ -110,3 +110,17 @@ def rng_state(np_rng) -> dict:
 def restore_rng(state: dict, np_rng) -> None:
     torch.set_rng_state(state["torch"])
     np_rng.bit_generator.state = state["numpy"]
+
+
+def export_for_inference(src: str | os.PathLike, dst: str | os.PathLike, keep_canonical: bool = True) -> Path:
+    """A smaller copy of a checkpoint for shipping: weights, config, step, meta and metrics; no
+    optimiser or RNG state (it can no longer be resumed). ``keep_canonical=False`` drops the stored
+    training groom (the fine stage does not need it)."""
+    ck = load_checkpoint(src)
+    meta = dict(ck["meta"])
+    if not keep_canonical:
+        meta.pop("canonical", None)
+    meta["exported_from"] = {"path": str(src), "step": int(ck["step"])}
+    model = {k: v.detach().clone().contiguous() for k, v in ck["model"].items()}
+    return save_checkpoint(dst, kind=ck["kind"], config=ck["config"], model=model, optimizer=None, step=ck["step"],
+                           rng=None, meta=meta, metrics=ck.get("metrics") or {})

@@ -144,14 +144,20 @@ class Stage1Data:
                 "vertices": V, "groom_hash": self.groom_hash, "body": describe_body(self.body), **self.extra}
 
 
-def load_geometry_data(root: str | os.PathLike, split: str = "train", limit: int | None = None) -> Stage1Data:
-    """Read a geometry dataset written by ``dgh dataset geometry`` (:mod:`dgh_avatar.data.geometry`)."""
+def load_geometry_data(root: str | os.PathLike, split: str = "train", limit: int | None = None,
+                       canonical: Literal["settled", "gravity_free"] = "settled") -> Stage1Data:
+    """Read a geometry dataset written by ``dgh dataset geometry`` (:mod:`dgh_avatar.data.geometry`).
+
+    ``canonical``: the groom the models take as P_can, ``"settled"`` (default: the rest shape under
+    gravity that every sequence starts from, in the head frame) or ``"gravity_free"`` (the groom as
+    modelled). The body is the dataset's collider (the simulator's SDF grids: fast to query)."""
+    from ..data.geometry import GeometryDataset, GeometryDatasetError
+
     try:
-        from ..data.geometry import GeometryDataset
-    except ImportError as e:  # pragma: no cover - the dataset module ships with the package
-        raise DataError(f"the geometry dataset reader is not available: {e}") from e
-    ds = GeometryDataset(root)
-    ids = list(ds.sequences(split))
+        ds = GeometryDataset(root)
+        ids = list(ds.sequences(split))
+    except GeometryDatasetError as e:
+        raise DataError(str(e)) from e
     if limit is not None:
         ids = ids[:limit]
     if not ids:
@@ -159,34 +165,15 @@ def load_geometry_data(root: str | os.PathLike, split: str = "train", limit: int
     seqs = []
     for sid in ids:
         r = ds.load(sid)
-        get = (lambda k: r[k]) if isinstance(r, dict) else (lambda k: getattr(r, k))
-        seqs.append(Sequence(get("positions"), get("rotvecs"), get("translations"), get("pivot"),
-                             float(get("fps")) if _has(r, "fps") else 30.0, str(sid)))
-    canonical = _first_attr(ds, ("canonical", "settled", "canonical_points"))
-    if canonical is None:
-        raise DataError(f"{root}: the dataset has no canonical (settled) groom")
-    if callable(canonical):
-        canonical = canonical()
-    canonical = getattr(canonical, "points", canonical)
-    body = _first_attr(ds, ("collider", "body_collider", "body"))
-    if callable(body) and not hasattr(body, "sdf"):
-        body = body()
-    if body is None:
-        raise DataError(f"{root}: the dataset does not say which body it was simulated with")
-    return Stage1Data(np.asarray(canonical, np.float32), seqs, body, name=Path(root).name,
-                      extra={"root": str(root), "split": split})
-
-
-def _has(r, k) -> bool:
-    return (k in r) if isinstance(r, dict) else hasattr(r, k)
-
-
-def _first_attr(obj, names):
-    for n in names:
-        v = getattr(obj, n, None)
-        if v is not None:
-            return v
-    return None
+        seqs.append(Sequence(r.positions, r.rotvecs, r.translations, r.pivot, float(r.fps), f"seq_{int(sid):05d}"))
+    if canonical not in ("settled", "gravity_free"):
+        raise ValueError(f"canonical must be 'settled' or 'gravity_free', got {canonical!r}")
+    pts = ds.settled if canonical == "settled" else ds.canonical
+    man = ds.manifest
+    extra = {"root": str(root), "split": split, "canonical": canonical, "dataset_groom": man.get("groom", {}),
+             "dataset_body": man.get("body", {}), "dataset_preset": man.get("config", {}).get("preset"),
+             "style": man.get("config", {}).get("style")}
+    return Stage1Data(np.asarray(pts, np.float32), seqs, ds.collider(), name=Path(root).name, extra=_plain(extra))
 
 
 # ---------------------------------------------------------------------- synthetic data (tests, smoke runs)
@@ -423,7 +410,10 @@ def fine_loss(model, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
     with torch.no_grad():
         zero = batch["target"].square().sum(-1).mean()
         const = (batch["prev_flow"] - batch["target"]).square().sum(-1).mean()
-    return loss, {"loss": loss.item(), "flow": loss.item(), "zero_flow": zero.item(), "constant_velocity": const.item()}
+        stats = {"loss": loss.item(), "flow": loss.item(), "zero_flow": zero.item(), "constant_velocity": const.item()}
+        if batch.get("anchor") is not None:  # "jump to the anchor" (for the coarse anchor: the coarse model alone)
+            stats["anchor_only"] = (batch["anchor"] - batch["target"]).square().sum(-1).mean().item()
+    return loss, stats
 
 
 # ---------------------------------------------------------------------- distributed helpers
@@ -508,7 +498,8 @@ def plot_log(log: str | os.PathLike, png: str | os.PathLike, title: str = "") ->
         return
     steps = [r["step"] for r in rows]
     series = {"loss": (steps, [r["loss"] for r in rows])}
-    for k, name in (("rigid_point", "rigid baseline"), ("zero_flow", "zero flow"), ("constant_velocity", "constant velocity")):
+    for k, name in (("rigid_point", "rigid baseline"), ("zero_flow", "zero flow"), ("constant_velocity", "constant velocity"),
+                    ("anchor_only", "anchor only")):
         if k in rows[0]:
             series[name] = (steps, [r.get(k, float("nan")) for r in rows])
     line_plot(series, png, title=title, xlabel="step", ylabel="loss (m^2)", log_y=True)
