@@ -105,7 +105,9 @@ def bench_rasterizer(sizes, counts, repeat: int, reference: bool, ref_limit: int
             for mode in ("fwd", "fwdbwd"):
                 names = {}
                 for backend in ("reference", "fast"):
-                    if backend == "reference" and (not reference or pairs > ref_limit):
+                    # the reference's backward keeps every pair's graph: cap it lower than its forward
+                    limit = ref_limit if mode == "fwd" else ref_limit // 4
+                    if backend == "reference" and (not reference or pairs > limit):
                         continue
                     ps = [t.detach().clone().requires_grad_(mode == "fwdbwd") for t in tensors]
 

@@ -120,15 +120,18 @@ def test_fine_model_variants():
         assert (m.attention is not None) == att
     with pytest.raises(ValueError, match="anchor"):
         FineModel(preset("toy", "fine"), g)(hv, hv, hv, pts, pose, flow, None)
-    # the paper's literal input set: no anchor, plain flow output
-    m = FineModel(preset("toy", "fine", anchor="none"), g).eval()
-    assert not m.cfg.anchor_residual
+    # the paper's literal D*: no anchor, the network output is the flow
+    m = FineModel(preset("toy", "fine", anchor="none", flow_base="zero"), g).eval()
     with torch.no_grad():
         assert m(hv, hv, hv, pts, pose, flow).shape == (1, 50, 3)
-    # residual parameterisation: flow = anchor + D* output
-    m = FineModel(preset("toy", "fine"), g, output_scale=0.0).eval()
-    with torch.no_grad():
-        assert torch.allclose(m(hv, hv, hv, pts, pose, flow, anchor), anchor)
+    with pytest.raises(ConfigError, match="needs an anchor"):
+        preset("toy", "fine", anchor="none", flow_base="anchor")
+    # flow bases: with a zero output scale the flow is exactly the base
+    prev = torch.rand(1, 50, 3) * 0.003
+    for base, want in (("previous", prev), ("anchor", anchor), ("zero", torch.zeros_like(prev))):
+        m = FineModel(preset("toy", "fine", flow_base=base), g, output_scale=0.0).eval()
+        with torch.no_grad():
+            assert torch.allclose(m(hv, hv, hv, pts, pose, prev, anchor), want), base
 
 
 def test_parameter_counts_and_paper_widths():

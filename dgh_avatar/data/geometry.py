@@ -37,7 +37,7 @@ import numpy as np
 
 from ..groom import Groom
 from ..motion import HeadMotion, random_motion
-from ..sim.config import SimConfig
+from ..sim.config import SimConfig, open_npz
 
 FORMAT = "dgh-geometry-dataset/1"
 Split = Literal["train", "test", "all"]
@@ -471,10 +471,12 @@ class GeometryDataset:
         if not cpath.exists():
             raise GeometryDatasetError(f"{cpath}: missing (the dataset was never settled; rerun the writer)")
         try:
-            with np.load(cpath, allow_pickle=False) as z:
+            with open_npz(cpath, GeometryDatasetError, "canonical npz") as z:
                 self.canonical = z["canonical"]
                 self.settled = z["settled"]
                 self._canonical_arrays = {k: z[k] for k in z.files if k not in ("canonical", "settled")}
+        except GeometryDatasetError:
+            raise
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
             raise GeometryDatasetError(f"{cpath}: cannot read: {e}") from e
         if self.canonical.shape != self.shape[1:] or self.settled.shape != self.shape[1:]:
@@ -516,7 +518,7 @@ class GeometryDataset:
         if not path.exists():
             raise GeometryDatasetError(f"{path}: missing shard (rerun the writer with the same --out to resume)")
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with open_npz(path, GeometryDatasetError, "geometry shard") as z:
                 need = ("positions", "rotvecs", "translations", "pivot", "fps", "head_matrices")
                 missing = [k for k in need if k not in z]
                 if missing:

@@ -164,25 +164,28 @@ class FineConfig(_Stage1Base):
     attention_dim: int = 32
     flow_pe_freqs: int = 2
     pose_features: bool = True  # sample E_pose(V_pose^t) for D* (the appendix keeps E_pose in the fine stage)
-    # per-point anchor given to D*: offset from the point at t-1 to its rigidly attached position at
-    # t ("rigid") or to the coarse model's prediction at t ("coarse"); "none" is the paper's input set.
-    # With anchor_residual the flow is parameterised as anchor offset + D* output, i.e. the fine
-    # stage predicts the dynamic correction of the anchor (see the module docstring of fine.py).
+    # per-point anchor given to D* (a deviation from the paper's input set): the offset from the point
+    # at t-1 to the coarse model's prediction at t ("coarse") or to its rigidly attached position at t
+    # ("rigid"); "none" gives the paper's literal inputs. flow_base: what D* predicts on top of,
+    # "zero" (the paper: D* is the flow), "previous" (D* is the change of flow, i.e. an acceleration
+    # added to the previous flow) or "anchor" (D* is the correction of the anchor).
     anchor: str = "coarse"
-    anchor_residual: bool = True
+    flow_base: str = "previous"
     # training
     input_noise: float = 0.3  # std of noise added to the t-1 state, in units of the data's flow scale
     t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
 
     _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",
-                   "pose_features", "anchor", "anchor_residual")
+                   "pose_features", "anchor", "flow_base")
 
     def validate(self) -> None:
         super().validate()
         if self.anchor not in ("none", "rigid", "coarse"):
             raise ConfigError(f"anchor must be 'none', 'rigid' or 'coarse', got {self.anchor!r}")
-        if self.anchor == "none" and self.anchor_residual:
-            self.anchor_residual = False  # nothing to be residual to
+        if self.flow_base not in ("zero", "previous", "anchor"):
+            raise ConfigError(f"flow_base must be 'zero', 'previous' or 'anchor', got {self.flow_base!r}")
+        if self.anchor == "none" and self.flow_base == "anchor":
+            raise ConfigError("flow_base='anchor' needs an anchor ('coarse' or 'rigid')")
         if self.attention_dim % self.attention_heads:
             raise ConfigError("attention_dim must be divisible by attention_heads")
         if self.input_noise < 0 or not (0 <= self.t1_probability <= 1):

@@ -16,15 +16,18 @@ Convention:
     fused features; decoding with the t-1 skips gives V_flow. With ``use_attention=False`` only
     V^{t-1} is encoded ("Ours w/o atten.").
 
-    Anchor (``cfg.anchor``, a deviation from the paper's input set, default ``"coarse"``): D* also
-    gets ``a = A^t - P^{t-1}``, the offset from each point to its anchor at frame t, where A^t is
-    the coarse model's prediction for the current pose (``"coarse"``) or the rigidly attached
-    canonical point (``"rigid"``). With ``cfg.anchor_residual`` the flow is ``a + D*(...)``: the
-    fine stage predicts the dynamic correction (inertia, lag, damping) on top of the pose-driven
-    coarse deformation, still as a flow ``P^t = P^{t-1} + flow`` supervised by the flow MSE. A plain
-    recurrent flow (``anchor="none"``, the paper's literal D*) integrates every per-frame error;
-    with the anchor the recurrence only feeds the correction's inputs, which keeps long sequences
-    from drifting when the model is trained for CPU budgets.
+    Two deviations from the paper's D*, both options of :class:`~dgh_avatar.models.config.FineConfig`
+    (``anchor="none", flow_base="zero"`` is the paper's literal model):
+
+    * ``anchor``: D* also gets ``a = A^t - P^{t-1}``, the offset from each point to its anchor at
+      frame t, where A^t is the coarse model's prediction for the current pose (``"coarse"``,
+      default) or the rigidly attached canonical point (``"rigid"``). It tells every point where the
+      pose-driven deformation wants it, a restoring signal that keeps the recurrence from drifting.
+    * ``flow_base``: D* predicts the change of the previous flow (``"previous"``, default: an
+      acceleration, as learned simulators do), the correction of the anchor (``"anchor"``), or the
+      flow itself (``"zero"``). The output is still the flow ``P^t = P^{t-1} + flow`` supervised by
+      the flow MSE. Hair flow is smooth in time, so "keep the previous flow" is already a strong
+      predictor and the network learns the small part that changes.
 """
 from __future__ import annotations
 
@@ -143,7 +146,11 @@ class FineModel(GridModule):
                 raise ValueError(f"this fine model needs the {self.cfg.anchor!r} anchor offsets")
             parts.append(positional_encoding(anchor / self.anchor_scale, self.cfg.flow_pe_freqs))
         out = self.mlp(torch.cat(parts, -1)) * self.output_scale
-        return anchor + out if self.cfg.anchor_residual else out
+        if self.cfg.flow_base == "previous":
+            return prev_flow + out
+        if self.cfg.flow_base == "anchor":
+            return anchor + out
+        return out
 
     def forward(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None, points: Tensor,
                 pose: Tensor, prev_flow: Tensor, anchor: Tensor | None = None) -> Tensor:

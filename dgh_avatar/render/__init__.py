@@ -1,0 +1,25 @@
+"""Rendering: the differentiable Gaussian rasterizer (:mod:`.rasterize`, with a plain torch
+reference in :mod:`.reference` and numba kernels in :mod:`.fast`), the strand ground-truth
+renderer (:mod:`.strands`) and a quick preview (:mod:`.preview`).
+
+Names are loaded lazily so that ``import dgh_avatar.render.preview`` does not compile kernels.
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "rasterize": ".rasterize",
+    "render_cloud": ".rasterize",
+    "RenderOutput": ".rasterize",
+    "render_strands": ".strands",
+    "render_preview": ".preview",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

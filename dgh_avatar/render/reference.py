@@ -34,7 +34,6 @@ Convention (the same as Inria's 3DGS and gsplat's ``classic`` mode):
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
@@ -277,7 +276,3 @@ def rasterize_reference(
                                      width, height, tile_size)
     return acc, alpha, proj
 
-
-def isotropic_peak_sigma_px(scale: float, depth: float, focal: float, eps2d: float = EPS2D) -> float:
-    """Screen-space standard deviation of an isotropic Gaussian seen head-on at the image centre."""
-    return math.sqrt((focal * scale / depth) ** 2 + eps2d)

@@ -221,7 +221,7 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("simulation (defaults: SimConfig)")
     g.add_argument("--substeps", type=int, default=None, help="XPBD substeps per frame (default 16)")
     g.add_argument("--bend-stiffness", type=float, default=None, help="EI / rho in m^4/s^2 (default 2e-3)")
-    g.add_argument("--damping", type=float, default=None, help="air drag 1/s (default 0.8)")
+    g.add_argument("--damping", type=float, default=None, help="air drag 1/s (default 1.2)")
     g.add_argument("--friction", type=float, default=None, help="hair-body friction coefficient (default 0.3)")
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..motion import DEFAULT_PIVOT, HeadPose
 from ..volume import Grid, mesh_sdf, mesh_unsigned_distance, sdf_function_volume
-from .config import SimulationError
+from .config import SimulationError, open_npz
 from .kernels import _body_sdf
 
 SDFFunction = Callable[[np.ndarray], np.ndarray]  # points [N, 3] -> signed distance [N]
@@ -262,11 +262,13 @@ class BodyCollider:
     def load(cls, path: str | os.PathLike) -> "BodyCollider":
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with open_npz(path, what="collider npz") as z:
                 if "collider_pivot" not in z:
                     raise SimulationError(f"{path}: not a collider npz (no 'collider_pivot')")
                 return cls.from_arrays(z)
-        except (OSError, ValueError, KeyError) as e:
+        except SimulationError:
+            raise
+        except (OSError, ValueError, KeyError, EOFError) as e:
             raise SimulationError(f"{path}: cannot read collider: {e}") from e
 
     def __repr__(self) -> str:

@@ -11,6 +11,21 @@ class SimulationError(RuntimeError):
     """The simulation cannot run (bad settings or input) or produced non-finite values."""
 
 
+def open_npz(path, error=None, what: str = "npz"):
+    """``np.load`` for npz files that fails with a clear ``error`` (default :class:`SimulationError`)
+    naming the file for a missing file, a plain .npy or a damaged archive."""
+    import zipfile
+
+    error = error or SimulationError
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise error(f"{path}: cannot read {what}: {e}") from e
+    if not hasattr(z, "files"):
+        raise error(f"{path}: not a {what} (a single .npy array, not an npz archive)")
+    return z
+
+
 SUBSTEP_RANGE = (8, 64)
 """Supported substeps per frame: fewer lose stiffness and collisions, more cost time for little gain."""
 
@@ -59,7 +74,7 @@ class SimConfig:
     bend_stiffness: float = 2e-3
     shape_window: int = 4
     rotation_iterations: int = 1
-    damping: float = 0.8
+    damping: float = 1.2
     internal_damping: float = 6.0
     friction: float = 0.3
     collision_margin: float = 0.002

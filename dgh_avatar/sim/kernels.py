@@ -66,6 +66,87 @@ def _extract_rotation(A, qs, p, j, iters, Q):
 
 
 @numba.njit(cache=True, inline="always")
+def _window_fit(x, rest, sm_mass, p, j, W, A, Qprev, kappa):
+    """Weighted centroids (current c, rest r) of window ``j`` (vertices j..j+W-1) of strand ``p`` and
+    ``A = sum m (x - c)(x0 - r)^T + kappa * sum m |x0 - r|^2 * Qprev`` (kinematic vertices weigh a lot:
+    they anchor the root window). The small ``Qprev`` term (the root-ward window's rotation, or the
+    head's) makes the best-fit rotation unique for straight windows, whose twist the shape alone does
+    not fix: twist is then carried along from the root, and tracking and a fresh fit agree."""
+    mt = 0.0
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    r0 = 0.0
+    r1 = 0.0
+    r2 = 0.0
+    for i in range(j, j + W):
+        m = sm_mass[p, i]
+        mt += m
+        c0 += m * x[p, i, 0]
+        c1 += m * x[p, i, 1]
+        c2 += m * x[p, i, 2]
+        r0 += m * rest[p, i, 0]
+        r1 += m * rest[p, i, 1]
+        r2 += m * rest[p, i, 2]
+    c0 /= mt
+    c1 /= mt
+    c2 /= mt
+    r0 /= mt
+    r1 /= mt
+    r2 /= mt
+    for r in range(3):
+        for c in range(3):
+            A[r, c] = 0.0
+    spread = 0.0
+    for i in range(j, j + W):
+        m = sm_mass[p, i]
+        e0 = m * (x[p, i, 0] - c0)
+        e1 = m * (x[p, i, 1] - c1)
+        e2 = m * (x[p, i, 2] - c2)
+        f0 = rest[p, i, 0] - r0
+        f1 = rest[p, i, 1] - r1
+        f2 = rest[p, i, 2] - r2
+        A[0, 0] += e0 * f0
+        A[0, 1] += e0 * f1
+        A[0, 2] += e0 * f2
+        A[1, 0] += e1 * f0
+        A[1, 1] += e1 * f1
+        A[1, 2] += e1 * f2
+        A[2, 0] += e2 * f0
+        A[2, 1] += e2 * f1
+        A[2, 2] += e2 * f2
+        if i >= 2:  # the kinematic vertices' huge weights would swamp the scale
+            spread += m * (f0 * f0 + f1 * f1 + f2 * f2)
+    k = kappa * spread
+    for r in range(3):
+        for c in range(3):
+            A[r, c] += k * Qprev[r, c]
+    return c0, c1, c2, r0, r1, r2
+
+
+@numba.njit(cache=True, parallel=True)
+def fit_rotations(x, rest, sm_mass, window, qs, iters, R, kappa):
+    """Best-fit rotation of every shape window for the positions ``x`` (``qs [S, nreg, 4]`` wxyz,
+    warm-started from its content and refined by ``iters`` iterations): used on reset, so that a
+    strand started in a deformed (e.g. settled) shape is at equilibrium from the first substep."""
+    V = x.shape[1]
+    W = min(window, V)
+    for p in numba.prange(x.shape[0]):
+        A = np.empty((3, 3))
+        Q = np.empty((3, 3))
+        Qp = np.empty((3, 3))
+        for r in range(3):
+            for c in range(3):
+                Qp[r, c] = R[r, c]
+        for j in range(V - W + 1):
+            _window_fit(x, rest, sm_mass, p, j, W, A, Qp, kappa)
+            _extract_rotation(A, qs, p, j, iters, Q)
+            for r in range(3):
+                for c in range(3):
+                    Qp[r, c] = Q[r, c]
+
+
+@numba.njit(cache=True, inline="always")
 def _lower_bound(vol, lo, inv, p0, p1, p2):
     """Cheap lower bound of the extrapolated trilinear SDF: the nearest voxel value, plus the
     distance outside the grid, minus a voxel diagonal (sampled SDF values are 1-Lipschitz)."""
@@ -125,7 +206,7 @@ def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo,
 
 
 @numba.njit(cache=True)
-def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters,
+def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, twist_reg,
             Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
             friction, margin, strict_length,
             has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
@@ -140,6 +221,7 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
     lam = np.zeros((nreg, W, 3))
     A = np.empty((3, 3))
     Q = np.empty((3, 3))
+    Qp = np.empty((3, 3))
     # tridiagonal stretch solve
     en = np.zeros((V, 3))
     dg = np.zeros(V)
@@ -190,52 +272,15 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
             #     rotation minimises the window's misfit, pulling to the goal follows the gradient of
             #     a true elastic energy (envelope theorem): stable, shape- and chirality-preserving.
             if alpha_shape[p] >= 0.0:
+                for r in range(3):
+                    for c in range(3):
+                        Qp[r, c] = R[r, c]
                 for j in range(nreg):
-                    # weighted centroids (kinematic vertices weigh a lot: they anchor the root window)
-                    mt = 0.0
-                    c0 = 0.0
-                    c1 = 0.0
-                    c2 = 0.0
-                    r0 = 0.0
-                    r1 = 0.0
-                    r2 = 0.0
-                    for i in range(j, j + W):
-                        m = sm_mass[p, i]
-                        mt += m
-                        c0 += m * x[p, i, 0]
-                        c1 += m * x[p, i, 1]
-                        c2 += m * x[p, i, 2]
-                        r0 += m * rest[p, i, 0]
-                        r1 += m * rest[p, i, 1]
-                        r2 += m * rest[p, i, 2]
-                    c0 /= mt
-                    c1 /= mt
-                    c2 /= mt
-                    r0 /= mt
-                    r1 /= mt
-                    r2 /= mt
-                    # A = sum m (x - c)(x0 - c0)^T
+                    c0, c1, c2, r0, r1, r2 = _window_fit(x, rest, sm_mass, p, j, W, A, Qp, twist_reg)
+                    _extract_rotation(A, qs, p, j, rot_iters, Q)
                     for r in range(3):
                         for c in range(3):
-                            A[r, c] = 0.0
-                    for i in range(j, j + W):
-                        m = sm_mass[p, i]
-                        e0 = m * (x[p, i, 0] - c0)
-                        e1 = m * (x[p, i, 1] - c1)
-                        e2 = m * (x[p, i, 2] - c2)
-                        f0 = rest[p, i, 0] - r0
-                        f1 = rest[p, i, 1] - r1
-                        f2 = rest[p, i, 2] - r2
-                        A[0, 0] += e0 * f0
-                        A[0, 1] += e0 * f1
-                        A[0, 2] += e0 * f2
-                        A[1, 0] += e1 * f0
-                        A[1, 1] += e1 * f1
-                        A[1, 2] += e1 * f2
-                        A[2, 0] += e2 * f0
-                        A[2, 1] += e2 * f1
-                        A[2, 2] += e2 * f2
-                    _extract_rotation(A, qs, p, j, rot_iters, Q)
+                            Qp[r, c] = Q[r, c]
                     al = alpha_shape[p]
                     for i in range(j, j + W):
                         w = inv_mass[p, i]
@@ -373,12 +418,23 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
                     uy = dy - dn * ny
                     uz = dz - dn * nz
                     ul = np.sqrt(ux * ux + uy * uy + uz * uz)
-                    if ul > _EPS:
-                        r = np.sqrt(L * L - hc * hc) / ul
-                        x[p, i, 0] = cx - hc * nx + r * ux
-                        x[p, i, 1] = cy - hc * ny + r * uy
-                        x[p, i, 2] = cz - hc * nz + r * uz
-                # else: the parent sits deeper than a segment below the plane: the length gives way
+                    if ul <= _EPS:
+                        # the edge is along the normal: any direction on the circle will do
+                        if abs(nx) < 0.9:
+                            ux, uy, uz = 0.0, -nz, ny
+                        else:
+                            ux, uy, uz = nz, 0.0, -nx
+                        ul = np.sqrt(ux * ux + uy * uy + uz * uz)
+                    r = np.sqrt(L * L - hc * hc) / ul
+                    x[p, i, 0] = cx - hc * nx + r * ux
+                    x[p, i, 1] = cy - hc * ny + r * uy
+                    x[p, i, 2] = cz - hc * nz + r * uz
+                else:
+                    # the parent sits more than a segment below this plane: keep the length and go as far
+                    # out as it allows (for a zero-length segment: stay welded to the parent)
+                    x[p, i, 0] = cx + L * nx
+                    x[p, i, 1] = cy + L * ny
+                    x[p, i, 2] = cz + L * nz
         # 7. guard: stop this strand at the first non-finite value (reported through status)
         for i in range(V):
             if not (np.isfinite(x[p, i, 0]) and np.isfinite(x[p, i, 1]) and np.isfinite(x[p, i, 2])):
@@ -390,7 +446,7 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
 
 
 @numba.njit(cache=True, parallel=True)
-def step_frame(x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters,
+def step_frame(x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, twist_reg,
            Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
            friction, margin, strict_length,
            has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
@@ -406,4 +462,4 @@ def step_frame(x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
     """
     # the parallel loop stays tiny: numba's parfor passes are slow on large bodies
     for p in numba.prange(x.shape[0]):
-        _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)
+        _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, twist_reg, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)

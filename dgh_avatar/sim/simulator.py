@@ -17,10 +17,15 @@ Model (per strand, all substeps of a frame in one numba thread):
    not in the constraint gradient, so the forces are not conservative, and curly strands gained
    energy (a 24-vertex curl never came to rest); straight strands were fine.
    Compliance per window ``SHAPE_CALIBRATION * (W - 2) * L^4 / bend_stiffness`` (L the mean segment
-   length). Caveat (as any Gauss-Seidel PBD): with one iteration per substep, global bending of
-   long strands converges slowly, so long strands come out softer than ``bend_stiffness`` says
-   (a clamped 10 cm, 24-vertex strand sags ~40x the beam-theory value; more iterations or
-   substeps make it stiffer); local shape (curls, waves) is held well.
+   length), which sets the order of magnitude only. Caveat (as any Gauss-Seidel PBD, e.g. Houdini
+   Vellum hair): global bending of long strands converges slowly, so what you get depends on the
+   solver budget. A clamped horizontal 10 cm, 24-vertex strand sags ~40x the beam-theory value at
+   the default 16 substeps x 1 iteration, 0.4x at 64 x 32. Local shape (curls, waves) is held well
+   at the defaults; raise ``iterations`` for stiffer-looking long hair.
+   A small pull of each window's rotation towards its root-ward neighbour's
+   (``TWIST_REGULARISATION``) fixes the twist of straight windows, which their shape leaves free;
+   :meth:`HairSimulator.reset` fits all window rotations to the start shape, so a settled groom is
+   at rest from the first substep.
 4. **Stretch**: every segment length at once, one Newton step of the tridiagonal system
    ``(J W J^T + alpha) dlambda = -C`` per iteration (a direct solver, as Deul et al. 2018 do for
    rods): no Gauss-Seidel stretch residual, no root bias.
@@ -48,11 +53,12 @@ from scipy.spatial.transform import Rotation, Slerp
 from ..groom import Groom
 from ..motion import DEFAULT_PIVOT, HeadMotion, HeadPose
 from .collider import BodyCollider
-from .config import SimConfig, SimulationError
-from .kernels import step_frame
+from .config import SimConfig, SimulationError, open_npz
+from .kernels import fit_rotations, step_frame
 
 SEQUENCE_FORMAT = "dgh-sequence/1"
 SHAPE_CALIBRATION = 0.15
+TWIST_REGULARISATION = 0.02  # pull of a window's rotation towards its root-ward neighbour's (see kernels)
 
 
 @dataclass
@@ -117,7 +123,7 @@ class SimResult:
 
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with open_npz(path, what="simulated sequence") as z:
                 missing = [k for k in ("positions", "rotvecs", "translations", "pivot", "fps") if k not in z]
                 if missing:
                     raise SimulationError(f"{path}: not a simulated sequence (missing {missing})")
@@ -126,7 +132,9 @@ class SimResult:
                         z["settled"] if "settled" in z else None,
                         json.loads(str(z["sim_config"])) if "sim_config" in z else {},
                         float(z["seconds"]) if "seconds" in z else 0.0)
-        except (OSError, ValueError, KeyError) as e:
+        except SimulationError:
+            raise
+        except (OSError, ValueError, KeyError, EOFError) as e:
             raise SimulationError(f"{path}: cannot read sequence: {e}") from e
         if pos.ndim != 4 or pos.shape[-1] != 3 or r.rotvecs.shape != (pos.shape[0], 3):
             raise SimulationError(f"{path}: positions {list(pos.shape)} / rotvecs {list(r.rotvecs.shape)} "
@@ -176,7 +184,7 @@ class HairSimulator:
         S, V = pts.shape[:2]
         self.rest_len = np.linalg.norm(np.diff(pts, axis=1), axis=-1)  # [S, V-1]
         seg = self.rest_len
-        floor = np.maximum(seg.mean(1, keepdims=True) * 1e-3, 1e-7)
+        floor = np.maximum(seg.mean(1, keepdims=True) * 0.25, 1e-7)
         # vertex masses per unit linear density: half of each adjacent segment (floored for zero-length ones)
         mass = np.zeros((S, V))
         mass[:, :-1] += seg / 2
@@ -184,9 +192,10 @@ class HairSimulator:
         mass = np.maximum(mass, floor)
         self.inv_mass = 1.0 / mass
         self.inv_mass[:, :2] = 0.0
-        # shape-matching weights: the kinematic vertices anchor the root window
+        # shape-matching weights: the kinematic vertices anchor the root window (x10; much more makes
+        # the window's best-fit rotation ill-conditioned: slow to track and to fit)
         self.sm_mass = mass.copy()
-        self.sm_mass[:, :2] = mass.max(1, keepdims=True) * 1e3
+        self.sm_mass[:, :2] = mass.max(1, keepdims=True) * 10
         self.window = int(min(self.config.shape_window, V))
         self.mean_seg = np.maximum(seg.mean(1), 1e-9)
         self.anchors = np.ascontiguousarray(pts[:, :2])
@@ -222,6 +231,10 @@ class HairSimulator:
         self.x = np.ascontiguousarray(pose.apply(start).astype(np.float64))
         self.v = np.zeros_like(self.x)
         self.qs[:] = Rotation.from_matrix(pose.rotation).as_quat(scalar_first=True)
+        if self.window >= 3:
+            # the windows' rotations for this (possibly deformed) start, so that it is at rest at once
+            fit_rotations(self.x, self.rest, self.sm_mass, self.window, self.qs, 100,
+                          np.ascontiguousarray(pose.rotation), TWIST_REGULARISATION)
         self.pose = pose
 
     def _alpha_shape(self, h: float) -> np.ndarray:
@@ -258,7 +271,7 @@ class HairSimulator:
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3),
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3))
         step_frame(self.x, self.v, self.qs, self.anchors, self.rest, self.rest_len, self.inv_mass, self.sm_mass,
-                   self._alpha_shape(h), self.window, int(cfg.rotation_iterations), Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
+                   self._alpha_shape(h), self.window, int(cfg.rotation_iterations), TWIST_REGULARISATION, Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
                    float(cfg.stretch_compliance) / (h * h), int(cfg.iterations), air, internal,
                    float(cfg.max_velocity), float(cfg.friction), float(cfg.collision_margin),
                    bool(cfg.strict_length), *cargs, status)

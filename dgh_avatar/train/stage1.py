@@ -268,20 +268,23 @@ def data_grid(data: Stage1Data, resolution: int, padding: float, max_points: int
 
 
 def data_scales(data: Stage1Data, seed: int = 0, max_frames: int = 64) -> dict[str, float]:
-    """RMS displacement from the rigid groom and RMS per-frame flow (metres): the output scales of
-    the networks (so that their raw outputs are of order one)."""
+    """RMS displacement from the rigid groom, RMS per-frame flow and RMS change of flow between
+    frames (metres): the input and output scales of the networks (so that their raw values are of
+    order one)."""
     rng = np.random.default_rng(seed)
     frames = [(i, t) for i, s in enumerate(data.sequences) for t in range(1, len(s))]
     if not frames:
         raise DataError("sequences need at least 2 frames")
     pick = [frames[j] for j in rng.choice(len(frames), min(max_frames, len(frames)), replace=False)]
-    disp, flow = [], []
+    disp, flow, acc = [], [], []
     for i, t in pick:
         s = data.sequences[i]
         disp.append(np.mean(np.sum((s.positions[t] - data.rigid(i, t)) ** 2, -1)))
         flow.append(np.mean(np.sum((s.positions[t] - s.positions[t - 1]) ** 2, -1)))
-    d, f = math.sqrt(float(np.mean(disp))), math.sqrt(float(np.mean(flow)))
-    return {"displacement_scale": max(d, 1e-4), "flow_scale": max(f, 1e-5)}
+        prev = s.positions[t - 1] - s.positions[t - 2] if t >= 2 else 0.0
+        acc.append(np.mean(np.sum((s.positions[t] - s.positions[t - 1] - prev) ** 2, -1)))
+    d, f, a = (math.sqrt(float(np.mean(x))) for x in (disp, flow, acc))
+    return {"displacement_scale": max(d, 1e-4), "flow_scale": max(f, 1e-5), "acceleration_scale": max(a, 1e-6)}
 
 
 def residual_scales(data: Stage1Data, coarse, vm: "VolumeMaker", seed: int = 0, max_frames: int = 16) -> dict[str, float]:
@@ -572,7 +575,11 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             if cfg.anchor == "coarse":
                 scales.update(residual_scales(data, coarse, VolumeMaker(grid, data.body, cfg.volume.truncation_voxels), seed))
             anchor_scale = scales.get("anchor_scale", scales["displacement_scale"] + scales["flow_scale"])
-            output_scale = scales.get("residual_scale", scales["displacement_scale"]) if cfg.anchor_residual else scales["flow_scale"]
+            noise = 2.0 * cfg.input_noise * scales["flow_scale"]  # targets also undo the input noise
+            output_scale = {"zero": scales["flow_scale"],
+                            "previous": math.hypot(scales["acceleration_scale"], noise),
+                            "anchor": math.hypot(scales.get("residual_scale", scales["displacement_scale"]), noise)}[cfg.flow_base]
+            scales["output_scale"] = output_scale
             model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale, output_scale)
         step0 = 0
     model.train()
