@@ -2,14 +2,14 @@
 reference in :mod:`.reference` and numba kernels in :mod:`.fast`), the strand ground-truth
 renderer (:mod:`.strands`) and a quick preview (:mod:`.preview`).
 
-Names are loaded lazily so that ``import dgh_avatar.render.preview`` does not compile kernels.
+``rasterize`` itself is imported from its module (``from dgh_avatar.render.rasterize import
+rasterize``): the package attribute of that name is the submodule. Names are loaded lazily so that ``import dgh_avatar.render.preview`` does not compile kernels.
 """
 from __future__ import annotations
 
 import importlib
 
 _EXPORTS = {
-    "rasterize": ".rasterize",
     "render_cloud": ".rasterize",
     "RenderOutput": ".rasterize",
     "render_strands": ".strands",
