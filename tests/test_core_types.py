@@ -238,3 +238,29 @@ def test_rotate_sh_batched_matches_single():
     batched = rotate_sh(c.sh, Rs)
     for i in range(8):
         assert torch.allclose(batched[i], rotate_sh(c.sh[i:i + 1], Rs[i])[0], atol=1e-5)
+
+
+def test_rigid_transform_renders_the_rotated_view():
+    """Rendering the transformed cloud from the transformed camera gives the same image: SH,
+    orientation and positions all follow the transform (rasterizer-level check)."""
+    from dgh_avatar.render.rasterize import render_cloud
+
+    g = torch.Generator().manual_seed(3)
+    n = 60
+    c = GaussianCloud(torch.randn(n, 3, generator=g) * 0.15, torch.randn(n, 4, generator=g),
+                      torch.log(torch.rand(n, 3, generator=g) * 0.05 + 0.01), torch.randn(n, generator=g) + 1,
+                      torch.randn(n, 16, 3, generator=g) * 0.4)
+    cam = Camera.look_at((0.3, 0.2, 1.2), (0, 0, 0), width=48, height=40, fov_y_deg=50)
+    R = Rotation.from_euler("xyz", [30, -70, 15], degrees=True).as_matrix()
+    t = np.array([0.2, -0.1, 0.4])
+    c2 = c.transform(torch.tensor(R, dtype=torch.float32), torch.tensor(t, dtype=torch.float32))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    cam2 = Camera(cam.viewmat.double() @ torch.from_numpy(np.linalg.inv(T)), cam.K, cam.width, cam.height)
+    a = render_cloud(c, cam, backend="reference")
+    b = render_cloud(c2, cam2, backend="reference")
+    assert a.alpha.max() > 0.5
+    assert torch.allclose(a.rgb, b.rgb, atol=2e-4) and torch.allclose(a.alpha, b.alpha, atol=2e-4)
+    # without rotating the SH the image changes: the check above is sensitive to view-dependent colour
+    c3 = GaussianCloud(c2.means, c2.quats, c2.log_scales, c2.logit_opacities, c.sh)
+    assert (render_cloud(c3, cam2, backend="reference").rgb - a.rgb).abs().max() > 0.02
