@@ -136,7 +136,7 @@ def cmd_avatar_info(a) -> int:
 def _rigid_animation(out: Path, groom, body_gaussians, motion, preview: bool, progress: bool) -> dict:
     from .camera import Camera
     from .layer import LayeredAvatar, RigidHairLayer
-    from .render.preview import render_preview, save_png
+    from .render.preview import save_png
 
     avatar = LayeredAvatar(body_gaussians, {"hair": RigidHairLayer(groom)})
     rec = avatar.export_sequence(motion, out, progress=progress)
@@ -152,7 +152,11 @@ def _rigid_animation(out: Path, groom, body_gaussians, motion, preview: bool, pr
         cams = [Camera.orbit(target, 1.4, az, 10, width=320, height=320, fov_y_deg=40) for az in (0, 60, 180)]
         import numpy as np
 
-        img = np.concatenate([render_preview(cloud, c) for c in cams], axis=1)
+        from .render.rasterize import render_cloud, to_uint8
+
+        # The real 3DGS rasterizer (CPU): what any 3DGS viewer would show of this frame.
+        img = np.concatenate([to_uint8(render_cloud(cloud, c, background=(1.0, 1.0, 1.0), return_depth=False).rgb)
+                              for c in cams], axis=1)
         png = out / "preview.png"
         save_png(png, img)
         result["preview"] = str(png)
