@@ -36,9 +36,12 @@ class VolumeError(ValueError):
     """Invalid grid or volume (shape mismatch, empty box, ...)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Grid:
-    """Axis-aligned voxel grid; see the module docstring for the voxel-centre convention."""
+    """Axis-aligned voxel grid; see the module docstring for the voxel-centre convention.
+
+    min, max: [3] box corners in metres; resolution: voxels per axis (an int for all three, or
+    ``(Rx, Ry, Rz)``). Immutable; equal when bounds and resolution are equal."""
 
     min: np.ndarray  # [3]
     max: np.ndarray  # [3]
@@ -56,6 +59,18 @@ class Grid:
         object.__setattr__(self, "min", lo)
         object.__setattr__(self, "max", hi)
         object.__setattr__(self, "resolution", res)
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Grid):
+            return NotImplemented
+        return (self.resolution == other.resolution and np.array_equal(self.min, other.min)
+                and np.array_equal(self.max, other.max))
+
+    def __hash__(self) -> int:
+        return hash((self.resolution, self.min.tobytes(), self.max.tobytes()))
+
+    def __repr__(self) -> str:
+        return f"Grid(min={self.min.round(4).tolist()}, max={self.max.round(4).tolist()}, resolution={self.resolution})"
 
     # ------------------------------------------------------------------ construction
     @classmethod

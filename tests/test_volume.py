@@ -39,7 +39,8 @@ def test_grid_voxel_centres_and_index():
     np.testing.assert_allclose(n, [[-1, -1, -1], [1, 1, 1]], atol=1e-12)
     # voxel centres at grid_sample's align_corners=False pixel centres (2i+1)/R - 1
     np.testing.assert_allclose(GRID.world_to_normalized(pts[:, 0, 0])[:, 0], (2 * np.arange(4) + 1) / 4 - 1, atol=1e-6)
-    assert Grid.from_dict(GRID.to_dict()).shape == GRID.shape
+    assert Grid.from_dict(GRID.to_dict()) == GRID and hash(Grid.from_dict(GRID.to_dict())) == hash(GRID)
+    assert Grid([0, 0, 0], [1, 1, 1], 4) != Grid([0, 0, 0], [1, 1, 1], 5)
     with pytest.raises(VolumeError):
         Grid([0, 0, 0], [1, 0, 1], 4)
     g = Grid.with_voxel_size([0, 0, 0], [0.1, 0.2, 0.05], 0.01)

@@ -172,7 +172,7 @@ class FineConfig(_Stage1Base):
     anchor: str = "coarse"
     flow_base: str = "previous"
     # training
-    input_noise: float = 0.3  # std of noise added to the t-1 state, in units of the data's flow scale
+    input_noise: float = 0.5  # RMS of noise added to the t-1 state, in units of the data's RMS change of flow per frame
     t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
 
     _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",

@@ -50,11 +50,16 @@ def _extract_rotation(A, qs, p, j, iters, Q):
         o0 /= dd
         o1 /= dd
         o2 /= dd
-        wn = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
-        if wn < 1e-12:
+        wn2 = o0 * o0 + o1 * o1 + o2 * o2
+        if wn2 < 1e-24:
             break
-        sh = np.sin(0.5 * wn) / wn
-        dw, dx, dy, dz = np.cos(0.5 * wn), o0 * sh, o1 * sh, o2 * sh
+        if wn2 < 0.01:
+            # small step (the warm-started case): first-order quaternion, normalised below; no sin/cos
+            dw, dx, dy, dz = 1.0, 0.5 * o0, 0.5 * o1, 0.5 * o2
+        else:
+            wn = np.sqrt(wn2)
+            sh = np.sin(0.5 * wn) / wn
+            dw, dx, dy, dz = np.cos(0.5 * wn), o0 * sh, o1 * sh, o2 * sh
         # q <- dq * q
         nw = dw * qw - dx * qx - dy * qy - dz * qz
         nx = dw * qx + dx * qw + dy * qz - dz * qy
@@ -164,7 +169,7 @@ def _lower_bound(vol, lo, inv, p0, p1, p2):
     return vol[i, j, k] + np.sqrt(ou * ou + ov * ov + ow * ow) - diag
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, cutoff):
     """Posed body SDF = min(head part in the head frame, torso in the world).
 
@@ -215,7 +220,6 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
     nsub = Rs.shape[0] - 1
     gx, gy, gz = gravity[0], gravity[1], gravity[2]
     xp = np.empty((V, 3))
-    lam_b = np.zeros((V, 3))
     W = min(window, V)
     nreg = V - W + 1
     lam = np.zeros((nreg, W, 3))

@@ -228,6 +228,8 @@ class HairSimulator:
         start = np.asarray(start, np.float64)
         if start.shape != self.rest.shape:
             raise SimulationError(f"reset: settled points {list(start.shape)} do not match the groom {list(self.rest.shape)}")
+        if not np.isfinite(start).all():
+            raise SimulationError("reset: the start positions have non-finite values")
         self.x = np.ascontiguousarray(pose.apply(start).astype(np.float64))
         self.v = np.zeros_like(self.x)
         self.qs[:] = Rotation.from_matrix(pose.rotation).as_quat(scalar_first=True)

@@ -15,8 +15,8 @@ Convention:
 
     Fine-stage training samples (t-2, t-1, t) triples of ground-truth frames (teacher forcing, as
     the paper), plus a share ``t1_probability`` of the t = 1 case that inference starts with
-    (t-2 := t-1, previous flow 0). Noise of ``input_noise`` times the data's flow scale is added to
-    the t-1 state, and the target flow is taken from the noisy state, so that the recurrent
+    (t-2 := t-1, previous flow 0). Noise of RMS length ``input_noise`` times the data's RMS change
+    of flow per frame is added to the t-1 state, and the target flow is taken from the noisy state, so that the recurrent
     inference learns to correct its own drift (the "training noise" of learned simulators,
     Sanchez-Gonzalez et al. 2020; a deviation from the paper, which does not say how it keeps the
     recurrence stable).
@@ -336,7 +336,8 @@ def coarse_batch(data: Stage1Data, vm: VolumeMaker, cfg: CoarseConfig, rng: np.r
 
 
 def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator,
-               flow_scale: float, coarse=None) -> dict[str, torch.Tensor]:
+               noise_scale: float, coarse=None) -> dict[str, torch.Tensor]:
+    """One fine-stage batch; ``noise_scale`` (metres) is the data's RMS change of flow per frame."""
     B = cfg.frames_per_step
     n = max(cfg.points_per_step // B, 1)
     keys = ("hair2", "hair1", "body", "points", "prev_flow", "target", "pose") + (("anchor",) if cfg.anchor != "none" else ())
@@ -348,7 +349,8 @@ def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.rando
         if t1_case:
             t = 1 if len(s) > 1 else t
         p1 = s.positions[t - 1].reshape(-1, 3).astype(np.float64)
-        noise = rng.normal(0.0, cfg.input_noise * flow_scale, p1.shape) if cfg.input_noise > 0 else 0.0
+        sigma = cfg.input_noise * noise_scale / math.sqrt(3.0)  # per coordinate: RMS length input_noise * scale
+        noise = rng.normal(0.0, sigma, p1.shape) if cfg.input_noise > 0 else 0.0
         p1n = (p1 + noise).astype(np.float32)
         if t1_case:  # inference at t = 1: V^{t-2} = V^{t-1}, previous flow 0
             p2 = p1n
@@ -554,7 +556,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     if ck is not None:
         model = build_model(ck)
         grid = model.grid
-        scales = {"displacement_scale": ck["meta"].get("displacement_scale"), "flow_scale": ck["meta"].get("flow_scale")}
+        scales = {k: ck["meta"].get(k) for k in ("displacement_scale", "flow_scale", "acceleration_scale")}
         step0 = int(ck["step"])
     else:
         if coarse is not None:  # the anchors come from the coarse model: share its grid exactly
@@ -575,7 +577,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             if cfg.anchor == "coarse":
                 scales.update(residual_scales(data, coarse, VolumeMaker(grid, data.body, cfg.volume.truncation_voxels), seed))
             anchor_scale = scales.get("anchor_scale", scales["displacement_scale"] + scales["flow_scale"])
-            noise = 2.0 * cfg.input_noise * scales["flow_scale"]  # targets also undo the input noise
+            noise = 2.0 * cfg.input_noise * scales["acceleration_scale"]  # targets also undo the input noise
             output_scale = {"zero": scales["flow_scale"],
                             "previous": math.hypot(scales["acceleration_scale"], noise),
                             "anchor": math.hypot(scales.get("residual_scale", scales["displacement_scale"]), noise)}[cfg.flow_base]
@@ -635,7 +637,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     last: dict[str, float] = dict(ck["metrics"]) if ck is not None and ck.get("metrics") else {}
     step = step0
     t_loop = time.perf_counter()
-    flow_scale = float(scales["flow_scale"])
+    noise_scale = float(scales.get("acceleration_scale") or scales["flow_scale"])
     try:
         while step < end:
             t0 = time.perf_counter()
@@ -644,7 +646,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                 t_data = time.perf_counter() - t0
                 loss, m = coarse_loss(net, batch, cfg, grid)
             else:
-                batch = fine_batch(data, vm, cfg, rng, flow_scale, coarse)
+                batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse)
                 t_data = time.perf_counter() - t0
                 loss, m = fine_loss(net, batch)
             if not torch.isfinite(loss):
