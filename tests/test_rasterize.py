@@ -386,22 +386,138 @@ def test_gsplat_backend_without_cuda_says_so():
         rasterize(means, quats, scales, op, sh=sh, camera=SCENE_CAM, backend="gsplat")
 
 
-def test_projection_agrees_with_gsplat_torch_impl():
-    impl = pytest.importorskip("gsplat.cuda._torch_impl")
-    means, quats, scales, _, _ = random_scene(100, seed=12, dtype=torch.float64)
-    cam = SCENE_CAM
-    V, K = cam.viewmat.double(), cam.K.double()
+def _gsplat_torch_impl():
+    """gsplat's pure-PyTorch reference (``gsplat/cuda/_torch_impl.py``), loaded from its file.
+
+    The module is executed on its own, without running ``gsplat/__init__.py``, so nothing can reach
+    ``gsplat.cuda._backend`` (which JIT-compiles the CUDA extension and needs nvcc). The file itself
+    imports only torch and typing_extensions. Tested against gsplat 1.5.3 (``pip install --no-deps
+    gsplat==1.5.3 jaxtyping rich``; the deps are only needed to import the full package).
+    """
+    import importlib.util
+    import os
+
+    try:
+        spec = importlib.util.find_spec("gsplat")  # finds the package without importing it
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("gsplat is not installed (pip install --no-deps gsplat==1.5.3): no torch_impl to compare with")
+    path = os.path.join(list(spec.submodule_search_locations)[0], "cuda", "_torch_impl.py")
+    if not os.path.exists(path):
+        pytest.skip(f"this gsplat has no {path}")
+    mspec = importlib.util.spec_from_file_location("_gsplat_torch_impl_for_tests", path)
+    impl = importlib.util.module_from_spec(mspec)
+    try:
+        mspec.loader.exec_module(impl)
+    except Exception as e:  # pragma: no cover - depends on the installed gsplat
+        pytest.skip(f"gsplat's _torch_impl.py does not import on its own: {e!r}")
+    for name in ("_quat_scale_to_covar_preci", "_fully_fused_projection", "_spherical_harmonics"):
+        if not hasattr(impl, name):
+            pytest.skip(f"this gsplat's _torch_impl has no {name}")
+    return impl
+
+
+def _gsplat_scene(seed, n=300, dtype=torch.float64):
+    """A few hundred Gaussians, some behind the camera / before the near plane / far outside the view
+    (to exercise culling and the frustum clamp of J), seen by a random OpenCV camera with an
+    off-centre principal point and fx != fy."""
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.5
+    means[: n // 10] *= 6.0  # ~10% far out: off-screen and behind the camera
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    scales = torch.rand(n, 3, generator=g, dtype=torch.float64) * 0.08 + 0.003
+    sh = torch.randn(n, 16, 3, generator=g, dtype=torch.float64) * 0.3
+    az, el = (torch.rand(2, generator=g, dtype=torch.float64) * torch.tensor([360.0, 60.0]) - torch.tensor([0, 30.0]))
+    W, H = 64 + int(torch.randint(0, 40, (1,), generator=g)), 48 + int(torch.randint(0, 40, (1,), generator=g))
+    cam = Camera.orbit([0.0, 0.0, 0.0], 3.0, float(az), float(el), width=W, height=H, fov_y_deg=45.0, near=0.3)
+    V = cam.viewmat.double()
+    K = torch.tensor([[0.9 * H, 0, 0.45 * W], [0, 1.1 * H, 0.55 * H], [0, 0, 1]], dtype=torch.float64)
+    return means.to(dtype), quats.to(dtype), scales.to(dtype), sh.to(dtype), V.to(dtype), K.to(dtype), W, H, cam.near
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("backend", ["reference", "fast"])
+@pytest.mark.parametrize("seed", [21, 22, 23])
+def test_projection_agrees_with_gsplat_torch_impl(seed, backend, dtype):
+    """means2d, conics, depths and culling agree with gsplat's ``_fully_fused_projection``.
+
+    Where the conventions coincide (all of them but the radius): same OpenCV camera, same EWA J with
+    x/z, y/z clamped to 1.3x the half field of view, same eps2d = 0.3 added to cov2d, same 1e-10
+    clamp of det before the conic, same near/far depth test (strict >), depths = camera z.
+
+    Known difference, not compared value-for-value: the screen radius. We keep the original 3DGS
+    rule, one radius ceil(3 sqrt(lambda_max(cov2d))) with sqrt(b^2 - det) floored at 0.1; gsplat 1.5
+    returns per-axis radii [N, 2] = ceil(3.33 sqrt(cov2d_xx)), ceil(3.33 sqrt(cov2d_yy)). So the
+    off-screen cull (mean +- radius against the image) may differ for Gaussians at the border; the
+    test requires the same depth culling exactly and the same screen culling for nearly all.
+    gsplat also leaves means2d/conics of Gaussians at z <= 0 as whatever K x / z gives (ours uses z = 1
+    there to keep gradients finite), so those are compared only where the depth test passes.
+    """
+    impl = _gsplat_torch_impl()
+    means, quats, scales, _, V, K, W, H, near = _gsplat_scene(seed, dtype=dtype)
     covars, _ = impl._quat_scale_to_covar_preci(quats, scales, compute_preci=False)
-    radii, m2d, depths, conics, _ = impl._fully_fused_projection(means, covars, V[None], K[None], cam.width,
-                                                                  cam.height, eps2d=EPS2D, near_plane=cam.near)
-    p = project_gaussians(means, quats, scales, V, K, cam.width, cam.height, near=cam.near)
-    # gsplat versions differ in the radius rule (newer ones use per-axis 3.33 sigma), so compare
-    # the projected values where both keep the Gaussian, and require that they mostly agree on that.
-    theirs = radii[0].reshape(len(means), -1).max(-1).values > 0
-    ok = (p.radii > 0) & theirs
-    assert ok.sum() >= 0.9 * (p.radii > 0).sum()
-    assert torch.allclose(m2d[0][ok], p.means2d[ok]) and torch.allclose(conics[0][ok], p.conics[ok])
-    assert torch.allclose(depths[0], p.depths)
+    radii, m2d, depths, conics, _ = impl._fully_fused_projection(means, covars, V[None], K[None], W, H,
+                                                                  eps2d=EPS2D, near_plane=near, far_plane=1e10)
+    radii, m2d, depths, conics = radii[0], m2d[0], depths[0], conics[0]
+    if backend == "fast":
+        from dgh_avatar.render.fast import project_fast as project
+    else:
+        project = project_gaussians
+    p = project(means, quats, scales, V, K, W, H, near=near, far=1e10, eps2d=EPS2D)
+    assert p.means2d.dtype == dtype
+
+    tol = dict(rtol=1e-9, atol=1e-9) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)
+    assert torch.allclose(p.depths, depths, **tol)
+    in_depth = depths > near
+    assert (~in_depth).sum() > 0 and in_depth.sum() > 200  # the scene exercises the near-plane cull
+    # outside the view (|x/z| beyond the 1.3x clamp) but in depth: exercises the clamp of J
+    fx, cx = K[0, 0], K[0, 2]
+    u = (means @ V[:3, :3].T + V[:3, 3])
+    assert ((u[:, 0] / u[:, 2] > (W - cx) / fx + 0.3 * 0.5 * W / fx) & in_depth).any() or \
+        ((u[:, 0] / u[:, 2] < -(cx / fx + 0.3 * 0.5 * W / fx)) & in_depth).any()
+    assert torch.allclose(p.means2d[in_depth], m2d[in_depth], **tol)
+    # conics can be large for thin Gaussians: compare relative to each conic's size
+    scale = conics[in_depth].abs().amax(-1, keepdim=True)
+    assert torch.allclose(p.conics[in_depth] / scale, conics[in_depth] / scale, **tol)
+
+    ours, theirs = p.radii > 0, (radii > 0).any(-1)
+    assert not ours[~in_depth].any() and not theirs[~in_depth].any()  # the same depth culling, exactly
+    disagree = (ours != theirs).sum().item()
+    assert disagree <= max(2, 0.03 * ours.sum().item()), disagree  # only border cases of the radius rule
+    # our radius is the 3DGS rule on the same cov2d (recovered from gsplat's conic)
+    c = conics[ours & theirs].double()
+    det = c[:, 0] * c[:, 2] - c[:, 1] ** 2
+    a, cc = c[:, 2] / det, c[:, 0] / det  # cov2d_xx, cov2d_yy
+    dd = 1.0 / det  # det(cov2d)
+    half = 0.5 * (a + cc)
+    r = torch.ceil(3.0 * torch.sqrt(half + torch.sqrt(torch.clamp_min(half * half - dd, 0.01))))
+    close = (r - p.radii[ours & theirs].double()).abs() <= (0 if dtype == torch.float64 else 1)
+    assert close.all()
+    r_gs = torch.ceil(3.33 * torch.sqrt(torch.stack([a, cc], -1)))
+    assert ((r_gs - radii[ours & theirs].double()).abs() <= (0 if dtype == torch.float64 else 1)).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_sh_colours_agree_with_gsplat_torch_impl(degree, dtype):
+    """``gaussian_colors`` = gsplat's ``rasterization`` colour rule, ``max(SH(dir) + 0.5, 0)`` with
+    ``_spherical_harmonics(degree, means - campos, sh)`` (gsplat normalises dirs itself), using the
+    first (degree + 1)^2 of 16 coefficients. Same real-SH sign convention (the 3DGS one)."""
+    impl = _gsplat_torch_impl()
+    means, _, _, sh, V, _, _, _, _ = _gsplat_scene(31 + degree, dtype=dtype)
+    campos = torch.linalg.inv(V)[:3, 3]  # gsplat: torch.inverse(viewmats)[..., :3, 3]
+    theirs = torch.clamp_min(impl._spherical_harmonics(degree, means - campos, sh) + 0.5, 0.0)
+    ours = gaussian_colors(means, campos, sh, sh_degree=degree)
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=2e-6)
+    assert ours.dtype == dtype and torch.allclose(ours, theirs, **tol)
+    # the full stored degree by default, and gsplat's basis itself (no +0.5, no clamp)
+    if degree == 3:
+        assert torch.allclose(gaussian_colors(means, campos, sh), theirs, **tol)
+        from dgh_avatar.sh import sh_basis
+
+        dirs = torch.nn.functional.normalize(means - campos, dim=-1)
+        assert torch.allclose(sh_basis(dirs, 3), impl._eval_sh_bases_fast(16, dirs), **tol)
 
 
 # ---------------------------------------------------------------------- CLI
