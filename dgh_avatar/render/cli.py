@@ -104,10 +104,13 @@ def cmd_render(a) -> int:
     from ..camera import Camera
     from ..render.rasterize import render_cloud, to_uint8
 
+    gl = None
     if a.backend == "gl":
-        print("dgh render: the GL backend is not available yet; use --backend cpu", file=sys.stderr)
-        return 2
-    backend = "fast" if a.backend == "cpu" else "gsplat"
+        # The viewer's headless (EGL) splat renderer; loaded lazily, the core never imports the viewer at module level.
+        from ..viewer.gl import GLSplatRenderer
+
+        gl = GLSplatRenderer()
+    backend = "fast" if a.backend in ("cpu", "gl") else "gsplat"
     if backend == "gsplat":
         from ..render.gsplat_backend import gsplat_available
 
@@ -172,11 +175,14 @@ def cmd_render(a) -> int:
             cloud = read_ply(path, drop_nonfinite=True)
             cache[path] = cloud
         t1 = time.perf_counter()
-        with torch.no_grad():
-            o = render_cloud(cloud, cam, background=a.background, sh_degree=a.sh_degree, backend=backend,
-                             return_depth=False)
+        if gl is not None:
+            images.append(gl.render(cloud, cam, background=tuple(a.background), sh_degree=a.sh_degree))
+        else:
+            with torch.no_grad():
+                o = render_cloud(cloud, cam, background=a.background, sh_degree=a.sh_degree, backend=backend,
+                                 return_depth=False)
+            images.append(to_uint8(o.rgb))
         render_s += time.perf_counter() - t1
-        images.append(to_uint8(o.rgb))
     outputs = []
     from ..io_utils import atomic_write
 
