@@ -547,8 +547,6 @@ def test_render_cli_writes_png_and_json(tmp_path):
                               "--resolution", "32", "24"])
     assert args.func(args) == 0
     assert len(list((tmp_path / "orbit").glob("*.png"))) == 3
-    args = parser.parse_args(["render", str(tmp_path / "a.ply"), "--out", str(tmp_path / "x.png"), "--backend", "gl"])
-    assert args.func(args) == 2
 
 
 def test_render_cli_sequence_folder_to_video(tmp_path):

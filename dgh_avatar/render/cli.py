@@ -210,7 +210,7 @@ def cmd_render(a) -> int:
                 with atomic_write(p) as tmp:
                     Image.fromarray(img).save(tmp, format="PNG")
                 outputs.append(str(p))
-    res = {"input": str(inp), "frames": len(images), "resolution": [W, H], "backend": backend,
+    res = {"input": str(inp), "frames": len(images), "resolution": [W, H], "backend": "gl" if gl is not None else backend,
            "gaussians": len(first), "render_seconds": render_s, "seconds_per_frame": render_s / max(len(images), 1),
            "total_seconds": time.perf_counter() - t0, "outputs": outputs if len(outputs) <= 10 else [str(out)]}
     print(f"rendered {len(images)} image(s) at {W}x{H} ({res['seconds_per_frame'] * 1000:.0f} ms each) -> "
