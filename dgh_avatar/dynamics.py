@@ -242,13 +242,13 @@ class HairDynamics:
         roots = pose.apply(self.canonical[:, 0].astype(np.float64))
         for _ in range(rounds):
             x[:, 0] = roots
-            flat = x.reshape(-1, 3)
+            flat = x[:, 1:].reshape(-1, 3)  # roots sit on the scalp and stay there
             d = body_sdf(self.body, flat, pose).astype(np.float64)
             inside = d < margin
             if inside.any():
                 n = _sdf_gradient(self.body, flat[inside], pose)
                 flat[inside] += (margin - d[inside])[:, None] * n
-                x = flat.reshape(x.shape)
+                x[:, 1:] = flat.reshape(x.shape[0], -1, 3)
             x = restore_lengths(x, self.rest_len)
         return x.astype(np.float32)
 

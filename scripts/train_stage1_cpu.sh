@@ -21,6 +21,7 @@ SHIP=${SHIP:-dgh_avatar/checkpoints}          # exported checkpoints shipped in 
 RESULTS=${RESULTS:-results}
 GROOMS=${GROOMS:-"straight ponytail"}
 SEED=${SEED:-0}
+EVAL_SEQUENCES=${EVAL_SEQUENCES:-5}         # held-out sequences per groom in the evaluation
 if [ "${QUICK:-0}" = 1 ]; then
   SEQUENCES=${SEQUENCES:-6}; FRAMES=${FRAMES:-20}; STRANDS=${STRANDS:-300}
   STEPS_COARSE=${STEPS_COARSE:-20}; STEPS_FINE=${STEPS_FINE:-20}; WORK=${WORK}_quick; SHIP=$WORK/ship; RESULTS=$WORK/results
@@ -66,7 +67,7 @@ done
 spec="$spec}}"
 echo "$spec" > "$RESULTS/deformation_spec.json"
 echo "== evaluation"
-OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec "$RESULTS/deformation_spec.json" \
+OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec "$RESULTS/deformation_spec.json" --max-sequences "$EVAL_SEQUENCES" \
   --out "$RESULTS" --json "$RESULTS/deformation.json" --seed "$SEED" \
   --command-note "scripts/train_stage1_cpu.sh (GROOMS='$GROOMS' SEQUENCES=$SEQUENCES FRAMES=$FRAMES STRANDS=$STRANDS STEPS_COARSE=$STEPS_COARSE STEPS_FINE=$STEPS_FINE SEED=$SEED)"
 "$PY" - "$WORK" "$SHIP" "$GROOMS" <<'PYEOF'

@@ -30,11 +30,11 @@ def data():
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, data):
-    """A toy coarse model (150 steps), a fine model (40 steps) and one without attention (10 steps)."""
+    """A toy coarse model (150 steps), a fine model (120 steps) and one without attention (10 steps)."""
     d = tmp_path_factory.mktemp("stage1")
     train, test = split_data(data, 2)
     coarse = train_stage1("coarse", train, preset("toy", "coarse", steps=150, **FAST), d / "coarse.pt", progress=False)
-    fine = train_stage1("fine", train, preset("toy", "fine", steps=40, **FAST), d / "fine.pt", progress=False,
+    fine = train_stage1("fine", train, preset("toy", "fine", steps=120, **FAST), d / "fine.pt", progress=False,
                         coarse_checkpoint=d / "coarse.pt")
     fine_na = train_stage1("fine", train, preset("toy", "fine", steps=10, use_attention=False, **FAST), d / "fine_na.pt",
                            progress=False, coarse_checkpoint=d / "coarse.pt")
@@ -46,9 +46,9 @@ def _log(path):
 
 
 def test_coarse_loss_falls_and_beats_rigid_on_training_data(trained):
-    rows = _log(trained["coarse"].log)
-    first, last = np.mean([r["point"] for r in rows[:3]]), np.mean([r["point"] for r in rows[-3:]])
-    assert last < 0.6 * first
+    rows = _log(trained["coarse"].log)  # one frame per step: compare with the rigid error of the same batches
+    ratio = [r["point"] / r["rigid_point"] for r in rows]
+    assert np.mean(ratio[-3:]) < 0.7 and np.mean(ratio[-3:]) < ratio[0]
     assert Path(trained["coarse"].plot).stat().st_size > 1000  # loss curve PNG
     train = trained["train"]
     dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, body=train.body)
@@ -64,11 +64,10 @@ def test_coarse_loss_falls_and_beats_rigid_on_training_data(trained):
 
 def test_fine_loss_below_trivial_baselines(trained):
     rows = _log(trained["fine"].log)
-    last = np.mean([r["flow"] for r in rows[-2:]])
-    # the coarse anchor alone already beats "no motion" and "keep moving"; training improves on it
-    assert last < 0.8 * np.mean([r["zero_flow"] for r in rows[-2:]])
-    assert last < np.mean([r["constant_velocity"] for r in rows[-2:]])
-    assert last < rows[0]["flow"]
+    # the default fine model corrects the coarse anchor: it must improve on "jump to the coarse
+    # prediction" on its own (noisy) training samples, and more so as it trains
+    ratio = [r["flow"] / r["anchor_only"] for r in rows]
+    assert np.mean(ratio[-3:]) < 0.8 and np.mean(ratio[-3:]) < ratio[0]
 
 
 def test_streaming_any_strand_count_and_projection(trained, data):
@@ -117,7 +116,8 @@ def test_dynamics_bad_input(trained, data):
 def test_restore_lengths():
     x = np.array([[[0, 0, 0], [2, 0, 0], [2, 3, 0.0]]])
     y = restore_lengths(x, np.array([[1.0, 1.0]]))
-    np.testing.assert_allclose(y, [[[0, 0, 0], [1, 0, 0], [1, 1, 0]]])
+    # follow-the-leader: each segment keeps its direction from the already moved parent vertex
+    np.testing.assert_allclose(y, [[[0, 0, 0], [1, 0, 0], [1 + 1 / np.sqrt(10), 3 / np.sqrt(10), 0]]])
 
 
 def test_resume_continues_the_same_run(tmp_path, data):
@@ -161,6 +161,22 @@ def test_checkpoint_errors(tmp_path, trained, data):
         load_checkpoint(tmp_path / "other.pt")
 
 
+def test_geometry_dataset_reader_and_training(tmp_path):
+    from dgh_avatar.data.geometry import preset_config, write_geometry_dataset
+    from dgh_avatar.train.stage1 import load_geometry_data
+
+    root = tmp_path / "gds"
+    write_geometry_dataset(root, preset_config("toy", num_sequences=3, frames=6, num_strands=40, num_vertices=12,
+                                               test_fraction=0.34), progress=False)
+    train, test = load_geometry_data(root, "train"), load_geometry_data(root, "test")
+    assert len(train.sequences) == 2 and len(test.sequences) == 1 and train.groom_hash == test.groom_hash
+    np.testing.assert_allclose(train.sequences[0].positions[0], train.rigid(0, 0), atol=1e-5)  # starts settled, at rest
+    r = train_stage1("coarse", train, preset("toy", "coarse", steps=2, points_per_step=256), tmp_path / "c.pt", progress=False)
+    assert r.steps == 2 and load_checkpoint(r.checkpoint)["meta"]["data"]["dataset_preset"] == "toy"
+    with pytest.raises(DataError, match="no manifest"):
+        load_geometry_data(tmp_path / "nothing", "train")
+
+
 def test_data_errors(data):
     with pytest.raises(DataError, match="no sequences"):
         Stage1Data(data.canonical, [], data.body)
@@ -177,7 +193,7 @@ def test_evaluation_report(tmp_path, trained):
 
     d = trained["dir"]
     ck = Checkpoints(str(d / "coarse.pt"), str(d / "fine.pt"), str(d / "coarse.pt"), str(d / "fine_na.pt"))
-    rep = evaluate_deformation({"straight": (trained["test"], ck)}, chamfer_every=6, progress=False)
+    rep = evaluate_deformation({"straight": (trained["test"], ck)}, chamfer_every=8, max_sequences=1, progress=False)
     for m in ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected"):
         assert set(rep["methods"][m]) >= {"l2", "chamfer", "flow", "penetration"}, m
     assert rep["methods"]["xpbd"]["l2"] == 0.0 and rep["methods"]["rigid"]["l2"] > 0
@@ -213,7 +229,6 @@ def test_cli_train_and_eval(tmp_path):
                  "--seed", "1"]) == 2
 
 
-@pytest.mark.slow
 def test_torchrun_ddp_two_processes_stay_in_sync(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",

@@ -13,7 +13,7 @@ Convention:
     preset    volume   features  MLP hidden widths           PE freqs  points per step
     ========  =======  ========  ==========================  ========  ===================================
     toy       32^3     16^3      64, 64, 64, 32              6         4096   (tests, seconds)
-    cpu       64^3     32^3      256, 256, 128, 64           8         16384  (shipped checkpoints)
+    cpu       64^3     32^3      256, 256, 128, 64           8         8192 over 2 frames (shipped)
     paper     128^3    128^3     512, 512, 256, 128          10        200000 (the paper's B.1 sizes)
     ========  =======  ========  ==========================  ========  ===================================
 
@@ -167,13 +167,14 @@ class FineConfig(_Stage1Base):
     # per-point anchor given to D* (a deviation from the paper's input set): the offset from the point
     # at t-1 to the coarse model's prediction at t ("coarse") or to its rigidly attached position at t
     # ("rigid"); "none" gives the paper's literal inputs. flow_base: what D* predicts on top of,
-    # "zero" (the paper: D* is the flow), "previous" (D* is the change of flow, i.e. an acceleration
-    # added to the previous flow) or "anchor" (D* is the correction of the anchor).
+    # "anchor" (default: D* is the correction of the anchor), "zero" (the paper: D* is the flow) or
+    # "previous" (D* is the change of flow, an acceleration added to the previous flow).
     anchor: str = "coarse"
-    flow_base: str = "previous"
+    flow_base: str = "anchor"
     # training
-    input_noise: float = 0.5  # RMS of noise added to the t-1 state, in units of the data's RMS change of flow per frame
+    input_noise: float = 1.5  # RMS of noise added to the t-1 state, in units of the data's RMS change of flow per frame
     t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
+    rollout_probability: float = 0.0  # share of samples whose t-1 state is the model's own one-step prediction
 
     _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",
                    "pose_features", "anchor", "flow_base")
@@ -188,8 +189,8 @@ class FineConfig(_Stage1Base):
             raise ConfigError("flow_base='anchor' needs an anchor ('coarse' or 'rigid')")
         if self.attention_dim % self.attention_heads:
             raise ConfigError("attention_dim must be divisible by attention_heads")
-        if self.input_noise < 0 or not (0 <= self.t1_probability <= 1):
-            raise ConfigError("input_noise must be >= 0 and t1_probability in [0, 1]")
+        if self.input_noise < 0 or not (0 <= self.t1_probability <= 1) or not (0 <= self.rollout_probability <= 1):
+            raise ConfigError("input_noise must be >= 0, t1_probability and rollout_probability in [0, 1]")
 
     def attention_level(self) -> int:
         """Encoder level (1-based) where cross-attention runs: the first whose resolution is <= attention_resolution."""
@@ -212,7 +213,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     "toy": dict(volume=VolumeConfig(32), unet_output_level=1, pe_freqs=6, mlp_hidden=(64, 64, 64, 32), mlp_skips=(2,), lr=1e-3,
                 points_per_step=4096, steps=300, log_every=10, save_every=100),
     "cpu": dict(volume=VolumeConfig(64), unet_output_level=1, pe_freqs=8, mlp_hidden=(256, 256, 128, 64), mlp_skips=(2,), lr=1e-4,
-                points_per_step=16384, steps=4000, log_every=25, save_every=250),
+                points_per_step=8192, frames_per_step=2, steps=3000, log_every=25, save_every=250),
     "paper": dict(volume=VolumeConfig(128), pe_freqs=10, mlp_hidden=(512, 512, 256, 128), mlp_skips=(2,), lr=1e-4,
                   points_per_step=200_000, steps=200_000, log_every=100, save_every=2000),
 }

@@ -23,11 +23,13 @@ Convention:
       frame t, where A^t is the coarse model's prediction for the current pose (``"coarse"``,
       default) or the rigidly attached canonical point (``"rigid"``). It tells every point where the
       pose-driven deformation wants it, a restoring signal that keeps the recurrence from drifting.
-    * ``flow_base``: D* predicts the change of the previous flow (``"previous"``, default: an
-      acceleration, as learned simulators do), the correction of the anchor (``"anchor"``), or the
-      flow itself (``"zero"``). The output is still the flow ``P^t = P^{t-1} + flow`` supervised by
-      the flow MSE. Hair flow is smooth in time, so "keep the previous flow" is already a strong
-      predictor and the network learns the small part that changes.
+    * ``flow_base``: D* predicts the correction of the anchor (``"anchor"``, default: the flow is
+      ``a + D*``, i.e. ``P^t = A^t + D*``, the dynamic correction of the pose-driven coarse
+      deformation), the change of the previous flow (``"previous"``: an acceleration, as learned
+      simulators do), or the flow itself (``"zero"``). The output is still the flow
+      ``P^t = P^{t-1} + flow`` supervised by the flow MSE. On toy-scale runs (about 10 training
+      sequences, 1000 steps) only ``"anchor"`` kept 60-frame rollouts near the coarse model;
+      ``"zero"`` and ``"previous"`` integrate their per-frame errors and drift (see the issue note).
 """
 from __future__ import annotations
 

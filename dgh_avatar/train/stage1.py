@@ -335,9 +335,30 @@ def coarse_batch(data: Stage1Data, vm: VolumeMaker, cfg: CoarseConfig, rng: np.r
     return {"hair": f(hair), "body": f(body), "points": f(pts), "gt": f(gt), "pose": torch.stack(pose)}
 
 
+@torch.no_grad()
+def fine_step_all(model, coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: int, p2: np.ndarray, p1: np.ndarray,
+                  prev: np.ndarray) -> np.ndarray:
+    """One fine-model step for every hair point (as at inference): states ``p2, p1 [N, 3]`` at t-2, t-1
+    and the flow ``prev [N, 3]`` between them -> positions at t [N, 3]."""
+    s = data.sequences[i]
+    pose = s.pose(t)
+    body = vm.body_sdf(pose)
+    anchor = None
+    if model.cfg.anchor == "rigid":
+        anchor = data.rigid(i, t).reshape(-1, 3) - p1
+    elif model.cfg.anchor == "coarse":
+        anchor = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), body, pose) - p1
+    f = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32))[None]  # noqa: E731
+    vflow, vpose = model.encode(f(vm.hair(p2)), f(vm.hair(p1)), f(body) if model.e_pose is not None else None)
+    pv = pose_vector(s.rotvecs[t], s.translations[t])[None]
+    flow = model.decode_points(vflow, vpose, f(p1), pv, f(prev), None if anchor is None else f(anchor))
+    return (p1 + flow[0].numpy()).astype(np.float32)
+
+
 def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator,
-               noise_scale: float, coarse=None) -> dict[str, torch.Tensor]:
-    """One fine-stage batch; ``noise_scale`` (metres) is the data's RMS change of flow per frame."""
+               noise_scale: float, coarse=None, model=None) -> dict[str, torch.Tensor]:
+    """One fine-stage batch; ``noise_scale`` (metres) is the data's RMS change of flow per frame.
+    ``model``: the model being trained, for the self-rollout samples (``cfg.rollout_probability``)."""
     B = cfg.frames_per_step
     n = max(cfg.points_per_step // B, 1)
     keys = ("hair2", "hair1", "body", "points", "prev_flow", "target", "pose") + (("anchor",) if cfg.anchor != "none" else ())
@@ -349,6 +370,12 @@ def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.rando
         if t1_case:
             t = 1 if len(s) > 1 else t
         p1 = s.positions[t - 1].reshape(-1, 3).astype(np.float64)
+        if (not t1_case and t >= 3 and model is not None and cfg.rollout_probability > 0
+                and rng.random() < cfg.rollout_probability):
+            # pushforward: the t-1 state is the model's own prediction from ground-truth t-3, t-2, so
+            # that training sees (and learns to correct) the errors the recurrence feeds back
+            g3, g2 = s.positions[t - 3].reshape(-1, 3), s.positions[t - 2].reshape(-1, 3)
+            p1 = fine_step_all(model, coarse, vm, data, i, t - 1, g3, g2, g2 - g3).astype(np.float64)
         sigma = cfg.input_noise * noise_scale / math.sqrt(3.0)  # per coordinate: RMS length input_noise * scale
         noise = rng.normal(0.0, sigma, p1.shape) if cfg.input_noise > 0 else 0.0
         p1n = (p1 + noise).astype(np.float32)
@@ -646,7 +673,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                 t_data = time.perf_counter() - t0
                 loss, m = coarse_loss(net, batch, cfg, grid)
             else:
-                batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse)
+                batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse, model)
                 t_data = time.perf_counter() - t0
                 loss, m = fine_loss(net, batch)
             if not torch.isfinite(loss):
@@ -661,7 +688,9 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             m["step_s"] = time.perf_counter() - t0
             for k, v in m.items():
                 acc.setdefault(k, []).append(v)
-            if step % cfg.log_every == 0 or step == end:
+            # rows at multiples of log_every and at the very end, so that a resumed run writes the
+            # same rows as an uninterrupted one
+            if step % cfg.log_every == 0 or step == cfg.steps:
                 last = {k: float(np.mean(v)) for k, v in acc.items()}
                 acc = {}
                 if rank == 0:
