@@ -11,7 +11,8 @@
 # then evaluates every groom's held-out sequences.
 #
 # Resumable: rerun the same command after a kill; datasets and trainings continue where they stopped.
-# Time on 2 cores (estimate): ~20-40 min of simulation and ~2 h of training per groom with the defaults.
+# Time on these 2 cores (measured step times, one core per job: coarse ~0.55 s/step, fine ~0.85 s/step):
+# per groom ~10 min of simulation, ~70 min of training, ~25 min of evaluation; ~3.5 h for both grooms.
 # Quick smoke run of the whole pipeline:  QUICK=1 scripts/train_stage1_cpu.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,13 +39,14 @@ sep=""
 for g in $GROOMS; do
   data="$WORK/data_$g"
   echo "== $g: geometry dataset ($SEQUENCES x $FRAMES frames, $STRANDS strands) -> $data"
-  NUMBA_NUM_THREADS=2 "$PY" - "$data" "$g" "$SEQUENCES" "$FRAMES" "$STRANDS" "$SEED" <<'PYEOF'
+  # (python -c, not a stdin script: the dataset writer's worker processes are spawned)
+  NUMBA_NUM_THREADS=1 "$PY" -c '
 import json, sys
 from dgh_avatar.data.geometry import preset_config, write_geometry_dataset
-out, style, n, frames, strands, seed = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
+out, style, n, frames, strands, seed = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:7])
 cfg = preset_config("cpu", style=style, num_sequences=n, frames=frames, num_strands=strands, seed=seed)
 print(json.dumps(write_geometry_dataset(out, cfg, workers=2, progress=True), indent=1))
-PYEOF
+' "$data" "$g" "$SEQUENCES" "$FRAMES" "$STRANDS" "$SEED"
   echo "== $g: coarse + coarse without SDF loss"
   train coarse --data "$data" --out "$WORK/${g}_coarse.pt" --steps "$STEPS_COARSE" --json "$WORK/${g}_coarse.json" &
   train coarse --data "$data" --out "$WORK/${g}_coarse_nosdf.pt" --steps "$STEPS_COARSE" --no-sdf --json "$WORK/${g}_coarse_nosdf.json" &
