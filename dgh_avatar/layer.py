@@ -67,9 +67,12 @@ def skin_head(cloud: GaussianCloud, pose: HeadPose, weights: np.ndarray | None =
     """Move the head part of a body cloud: each Gaussian gets the rotation ``slerp(I, R, w)``
     about the pivot and the translation ``w t``, with ``w`` its head weight (``extras
     ["head_weight"]`` unless given). Means, orientations and SH follow; ``w = 0`` rows are untouched."""
-    w = np.asarray(cloud.extras.get(HEAD_WEIGHT_KEY) if weights is None else weights, np.float64)
-    if w is None or w.shape != (len(cloud),):
-        raise ValueError(f"skin_head needs a head weight per Gaussian ({len(cloud)}), got {None if w is None else w.shape}")
+    raw = cloud.extras.get(HEAD_WEIGHT_KEY) if weights is None else weights
+    if raw is None:
+        raise ValueError(f"skin_head needs weights or extras[{HEAD_WEIGHT_KEY!r}] on the cloud")
+    w = np.asarray(raw, np.float64)
+    if w.shape != (len(cloud),):
+        raise ValueError(f"skin_head needs a head weight per Gaussian ({len(cloud)}), got shape {w.shape}")
     moving = np.nonzero(w > 0)[0]
     if len(moving) == 0:
         return cloud

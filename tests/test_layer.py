@@ -50,3 +50,12 @@ def test_layered_avatar_frame_and_export(tmp_path):
     rec = av.export_sequence(random_motion(3, seed=0), tmp_path, writer=lambda p, c: (writes.append((p, len(c))), p.write_bytes(b"x")))
     assert [p.name for p, _ in writes] == ["frame_00000.ply", "frame_00001.ply", "frame_00002.ply"]
     assert rec.manifest.exists() and '"hair": 1' in rec.manifest.read_text()
+
+
+def test_skin_head_without_weights_says_so():
+    import pytest
+
+    c = body_cloud()
+    c.extras = {}
+    with pytest.raises(ValueError, match="head_weight"):
+        skin_head(c, HeadPose.from_euler(yaw=10))

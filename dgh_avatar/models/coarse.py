@@ -21,7 +21,6 @@ from ..volume import Grid
 from .config import CoarseConfig
 from .encodings import positional_encoding, positional_encoding_dim
 from .mlp import GridModule, ImplicitMLP
-from .unet3d import UNet3D
 
 POSE_DIM = 6
 
@@ -29,14 +28,10 @@ POSE_DIM = 6
 class CoarseModel(GridModule):
     def __init__(self, cfg: CoarseConfig, grid: Grid, displacement_scale: float = 0.01):
         super().__init__()
-        cfg.validate()
-        if tuple(grid.resolution) != (cfg.volume.resolution,) * 3:
-            raise ValueError(f"grid resolution {grid.resolution} does not match config resolution {cfg.volume.resolution}")
-        self.cfg = cfg
-        self._init_grid(grid, cfg.volume.truncation_voxels)
+        self._init_stage(cfg, grid)
         C = cfg.feature_channels
-        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level)
-        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level)
+        self.e_hair = self._encoder(cfg)
+        self.e_pose = self._encoder(cfg)
         self.in_dim = 2 * C + positional_encoding_dim(3, cfg.pe_freqs) + POSE_DIM
         self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
         # network outputs are in units of a data scale (RMS displacement of the training data)

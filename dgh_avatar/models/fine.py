@@ -42,7 +42,6 @@ from .coarse import POSE_DIM
 from .config import FineConfig
 from .encodings import positional_encoding, positional_encoding_dim
 from .mlp import GridModule, ImplicitMLP
-from .unet3d import UNet3D
 
 
 def _token_coords(shape: tuple[int, int, int], device, dtype) -> Tensor:
@@ -96,14 +95,10 @@ class FineModel(GridModule):
     def __init__(self, cfg: FineConfig, grid: Grid, flow_scale: float = 0.005, anchor_scale: float = 0.01,
                  output_scale: float | None = None):
         super().__init__()
-        cfg.validate()
-        if tuple(grid.resolution) != (cfg.volume.resolution,) * 3:
-            raise ValueError(f"grid resolution {grid.resolution} does not match config resolution {cfg.volume.resolution}")
-        self.cfg = cfg
-        self._init_grid(grid, cfg.volume.truncation_voxels)
+        self._init_stage(cfg, grid)
         C = cfg.feature_channels
-        self.e_hair = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level)
-        self.e_pose = UNet3D(1, C, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level) if cfg.pose_features else None
+        self.e_hair = self._encoder(cfg)
+        self.e_pose = self._encoder(cfg) if cfg.pose_features else None
         self.attention_level = cfg.attention_level()
         self.attention = (LatentCrossAttention(self.e_hair.level_channels(self.attention_level), cfg.attention_dim,
                                                cfg.attention_heads) if cfg.use_attention else None)

@@ -45,6 +45,22 @@ class GridModule(nn.Module):
     """Holds the head-centric grid as buffers (so it travels with the state dict) and turns raw
     distance volumes (metres) into network inputs."""
 
+    def _init_stage(self, cfg, grid: Grid) -> None:
+        """Shared start of every Stage I model: validate the config, check it against the grid,
+        keep the config and register the grid buffers."""
+        cfg.validate()
+        if tuple(grid.resolution) != (cfg.volume.resolution,) * 3:
+            raise ValueError(f"grid resolution {grid.resolution} does not match config resolution {cfg.volume.resolution}")
+        self.cfg = cfg
+        self._init_grid(grid, cfg.volume.truncation_voxels)
+
+    @staticmethod
+    def _encoder(cfg) -> nn.Module:
+        """A volume encoder (E_hair or E_pose) as the config describes it."""
+        from .unet3d import UNet3D
+
+        return UNet3D(1, cfg.feature_channels, cfg.unet_base, cfg.unet_levels, cfg.leaky_slope, cfg.unet_output_level)
+
     def _init_grid(self, grid: Grid, truncation_voxels: float) -> None:
         if not isinstance(grid, Grid):
             raise TypeError(f"grid must be a dgh_avatar.volume.Grid, got {type(grid).__name__}")
