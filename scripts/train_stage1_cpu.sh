@@ -38,7 +38,9 @@ spec="{\"grooms\": {"
 sep=""
 for g in $GROOMS; do
   data="$WORK/data_$g"
-  echo "== $g: geometry dataset ($SEQUENCES x $FRAMES frames, $STRANDS strands) -> $data"
+  # per-groom sequence count: SEQUENCES_<groom> overrides SEQUENCES (e.g. SEQUENCES_ponytail=40)
+  seq_var="SEQUENCES_$g"; nseq=${!seq_var:-$SEQUENCES}
+  echo "== $g: geometry dataset ($nseq x $FRAMES frames, $STRANDS strands) -> $data"
   # (python -c, not a stdin script: the dataset writer's worker processes are spawned)
   NUMBA_NUM_THREADS=1 "$PY" -c '
 import json, sys
@@ -46,7 +48,7 @@ from dgh_avatar.data.geometry import preset_config, write_geometry_dataset
 out, style, n, frames, strands, seed = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:7])
 cfg = preset_config("cpu", style=style, num_sequences=n, frames=frames, num_strands=strands, seed=seed)
 print(json.dumps(write_geometry_dataset(out, cfg, workers=2, progress=True), indent=1))
-' "$data" "$g" "$SEQUENCES" "$FRAMES" "$STRANDS" "$SEED"
+' "$data" "$g" "$nseq" "$FRAMES" "$STRANDS" "$SEED"
   echo "== $g: coarse + coarse without SDF loss"
   train coarse --data "$data" --out "$WORK/${g}_coarse.pt" --steps "$STEPS_COARSE" --json "$WORK/${g}_coarse.json" &
   train coarse --data "$data" --out "$WORK/${g}_coarse_nosdf.pt" --steps "$STEPS_COARSE" --no-sdf --json "$WORK/${g}_coarse_nosdf.json" &
@@ -71,7 +73,7 @@ echo "$spec" > "$RESULTS/deformation_spec.json"
 echo "== evaluation"
 OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec "$RESULTS/deformation_spec.json" --max-sequences "$EVAL_SEQUENCES" \
   --out "$RESULTS" --json "$RESULTS/deformation.json" --seed "$SEED" \
-  --command-note "scripts/train_stage1_cpu.sh (GROOMS='$GROOMS' SEQUENCES=$SEQUENCES FRAMES=$FRAMES STRANDS=$STRANDS STEPS_COARSE=$STEPS_COARSE STEPS_FINE=$STEPS_FINE SEED=$SEED)"
+  --command-note "scripts/train_stage1_cpu.sh (GROOMS='$GROOMS' SEQUENCES=$SEQUENCES SEQUENCES_ponytail=${SEQUENCES_ponytail:-$SEQUENCES} FRAMES=$FRAMES STRANDS=$STRANDS STEPS_COARSE=$STEPS_COARSE STEPS_FINE=$STEPS_FINE SEED=$SEED)"
 "$PY" - "$WORK" "$SHIP" "$GROOMS" <<'PYEOF'
 import json, sys, time
 work, ship, grooms = sys.argv[1], sys.argv[2], sys.argv[3].split()
