@@ -250,7 +250,22 @@ def torch_seed(seed: int) -> None:
 
 
 # ---------------------------------------------------------------------- parser
-_PLUGINS = ("dgh_avatar.sim.cli", "dgh_avatar.render.cli", "dgh_avatar.train.cli")
+_PLUGINS = ("dgh_avatar.sim.cli", "dgh_avatar.render.cli", "dgh_avatar.train.cli", "dgh_avatar.viewer.cli")
+
+
+def _register_optional(modname: str, subparsers) -> None:
+    """Let ``modname`` add its subcommands to ``subparsers`` (its ``register(subparsers)``), if it
+    is installed. Plugin modules import their heavy dependencies inside the handlers, so that
+    building the parser stays fast and the core never imports adapters/viewer at module level."""
+    import importlib
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(modname) is not None
+    except ModuleNotFoundError:  # the parent package is missing
+        found = False
+    if found:
+        importlib.import_module(modname).register(subparsers)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -309,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     ai = _common(avs.add_parser("info", help="count, SH degree, bounds, properties, non-finite rows"), json_out=True)
     ai.add_argument("input")
     ai.set_defaults(func=cmd_avatar_info)
+    _register_optional("dgh_avatar.adapters.avatar_cli", avs)  # dgh avatar voxelize (the adapters own it)
 
     an = _common(sub.add_parser("animate", help="groom + avatar + motion -> merged 3DGS PLY per frame"), json_out=True)
     an.add_argument("--groom", default=None, help="strand file (default: a toy groom, see --style)")
@@ -334,12 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     # Commands owned by other modules register themselves (lazily imported handlers inside).
-    import importlib
-    import importlib.util
-
     for modname in _PLUGINS:
-        if importlib.util.find_spec(modname) is not None:
-            importlib.import_module(modname).register(sub)
+        _register_optional(modname, sub)
     return p
 
 
