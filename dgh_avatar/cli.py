@@ -133,89 +133,133 @@ def cmd_avatar_info(a) -> int:
 
 
 # ---------------------------------------------------------------------- animate / demo
-def _rigid_animation(out: Path, groom, body_gaussians, motion, preview: bool, progress: bool) -> dict:
-    from .camera import Camera
-    from .layer import LayeredAvatar, RigidHairLayer
-    from .render.preview import save_png
+def _hair_layer_from_args(a, body=None):
+    """The hair layer of ``dgh animate`` / ``dgh demo`` from the command line."""
+    from .layer import HairLayer, RigidHairLayer
+    from .pretrained import load_hair_layer
 
-    avatar = LayeredAvatar(body_gaussians, {"hair": RigidHairLayer(groom)})
-    rec = avatar.export_sequence(motion, out, progress=progress)
-    result = {"frames": len(rec.files), "directory": str(out), "manifest": str(rec.manifest),
-              "export_seconds": rec.seconds, "hair_model": "rigid (canonical groom attached to the head)"}
-    if preview:
-        from .adapters.ply import read_ply
+    if getattr(a, "coarse", None):
+        groom = _load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale).points if a.groom else None
+        return HairLayer.from_checkpoints(a.coarse, a.fine, a.appearance, groom=groom, body=body,
+                                          projection=a.projection), "learned (given checkpoints)"
+    if a.groom and a.model == "rigid":
+        return RigidHairLayer(_load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale)), "rigid"
+    if a.groom:
+        from .pretrained import checkpoint_paths
 
-        mid = rec.files[len(rec.files) // 2]
-        cloud = read_ply(mid)
-        lo, hi = cloud.bounds()
-        target = [0.0, 1.45, 0.0]
-        cams = [Camera.orbit(target, 1.4, az, 10, width=320, height=320, fov_y_deg=40) for az in (0, 60, 180)]
-        import numpy as np
+        paths = checkpoint_paths(a.style)
+        groom = _load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale).points
+        return HairLayer.from_checkpoints(paths.coarse, paths.fine, paths.appearance, groom=groom, body=body,
+                                          projection=a.projection), f"learned (shipped {a.style} checkpoints, your groom)"
+    layer = load_hair_layer(a.style, model=a.model, render_strands=a.strands, body=body, projection=a.projection,
+                            seed=a.seed)
+    kind = "learned" if isinstance(layer, HairLayer) else "rigid"
+    return layer, f"{kind} (shipped {a.style} checkpoints)" if kind == "learned" else "rigid (canonical groom attached to the head)"
 
-        from .render.rasterize import render_cloud, to_uint8
 
-        # The real 3DGS rasterizer (CPU): what any 3DGS viewer would show of this frame.
-        img = np.concatenate([to_uint8(render_cloud(cloud, c, background=(1.0, 1.0, 1.0), return_depth=False).rgb)
-                              for c in cams], axis=1)
-        png = out / "preview.png"
-        save_png(png, img)
-        result["preview"] = str(png)
-    return result
+def _avatar_body(a):
+    """Body Gaussians (+ collision proxy) for ``dgh animate``: the toy avatar or a 3DGS PLY."""
+    from .toy import toy_body_gaussians
+
+    if not a.avatar:
+        return toy_body_gaussians(count=a.body_gaussians, seed=a.seed), None, {"avatar": "toy"}
+    from .adapters.avatar import prepare_avatar
+
+    prep = prepare_avatar(a.avatar, up=a.up, front=a.front, scale=a.scale, pivot=_parse_vec(a.pivot),
+                          target_pivot=(0.0, 1.5, 0.0))
+    return prep.cloud, prep.collider, {"avatar": str(a.avatar), "prepare": prep.report}
+
+
+def _parse_vec(s: str | None):
+    if s is None:
+        return None
+    parts = [float(v) for v in s.split(",")]
+    if len(parts) != 3:
+        raise ValueError(f"expected x,y,z, got {s!r}")
+    return parts
 
 
 def cmd_animate(a) -> int:
-    import numpy as np
+    from .animate import animate_to_folder, write_report
+    from .layer import LayeredAvatar
 
-    from .adapters.ply import read_ply
-    from .toy import toy_body_gaussians
-
-    groom = _load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale)
     motion = _load_motion(a.motion, a.frames, a.fps, a.seed)
-    body = read_ply(a.avatar) if a.avatar else toy_body_gaussians(count=a.body_gaussians, seed=a.seed)
-    if a.model != "rigid":
-        print(f"dgh animate: model {a.model!r} is not available yet; use --model rigid", file=sys.stderr)
-        return 2
-    res = _rigid_animation(Path(a.out), groom, body, motion, preview=not a.no_preview, progress=True)
-    print(f"wrote {res['frames']} PLY frames to {res['directory']} ({res['hair_model']})")
-    if "preview" in res:
-        print(f"preview: {res['preview']}")
-    _write_json(a.json, res)
+    body, collider, info = _avatar_body(a)
+    hair, kind = _hair_layer_from_args(a, body=collider)
+    avatar = LayeredAvatar(body, {"hair": hair})
+    rep = animate_to_folder(avatar, motion, a.out, video=not a.no_video, preview=not a.no_preview, usd=a.usd,
+                            describe={"hair_model": kind, **info, "motion": {"frames": len(motion), "fps": motion.fps,
+                                                                            "source": a.motion or "random"}})
+    write_report(Path(a.out) / "report.json", rep)
+    print(f"wrote {rep['frames']} PLY frames to {rep['directory']} (hair: {kind})")
+    for k, v in rep["outputs"].items():
+        print(f"  {k:8s} {v}")
+    _write_json(a.json, rep)
     return 0
 
 
 def cmd_demo(a) -> int:
-    import numpy as np
-
+    from .animate import animate_to_folder, write_report
     from .motion import random_motion
-    from .toy import make_groom, toy_body_gaussians
+    from .pretrained import available, load_demo_avatar
 
     out = Path(a.out)
     t0 = time.perf_counter()
-    groom = make_groom(a.style, num_strands=a.strands, num_vertices=24, seed=a.seed)
-    body = toy_body_gaussians(count=a.body_gaussians, seed=a.seed)
+    shipped = available()
+    model = a.model
+    avatar = load_demo_avatar(a.style, strands=a.strands, model=model, body_gaussians=a.body_gaussians, seed=a.seed)
+    hair = avatar.layers["hair"]
+    learned = hasattr(hair, "dynamics")
     motion = random_motion(a.frames, fps=30, seed=a.seed)
     t_build = time.perf_counter() - t0
-    res = _rigid_animation(out / "frames", groom, body, motion, preview=True, progress=True)
-    groom_path = out / "groom.npz"
     motion_path = out / "motion.npz"
-    from .adapters.strands import write_strands
-
-    write_strands(groom_path, groom)
+    groom_path = out / "groom.npz"
+    out.mkdir(parents=True, exist_ok=True)
     motion.save(motion_path)
-    report = {
-        "what": "toy avatar + procedural groom, head driven by a random spline motion, hair rigidly attached",
-        "groom": {"style": a.style, "strands": groom.num_strands, "vertices": 24, "file": str(groom_path)},
-        "body_gaussians": len(body), "motion": {"frames": len(motion), "fps": motion.fps, "file": str(motion_path)},
-        "build_seconds": t_build, **res, "total_seconds": time.perf_counter() - t0,
+    from .adapters.strands import write_strands
+    from .groom import Groom
+
+    canonical = hair.canonical if learned else hair.groom.points
+    write_strands(groom_path, Groom.from_points(canonical, name=f"demo_{a.style}"))  # the canonical groom shown
+    describe = {
+        "what": ("toy avatar + shipped Stage I" + (" + Stage II" if learned and hair.appearance is not None else "")
+                 + f" checkpoints ({a.style} groom), head driven by a random spline motion") if learned else
+                ("toy avatar + procedural groom rigidly attached to the head (no shipped checkpoint found)"),
+        "hair_model": "learned" if learned else "rigid",
+        "checkpoints": {k: str(v) for k, v in shipped[a.style]._asdict().items()} if learned else None,
+        "groom": {"style": a.style, "rendered_strands": hair.num_strands if learned else hair.groom.num_strands,
+                  "guide_strands": hair.dynamics.num_strands if learned else None, "file": str(groom_path)},
+        "body_gaussians": len(avatar.body), "motion": {"frames": len(motion), "fps": motion.fps, "file": str(motion_path)},
+        "build_seconds": round(t_build, 3),
     }
-    _write_json(str(out / "report.json"), report)
+    body_sdf = None if learned else _toy_collider()  # the learned layer measures against its own collision body
+    rep = animate_to_folder(avatar, motion, out, video=True, preview=True, usd=_usd_available(), describe=describe,
+                            body_sdf=body_sdf)
+    rep["total_seconds"] = round(time.perf_counter() - t0, 3)
+    write_report(out / "report.json", rep)
+    m = rep["metrics"]
     print("\ndgh demo finished:")
-    print(f"  PLY sequence : {res['directory']}/frame_*.ply ({res['frames']} frames, open in any 3DGS viewer)")
-    print(f"  manifest     : {res['manifest']}")
-    print(f"  preview image: {res['preview']}")
-    print(f"  groom, motion: {groom_path}, {motion_path}")
-    print(f"  report       : {out / 'report.json'}  ({report['total_seconds']:.1f} s)")
+    print(f"  hair model   : {describe['what']}")
+    print(f"  PLY sequence : {out}/frame_*.ply ({rep['frames']} frames, open in any 3DGS viewer)")
+    for k in ("video", "preview", "strands", "usd"):
+        if k in rep["outputs"]:
+            print(f"  {k:13s}: {rep['outputs'][k]}")
+    if m.get("penetration") is not None:
+        print(f"  hair in body : {m['penetration']:.2%} of points (mean over frames)")
+    print(f"  report       : {out / 'report.json'}  ({rep['total_seconds']:.1f} s)")
     return 0
+
+
+def _toy_collider():
+    from .dynamics import default_body
+
+    return default_body()
+
+
+def _usd_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("pxr") is not None and importlib.util.find_spec("dgh_avatar.adapters.usd") is not None
 
 
 # ---------------------------------------------------------------------- bench
@@ -275,12 +319,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"dgh-avatar {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    d = _common(sub.add_parser("demo", help="end-to-end demo on the built-in toy avatar"))
+    d = _common(sub.add_parser("demo", help="end-to-end demo: toy avatar + shipped checkpoints + random head motion"))
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out/)")
     d.add_argument("--frames", type=int, default=60)
-    d.add_argument("--style", default="straight")
-    d.add_argument("--strands", type=int, default=2000)
+    d.add_argument("--style", default="straight", help="groom of the shipped checkpoints (straight, ponytail)")
+    d.add_argument("--strands", type=int, default=None, help="rendered strands (default: the model's guide strands)")
     d.add_argument("--body-gaussians", type=int, default=20000)
+    d.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
+                   help="hair model: learned (shipped checkpoints), rigid, auto = learned when shipped")
     d.set_defaults(func=cmd_demo)
 
     g = sub.add_parser("groom", help="procedural grooms; convert and inspect strand files")
@@ -326,18 +372,31 @@ def build_parser() -> argparse.ArgumentParser:
     ai.set_defaults(func=cmd_avatar_info)
     _register_optional("dgh_avatar.adapters.avatar_cli", avs)  # dgh avatar voxelize (the adapters own it)
 
-    an = _common(sub.add_parser("animate", help="groom + avatar + motion -> merged 3DGS PLY per frame"), json_out=True)
-    an.add_argument("--groom", default=None, help="strand file (default: a toy groom, see --style)")
+    an = _common(sub.add_parser("animate", help="hair model + groom + avatar + motion -> merged 3DGS PLY per frame, MP4, report"),
+                 json_out=True)
+    an.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
+                    help="hair model: learned (shipped checkpoints of --style, or --coarse/--fine), rigid, auto")
+    an.add_argument("--style", default="straight", help="toy groom / shipped checkpoints (straight, ponytail)")
+    an.add_argument("--coarse", default=None, metavar="CKPT", help="your Stage I coarse checkpoint (dgh train coarse)")
+    an.add_argument("--fine", default=None, metavar="CKPT", help="your Stage I fine checkpoint")
+    an.add_argument("--appearance", default=None, metavar="CKPT", help="your Stage II checkpoint")
+    an.add_argument("--projection", default="none", choices=("none", "output", "state"),
+                    help="push hair out of the body and restore lengths after the network")
+    an.add_argument("--groom", default=None, help="strand file (default: the checkpoint's training groom)")
     an.add_argument("--groom-scale", type=float, default=1.0, help="unit scale of the strand file (0.001 for mm)")
-    an.add_argument("--style", default="straight")
-    an.add_argument("--strands", type=int, default=1000)
+    an.add_argument("--strands", type=int, default=None, help="rendered strands (default: the model's guides)")
     an.add_argument("--vertices", type=int, default=24)
-    an.add_argument("--avatar", default=None, help="body 3DGS PLY (default: the toy avatar)")
+    an.add_argument("--avatar", default=None, help="body 3DGS PLY: Inria, gsplat, SuperSplat compressed (default: the toy avatar)")
+    an.add_argument("--up", default=None, help="the avatar file's up axis, e.g. -y (default: estimated)")
+    an.add_argument("--front", default=None, help="the avatar file's facing axis, e.g. +z (default: estimated)")
+    an.add_argument("--scale", type=float, default=None, help="file units to metres (default: estimated)")
+    an.add_argument("--pivot", default=None, help="head pivot x,y,z in the file's frame (default: estimated)")
     an.add_argument("--body-gaussians", type=int, default=20000)
-    an.add_argument("--motion", default=None, help="motion npz or BVH (default: random)")
+    an.add_argument("--motion", default=None, help="motion npz (dgh motion make) or BVH (default: random)")
     an.add_argument("--frames", type=int, default=60)
     an.add_argument("--fps", type=float, default=30.0)
-    an.add_argument("--model", default="rigid", help="hair model (rigid: hair attached to the head)")
+    an.add_argument("--usd", action="store_true", help="also write the strands as USD BasisCurves (hair.usda)")
+    an.add_argument("--no-video", action="store_true")
     an.add_argument("--no-preview", action="store_true")
     an.add_argument("--out", required=True)
     an.set_defaults(func=cmd_animate)

@@ -274,27 +274,3 @@ def restore_lengths(points: np.ndarray, rest_len: np.ndarray) -> np.ndarray:
         d = np.where(n > 1e-12, d / np.maximum(n, 1e-12), 0.0)
         x[:, i] = x[:, i - 1] + d * rest_len[:, i - 1:i]
     return x
-
-
-class LearnedHairLayer:
-    """A :class:`dgh_avatar.layer.Layer` driven by :class:`HairDynamics` (strands -> cylindrical Gaussians)."""
-
-    def __init__(self, dynamics: HairDynamics, colors: np.ndarray | None = None, radius: float = 2.5e-4,
-                 length_rule: str = "half", opacity: float = 0.9, sh_degree: int = 0):
-        self.dynamics = dynamics
-        S = dynamics.num_strands
-        from .groom import DEFAULT_COLOR
-
-        c = np.tile(np.asarray(DEFAULT_COLOR, np.float32), (S, 1)) if colors is None else np.asarray(colors, np.float32)
-        self._colors = torch.from_numpy(c.reshape(S, 3))
-        self._kw = dict(radius=radius, length_rule=length_rule, opacity=opacity, sh_degree=sh_degree)
-
-    def reset(self) -> None:
-        self.dynamics.reset()
-
-    def step(self, pose: HeadPose):
-        from .layer import LayerFrame
-        from .strand_gaussians import strands_to_gaussians
-
-        pts = self.dynamics.step(pose)
-        return LayerFrame(pts, strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw))

@@ -63,6 +63,108 @@ class RigidHairLayer:
         return LayerFrame(pts, strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw))
 
 
+class HairLayer:
+    """Learned dynamic hair: Stage I (:class:`~dgh_avatar.dynamics.HairDynamics`) moves the guide
+    strands, Stage II (:class:`~dgh_avatar.appearance.HairAppearance`) gives their Gaussians a
+    motion- and view-dependent appearance.
+
+    ``reset()`` starts a sequence; ``step(pose)`` returns the frame's strands and hair cloud. The
+    fine stage's recurrent state lives in ``dynamics``, so frames must come in order (call
+    ``reset()`` to start over or after a jump).
+
+    Render strands: by default the guides themselves are rendered. ``render_groom`` (a canonical
+    ``[D, V, 3]`` array or :class:`Groom`, e.g. from :func:`dgh_avatar.guides.densify_guides`)
+    renders a different groom that follows the guides through :class:`GuideInterpolation`; the
+    models are implicit in position, so the appearance model takes any strand count.
+
+    Without an appearance model the Gaussians are geometric only (groom colour as SH degree 0,
+    fixed radius and opacity: :func:`strands_to_gaussians`), which is what :class:`RigidHairLayer`
+    renders too.
+
+    ``view_origin`` (world ``[3]``) is the camera centre the appearance model evaluates the view
+    direction from; a viewer updates it every frame. ``None`` uses the appearance model's default.
+    ``timings`` holds the seconds of the last step: the dynamics' parts, ``interpolate`` and ``appearance``.
+    """
+
+    def __init__(self, dynamics, appearance=None, render_groom: np.ndarray | Groom | None = None,
+                 colors: np.ndarray | None = None, view_origin: np.ndarray | None = None,
+                 interpolation_k: int = 4, radius: float = 2.5e-4, length_rule: LengthRule = "half",
+                 opacity: float = 0.9):
+        from .guides import GuideInterpolation
+
+        self.dynamics = dynamics
+        self.appearance = appearance
+        self.interp = None
+        if render_groom is not None:
+            dense = render_groom.points if isinstance(render_groom, Groom) else np.asarray(render_groom, np.float32)
+            if colors is None and isinstance(render_groom, Groom):
+                colors = render_groom.colors
+            self.interp = GuideInterpolation(dynamics.canonical, dense, k=interpolation_k)
+        S = self.num_strands
+        if colors is None:
+            from .groom import DEFAULT_COLOR
+
+            colors = np.tile(np.asarray(DEFAULT_COLOR, np.float32), (S, 1))
+        colors = np.asarray(colors, np.float32)
+        if colors.shape != (S, 3):
+            raise ValueError(f"HairLayer: colors must be [{S}, 3] (one per rendered strand), got {list(colors.shape)}")
+        self._colors = torch.from_numpy(np.ascontiguousarray(colors))
+        self._kw = dict(radius=radius, length_rule=length_rule, opacity=opacity, sh_degree=0)
+        self.view_origin = None if view_origin is None else np.asarray(view_origin, np.float32)
+        self.timings: dict[str, float] = {}
+
+    @classmethod
+    def from_checkpoints(cls, coarse: str | os.PathLike, fine: str | os.PathLike | None = None,
+                         appearance: str | os.PathLike | None = None, groom: np.ndarray | Groom | None = None,
+                         body=None, projection: str = "none", device: str = "cpu", **kw) -> "HairLayer":
+        """Stage I checkpoints (coarse, optionally fine) + optional Stage II checkpoint.
+
+        ``groom`` is the canonical guide groom (default: the training groom stored in the coarse
+        checkpoint); ``body`` anything with ``sdf(points, pose)`` (default: the toy avatar's body,
+        which the shipped checkpoints were trained with). Other keywords go to ``HairLayer``."""
+        from .dynamics import HairDynamics
+
+        dyn = HairDynamics.from_checkpoints(coarse, fine, groom=groom, body=body, projection=projection, device=device)
+        app = None
+        if appearance is not None:
+            from .appearance import HairAppearance
+
+            app = HairAppearance.from_checkpoint(appearance, device=device)
+            want_v = app.meta.get("num_vertices")
+            if want_v is not None and int(want_v) != dyn.canonical.shape[1]:
+                raise ValueError(f"{appearance}: trained on strands of {want_v} vertices, the Stage I groom has "
+                                 f"{dyn.canonical.shape[1]}")
+        return cls(dyn, app, **kw)
+
+    @property
+    def num_strands(self) -> int:
+        """Rendered strands (the render groom's, else the guides')."""
+        return self.interp.num_strands if self.interp is not None else self.dynamics.num_strands
+
+    @property
+    def canonical(self) -> np.ndarray:
+        """Canonical rendered strands [S, V, 3] (head frame)."""
+        return self.interp.dense if self.interp is not None else self.dynamics.canonical
+
+    def reset(self) -> None:
+        self.dynamics.reset()
+
+    def step(self, pose: HeadPose) -> LayerFrame:
+        guides = self.dynamics.step(pose)
+        tm = {k: float(v) for k, v in getattr(self.dynamics, "timings", {}).items()}
+        t0 = time.perf_counter()
+        pts = self.interp.apply(guides, pose) if self.interp is not None else guides
+        tm["interpolate"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if self.appearance is not None:
+            cloud = self.appearance.gaussians(pts, view_origin=self.view_origin, pose=pose)
+        else:
+            cloud = strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw)
+        tm["appearance"] = time.perf_counter() - t0
+        self.timings = tm
+        return LayerFrame(pts, cloud)
+
+
 def skin_head(cloud: GaussianCloud, pose: HeadPose, weights: np.ndarray | None = None) -> GaussianCloud:
     """Move the head part of a body cloud: each Gaussian gets the rotation ``slerp(I, R, w)``
     about the pivot and the translation ``w t``, with ``w`` its head weight (``extras
@@ -115,16 +217,28 @@ class LayeredAvatar:
         self.body = body
         self.layers: dict[str, Layer] = dict(layers or {})
         self.layer_ids = {"body": 0, **{name: i + 1 for i, name in enumerate(self.layers)}}
+        self.timings: dict[str, float] = {}
 
     def reset(self) -> None:
         for layer in self.layers.values():
             layer.reset()
 
     def step(self, pose: HeadPose) -> tuple[GaussianCloud, dict[str, LayerFrame]]:
+        """Advance every layer one frame -> (merged cloud, each layer's frame). ``timings`` then
+        holds the seconds spent on the body skinning, each layer and the merge."""
+        t0 = time.perf_counter()
         body = skin_head(self.body, pose) if HEAD_WEIGHT_KEY in self.body.extras else self.body
-        frames = {name: layer.step(pose) for name, layer in self.layers.items()}
+        tm = {"body": time.perf_counter() - t0}
+        frames = {}
+        for name, layer in self.layers.items():
+            t0 = time.perf_counter()
+            frames[name] = layer.step(pose)
+            tm[name] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         parts = [("body", body)] + [(name, f.gaussians) for name, f in frames.items()]
         merged, _ = merge_layers(parts, self.layer_ids)
+        tm["merge"] = time.perf_counter() - t0
+        self.timings = tm
         return merged, frames
 
     def frame(self, pose: HeadPose) -> GaussianCloud:
@@ -133,10 +247,14 @@ class LayeredAvatar:
 
     def export_sequence(self, motion: HeadMotion, directory: str | os.PathLike, prefix: str = "frame",
                         writer: Callable[[Path, GaussianCloud], None] | None = None,
-                        progress: bool = False, drop_extras: tuple[str, ...] = ("strand", "segment", HEAD_WEIGHT_KEY)) -> ExportRecord:
+                        progress: bool = False, drop_extras: tuple[str, ...] = ("strand", "segment", HEAD_WEIGHT_KEY),
+                        save_strands: bool = True,
+                        on_frame: Callable[[int, GaussianCloud, dict], None] | None = None) -> ExportRecord:
         """Write one Inria-layout PLY per frame (``layer`` id as an extra property) and a
         ``manifest.json``. Extras used only internally are dropped so that files stay small
-        and open in any 3DGS viewer. ``writer`` defaults to :func:`dgh_avatar.adapters.write_ply`
+        and open in any 3DGS viewer. With ``save_strands`` every layer that has strands also gets
+        ``strands_<layer>.npz`` (``points [T, S, V, 3]``, ``fps``), named in the manifest. ``on_frame(i,
+        merged, layer_frames)`` is called for every frame. ``writer`` defaults to :func:`dgh_avatar.adapters.write_ply`
         (imported lazily: the core never imports the adapters at module level)."""
         if writer is None:
             from .adapters.ply import write_ply as writer  # noqa: N813
@@ -150,8 +268,14 @@ class LayeredAvatar:
             from tqdm import tqdm
 
             it = tqdm(it, desc="export", unit="frame")
+        strands: dict[str, list[np.ndarray]] = {}
         for i in it:
-            cloud = self.frame(motion[i])
+            cloud, frames = self.step(motion[i])
+            if on_frame is not None:  # e.g. render a video frame or measure, before extras are dropped
+                on_frame(i, cloud, frames)
+            for name, f in frames.items():
+                if save_strands and f.strands is not None:
+                    strands.setdefault(name, []).append(np.asarray(f.strands, np.float32))
             cloud.extras = {k: v for k, v in cloud.extras.items() if k not in drop_extras}
             path = out / f"{prefix}_{i:05d}.ply"
             writer(path, cloud)
@@ -159,12 +283,21 @@ class LayeredAvatar:
         seconds = time.perf_counter() - t0
         from .io_utils import atomic_write
 
+        strand_files = {}
+        for name, seq in strands.items():
+            spath = out / f"strands_{name}.npz"
+            with atomic_write(spath) as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, points=np.stack(seq), fps=np.float32(motion.fps))
+            strand_files[name] = spath.name
+
         manifest = out / "manifest.json"
         info = {
             "frames": [p.name for p in files], "fps": motion.fps, "layers": self.layer_ids,
             "layer_property": LAYER_KEY, "gaussians_per_frame": len(cloud) if files else 0,
             "sh_degree": cloud.sh_degree if files else 0, "pivot": motion.pivot.tolist(),
             "format": "3DGS PLY (Inria layout), one file per frame",
+            "strands": strand_files,  # layer -> npz with points [T, S, V, 3] (world, metres) and fps
         }
         with atomic_write(manifest) as tmp:
             tmp.write_text(json.dumps(info, indent=2))

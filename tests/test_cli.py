@@ -79,11 +79,13 @@ def test_demo_end_to_end(tmp_path):
     """The README's main job on a small setting: merged PLY per frame, preview, report; the
     hair in each frame is the canonical groom moved by that frame's head pose."""
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--frames", "6", "--strands", "200", "--body-gaussians", "3000"]) == 0
+    assert main(["demo", "--out", str(out), "--frames", "6", "--strands", "200", "--body-gaussians", "3000",
+                 "--model", "rigid"]) == 0
     report = json.loads((out / "report.json").read_text())
-    frames = sorted((out / "frames").glob("frame_*.ply"))
+    frames = sorted(out.glob("frame_*.ply"))
     assert len(frames) == 6 == report["frames"]
-    assert (out / "frames" / "preview.png").stat().st_size > 1000
+    assert (out / "preview.png").stat().st_size > 1000 and (out / "video.mp4").stat().st_size > 1000
+    assert report["hair_model"] == "rigid" and 0 <= report["metrics"]["penetration"] < 0.2
     from dgh_avatar import HeadMotion
     from dgh_avatar.adapters import read_ply, read_strands
     from dgh_avatar.strand_gaussians import segment_frames
@@ -92,7 +94,7 @@ def test_demo_end_to_end(tmp_path):
 
     motion = HeadMotion.load(out / "motion.npz")
     groom = read_strands(out / "groom.npz")
-    manifest = json.loads((out / "frames" / "manifest.json").read_text())
+    manifest = json.loads((out / "manifest.json").read_text())
     hair_id = manifest["layers"]["hair"]
     for i in (0, 5):
         cloud = read_ply(frames[i])

@@ -1,0 +1,185 @@
+"""Run a layered avatar over a head motion and write everything a user looks at: the per-frame
+3DGS PLY sequence, the hair strands, an MP4 and a preview rendered with the software rasterizer,
+and a report with timings and hair-quality measurements.
+
+This is what ``dgh animate`` and ``dgh demo`` call; the API is :func:`animate_to_folder`.
+
+Convention:
+    Output folder layout::
+
+        frame_00000.ply ...        merged scene per frame (Inria layout, ``layer`` extra: 0 body, 1 hair)
+        manifest.json              frames, fps, layer ids, strand files
+        strands_hair.npz           hair strands ``points [T, S, V, 3]`` (world, metres), ``fps``
+        hair.usda (optional)       the strands as USD BasisCurves with one time sample per frame
+        video.mp4                  the merged scene from a fixed camera (software rasterizer)
+        preview.png                the middle frame from three views
+        report.json                what ran, timings, metrics
+
+    Hair metrics in the report (``metrics``): ``penetration`` = share of hair points with body SDF
+    < 0 (the body proxy the hair model collides with), ``length_error`` = mean relative change of
+    segment lengths against the canonical groom, ``displacement_from_rigid`` = mean distance of the
+    hair points from the rigidly attached groom, in units of the groom's bounding-box diagonal.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .camera import Camera
+from .io_utils import atomic_write
+from .layer import LayeredAvatar
+from .motion import HeadMotion
+
+
+def default_cameras(target=(0.0, 1.45, 0.0), distance: float = 1.3, size: int = 384) -> dict[str, Camera]:
+    """A 3/4 front video camera and three preview views of the toy-avatar framing."""
+    video = Camera.orbit(list(target), distance, 30.0, 8.0, width=size, height=size, fov_y_deg=40)
+    previews = [Camera.orbit(list(target), distance, az, 10.0, width=320, height=320, fov_y_deg=40) for az in (0, 60, 180)]
+    return {"video": video, "previews": previews}
+
+
+def _hair_layer(avatar: LayeredAvatar):
+    return avatar.layers.get("hair")
+
+
+def _body_sdf(layer):
+    dyn = getattr(layer, "dynamics", None)
+    return None if dyn is None else dyn.body
+
+
+def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path, *, video: bool = True,
+                      preview: bool = True, usd: bool = False, video_camera: Camera | None = None,
+                      video_size: int = 384, body_sdf=None, progress: bool = True,
+                      describe: dict | None = None) -> dict:
+    """Animate ``avatar`` over ``motion`` into ``out`` (see the module docstring) -> the report dict.
+
+    ``body_sdf``: object with ``sdf(points, pose)`` for the penetration metric (default: the hair
+    layer's collision body when it has one, e.g. a learned :class:`~dgh_avatar.layer.HairLayer`)."""
+    from .render.preview import save_png
+    from .render.rasterize import render_cloud, to_uint8
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cams = default_cameras(size=video_size)
+    vcam = video_camera or cams["video"]
+    hair = _hair_layer(avatar)
+    sdf_body = body_sdf if body_sdf is not None else _body_sdf(hair)
+    canonical = getattr(hair, "canonical", None)
+    if canonical is None and hair is not None and hasattr(hair, "groom"):
+        canonical = hair.groom.points
+    rest_len = None if canonical is None else np.linalg.norm(np.diff(np.asarray(canonical, np.float64), axis=1), axis=-1)
+    diag = None
+    if canonical is not None:
+        flat = np.asarray(canonical).reshape(-1, 3)
+        diag = float(np.linalg.norm(flat.max(0) - flat.min(0)))
+
+    frames_rgb: list[np.ndarray] = []
+    per_frame = {"penetration": [], "length_error": [], "displacement_from_rigid": []}
+    timing = {"render_video": 0.0, "metrics": 0.0}
+    hair_parts: dict[str, float] = {}
+    mid = len(motion) // 2
+    mid_cloud = {}
+
+    def on_frame(i: int, cloud, frames: dict) -> None:
+        pose = motion[i]
+        for k, v in avatar.timings.items():
+            timing[f"step_{k}"] = timing.get(f"step_{k}", 0.0) + float(v)
+        for k, v in (getattr(hair, "timings", None) or {}).items():
+            hair_parts[k] = hair_parts.get(k, 0.0) + float(v)
+        t0 = time.perf_counter()
+        f = frames.get("hair")
+        if f is not None and f.strands is not None:
+            pts = np.asarray(f.strands, np.float64)
+            if rest_len is not None and pts.shape[:2] == rest_len.shape[:1] + (rest_len.shape[1] + 1,):
+                seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
+                per_frame["length_error"].append(float(np.mean(np.abs(seg - rest_len) / np.maximum(rest_len, 1e-9))))
+                rigid = pose.apply(np.asarray(canonical, np.float64))
+                per_frame["displacement_from_rigid"].append(float(np.linalg.norm(pts - rigid, axis=-1).mean() / diag))
+            if sdf_body is not None:
+                d = sdf_body.sdf(pts.reshape(-1, 3).astype(np.float32), pose)
+                per_frame["penetration"].append(float(np.mean(np.asarray(d) < 0)))
+        timing["metrics"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if video:
+            with torch.no_grad():
+                o = render_cloud(cloud, vcam, background=(1.0, 1.0, 1.0), return_depth=False)
+            frames_rgb.append(to_uint8(o.rgb))
+        if i == mid:
+            mid_cloud["cloud"] = cloud
+        timing["render_video"] += time.perf_counter() - t0
+
+    t_all = time.perf_counter()
+    rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame)
+    total_export = time.perf_counter() - t_all
+    result: dict = {"frames": len(rec.files), "directory": str(out), "manifest": str(rec.manifest)}
+    written = {"ply": f"{out}/frame_*.ply"}
+    if video and frames_rgb:
+        import imageio.v2 as imageio
+
+        t0 = time.perf_counter()
+        mp4 = out / "video.mp4"
+        with atomic_write(mp4) as tmp:
+            imageio.mimsave(tmp, frames_rgb, fps=float(motion.fps), macro_block_size=1)
+        timing["encode_video"] = time.perf_counter() - t0
+        written["video"] = str(mp4)
+    if preview and "cloud" in mid_cloud:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            img = np.concatenate([to_uint8(render_cloud(mid_cloud["cloud"], c, background=(1.0, 1.0, 1.0),
+                                                        return_depth=False).rgb) for c in cams["previews"]], axis=1)
+        png = out / "preview.png"
+        save_png(png, img)
+        timing["preview"] = time.perf_counter() - t0
+        written["preview"] = str(png)
+    manifest = json.loads(Path(rec.manifest).read_text())
+    if usd and "hair" in manifest.get("strands", {}):
+        from .adapters.usd import write_usd_curves
+
+        t0 = time.perf_counter()
+        with np.load(out / manifest["strands"]["hair"]) as z:
+            pts = z["points"]
+        usd_path = out / "hair.usda"
+        write_usd_curves(usd_path, pts, fps=float(motion.fps))
+        timing["usd"] = time.perf_counter() - t0
+        written["usd"] = str(usd_path)
+    if "hair" in manifest.get("strands", {}):
+        written["strands"] = str(out / manifest["strands"]["hair"])
+    # export_sequence's time covers stepping the layers, metrics, video frames and PLY writing
+    stepped = sum(v for k, v in timing.items() if k.startswith("step_"))
+    timing["write_ply"] = total_export - stepped - timing["render_video"] - timing["metrics"]
+    n = max(len(rec.files), 1)
+    metrics = {k: (float(np.mean(v)) if v else None) for k, v in per_frame.items()}
+    metrics["penetration_max"] = float(np.max(per_frame["penetration"])) if per_frame["penetration"] else None
+    metrics["units"] = {"penetration": "fraction of hair points with body SDF < 0",
+                        "length_error": "mean |l - l0| / l0 over segments",
+                        "displacement_from_rigid": "mean point distance / groom bbox diagonal"}
+    result.update({
+        "outputs": written,
+        "gaussians_per_frame": manifest.get("gaussians_per_frame"),
+        "seconds": {**{k: round(v, 3) for k, v in timing.items()}, "export_total": round(total_export, 3)},
+        "hair_seconds_per_frame": {k: round(v / n, 4) for k, v in hair_parts.items()},
+        "metrics": metrics,
+        "per_frame": per_frame,
+    })
+    if describe:
+        result = {**describe, **result}
+    return result
+
+
+def write_report(path: str | Path, report: dict) -> None:
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(report, indent=2, default=_json_default))
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,0 +1,123 @@
+"""The checkpoints shipped in the package, and ready-made hair layers / avatars built from them.
+
+Files live in ``dgh_avatar/checkpoints/`` (made by committed scripts; see ``stage1_record.json`` and
+``appearance_record.json`` there for how):
+
+    stage1_<groom>_coarse.pt   Stage I coarse model (carries the canonical training groom)
+    stage1_<groom>_fine.pt     Stage I fine model
+    appearance_<groom>.pt      Stage II appearance model (optional)
+
+``<groom>`` is the toy groom style they were trained on (``straight``, ``ponytail``). They were
+trained on the toy avatar's body (:func:`dgh_avatar.toy.toy_body`) in the canonical frame of
+DESIGN.md section 4; for another avatar the body proxy changes (pass ``body=``) but the groom and
+head placement must stay close to the training groom's.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import numpy as np
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+Model = Literal["auto", "learned", "rigid"]
+
+
+class PretrainedError(FileNotFoundError):
+    pass
+
+
+class PretrainedPaths(NamedTuple):
+    coarse: Path
+    fine: Path | None
+    appearance: Path | None
+
+
+def checkpoint_dir() -> Path:
+    """``$DGH_CHECKPOINTS`` when set (for your own trainings), else the package's folder."""
+    env = os.environ.get("DGH_CHECKPOINTS")
+    return Path(env) if env else CHECKPOINT_DIR
+
+
+def available() -> dict[str, PretrainedPaths]:
+    """Groom styles that have at least a coarse Stage I checkpoint."""
+    d = checkpoint_dir()
+    out = {}
+    for c in sorted(d.glob("stage1_*_coarse.pt")):
+        style = c.name[len("stage1_"):-len("_coarse.pt")]
+        f = d / f"stage1_{style}_fine.pt"
+        a = d / f"appearance_{style}.pt"
+        out[style] = PretrainedPaths(c, f if f.exists() else None, a if a.exists() else None)
+    return out
+
+
+def checkpoint_paths(style: str = "straight") -> PretrainedPaths:
+    found = available()
+    if style not in found:
+        have = ", ".join(found) or "none"
+        raise PretrainedError(f"no shipped Stage I checkpoint for groom {style!r} in {checkpoint_dir()} (available: {have}); "
+                              "train one with scripts/train_stage1_cpu.sh, or use the rigid hair model")
+    return found[style]
+
+
+def load_hair_layer(style: str = "straight", model: Model = "auto", render_strands: int | None = None,
+                    appearance: bool = True, body=None, projection: str = "none", seed: int = 0,
+                    device: str = "cpu"):
+    """A hair layer for a toy groom style.
+
+    ``model``: ``"learned"`` (shipped checkpoints; error if missing), ``"rigid"`` (the training groom
+    rigidly attached to the head), ``"auto"`` (learned when the checkpoints are there).
+    ``render_strands``: rendered strand count (default: the guides). Fewer than the guides renders a
+    random subset of them (the dynamics still run on all guides, the model's input); more
+    interpolates a denser groom from the guides (:func:`dgh_avatar.guides.densify_guides`).
+    """
+    from .groom import Groom
+    from .guides import densify_guides
+    from .layer import HairLayer, RigidHairLayer
+
+    if model not in ("auto", "learned", "rigid"):
+        raise ValueError(f"model must be 'auto', 'learned' or 'rigid', got {model!r}")
+    found = available()
+    if model == "learned" or (model == "auto" and style in found):
+        paths = checkpoint_paths(style)
+        layer = HairLayer.from_checkpoints(paths.coarse, paths.fine, paths.appearance if appearance else None,
+                                           body=body, projection=projection, device=device)
+        guides = layer.dynamics.canonical
+        dense = _render_groom(guides, render_strands, seed, densify_guides)
+        if dense is not None:
+            layer = HairLayer(layer.dynamics, layer.appearance, render_groom=dense)
+        return layer
+    if style in found:  # rigid on the same (settled) training groom, for a fair side-by-side
+        from .train.checkpoint import load_checkpoint
+
+        canonical = np.asarray(load_checkpoint(found[style].coarse, "coarse")["meta"]["canonical"], np.float32)
+    else:
+        from .toy import make_groom
+
+        canonical = make_groom(style, num_strands=render_strands or 1000, seed=seed).resample(24).points
+    dense = _render_groom(canonical, render_strands, seed, densify_guides)
+    return RigidHairLayer(Groom.from_points(dense if dense is not None else canonical, name=f"toy_{style}"))
+
+
+def _render_groom(guides: np.ndarray, n: int | None, seed: int, densify) -> np.ndarray | None:
+    if n is None or n == len(guides):
+        return None
+    if n <= 0:
+        raise ValueError(f"render_strands must be positive, got {n}")
+    if n < len(guides):
+        idx = np.sort(np.random.default_rng(seed).choice(len(guides), n, replace=False))
+        return guides[idx]
+    return densify(guides, n, seed=seed)
+
+
+def load_demo_avatar(style: str = "straight", strands: int | None = 1000, model: Model = "auto",
+                     body_gaussians: int = 20000, appearance: bool = True, seed: int = 0):
+    """The toy avatar (body Gaussians that turn their head) with a hair layer: what ``dgh demo`` and
+    ``dgh view --live`` show. ``strands`` is the rendered strand count (None: all guides)."""
+    from .layer import LayeredAvatar
+    from .toy import toy_body_gaussians
+
+    hair = load_hair_layer(style, model=model, render_strands=strands, appearance=appearance, seed=seed)
+    body = toy_body_gaussians(count=body_gaussians, seed=seed)
+    return LayeredAvatar(body, {"hair": hair})
