@@ -111,6 +111,14 @@ class HeadMotion:
     def duration(self) -> float:
         return (len(self) - 1) / self.fps
 
+    def slice(self, start: int = 0, stop: int | None = None) -> "HeadMotion":
+        """Frames ``start..stop-1`` (Python slice rules) as a new motion."""
+        r = slice(start, stop)
+        out = HeadMotion(self.rotvecs[r].copy(), self.translations[r].copy(), self.pivot, self.fps)
+        if len(out) == 0:
+            raise MotionError(f"HeadMotion.slice({start}, {stop}) of {len(self)} frames is empty")
+        return out
+
     def rotations(self) -> np.ndarray:  # [T, 3, 3]
         return Rotation.from_rotvec(self.rotvecs).as_matrix()
 

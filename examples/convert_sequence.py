@@ -1,0 +1,57 @@
+"""PLY in / PLY out: convert a whole 3DGS PLY sequence (a folder from `dgh animate` or
+`LayeredAvatar.export_sequence`, or any folder of 3DGS PLYs) frame by frame.
+
+    python examples/convert_sequence.py IN_DIR OUT_DIR [--sh-degree 0] [--y-down] [--scale 100] [--layer hair]
+
+Typical uses: hand a sequence to a tool that expects a y-down capture frame (``--y-down`` rotates
+180 degrees about x, SH bands rotated with it), drop SH bands for a lighter web viewer
+(``--sh-degree 0``), change units (``--scale``), or keep one layer only (``--layer hair``). Every
+output is an Inria-layout PLY written atomically, with extra properties (the layer id) kept.
+"""
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from dgh_avatar.adapters import read_ply, write_ply
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("input")
+    ap.add_argument("output")
+    ap.add_argument("--sh-degree", type=int, default=None)
+    ap.add_argument("--y-down", action="store_true", help="rotate into a y-down, z-backward frame (180 deg about x)")
+    ap.add_argument("--scale", type=float, default=1.0)
+    ap.add_argument("--layer", default=None, help="keep only this layer (name from manifest.json)")
+    a = ap.parse_args()
+    src, dst = Path(a.input), Path(a.output)
+    files = sorted(src.glob("*.ply"))
+    if not files:
+        raise SystemExit(f"{src}: no .ply files")
+    manifest = json.loads((src / "manifest.json").read_text()) if (src / "manifest.json").exists() else {}
+    layer_id = None
+    if a.layer is not None:
+        layers = manifest.get("layers", {})
+        if a.layer not in layers:
+            raise SystemExit(f"{src}/manifest.json: no layer {a.layer!r} (have: {', '.join(layers) or 'none'})")
+        layer_id = layers[a.layer]
+    R = np.diag([1.0, -1.0, -1.0]) if a.y_down else np.eye(3)
+    for f in files:
+        cloud = read_ply(f)
+        if layer_id is not None:
+            cloud = cloud.select(cloud.extras["layer"] == layer_id)
+        cloud = cloud.transform(R, None, scale=a.scale)
+        if a.sh_degree is not None:
+            cloud = cloud.with_sh_degree(a.sh_degree)
+        write_ply(dst / f.name, cloud)
+    if manifest:
+        manifest = {**manifest, "converted_from": str(src), "sh_degree": a.sh_degree if a.sh_degree is not None
+                    else manifest.get("sh_degree"), "frame_transform": {"rotation": R.tolist(), "scale": a.scale}}
+        (dst / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    print(f"converted {len(files)} frames: {src} -> {dst}")
+
+
+if __name__ == "__main__":
+    main()

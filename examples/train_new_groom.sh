@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Train Stage I hair dynamics for a new groom from scratch, with the project's own tools only:
+# groom -> XPBD simulation dataset -> coarse model -> fine model -> evaluation -> animation.
+#
+#   bash examples/train_new_groom.sh [WORK_DIR]              # toy size: ~5-10 min on 2 cores
+#   PRESET=cpu SEQUENCES=100 FRAMES=100 STRANDS=2000 STEPS=3000 bash examples/train_new_groom.sh runs/mygroom
+#
+# Bring your own groom with GROOM=path/to/file.hair (GROOM_SCALE=0.001 for millimetres); it must sit
+# on the toy avatar's head (see `dgh groom info` and adapters.avatar.fit_groom_to_head), or give
+# your body with BODY=body.npz. Every step resumes when rerun with the same WORK_DIR.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DGH=${DGH:-.venv/bin/dgh}
+WORK=${1:-runs/new_groom}
+PRESET=${PRESET:-toy}
+STYLE=${STYLE:-wavy}
+STRANDS=${STRANDS:-300}
+SEQUENCES=${SEQUENCES:-8}
+FRAMES=${FRAMES:-30}
+STEPS=${STEPS:-300}
+mkdir -p "$WORK"
+if [ -n "${GROOM:-}" ]; then
+  groom_args=(--groom "$GROOM" --groom-scale "${GROOM_SCALE:-1}")
+else
+  "$DGH" groom make --style "$STYLE" --strands "$STRANDS" --vertices 16 --out "$WORK/groom.npz"
+  groom_args=(--groom "$WORK/groom.npz")
+fi
+body_args=(); [ -n "${BODY:-}" ] && body_args=(--body "$BODY")
+echo "== 1. simulate the training data (XPBD, random head motions)"
+"$DGH" dataset geometry --preset "$PRESET" "${groom_args[@]}" "${body_args[@]}" --strands "$STRANDS" \
+  --sequences "$SEQUENCES" --frames "$FRAMES" --out "$WORK/data" --json "$WORK/data.json"
+echo "== 2. coarse model (displacement from the rigidly moved groom)"
+"$DGH" train coarse --data "$WORK/data" --preset "$PRESET" --steps "$STEPS" --out "$WORK/coarse.pt" --json "$WORK/coarse.json"
+echo "== 3. fine model (per-frame flow with cross-attention, recurrent)"
+"$DGH" train fine --data "$WORK/data" --preset "$PRESET" --steps "$STEPS" --coarse "$WORK/coarse.pt" --out "$WORK/fine.pt" --json "$WORK/fine.json"
+echo "== 4. evaluation on the held-out sequences"
+"$DGH" eval deformation --data "$WORK/data" --coarse "$WORK/coarse.pt" --fine "$WORK/fine.pt" --out "$WORK/eval" --json "$WORK/eval.json"
+echo "== 5. animate the new hair on the toy avatar"
+"$DGH" animate --coarse "$WORK/coarse.pt" --fine "$WORK/fine.pt" --frames "$FRAMES" --out "$WORK/animation"
+echo "done: $WORK/eval.json, $WORK/animation/video.mp4"
