@@ -165,8 +165,9 @@ def _avatar_body(a):
         return toy_body_gaussians(count=a.body_gaussians, seed=a.seed), None, {"avatar": "toy"}
     from .adapters.avatar import prepare_avatar
 
-    prep = prepare_avatar(a.avatar, up=a.up, front=a.front, scale=a.scale, pivot=_parse_vec(a.pivot),
-                          target_pivot=(0.0, 1.5, 0.0))
+    # into the project frame with the head pivot moved onto the toy avatar's (the shipped models'
+    # head-centric grid); the collider is voxelized from the Gaussians themselves
+    prep = prepare_avatar(a.avatar, up=a.up, front=a.front, scale=a.scale, pivot=_parse_vec(a.pivot))
     return prep.cloud, prep.collider, {"avatar": str(a.avatar), "prepare": prep.report}
 
 

@@ -1,0 +1,134 @@
+"""``dgh avatar voxelize``: a 3DGS avatar PLY -> signed distance volume npz (+ JSON report).
+
+:func:`register` is called by :mod:`dgh_avatar.cli` with the ``avatar`` subparsers; the handler
+imports the heavy modules itself, so ``dgh --help`` stays fast.
+
+Output npz (written atomically):
+    ``volume [Rx, Ry, Rz]`` float32 SDF (metres, negative inside, canonical frame: y up, faces +z),
+    ``grid_min [3]``, ``grid_max [3]``, ``grid_resolution [3]``, ``voxel_size``, ``pivot [3]``
+    (canonical neck joint), ``transform [4, 4]`` (capture -> canonical similarity), ``source``,
+    and the head/torso collider parts (``collider_*``, readable with
+    :meth:`dgh_avatar.sim.collider.BodyCollider.load`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def _write_json(path: str | None, data: dict) -> None:
+    if not path:
+        return
+    from dgh_avatar.io_utils import atomic_write
+
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"expected three numbers x,y,z, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def cmd_avatar_voxelize(a) -> int:
+    import numpy as np
+
+    from dgh_avatar.io_utils import atomic_write
+
+    from .avatar import AvatarError, prepare_avatar
+
+    if a.voxel_size is not None and a.resolution is not None:
+        raise AvatarError("give --voxel-size or --resolution, not both")
+    voxel_size = a.voxel_size if a.voxel_size is not None or a.resolution is not None else 0.006
+    if not Path(a.input).is_file():
+        raise AvatarError(f"{a.input}: no such avatar file")
+    try:
+        pa = prepare_avatar(a.input, up=a.up, front=a.front, scale=a.scale, pivot=a.pivot, crop=not a.no_crop,
+                            crop_below=a.crop_below, voxel_size=voxel_size, resolution=a.resolution,
+                            collider=True, seed=a.seed)
+    except AvatarError as e:
+        msg = str(e)
+        if not msg.startswith(str(a.input)):
+            msg = f"{a.input}: {msg}"
+        msg = msg.replace("pass pivot=(x, y, z)", "pass --pivot=X,Y,Z").replace("check up/front", "check --up/--front")
+        raise AvatarError(msg) from None
+    arrays = {"volume": pa.sdf_volume, "grid_min": pa.grid.min, "grid_max": pa.grid.max,
+              "grid_resolution": np.asarray(pa.grid.shape, np.int64), "voxel_size": np.float64(pa.grid.size.min()),
+              "pivot": pa.pivot, "transform": pa.transform.matrix(), "source": np.asarray(str(a.input))}
+    arrays.update(pa.collider.to_arrays())
+    with atomic_write(a.out) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    if a.ply_out:
+        from .ply import write_ply
+
+        write_ply(a.ply_out, pa.cloud)
+    inside = int((pa.sdf_volume < 0).sum())
+    report = dict(pa.report)
+    report.update({"out": str(a.out), "ply_out": a.ply_out, "grid": pa.grid.to_dict(),
+                   "voxel_size": float(pa.grid.size.min()), "inside_voxels": inside,
+                   "seed": a.seed})
+    print(f"wrote {a.out}: SDF {list(pa.grid.shape)} at {report['voxel_size'] * 1e3:.2f} mm, "
+          f"{inside} voxels inside, pivot {np.round(pa.pivot, 4).tolist()}, "
+          f"{report['gaussians_out']} of {report['gaussians_in']} Gaussians, {report['seconds']:.2f} s")
+    shown = {k: v for k, v in report.get("estimated", {}).items()
+             if k in ("up", "front", "scale", "units", "frame_confidence")}
+    if shown:
+        print("estimated (override with --up/--front/--scale/--pivot): " + json.dumps(shown, default=_json_default))
+    _write_json(a.json, report)
+    return 0
+
+
+def register(avatar_subparsers) -> None:
+    """Add ``voxelize`` to the ``dgh avatar`` subcommands."""
+    v = avatar_subparsers.add_parser(
+        "voxelize", help="3DGS avatar PLY -> signed distance volume npz (canonical frame)",
+        description="Bring a 3DGS avatar PLY (Inria, gsplat, SuperSplat compressed) into the canonical frame "
+                    "(metres, y up, faces +z), find the neck pivot, crop to the upper body and voxelize the "
+                    "Gaussians into a signed distance volume (negative inside) plus a head/torso collider. "
+                    "Up, front, scale and pivot are estimated unless given.")
+    v.add_argument("input", help="3DGS PLY")
+    v.add_argument("--out", required=True, metavar="VOL.npz", help="SDF volume npz to write")
+    v.add_argument("--up", default=None, help="the capture's up axis: +x -x +y -y +z -z (y-down captures: --up=-y; a bare -y reads as an option)")
+    v.add_argument("--front", default=None, help="the direction the capture faces: +x -x +y -y +z -z")
+    v.add_argument("--scale", type=float, default=None, help="capture units -> metres (0.01 for cm; default: estimated)")
+    v.add_argument("--pivot", type=_triple, default=None, metavar="X,Y,Z",
+                   help="neck joint in the capture's coordinates (default: estimated)")
+    v.add_argument("--voxel-size", type=float, default=None, help="voxel size in metres (default 0.006)")
+    v.add_argument("--resolution", type=int, default=None, help="voxels along the longest side (instead of --voxel-size)")
+    v.add_argument("--no-crop", action="store_true", help="keep the whole body (default: crop to the upper body)")
+    v.add_argument("--crop-below", type=float, default=0.5, help="keep this many metres below the pivot (default 0.5)")
+    v.add_argument("--ply-out", default=None, metavar="FILE",
+                   help="also write the canonical avatar (with its head_weight extra) as a PLY")
+    v.add_argument("--seed", type=int, default=0, help="random seed (subsampling in the estimates; default 0)")
+    v.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    v.set_defaults(func=cmd_avatar_voxelize)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    p = argparse.ArgumentParser(prog="dgh avatar")
+    register(p.add_subparsers(dest="sub"))
+    args = p.parse_args()
+    sys.exit(args.func(args))

@@ -1,0 +1,401 @@
+"""The interactive viewer: a moderngl-window window around :class:`GLSplatRenderer`.
+
+:class:`ViewerApp` draws one frame of a source (:mod:`dgh_avatar.viewer.sources`) into a target
+framebuffer with the same splat renderer as ``dgh render --backend gl``; the target is a window's
+framebuffer (:func:`create_window`, :func:`run_window`) or an offscreen one (:func:`offscreen_app`,
+used by ``dgh view --headless`` and the benchmark). All interaction state lives in
+:class:`~dgh_avatar.viewer.controls.ViewerControls`; the ``on_*_event`` methods only translate
+moderngl-window events into its calls.
+
+Per frame: the source gives the merged cloud (a live avatar is stepped with the current head pose),
+the visible layers are selected, the render mode picks the per-Gaussian colours (SH colour,
+normalised camera depth, hair indicator) or draws strands as lines over the body, the splats are
+blended into the renderer's float framebuffer, composited over the background into the target, and
+the overlay (status line with FPS, help, timeline) goes on top. When nothing changed (a still view
+of a file) the splat pass is skipped and only the composite and overlay are redrawn.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .controls import MOUSE_LEFT, SLIDER_BAND, ViewerControls, framing
+from .gl import GLSplatRenderer
+from .overlay import Overlay
+from .sources import gaussian_segments, layer_ids
+
+DEFAULT_BACKGROUND = (0.08, 0.08, 0.1)
+HAIR_LINE_COLOR = (0.85, 0.6, 0.3)
+
+
+class FpsMeter:
+    """Frames per second over a sliding window of recent frame intervals."""
+
+    def __init__(self, window: int = 20):
+        self._times: list[float] = []
+        self._window = window
+
+    def tick(self, now: float | None = None) -> None:
+        self._times.append(time.perf_counter() if now is None else now)
+        del self._times[:-self._window - 1]
+
+    @property
+    def fps(self) -> float | None:
+        if len(self._times) < 2:
+            return None
+        span = self._times[-1] - self._times[0]
+        return (len(self._times) - 1) / span if span > 0 else None
+
+
+class ViewerApp:
+    """Draws a source into ``target`` (a moderngl framebuffer; default ``ctx.screen``).
+
+    ``size`` is the drawable size in pixels; ``background`` the RGB behind the splats.
+    """
+
+    def __init__(self, source, ctx, size: tuple[int, int], target=None, background=DEFAULT_BACKGROUND,
+                 sh_degree: int | None = None, fov: float = 40.0, screenshot_dir: str | Path = ".",
+                 elevation: float = 10.0, azimuth: float = 0.0):
+        self.source = source
+        self.ctx = ctx
+        self.target = target if target is not None else ctx.screen
+        self.background = tuple(float(b) for b in background)
+        self.sh_degree = sh_degree
+        self.screenshot_dir = Path(screenshot_dir)
+        self.screenshots: list[Path] = []
+        W, H = int(size[0]), int(size[1])
+        self.controls = ViewerControls(W, H, source.num_frames, source.fps, live=source.live, layers=source.layers)
+        self.controls.view.fov_y = fov
+        self.controls.view.elevation = self.controls.home.elevation = elevation
+        self.controls.view.azimuth = self.controls.home.azimuth = azimuth
+        # `with ctx` blocks must not nest: leaving one makes no context current (EGL), so the
+        # renderer (which enters the context itself) is built outside ours
+        self.renderer = GLSplatRenderer(ctx=ctx)
+        with ctx:
+            self.overlay = Overlay(ctx)
+        self.meter = FpsMeter()
+        self.frames_drawn = 0
+        self.timings: dict[str, float] = {}
+        self._last_key = None
+        self._frame = None  # the ViewFrame drawn last
+        self._segments_cache: tuple | None = None
+        first = self._get_frame()
+        t, d = framing(first.cloud.means.detach().cpu().numpy(), fov)
+        self.controls.set_home(t, d)
+        self.closing = False
+        self.sync_timings = False  # wait for the GPU after drawing, so timings["draw"] is the draw time
+        self.overlay_enabled = True  # status line, help, timeline (off: the bare scene, e.g. for comparisons)
+
+    # ------------------------------------------------------------------ frame assembly
+    def _pose(self):
+        c = self.controls
+        if not self.source.live:
+            return None
+        if c.drive_head or c.head_touched or getattr(self.source, "motion", None) is None:
+            return c.head_pose()
+        return None  # the motion file's pose for the current frame
+
+    def _get_frame(self):
+        f = self.source.frame(self.controls.frame, self._pose())
+        self._frame = f
+        self._frame_index = self.controls.frame
+        return f
+
+    def resize(self, width: int, height: int) -> None:
+        self.controls.resize(width, height)
+        self._last_key = None
+
+    def _mode_inputs(self, cloud, cam, mode):
+        """(cloud to splat, colour override or None, composite mode, line segments or None)."""
+        lab = layer_ids(cloud)
+        vis = np.isin(lab, self.controls.visible_layers())
+        hair_on = any(v for i, v in self.controls.visible.items() if i > 0)
+        if mode == "strands":
+            segs, cols = None, None
+            if hair_on:
+                segs, cols = self._hair_segments(cloud, lab)
+            keep = vis & (lab == 0)
+            sub = cloud if keep.all() else cloud.select(torch.from_numpy(np.nonzero(keep)[0]))
+            return sub, None, "color", (segs, cols)
+        sub = cloud if vis.all() else cloud.select(torch.from_numpy(np.nonzero(vis)[0]))
+        if mode == "depth":
+            with torch.no_grad():
+                z = cam.world_to_camera(sub.means.detach().float())[:, 2].numpy()
+            front = z[z > cam.near]
+            if len(front):
+                lo, hi = np.percentile(front, 1), np.percentile(front, 99)
+            else:
+                lo, hi = 0.0, 1.0
+            zn = np.clip((z - lo) / max(hi - lo, 1e-6), 0.0, 1.0).astype(np.float32)
+            return sub, np.repeat(zn[:, None], 3, 1), "depth", None
+        if mode == "hair":
+            m = (layer_ids(sub) > 0).astype(np.float32)
+            return sub, np.repeat(m[:, None], 3, 1), "mask", None
+        return sub, None, "color", None
+
+    def _unoccluded(self, body, segs: np.ndarray, cam) -> np.ndarray:
+        """Which segments are not behind the body: their midpoints against the body's expected
+        depth (a splat pass with camera depth as colour), where the body is opaque (alpha > 0.5).
+        Lines are depth-tested among themselves; this test stands in for a depth buffer of the
+        splats, which do not write depth."""
+        W, H = cam.width, cam.height
+        with torch.no_grad():
+            z = cam.world_to_camera(body.means.detach().float())[:, 2]
+        img = self.renderer._draw(self.renderer.prepare(body, cam, None, z[:, None].expand(-1, 3)), W, H)
+        alpha = img[..., 3]
+        depth = img[..., 0] / np.maximum(alpha, 1e-6)
+        uv, zm = cam.project(torch.from_numpy(segs.mean(1)))
+        uv, zm = uv.numpy(), zm.numpy()
+        ix, iy = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H) & (zm > cam.near)
+        ixc, iyc = np.clip(ix, 0, W - 1), np.clip(iy, 0, H - 1)
+        tol = 0.01 * self.controls.view.distance
+        behind = inside & (alpha[iyc, ixc] > 0.5) & (zm > depth[iyc, ixc] + tol)
+        return ~behind
+
+    def _hair_segments(self, cloud, lab):
+        f = self._frame
+        if self._segments_cache is not None and self._segments_cache[0] == f.key:
+            return self._segments_cache[1:]
+        hair = lab > 0
+        segs = f.segments if f.segments is not None and len(f.segments) else gaussian_segments(cloud, hair)
+        with torch.no_grad():
+            base = cloud.base_colors().detach().float().numpy()[hair]
+        cols = base if len(base) == len(segs) else np.broadcast_to(np.float32(HAIR_LINE_COLOR), (len(segs), 3))
+        self._segments_cache = (f.key, segs, cols)
+        return segs, cols
+
+    def current_camera(self):
+        """The camera of the next frame (near / far follow the zoom)."""
+        c = self.controls
+        return c.camera(near=max(0.01, 1e-3 * c.view.distance), far=max(100.0, 100.0 * c.view.distance))
+
+    def _scene_key(self, frame_key):
+        v = self.controls.view
+        c = self.controls
+        return (frame_key, tuple(np.round(v.target, 9)), round(v.distance, 9), round(v.azimuth, 6),
+                round(v.elevation, 6), v.fov_y, tuple(sorted(c.visible.items())), c.mode, c.width, c.height)
+
+    # ------------------------------------------------------------------ drawing
+    def render_frame(self, dt: float = 0.0) -> None:
+        """Advance the controls by ``dt`` seconds and draw one frame into the target."""
+        t_start = time.perf_counter()
+        c = self.controls
+        c.update(dt)
+        if c.take("quit"):
+            self.closing = True
+        t0 = time.perf_counter()
+        if self.source.live or self._frame is None or self._frame_index != c.frame:
+            frame = self._get_frame()
+        else:
+            frame = self._frame
+        t_step = time.perf_counter() - t0
+        if c.take("frame"):
+            sub = self._mode_inputs(frame.cloud, c.camera(), "color")[0]
+            c.frame_points(sub.means.detach().cpu().numpy() if len(sub) else frame.cloud.means.detach().cpu().numpy())
+        cam = self.current_camera()
+        key = self._scene_key(frame.key)
+        W, H = c.width, c.height
+        with self.ctx:
+            if key != self._last_key:
+                sub, colors, comp, lines = self._mode_inputs(frame.cloud, cam, c.mode)
+                data = self.renderer.prepare(sub, cam, self.sh_degree, colors)
+                self.renderer.splat(data, W, H, sync=self.sync_timings)
+                if lines is not None and lines[0] is not None:
+                    segs, cols = lines
+                    if len(sub) and len(segs):
+                        keep = self._unoccluded(sub, segs, cam)
+                        segs, cols = segs[keep], np.asarray(cols)[keep]
+                        self.renderer.splat(data, W, H)  # the depth pass replaced the colour image
+                    self.renderer.draw_lines(segs, cols, cam)
+                self._comp_mode = comp
+                self._last_key = key
+                self.timings.update(self.renderer.timings)
+            else:
+                self.timings.update(prepare=0.0, sort=0.0, upload=0.0, draw=0.0)
+            bg = (0.0, 0.0, 0.0) if self._comp_mode == "mask" else self.background
+            t_comp = time.perf_counter()
+            self.renderer.composite(self.target, (0, 0, W, H), bg, self._comp_mode)
+            if self.overlay_enabled:
+                self._draw_overlay()
+            if self.sync_timings:
+                self.ctx.finish()
+            self.timings["composite_overlay"] = time.perf_counter() - t_comp
+        self.timings["step"] = t_step
+        self.timings["frame"] = time.perf_counter() - t_start
+        self.frames_drawn += 1
+        self.meter.tick()
+        if c.take("screenshot"):
+            print(f"dgh view: screenshot -> {self.screenshot()}")
+
+    def _draw_overlay(self) -> None:
+        c = self.controls
+        size = (c.width, c.height)
+        self.target.use()
+        self.target.viewport = (0, 0, c.width, c.height)
+        fps = self.meter.fps
+        status = c.status_line(round(fps, 1) if fps is not None else None)
+        if self.source.live:
+            status += f"  |  step {1000 * self.timings.get('step', 0.0):.0f} ms"
+        _, h = self.overlay.text("status", size, [status], 6, 6)
+        if c.show_help:
+            self.overlay.text("help", size, ["Keys"] + c.help_lines(), 6, 12 + h)
+        if c.has_timeline:
+            x0, y0, x1, y1 = c.slider_rect()
+            xf = x0 + c.slider_fraction() * (x1 - x0)
+            ym = 0.5 * (y0 + y1)
+            self.overlay.rects(size, [
+                (0, c.height - SLIDER_BAND, c.width, c.height, (0.0, 0.0, 0.0, 0.45)),
+                (x0, y0, x1, y1, (0.5, 0.5, 0.5, 0.9)),
+                (x0, y0, xf, y1, (0.95, 0.7, 0.3, 1.0)),
+                (xf - 4, ym - 8, xf + 4, ym + 8, (1.0, 1.0, 1.0, 1.0)),
+            ])
+
+    # ------------------------------------------------------------------ output
+    def read_pixels(self) -> np.ndarray:
+        """``[H, W, 3]`` uint8 of the target as drawn (row 0 on top)."""
+        W, H = self.controls.width, self.controls.height
+        with self.ctx:
+            raw = self.target.read(viewport=(0, 0, W, H), components=3, alignment=1)
+        return np.frombuffer(raw, np.uint8).reshape(H, W, 3)[::-1].copy()
+
+    def screenshot(self, path: str | Path | None = None) -> Path:
+        """Write the current target to a PNG (default ``screenshot_dir/dgh_view_NNN.png``)."""
+        from PIL import Image
+
+        if path is None:
+            self.screenshot_dir.mkdir(parents=True, exist_ok=True)
+            i = len(self.screenshots)
+            while (path := self.screenshot_dir / f"dgh_view_{i:03d}.png").exists():
+                i += 1
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(self.read_pixels()).save(path, format="PNG")
+        self.screenshots.append(path)
+        return path
+
+    def release(self) -> None:
+        with self.ctx:
+            self.overlay.release()
+        self.renderer.release()  # enters the context itself
+
+    # ------------------------------------------------------------------ moderngl-window events
+    def attach(self, wnd) -> None:
+        """Route ``wnd``'s (a moderngl-window window) events to this app."""
+        self.wnd = wnd
+        self._keymap = keymap(wnd.keys)
+        self._keys = wnd.keys
+        wnd.key_event_func = self.on_key_event
+        wnd.mouse_press_event_func = self.on_mouse_press_event
+        wnd.mouse_release_event_func = self.on_mouse_release_event
+        wnd.mouse_drag_event_func = self.on_mouse_drag_event
+        wnd.mouse_position_event_func = self.on_mouse_position_event
+        wnd.mouse_scroll_event_func = self.on_mouse_scroll_event
+        wnd.resize_func = self.on_resize
+        wnd.close_func = self.on_close
+
+    def on_key_event(self, key, action, modifiers) -> None:
+        name = self._keymap.get(key)
+        if name is None:
+            return
+        mods = {m for m in ("shift", "ctrl", "alt") if getattr(modifiers, m, False)}
+        if action == self._keys.ACTION_PRESS:
+            self.controls.key_press(name, mods)
+        elif action == self._keys.ACTION_RELEASE:
+            self.controls.key_release(name, mods)
+
+    def on_mouse_press_event(self, x, y, button) -> None:
+        self.controls.mouse_press(x, y, button)
+
+    def on_mouse_release_event(self, x, y, button) -> None:
+        self.controls.mouse_release(x, y, button)
+
+    def on_mouse_drag_event(self, x, y, dx, dy) -> None:
+        self.controls.mouse_drag(x, y, dx, dy)
+
+    def on_mouse_position_event(self, x, y, dx, dy) -> None:
+        self.controls.mouse_move(x, y, dx, dy)
+
+    def on_mouse_scroll_event(self, x_offset, y_offset) -> None:
+        self.controls.scroll(y_offset)
+
+    def on_resize(self, width, height) -> None:
+        self.resize(width, height)
+
+    def on_close(self) -> None:
+        self.closing = True
+
+
+def keymap(keys) -> dict:
+    """moderngl-window key codes -> the key names of :class:`ViewerControls`."""
+    m = {}
+    for ch in "abcdefghijklmnopqrstuvwxyz":
+        code = getattr(keys, ch.upper(), None)
+        if code is not None:
+            m[code] = ch
+    for d in range(10):
+        for attr in (f"NUMBER_{d}", f"NUMPAD_{d}"):
+            code = getattr(keys, attr, None)
+            if code is not None:
+                m[code] = str(d)
+    for attr, name in (("SPACE", "space"), ("LEFT", "left"), ("RIGHT", "right"), ("UP", "up"), ("DOWN", "down"),
+                       ("ESCAPE", "escape"), ("MINUS", "-"), ("EQUAL", "+"), ("PAGE_UP", "+"), ("PAGE_DOWN", "-")):
+        code = getattr(keys, attr, None)
+        if code is not None:
+            m[code] = name
+    return m
+
+
+def create_window(size=(1280, 720), title: str = "dgh view", visible: bool = True, resizable: bool = True):
+    """A pyglet window through moderngl-window with an OpenGL 3.3 context (needs a display)."""
+    from moderngl_window.context.pyglet.window import Window
+
+    return Window(size=tuple(size), title=title, vsync=False, resizable=resizable, visible=visible,
+                  gl_version=(3, 3))
+
+
+def window_app(source, wnd, **kw) -> ViewerApp:
+    app = ViewerApp(source, wnd.ctx, wnd.buffer_size, target=wnd.fbo, **kw)
+    app.attach(wnd)
+    return app
+
+
+def run_window(app: ViewerApp, wnd, frames: int | None = None, screenshot: str | Path | None = None,
+               fixed_dt: float | None = None) -> int:
+    """The event loop: draw, (screenshot on the last of ``frames``), swap and poll events until
+    the window closes (Esc) or ``frames`` frames are drawn. Returns the number of frames drawn.
+    ``fixed_dt`` advances playback by a fixed step per frame (reproducible automation); the first
+    frame is drawn at the start (frame ``i`` of a ``fixed_dt = 1 / fps`` run is sequence frame ``i``)."""
+    last = time.perf_counter()
+    n = 0
+    while not (wnd.is_closing or app.closing):
+        now = time.perf_counter()
+        dt = 0.0 if n == 0 else (fixed_dt if fixed_dt is not None else now - last)
+        last = now
+        wnd.use()
+        app.render_frame(dt)
+        n += 1
+        if frames is not None and n >= frames:
+            if screenshot is not None:
+                app.screenshot(screenshot)
+            break
+        wnd.swap_buffers()
+    return n
+
+
+def offscreen_app(source, size=(1280, 720), ctx=None, **kw) -> ViewerApp:
+    """A :class:`ViewerApp` drawing into an RGBA8 offscreen framebuffer of a headless EGL context
+    (no display needed): the viewer's exact frame pipeline, for automation and benchmarks."""
+    from .gl import create_headless_context
+
+    ctx = ctx or create_headless_context()
+    with ctx:
+        fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer(tuple(size), 4)])
+    return ViewerApp(source, ctx, size, target=fbo, **kw)
+
+
+__all__ = ["ViewerApp", "FpsMeter", "create_window", "window_app", "run_window", "offscreen_app", "keymap",
+           "MOUSE_LEFT"]
