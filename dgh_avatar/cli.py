@@ -188,7 +188,10 @@ def cmd_animate(a) -> int:
     body, collider, info = _avatar_body(a)
     hair, kind = _hair_layer_from_args(a, body=collider)
     avatar = LayeredAvatar(body, {"hair": hair})
+    learned = hasattr(hair, "dynamics")
+    body_sdf = collider if collider is not None else (None if learned else _toy_collider())
     rep = animate_to_folder(avatar, motion, a.out, video=not a.no_video, preview=not a.no_preview, usd=a.usd,
+                            body_sdf=body_sdf,
                             describe={"hair_model": kind, **info, "motion": {"frames": len(motion), "fps": motion.fps,
                                                                             "source": a.motion or "random"}})
     write_report(Path(a.out) / "report.json", rep)
@@ -388,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--strands", type=int, default=None, help="rendered strands (default: the model's guides)")
     an.add_argument("--vertices", type=int, default=24)
     an.add_argument("--avatar", default=None, help="body 3DGS PLY: Inria, gsplat, SuperSplat compressed (default: the toy avatar)")
-    an.add_argument("--up", default=None, help="the avatar file's up axis, e.g. -y (default: estimated)")
+    an.add_argument("--up", default=None, help="the avatar file's up axis, e.g. --up=-y for a y-down capture (default: estimated)")
     an.add_argument("--front", default=None, help="the avatar file's facing axis, e.g. +z (default: estimated)")
     an.add_argument("--scale", type=float, default=None, help="file units to metres (default: estimated)")
     an.add_argument("--pivot", default=None, help="head pivot x,y,z in the file's frame (default: estimated)")

@@ -105,14 +105,57 @@ def test_demo_end_to_end(tmp_path):
         assert (cloud.extras["layer"] == 0).sum() == 3000
 
 
-@pytest.mark.parametrize("script,args", [
-    ("api_render_loop.py", ["--frames", "11"]),
-])
-def test_examples_run(tmp_path, script, args):
-    ex = Path(__file__).resolve().parents[1] / "examples" / script
-    r = subprocess.run([sys.executable, str(ex), "--out", str(tmp_path / "o"), *args], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert len(list((tmp_path / "o").glob("*.ply"))) == 2
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def _run_example(*args, timeout=600, env=None):
+    import os
+
+    r = subprocess.run([sys.executable if args[0].endswith(".py") else "bash", str(EXAMPLES / args[0]), *args[1:]],
+                       capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})})
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    return r
+
+
+def test_example_render_loop_and_sequence_conversion(tmp_path):
+    _run_example("api_render_loop.py", "--out", str(tmp_path / "o"), "--frames", "11", "--model", "rigid", "--strands", "200")
+    assert len(list((tmp_path / "o").glob("*.ply"))) == 2 and len(list((tmp_path / "o").glob("*.png"))) == 2
+    # PLY sequence in -> PLY sequence out: keep the hair layer only, y-down frame, SH degree 0
+    from dgh_avatar.adapters import read_ply
+    from dgh_avatar.layer import LayeredAvatar, RigidHairLayer
+    from dgh_avatar.motion import random_motion
+    from dgh_avatar.toy import make_groom, toy_body_gaussians
+
+    LayeredAvatar(toy_body_gaussians(count=300, sh_degree=1), {"hair": RigidHairLayer(make_groom("short", 40))}).export_sequence(
+        random_motion(2, seed=0), tmp_path / "seq")
+    _run_example("convert_sequence.py", str(tmp_path / "seq"), str(tmp_path / "conv"), "--layer", "hair", "--y-down",
+                 "--sh-degree", "0")
+    a, b = read_ply(tmp_path / "seq" / "frame_00001.ply"), read_ply(tmp_path / "conv" / "frame_00001.ply")
+    hair = a.select(a.extras["layer"] == 1)
+    assert len(b) == len(hair) and b.sh_degree == 0
+    assert np.allclose(b.means.numpy(), hair.means.numpy() * np.array([1, -1, -1]), atol=1e-6)
+    assert json.loads((tmp_path / "conv" / "manifest.json").read_text())["sh_degree"] == 0
+
+
+def test_example_bvh_animation(tmp_path):
+    bvh = needs_shared("bvh_mixamo_rig_test_freebvh.bvh")
+    _run_example("bvh_animation.py", str(bvh), "--out", str(tmp_path / "b"), "--frames", "4", "--model", "rigid",
+                 "--strands", "150")
+    rep = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert rep["frames"] == 4 and (tmp_path / "b" / "video.mp4").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_example_train_new_groom(tmp_path):
+    """The whole from-scratch recipe at a tiny size: dataset, coarse, fine, eval, animate."""
+    import os
+
+    _run_example("train_new_groom.sh", str(tmp_path / "w"), timeout=900,
+                 env={"STEPS": "6", "SEQUENCES": "3", "FRAMES": "6", "STRANDS": "60", "DGH": str(Path(sys.executable).parent / "dgh"),
+                      "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "2")})
+    ev = json.loads((tmp_path / "w" / "eval.json").read_text())
+    assert {"rigid", "coarse", "full"} <= set(ev["methods"])
+    assert (tmp_path / "w" / "animation" / "video.mp4").stat().st_size > 0
 
 
 def test_example_convert_groom(tmp_path):
@@ -126,3 +169,31 @@ def test_example_convert_groom(tmp_path):
     g = read_strands(tmp_path / "b.hair")
     tips_minus_roots = np.stack([s[-1] - s[0] for s in g.strands]).mean(0)
     assert tips_minus_roots[1] < -0.05  # hangs down in the y-up frame
+
+
+def test_animate_foreign_avatar_ply(tmp_path):
+    """`dgh animate --avatar` on a y-down capture in centimetres: the adapter finds the frame, the
+    units and the neck pivot, voxelizes a collider from the Gaussians, and the hair follows."""
+    import torch
+
+    from dgh_avatar.adapters import read_ply, write_ply
+    from dgh_avatar.toy import toy_body_gaussians
+
+    cloud = toy_body_gaussians(count=4000, sh_degree=1)
+    cloud.extras = {}
+    capture = cloud.transform(torch.tensor(np.diag([1.0, -1.0, -1.0]), dtype=torch.float32), None, scale=100.0)
+    write_ply(tmp_path / "capture.ply", capture)
+    out = tmp_path / "anim"
+    assert main(["animate", "--avatar", str(tmp_path / "capture.ply"), "--model", "rigid", "--frames", "3",
+                 "--strands", "150", "--no-video", "--out", str(out), "--json", str(tmp_path / "r.json")]) == 0
+    rep = json.loads((tmp_path / "r.json").read_text())
+    est = rep["prepare"]["estimated"]
+    assert est["up"] == "-y" and est["units"] == "centimetres"
+    frame = read_ply(out / "frame_00002.ply")
+    body = frame.select(frame.extras["layer"] == 0)
+    assert len(body) == 4000
+    # back in the project frame: the same Gaussians as the original toy cloud, up to the pivot shift
+    lo, hi = body.bounds()
+    lo0, hi0 = cloud.bounds()
+    assert np.allclose(hi - lo, hi0 - lo0, atol=0.03)
+    assert rep["metrics"]["penetration"] is not None and rep["metrics"]["penetration"] < 0.2

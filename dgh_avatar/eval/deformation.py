@@ -68,12 +68,18 @@ def _sequence_metrics(pred: np.ndarray, seq, data, diag: float, chamfer_every: i
 
 
 def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = METHODS, chamfer_every: int = 5,
-                   max_sequences: int | None = None, progress: bool = True) -> dict:
-    """Evaluate one groom's models on held-out sequences (:class:`~dgh_avatar.train.stage1.Stage1Data`)."""
+                   max_sequences: int | None = None, max_frames: int | None = None, progress: bool = True) -> dict:
+    """Evaluate one groom's models on held-out sequences (:class:`~dgh_avatar.train.stage1.Stage1Data`);
+    ``max_frames`` keeps the first frames of each sequence (every method starts from frame 0)."""
+    import dataclasses
+
     from ..dynamics import HairDynamics
 
     methods = [m for m in methods if m in METHODS]
     seqs = test.sequences[:max_sequences] if max_sequences else test.sequences
+    if max_frames:
+        seqs = [dataclasses.replace(s, positions=s.positions[:max_frames], rotvecs=s.rotvecs[:max_frames],
+                                    translations=s.translations[:max_frames]) for s in seqs]
     if not seqs:
         raise ValueError("evaluation needs at least one test sequence")
     diag = test.bbox_diagonal()

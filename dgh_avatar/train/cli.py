@@ -129,7 +129,8 @@ def cmd_eval_deformation(a) -> int:
             return 2
         test = _load_data(a.data, a.split, a.seed, a.test_sequences, a.limit_sequences, a.style)
         runs[a.name or test.name] = (test, Checkpoints(a.coarse, a.fine, a.coarse_no_sdf, a.fine_no_attention, a.fine_no_sdf))
-    report = evaluate_deformation(runs, chamfer_every=a.chamfer_every, max_sequences=a.max_sequences, progress=not a.quiet)
+    report = evaluate_deformation(runs, chamfer_every=a.chamfer_every, max_sequences=a.max_sequences,
+                                  max_frames=a.max_frames, progress=not a.quiet)
     command = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("dgh") else None
     paths = write_reports(report, a.out, command=command or a.command_note, json_path=a.json)
     a_ = report["methods"]
@@ -188,6 +189,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,
                    help="per-point anchor input of D* (default: the preset's, 'rigid'; 'none' is the paper's input set)")
     f.add_argument("--coarse", metavar="CKPT", help="coarse checkpoint (needed with --anchor coarse)")
+    from .appearance import add_train_parser as _add_train_appearance  # Stage II: dgh train appearance
+
+    _add_train_appearance(_TRAIN_SUB)
 
     e = subparsers.add_parser("eval", help="evaluations: the paper's tables as JSON + Markdown (+ plots)",
                               description="Evaluate trained models on held-out data.")
@@ -207,9 +211,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--out", default="results", metavar="DIR", help="where deformation.md / .json / _flow.png go (default results)")
     d.add_argument("--chamfer-every", type=int, default=5, help="Chamfer on every N-th frame (default 5)")
     d.add_argument("--max-sequences", type=int, default=None, help="evaluate only the first N test sequences")
+    d.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames of each sequence")
     d.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
     _common(d)
     d.set_defaults(func=cmd_eval_deformation)
+    from ..eval.appearance import add_eval_parser as _add_eval_appearance  # Stage II: dgh eval appearance
+
+    _add_eval_appearance(_EVAL_SUB)
 
 
 def main(argv: list[str] | None = None) -> int:
