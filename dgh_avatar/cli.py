@@ -384,8 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--coarse", default=None, metavar="CKPT", help="your Stage I coarse checkpoint (dgh train coarse)")
     an.add_argument("--fine", default=None, metavar="CKPT", help="your Stage I fine checkpoint")
     an.add_argument("--appearance", default=None, metavar="CKPT", help="your Stage II checkpoint")
-    an.add_argument("--projection", default="none", choices=("none", "output", "state"),
-                    help="push hair out of the body and restore lengths after the network")
+    an.add_argument("--projection", default="output", choices=("none", "output", "state"),
+                    help="after the network: push hair out of the body and restore segment lengths "
+                         "(output: the returned strands, default; state: also fed back; none: raw network)")
     an.add_argument("--groom", default=None, help="strand file (default: the checkpoint's training groom)")
     an.add_argument("--groom-scale", type=float, default=1.0, help="unit scale of the strand file (0.001 for mm)")
     an.add_argument("--strands", type=int, default=None, help="rendered strands (default: the model's guides)")

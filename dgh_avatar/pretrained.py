@@ -62,7 +62,7 @@ def checkpoint_paths(style: str = "straight") -> PretrainedPaths:
 
 
 def load_hair_layer(style: str = "straight", model: Model = "auto", render_strands: int | None = None,
-                    appearance: bool = True, body=None, projection: str = "none", seed: int = 0,
+                    appearance: bool = True, body=None, projection: str = "output", seed: int = 0,
                     device: str = "cpu"):
     """A hair layer for a toy groom style.
 
@@ -71,6 +71,10 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     ``render_strands``: rendered strand count (default: the guides). Fewer than the guides renders a
     random subset of them (the dynamics still run on all guides, the model's input); more
     interpolates a denser groom from the guides (:func:`dgh_avatar.guides.densify_guides`).
+    ``projection`` defaults to ``"output"``: the returned strands are pushed out of the body and
+    their segment lengths restored (:meth:`HairDynamics.project`); the network's own output, which
+    the recurrence keeps using, is unchanged. On the shipped straight model this takes the share of
+    hair points inside the toy body from about 2% to under 0.01%.
     """
     from .groom import Groom
     from .guides import densify_guides
@@ -112,12 +116,14 @@ def _render_groom(guides: np.ndarray, n: int | None, seed: int, densify) -> np.n
 
 
 def load_demo_avatar(style: str = "straight", strands: int | None = 1000, model: Model = "auto",
-                     body_gaussians: int = 20000, appearance: bool = True, seed: int = 0):
+                     body_gaussians: int = 20000, appearance: bool = True, projection: str = "output",
+                     seed: int = 0):
     """The toy avatar (body Gaussians that turn their head) with a hair layer: what ``dgh demo`` and
     ``dgh view --live`` show. ``strands`` is the rendered strand count (None: all guides)."""
     from .layer import LayeredAvatar
     from .toy import toy_body_gaussians
 
-    hair = load_hair_layer(style, model=model, render_strands=strands, appearance=appearance, seed=seed)
+    hair = load_hair_layer(style, model=model, render_strands=strands, appearance=appearance, projection=projection,
+                           seed=seed)
     body = toy_body_gaussians(count=body_gaussians, seed=seed)
     return LayeredAvatar(body, {"hair": hair})

@@ -197,3 +197,25 @@ def test_animate_foreign_avatar_ply(tmp_path):
     lo0, hi0 = cloud.bounds()
     assert np.allclose(hi - lo, hi0 - lo0, atol=0.03)
     assert rep["metrics"]["penetration"] is not None and rep["metrics"]["penetration"] < 0.2
+
+
+def test_animate_usd_and_strand_exports_match_the_ply_frames(tmp_path):
+    from dgh_avatar.adapters import read_ply
+    from dgh_avatar.adapters.usd import read_usd_curves
+    from dgh_avatar.strand_gaussians import segment_frames
+
+    import torch
+
+    out = tmp_path / "a"
+    assert main(["animate", "--model", "rigid", "--frames", "3", "--strands", "80", "--usd", "--no-video",
+                 "--no-preview", "--out", str(out)]) == 0
+    curves = read_usd_curves(out / "hair.usda")
+    with np.load(out / "strands_hair.npz") as z:
+        pts = z["points"]
+    assert pts.shape[:2] == (3, 80) and len(curves.time_codes) == 3
+    np.testing.assert_allclose(np.asarray(curves.points).reshape(pts.shape), pts, atol=1e-6)
+    # the hair Gaussians of a PLY frame sit at the segment midpoints of that frame's strands
+    cloud = read_ply(out / "frame_00002.ply")
+    hair = cloud.select(cloud.extras["layer"] == 1)
+    mid = segment_frames(torch.from_numpy(pts[2]))[0].reshape(-1, 3)
+    assert torch.allclose(hair.means, mid, atol=1e-5)
