@@ -18,27 +18,8 @@ import sys
 from pathlib import Path
 
 
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")
-
-
-def _write_json(path: str | None, data: dict) -> None:
-    if not path:
-        return
-    from dgh_avatar.io_utils import atomic_write
-
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+from dgh_avatar.io_utils import json_default as _json_default  # noqa: E402
+from dgh_avatar.io_utils import write_json as _write_json  # noqa: E402
 
 
 def _triple(text: str) -> tuple[float, float, float]:

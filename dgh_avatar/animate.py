@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .io_utils import atomic_write
+from .io_utils import atomic_write, write_json
 from .layer import LayeredAvatar
 from .motion import HeadMotion
 
@@ -171,15 +171,4 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
 
 
 def write_report(path: str | Path, report: dict) -> None:
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(report, indent=2, default=_json_default))
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    write_json(path, report)

@@ -12,27 +12,8 @@ from pathlib import Path
 
 
 # ---------------------------------------------------------------------- helpers
-def _write_json(path: str | None, data: dict) -> None:
-    if not path:
-        return
-    from .io_utils import atomic_write
-
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")
+from .io_utils import json_default as _json_default  # noqa: E402
+from .io_utils import write_json as _write_json  # noqa: E402
 
 
 def _common(p: argparse.ArgumentParser, json_out: bool = False) -> argparse.ArgumentParser:
@@ -149,10 +130,10 @@ def _hair_layer_from_args(a, body=None):
 
         paths = checkpoint_paths(a.style)
         groom = _load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale).points
-        return HairLayer.from_checkpoints(paths.coarse, paths.fine, paths.appearance, groom=groom, body=body,
+        return HairLayer.from_checkpoints(paths.coarse, paths.fine if a.use_fine else None, paths.appearance, groom=groom, body=body,
                                           projection=a.projection), f"learned (shipped {a.style} checkpoints, your groom)"
     layer = load_hair_layer(a.style, model=a.model, render_strands=a.strands, body=body, projection=a.projection,
-                            seed=a.seed)
+                            fine=a.use_fine, seed=a.seed)
     kind = "learned" if isinstance(layer, HairLayer) else "rigid"
     return layer, f"{kind} (shipped {a.style} checkpoints)" if kind == "learned" else "rigid (canonical groom attached to the head)"
 
@@ -211,7 +192,8 @@ def cmd_demo(a) -> int:
     t0 = time.perf_counter()
     shipped = available()
     model = a.model
-    avatar = load_demo_avatar(a.style, strands=a.strands, model=model, body_gaussians=a.body_gaussians, seed=a.seed)
+    avatar = load_demo_avatar(a.style, strands=a.strands, model=model, body_gaussians=a.body_gaussians,
+                              fine=a.use_fine, seed=a.seed)
     hair = avatar.layers["hair"]
     learned = hasattr(hair, "dynamics")
     motion = random_motion(a.frames, fps=30, seed=a.seed)
@@ -230,7 +212,13 @@ def cmd_demo(a) -> int:
                  + f" checkpoints ({a.style} groom), head driven by a random spline motion") if learned else
                 ("toy avatar + procedural groom rigidly attached to the head (no shipped checkpoint found)"),
         "hair_model": "learned" if learned else "rigid",
-        "checkpoints": {k: str(v) for k, v in shipped[a.style]._asdict().items()} if learned else None,
+        "checkpoints": ({"coarse": str(shipped[a.style].coarse),
+                         "fine": str(shipped[a.style].fine) if hair.dynamics.fine is not None else None,
+                         "appearance": str(shipped[a.style].appearance) if hair.appearance is not None else None}
+                        if learned else None),
+        "stage1": ("coarse + fine" if hair.dynamics.fine is not None else "coarse only (--fine adds the fine stage)")
+                  if learned else None,
+        "projection": hair.dynamics.projection if learned else None,
         "groom": {"style": a.style, "rendered_strands": hair.num_strands if learned else hair.groom.num_strands,
                   "guide_strands": hair.dynamics.num_strands if learned else None, "file": str(groom_path)},
         "body_gaussians": len(avatar.body), "motion": {"frames": len(motion), "fps": motion.fps, "file": str(motion_path)},
@@ -331,6 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--body-gaussians", type=int, default=20000)
     d.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
                    help="hair model: learned (shipped checkpoints), rigid, auto = learned when shipped")
+    d.add_argument("--fine", dest="use_fine", action="store_true",
+                   help="also run the shipped fine stage (off by default: it drifts over long rollouts, see README)")
     d.set_defaults(func=cmd_demo)
 
     g = sub.add_parser("groom", help="procedural grooms; convert and inspect strand files")
@@ -383,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--style", default="straight", help="toy groom / shipped checkpoints (straight, ponytail)")
     an.add_argument("--coarse", default=None, metavar="CKPT", help="your Stage I coarse checkpoint (dgh train coarse)")
     an.add_argument("--fine", default=None, metavar="CKPT", help="your Stage I fine checkpoint")
+    an.add_argument("--use-fine", dest="use_fine", action="store_true",
+                    help="also run the shipped fine stage (off by default: it drifts over long rollouts, see README)")
     an.add_argument("--appearance", default=None, metavar="CKPT", help="your Stage II checkpoint")
     an.add_argument("--projection", default="output", choices=("none", "output", "state"),
                     help="after the network: push hair out of the body and restore segment lengths "

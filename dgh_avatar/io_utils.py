@@ -27,3 +27,28 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+
+
+def json_default(o):
+    """``json.dumps(default=...)`` for the numpy scalars/arrays and paths our reports contain."""
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write_json(path: str | os.PathLike | None, data, indent: int = 2) -> None:
+    """Atomic JSON write (nothing when ``path`` is None or empty: the CLIs' optional ``--json``)."""
+    if not path:
+        return
+    import json
+
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=indent, default=json_default))

@@ -117,3 +117,136 @@ def penetration_rate(points: np.ndarray, sdf: Callable[[np.ndarray], np.ndarray]
     if d.shape[0] != p.shape[0]:
         raise ValueError(f"{d.shape[0]} SDF values for {p.shape[0]} points")
     return float((d < 0).mean())
+
+
+# ---------------------------------------------------------------------- image metrics (Stage II)
+# Convention: images are float tensors or arrays [H, W, 3] (or [B, H, W, 3]) with values in [0, 1]
+# (8-bit sRGB values / 255, as the appearance dataset stores them); ``data_range`` is 1.
+IMAGE_UNITS = {
+    "psnr": "dB, 10 log10(1 / MSE) over all pixels and channels of the full frame (background included)",
+    "psnr_mask": "dB, the same MSE taken only over pixels whose ground-truth hair coverage is > 0.5 after a 3x3 dilation",
+    "ssim": "SSIM (pytorch-msssim, 11x11 Gaussian window, sigma 1.5), full frame",
+    "lpips": "LPIPS (AlexNet, v0.1 linear layers), lower is better; null when the weights are not installed",
+}
+
+
+def _image_tensor(x):
+    import torch
+
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).float()
+    if t.dim() == 3:
+        t = t[None]
+    if t.dim() != 4 or t.shape[-1] != 3:
+        raise ValueError(f"images must be [H, W, 3] or [B, H, W, 3], got {list(t.shape)}")
+    return t
+
+
+def psnr(pred, gt, mask=None) -> float:
+    """PSNR in dB of images in [0, 1]; ``mask [H, W]`` (bool or weights) restricts the MSE to those pixels."""
+    import torch
+
+    p, g = _image_tensor(pred), _image_tensor(gt)
+    if p.shape != g.shape:
+        raise ValueError(f"pred {list(p.shape)} and gt {list(g.shape)} differ")
+    se = (p - g).pow(2)
+    if mask is None:
+        mse = float(se.mean())
+    else:
+        m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask).float()
+        m = m.reshape(p.shape[:-1] if m.dim() == p.dim() - 1 else p.shape[1:-1]).expand(p.shape[:-1])
+        if float(m.sum()) <= 0:
+            raise ValueError("psnr: the mask is empty")
+        mse = float((se * m[..., None]).sum() / (3 * m.sum()))
+    return float("inf") if mse <= 0 else float(10.0 * np.log10(1.0 / mse))
+
+
+def ssim(pred, gt) -> float:
+    """SSIM of images in [0, 1] (pytorch-msssim, data_range 1)."""
+    from pytorch_msssim import ssim as _ssim
+
+    p, g = _image_tensor(pred), _image_tensor(gt)
+    return float(_ssim(p.permute(0, 3, 1, 2), g.permute(0, 3, 1, 2), data_range=1.0, size_average=True))
+
+
+def ssim_loss(pred, gt):
+    """Differentiable ``1 - SSIM`` of [H, W, 3] tensors (the training term)."""
+    from pytorch_msssim import ssim as _ssim
+
+    return 1.0 - _ssim(pred.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None], data_range=1.0, size_average=True)
+
+
+_LPIPS_CACHE: dict = {}
+
+
+def lpips_weight_paths():
+    """(AlexNet backbone, LPIPS linear layers) in the standard torch hub cache, or None for each missing one."""
+    from pathlib import Path
+
+    import torch.hub
+
+    d = Path(torch.hub.get_dir()) / "checkpoints"
+    alex = d / "alexnet-owt-7be5be79.pth"
+    lin = next((d / n for n in ("lpips_alex.pth", "alex.pth", "lpips_v0.1_alex.pth") if (d / n).is_file()), None)
+    return (alex if alex.is_file() else None), lin
+
+
+def lpips_available() -> bool:
+    a, b = lpips_weight_paths()
+    return a is not None and b is not None
+
+
+def _lpips_net():
+    """AlexNet feature layers + LPIPS linear heads from local weights (no torchvision needed)."""
+    import torch
+    from torch import nn
+
+    if "net" in _LPIPS_CACHE:
+        return _LPIPS_CACHE["net"]
+    alex_path, lin_path = lpips_weight_paths()
+    if alex_path is None or lin_path is None:
+        _LPIPS_CACHE["net"] = None
+        return None
+    convs = nn.ModuleList([nn.Conv2d(3, 64, 11, 4, 2), nn.Conv2d(64, 192, 5, 1, 2), nn.Conv2d(192, 384, 3, 1, 1),
+                           nn.Conv2d(384, 256, 3, 1, 1), nn.Conv2d(256, 256, 3, 1, 1)])
+    sd = torch.load(alex_path, map_location="cpu", weights_only=True)
+    for conv, idx in zip(convs, (0, 3, 6, 8, 10)):  # torchvision alexnet.features indices
+        conv.weight.data.copy_(sd[f"features.{idx}.weight"])
+        conv.bias.data.copy_(sd[f"features.{idx}.bias"])
+    lsd = torch.load(lin_path, map_location="cpu", weights_only=True)
+    lins = [lsd[f"lin{i}.model.1.weight"].float() for i in range(5)]  # [1, C, 1, 1]
+    net = (convs.eval(), lins)
+    _LPIPS_CACHE["net"] = net
+    return net
+
+
+def lpips(pred, gt, differentiable: bool = False):
+    """LPIPS (AlexNet) of images in [0, 1], or None when the weights are not in the torch hub cache."""
+    import torch
+    import torch.nn.functional as F
+
+    net = _lpips_net()
+    if net is None:
+        return None
+    convs, lins = net
+    p, g = _image_tensor(pred), _image_tensor(gt)
+    shift = torch.tensor([-0.030, -0.088, -0.188]).view(1, 3, 1, 1)
+    scale = torch.tensor([0.458, 0.448, 0.450]).view(1, 3, 1, 1)
+
+    def feats(x):
+        h = ((x.permute(0, 3, 1, 2) * 2 - 1) - shift) / scale
+        out = []
+        for i, conv in enumerate(convs):
+            if i in (1, 2):
+                h = F.max_pool2d(h, 3, 2)
+            h = F.relu(conv(h))
+            out.append(h)
+        return out
+
+    with torch.set_grad_enabled(differentiable):
+        total = 0.0
+        for a, b, w in zip(feats(p), feats(g), lins):
+            a = a / (a.norm(dim=1, keepdim=True) + 1e-10)
+            b = b / (b.norm(dim=1, keepdim=True) + 1e-10)
+            total = total + ((a - b) ** 2 * w).sum(1).mean((1, 2))
+        total = total.mean()
+    return total if differentiable else float(total)

@@ -62,8 +62,8 @@ def checkpoint_paths(style: str = "straight") -> PretrainedPaths:
 
 
 def load_hair_layer(style: str = "straight", model: Model = "auto", render_strands: int | None = None,
-                    appearance: bool = True, body=None, projection: str = "output", seed: int = 0,
-                    device: str = "cpu"):
+                    appearance: bool = True, body=None, projection: str = "output", fine: bool = False,
+                    seed: int = 0, device: str = "cpu"):
     """A hair layer for a toy groom style.
 
     ``model``: ``"learned"`` (shipped checkpoints; error if missing), ``"rigid"`` (the training groom
@@ -75,6 +75,13 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     their segment lengths restored (:meth:`HairDynamics.project`); the network's own output, which
     the recurrence keeps using, is unchanged. On the shipped straight model this takes the share of
     hair points inside the toy body from about 2% to under 0.01%.
+
+    ``fine``: also run the shipped fine stage (off by default). The shipped fine models are good
+    one step ahead from true states (teacher forcing: L2 0.0085 of the groom diagonal where the
+    coarse model has 0.026) but drift when fed their own outputs (exposure bias): over 40 held-out
+    frames the coarse model alone is at 0.74x the rigid baseline's L2 and coarse + fine at 1.77x
+    (results/deformation.md). Until a fine model trained on its own rollouts ships, the coarse
+    model is the better hair.
     """
     from .groom import Groom
     from .guides import densify_guides
@@ -85,7 +92,7 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     found = available()
     if model == "learned" or (model == "auto" and style in found):
         paths = checkpoint_paths(style)
-        layer = HairLayer.from_checkpoints(paths.coarse, paths.fine, paths.appearance if appearance else None,
+        layer = HairLayer.from_checkpoints(paths.coarse, paths.fine if fine else None, paths.appearance if appearance else None,
                                            body=body, projection=projection, device=device)
         guides = layer.dynamics.canonical
         dense = _render_groom(guides, render_strands, seed, densify_guides)
@@ -117,13 +124,13 @@ def _render_groom(guides: np.ndarray, n: int | None, seed: int, densify) -> np.n
 
 def load_demo_avatar(style: str = "straight", strands: int | None = 1000, model: Model = "auto",
                      body_gaussians: int = 20000, appearance: bool = True, projection: str = "output",
-                     seed: int = 0):
+                     fine: bool = False, seed: int = 0):
     """The toy avatar (body Gaussians that turn their head) with a hair layer: what ``dgh demo`` and
     ``dgh view --live`` show. ``strands`` is the rendered strand count (None: all guides)."""
     from .layer import LayeredAvatar
     from .toy import toy_body_gaussians
 
     hair = load_hair_layer(style, model=model, render_strands=strands, appearance=appearance, projection=projection,
-                           seed=seed)
+                           fine=fine, seed=seed)
     body = toy_body_gaussians(count=body_gaussians, seed=seed)
     return LayeredAvatar(body, {"hair": hair})

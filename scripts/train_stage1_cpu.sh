@@ -23,6 +23,8 @@ RESULTS=${RESULTS:-results}
 GROOMS=${GROOMS:-"straight ponytail"}
 SEED=${SEED:-0}
 EVAL_SEQUENCES=${EVAL_SEQUENCES:-5}         # held-out sequences per groom in the evaluation
+EVAL_FRAMES=${EVAL_FRAMES:-}                # first N frames of each (empty: all)
+EVAL=${EVAL:-1}                             # 0: train and export only (scripts/ship_stage1.sh evaluates all grooms at once)
 if [ "${QUICK:-0}" = 1 ]; then
   SEQUENCES=${SEQUENCES:-6}; FRAMES=${FRAMES:-20}; STRANDS=${STRANDS:-300}
   STEPS_COARSE=${STEPS_COARSE:-20}; STEPS_FINE=${STEPS_FINE:-20}; WORK=${WORK}_quick; SHIP=$WORK/ship; RESULTS=$WORK/results
@@ -69,17 +71,27 @@ PYEOF
   sep=", "
 done
 spec="$spec}}"
-echo "$spec" > "$RESULTS/deformation_spec.json"
-echo "== evaluation"
-OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec "$RESULTS/deformation_spec.json" --max-sequences "$EVAL_SEQUENCES" \
-  --out "$RESULTS" --json "$RESULTS/deformation.json" --seed "$SEED" \
-  --command-note "scripts/train_stage1_cpu.sh (GROOMS='$GROOMS' SEQUENCES=$SEQUENCES SEQUENCES_ponytail=${SEQUENCES_ponytail:-$SEQUENCES} FRAMES=$FRAMES STRANDS=$STRANDS STEPS_COARSE=$STEPS_COARSE STEPS_FINE=$STEPS_FINE SEED=$SEED)"
+echo "$spec" > "$RESULTS/deformation_spec_$(echo $GROOMS | tr ' ' '_').json"
+if [ "$EVAL" = 1 ]; then
+  echo "== evaluation"
+  cp "$RESULTS/deformation_spec_$(echo $GROOMS | tr ' ' '_').json" "$RESULTS/deformation_spec.json"
+  OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec "$RESULTS/deformation_spec.json" \
+    --max-sequences "$EVAL_SEQUENCES" ${EVAL_FRAMES:+--max-frames "$EVAL_FRAMES"} \
+    --out "$RESULTS" --json "$RESULTS/deformation.json" --seed "$SEED" \
+    --command-note "scripts/train_stage1_cpu.sh (GROOMS='$GROOMS' SEQUENCES=$SEQUENCES FRAMES=$FRAMES STRANDS=$STRANDS STEPS_COARSE=$STEPS_COARSE STEPS_FINE=$STEPS_FINE SEED=$SEED)"
+fi
 "$PY" - "$WORK" "$SHIP" "$GROOMS" <<'PYEOF'
 import json, sys, time
 work, ship, grooms = sys.argv[1], sys.argv[2], sys.argv[3].split()
-rec = {"made_by": "scripts/train_stage1_cpu.sh", "date": time.strftime("%Y-%m-%d"), "grooms": {}}
-for g in grooms:
+import os
+path = f"{ship}/stage1_record.json"
+rec = json.load(open(path)) if os.path.exists(path) else {"made_by": "scripts/train_stage1_cpu.sh", "grooms": {}}
+for g in grooms:  # other grooms' entries (earlier invocations) are kept
     rec["grooms"][g] = {k: json.load(open(f"{work}/{g}_{k}.json")) for k in ("coarse", "coarse_nosdf", "fine", "fine_noatt")}
-json.dump(rec, open(f"{ship}/stage1_record.json", "w"), indent=1, default=str)
+    rec["grooms"][g]["date"] = time.strftime("%Y-%m-%d")
+    rec["grooms"][g]["work"] = work
+tmp = path + ".tmp"
+json.dump(rec, open(tmp, "w"), indent=1, default=str)
+os.replace(tmp, path)
 print("wrote", f"{ship}/stage1_record.json")
 PYEOF

@@ -6,31 +6,11 @@ themselves, so ``dgh --help`` stays fast.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 
-def _write_json(path: str | None, data: dict) -> None:
-    if not path:
-        return
-    import numpy as np
-
-    from ..io_utils import atomic_write
-
-    def default(o):
-        if isinstance(o, np.integer):
-            return int(o)
-        if isinstance(o, np.floating):
-            return float(o)
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, Path):
-            return str(o)
-        raise TypeError(f"not JSON serialisable: {type(o)}")
-
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=default))
+from ..io_utils import write_json as _write_json
 
 
 def _groom(a):

@@ -34,13 +34,7 @@ def eval_subparsers() -> argparse._SubParsersAction:
     return _EVAL_SUB
 
 
-def _write_json(path: str | None, data: dict) -> None:
-    if not path:
-        return
-    from ..io_utils import atomic_write
-
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=str))
+from ..io_utils import write_json as _write_json  # noqa: E402
 
 
 def _set_threads(n: int | None) -> None:

@@ -1,0 +1,124 @@
+"""Stage II benchmarks: appearance inference (strands -> hair Gaussians) and inference + render per frame.
+
+Rows follow ``dgh bench``'s schema: ``{"name", "params", "seconds", "per_second", "baseline", "ratio"}``;
+``seconds`` is the best of ``--repeat`` wall-clock runs (the machine is often shared), ``per_second``
+frames per second. The demo groom is the toy straight groom (2000 strands x 24 vertices, 46k
+Gaussians) seen by the front camera of an appearance rig. The model is the shipped checkpoint
+``dgh_avatar/checkpoints/appearance_straight.pt`` when present, else a freshly initialised
+``cpu``-preset model (same architecture and cost; ``params["model"]`` says which).
+``ratio`` of a render row is relative to the inference-only row (inference share of a frame);
+``params["cpu_seconds"]`` is the process CPU time of the best run (less sensitive to a shared machine).
+
+    python benchmarks/bench_appearance.py [--quick] [--json FILE] [--repeat N]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dgh_avatar.camera import Camera  # noqa: E402
+
+CKPT = Path(__file__).resolve().parents[1] / "dgh_avatar" / "checkpoints" / "appearance_straight.pt"
+
+
+def best_of(fn, repeat: int) -> tuple[float, float]:
+    """(best wall seconds, process CPU seconds of that run) after one warm-up call."""
+    fn()
+    best, cpu = float("inf"), float("nan")
+    for _ in range(repeat):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        w = time.perf_counter() - t
+        if w < best:
+            best, cpu = w, time.process_time() - c
+    return best, cpu
+
+
+def demo_appearance():
+    """(HairAppearance, description) of the shipped model or a fresh cpu-preset one."""
+    from dgh_avatar.appearance import HairAppearance
+
+    if CKPT.is_file():
+        return HairAppearance.from_checkpoint(CKPT), f"shipped {CKPT.name}"
+    from dgh_avatar.models.appearance import appearance_preset, build_appearance_model
+    from dgh_avatar.models.volumes import head_grid
+
+    cfg = appearance_preset("cpu")
+    pts = demo_strands()
+    grid = head_grid(pts, pts.reshape(-1, 3).mean(0), cfg.volume_resolution, cfg.volume_padding)
+    torch.manual_seed(0)
+    model = build_appearance_model(cfg, grid)
+    meta = {"num_vertices": 24, "default_view_origin": (pts.reshape(-1, 3).mean(0) + [0, 0, 1.2]).tolist()}
+    return HairAppearance(model, cfg, meta), "fresh cpu-preset model (no shipped checkpoint)"
+
+
+def demo_strands() -> np.ndarray:
+    from dgh_avatar.toy import make_groom
+
+    return make_groom("straight", num_strands=2000, num_vertices=24, seed=0).points.astype(np.float32)
+
+
+def run(quick: bool = False, repeat: int = 3) -> list[dict]:
+    from dgh_avatar.render.rasterize import render_cloud
+
+    app, desc = demo_appearance()
+    pts = demo_strands()
+    centre = 0.5 * (pts.reshape(-1, 3).min(0) + pts.reshape(-1, 3).max(0))
+    radius = float(np.linalg.norm(pts.reshape(-1, 3) - centre, axis=1).max())
+    dist = 1.15 * radius / np.sin(np.radians(15))
+    params = {"groom": "toy straight", "strands": int(pts.shape[0]), "vertices": int(pts.shape[1]),
+              "gaussians": int(pts.shape[0] * (pts.shape[1] - 1)), "model": desc, "preset": app.cfg.preset,
+              "method": app.cfg.method, "torch_threads": torch.get_num_threads()}
+    rows = []
+    cam0 = Camera.orbit(centre, dist, 30.0, 10.0, width=256, height=256, fov_y_deg=30.0)
+    origin = cam0.position.numpy()
+    sec, cpu = best_of(lambda: app.gaussians(pts, view_origin=origin), repeat)
+    base = "appearance_infer_2k_strands"
+    rows.append({"name": base, "params": dict(params, cpu_seconds=cpu), "seconds": sec, "per_second": 1.0 / sec,
+                 "baseline": None, "ratio": None})
+    print(f"{base:42s} {sec * 1000:9.1f} ms", file=sys.stderr)
+    for res in ([256] if quick else [256, 512]):
+        cam = Camera.orbit(centre, dist, 30.0, 10.0, width=res, height=res, fov_y_deg=30.0)
+
+        def frame(cam=cam):
+            cloud = app.gaussians(pts, view_origin=cam.position.numpy())
+            with torch.no_grad():
+                render_cloud(cloud, cam, background=torch.ones(3), return_depth=False)
+
+        s, cpu = best_of(frame, repeat)
+        name = f"appearance_frame_{res}px_2k_strands"
+        rows.append({"name": name, "params": dict(params, resolution=res, render="fast rasterizer (CPU)", cpu_seconds=cpu),
+                     "seconds": s, "per_second": 1.0 / s, "baseline": base, "ratio": sec / s})
+        print(f"{name:42s} {s * 1000:9.1f} ms", file=sys.stderr)
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="only 256^2")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    torch.manual_seed(a.seed)
+    res = {"rows": run(a.quick, a.repeat)}
+    text = json.dumps(res, indent=2)
+    print(text)
+    if a.json:
+        from dgh_avatar.io_utils import atomic_write
+
+        with atomic_write(a.json) as tmp:
+            tmp.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""``dgh eval appearance``: the paper's Table 1 (ours vs 3DGS / Gaussian Haircut) and Table 3 (ablations).
+
+Convention:
+    Every method renders every image of the appearance dataset's **test split** (an unseen motion
+    seen from novel views on a rising orbit) from the dataset's tracked strands of that frame, over
+    the dataset's fixed background. Metrics (:data:`dgh_avatar.metrics.IMAGE_UNITS`): PSNR and
+    SSIM of the full frame, LPIPS when its weights are installed (else ``null``), and
+    ``psnr_mask``: PSNR inside the hair mask (ground-truth coverage > 0.5, dilated by one pixel).
+    Per-image values are averaged per groom, and the groom averages are averaged for
+    ``methods``. JSON keys (DESIGN.md section 5): ``{"methods": {NAME: {"psnr", "ssim", "lpips",
+    "psnr_mask"}}, "grooms": {GROOM: {...}}, ...}``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..io_utils import atomic_write
+from ..models.appearance import METHODS
+
+TABLE1 = ("gs3d", "haircut", "full")
+TABLE3 = ("no_tangent_blend", "no_blend", "full")
+LABELS = {"full": "Ours (full)", "no_blend": "Ours w/o blending", "no_tangent_blend": "Ours w/o tangent & blending",
+          "gs3d": "3DGS-style (canonical, propagated)", "haircut": "Gaussian-Haircut-style (canonical, propagated)"}
+
+
+def hair_region(mask: np.ndarray) -> np.ndarray:
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask > 0.5, structure=np.ones((3, 3), bool))
+
+
+def evaluate_appearance(runs: dict, split: str = "test", max_images: int | None = None, progress: bool = True,
+                        strip_frame: int | None = None) -> tuple[dict, dict]:
+    """``runs = {groom: {"data": DIR, "checkpoints": {method: CKPT}}}`` -> (report, strip images).
+
+    strip images: ``{groom: {"gt": [H, W, 3], method: [H, W, 3], ...}}`` of one test image."""
+    from ..data.appearance import AppearanceDataset
+    from ..metrics import IMAGE_UNITS, lpips, lpips_available, psnr, ssim
+    from ..train.appearance import build_from_checkpoint, load_appearance_checkpoint, render_output, VolumeCache
+
+    report = {"split": split, "units": IMAGE_UNITS, "lpips_available": lpips_available(), "grooms": {}, "methods": {}}
+    strips: dict = {}
+    for groom, spec in runs.items():
+        ds = AppearanceDataset(spec["data"], split)
+        bg = torch.tensor(ds.config.background, dtype=torch.float32)
+        n = len(ds) if max_images is None else min(len(ds), max_images)
+        idx = np.unique(np.round(np.linspace(0, len(ds) - 1, n)).astype(int)) if n < len(ds) else np.arange(len(ds))
+        sidx = int(idx[len(idx) // 2]) if strip_frame is None else int(strip_frame)
+        g = {"data": str(spec["data"]), "images": int(len(idx)), "methods": {}, "checkpoints": {}}
+        strips[groom] = {}
+        for method, ck_path in spec["checkpoints"].items():
+            if not ck_path:
+                continue
+            ck = load_appearance_checkpoint(ck_path)
+            model, cfg = build_from_checkpoint(ck)
+            if cfg.method != method:
+                raise ValueError(f"{ck_path}: is a {cfg.method!r} checkpoint, given as {method!r}")
+            vols = VolumeCache(model)
+            rows = []
+            it = idx
+            if progress:
+                from tqdm import tqdm
+
+                it = tqdm(idx, desc=f"eval {groom} {method}", unit="img", dynamic_ncols=True)
+            for i in it:
+                s = ds[int(i)]
+                with torch.no_grad():
+                    o = model(s.points, s.camera.position, volume=vols.get(s.frame, s.points))
+                    img = render_output(o, s.camera, bg).rgb.clamp(0, 1).numpy()
+                region = hair_region(s.mask)
+                lp = lpips(img, s.image)
+                rows.append({"index": int(i), "frame": int(s.frame), "view": int(s.view), "psnr": psnr(img, s.image),
+                             "ssim": ssim(img, s.image), "lpips": lp,
+                             "psnr_mask": psnr(img, s.image, region) if region.any() else None})
+                if int(i) == sidx:
+                    strips[groom]["gt"] = s.image
+                    strips[groom][method] = img
+            agg = {}
+            for k in ("psnr", "ssim", "lpips", "psnr_mask"):
+                vals = [r[k] for r in rows if r[k] is not None]
+                agg[k] = float(np.mean(vals)) if vals else None
+            g["methods"][method] = {**agg, "per_image": rows, "step": int(ck["step"])}
+            g["checkpoints"][method] = {"path": str(ck_path), "step": int(ck["step"]), "preset": cfg.preset}
+        report["grooms"][groom] = g
+    for method in METHODS:
+        per = [g["methods"][method] for g in report["grooms"].values() if method in g["methods"]]
+        if not per:
+            continue
+        report["methods"][method] = {k: (float(np.mean([p[k] for p in per if p[k] is not None]))
+                                         if any(p[k] is not None for p in per) else None)
+                                     for k in ("psnr", "ssim", "lpips", "psnr_mask")}
+    m = report["methods"]
+    if "full" in m:
+        report["differences"] = {f"full_minus_{b}_psnr": m["full"]["psnr"] - m[b]["psnr"] for b in ("gs3d", "haircut", "no_blend", "no_tangent_blend") if b in m}
+    return report, strips
+
+
+def _fmt(v, nd=2):
+    return "n/a" if v is None else f"{v:.{nd}f}"
+
+
+def to_markdown(report: dict, command: str | None = None) -> str:
+    m = report["methods"]
+    lines = ["# Stage II: dynamic hair appearance\n",
+             f"Test split: unseen motion, novel views (rising orbit). Units: {json.dumps(report['units'], indent=None)}\n",
+             "LPIPS: " + ("computed (AlexNet)." if report["lpips_available"] else
+                          "unavailable (no AlexNet / LPIPS weights in the torch hub cache); models trained with L1 + SSIM only.") + "\n"]
+
+    def table(title, names):
+        out = [f"## {title}\n", "| method | PSNR (dB) | SSIM | LPIPS | PSNR in hair mask (dB) |", "|---|---|---|---|---|"]
+        for n in names:
+            if n in m:
+                r = m[n]
+                out.append(f"| {LABELS.get(n, n)} (`{n}`) | {_fmt(r['psnr'])} | {_fmt(r['ssim'], 4)} | {_fmt(r['lpips'], 4)} | {_fmt(r['psnr_mask'])} |")
+        return out + [""]
+
+    lines += table("Table 1: ours vs baselines", TABLE1)
+    lines += table("Table 3: ablations (tangent input, curvature blending)", TABLE3)
+    if report.get("differences"):
+        lines.append("Differences: " + ", ".join(f"{k} = {v:+.2f} dB" for k, v in report["differences"].items()) + "\n")
+    for groom, g in report["grooms"].items():
+        steps = ", ".join(f"{k} {v['step']}" for k, v in g["checkpoints"].items())
+        lines.append(f"Groom `{groom}`: {g['images']} test images from `{g['data']}`; training steps: {steps}.\n")
+    if command:
+        lines.append(f"Regenerate: `{command}`\n")
+    return "\n".join(lines)
+
+
+def write_reports(report: dict, strips: dict, out_dir, command: str | None = None, json_path=None) -> dict:
+    from PIL import Image
+
+    from ..train.appearance import image_strip
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    if command:
+        report["command"] = command
+    jp = Path(json_path) if json_path else out_dir / "appearance.json"
+    with atomic_write(jp) as tmp:
+        tmp.write_text(json.dumps(report, indent=1))
+    paths["json"] = str(jp)
+    with atomic_write(out_dir / "appearance.md") as tmp:
+        tmp.write_text(to_markdown(report, command))
+    paths["md"] = str(out_dir / "appearance.md")
+    rows = []
+    order = ["gt", "full", "gs3d", "haircut"]
+    for groom, s in strips.items():
+        names = [k for k in order if k in s]
+        if names:
+            rows.append(_label_row([f"{groom}: ground truth" if k == "gt" else k for k in names], s[names[0]].shape[1]))
+            rows.append(image_strip([s[k] for k in names]))
+    if rows:
+        w = max(r.shape[1] for r in rows)
+        rows = [np.pad(r, ((0, 2), (0, w - r.shape[1]), (0, 0)), constant_values=128) for r in rows]
+        with atomic_write(out_dir / "appearance_strip.png") as tmp:
+            Image.fromarray(np.concatenate(rows, 0)).save(tmp, format="PNG")
+        paths["strip"] = str(out_dir / "appearance_strip.png")
+    return paths
+
+
+def _label_row(labels, width: int, height: int = 14) -> np.ndarray:
+    """A white strip with one caption per panel (panels of ``width`` pixels, 2-pixel gaps)."""
+    from PIL import Image, ImageDraw
+
+    W = len(labels) * width + 2 * (len(labels) - 1)
+    im = Image.new("RGB", (W, height), (255, 255, 255))
+    d = ImageDraw.Draw(im)
+    for i, text in enumerate(labels):
+        d.text((i * (width + 2) + 3, 1), text, fill=(0, 0, 0))
+    return np.asarray(im)
+
+
+def cmd_eval_appearance(a) -> int:
+    import shlex
+
+    if a.threads:
+        torch.set_num_threads(int(a.threads))
+    if a.spec:
+        spec = json.loads(Path(a.spec).read_text())
+        runs = spec["grooms"]
+    else:
+        if not a.data or not a.full:
+            print("dgh eval appearance: give --data and --full (and --gs3d ...), or --spec FILE", file=sys.stderr)
+            return 2
+        cks = {m: getattr(a, m) for m in METHODS if getattr(a, m)}
+        runs = {a.name: {"data": a.data, "checkpoints": cks}}
+    try:
+        report, strips = evaluate_appearance(runs, a.split, a.max_images, progress=not a.quiet)
+    except ValueError as e:
+        print(f"dgh eval appearance: {e}", file=sys.stderr)
+        return 2
+    command = a.command_note or ("dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]))
+    paths = write_reports(report, strips, a.out, command=command, json_path=a.json)
+    for k, v in report["methods"].items():
+        print(f"{k:17s} PSNR {_fmt(v['psnr'])}  SSIM {_fmt(v['ssim'], 4)}  LPIPS {_fmt(v['lpips'], 4)}  PSNR(mask) {_fmt(v['psnr_mask'])}")
+    if not report["lpips_available"]:
+        print("LPIPS unavailable (no AlexNet / LPIPS weights in the torch hub cache)")
+    print("wrote " + ", ".join(paths.values()))
+    return 0
+
+
+def add_eval_parser(sub) -> None:
+    """Register ``dgh eval appearance``."""
+    import argparse
+
+    p = sub.add_parser("appearance", help="Stage II: PSNR / SSIM / LPIPS on unseen motion and views (Tables 1 and 3)",
+                       description="Evaluate appearance checkpoints on an appearance dataset's test split.")
+    p.add_argument("--data", metavar="DIR", help="appearance dataset (dgh dataset appearance)")
+    p.add_argument("--name", default="straight", help="groom name in the report (default straight)")
+    for m in METHODS:
+        p.add_argument(f"--{m.replace('_', '-')}", dest=m, metavar="CKPT", help=f"{m} checkpoint")
+    p.add_argument("--spec", metavar="JSON", help='several grooms: {"grooms": {NAME: {"data": DIR, "checkpoints": {METHOD: CKPT}}}}')
+    p.add_argument("--split", default="test", choices=["test", "train"])
+    p.add_argument("--max-images", type=int, default=None, help="evaluate only N evenly spaced images")
+    p.add_argument("--out", default="results", metavar="DIR", help="appearance.md / .json / _strip.png (default results)")
+    p.add_argument("--json", metavar="FILE", help="JSON path (default OUT/appearance.json)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (unused: evaluation is deterministic)")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_eval_appearance)

@@ -1,0 +1,96 @@
+#!/usr/bin/env bash
+# Trains the shipped Stage II appearance checkpoint (cpu preset) for the toy straight groom, the two
+# ablations and the two baselines with the same step budget, and writes the evaluation
+# (results/appearance.{json,md}, results/appearance_strip.png).
+#
+#   1. appearance dataset: strand ground-truth renders (256^2, white background, no body) of the
+#      straight groom's XPBD motion from a geometry dataset (GEOMETRY, default /work/data/geo_cpu_small:
+#      1000 strands x 24 vertices): FRAMES training frames spread over its train sequences x 24 rig
+#      views, TEST_FRAMES frames of its first held-out sequence from a rising orbit (novel views).
+#      Without GEOMETRY the motion is simulated here (`dgh dataset appearance --style straight`).
+#   2. five trainings, STEPS steps each, in two parallel lanes (one core each):
+#      full, no_blend | no_tangent_blend, gs3d, haircut
+#   3. exports the full model without optimiser state to dgh_avatar/checkpoints/appearance_straight.pt
+#      with dgh_avatar/checkpoints/appearance_record.json (how it was made)
+#   4. `dgh eval appearance` on the test split (unseen motion, novel views)
+#
+# Resumable: rerun after a kill; the dataset and the trainings continue where they stopped.
+# Time on these 2 cores (shared with the Stage I training): dataset ~2 min; steps (one core each) take ~0.4 s
+# (neural) and ~0.15 s (baselines) when the machine is otherwise quiet, up to 10x more when it is crowded;
+# evaluation ~3 min; 1500 steps took 19 min in all, 3000 steps ~35 min.  Quick smoke run: QUICK=1 scripts/train_stage2_cpu.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+WORK=${WORK:-runs/stage2_cpu}
+SHIP=${SHIP:-dgh_avatar/checkpoints}
+RESULTS=${RESULTS:-results}
+GEOMETRY=${GEOMETRY:-/work/data/geo_cpu_small}
+SEED=${SEED:-0}
+if [ "${QUICK:-0}" = 1 ]; then
+  FRAMES=${FRAMES:-4}; TEST_FRAMES=${TEST_FRAMES:-3}; STEPS=${STEPS:-6}; RES=${RES:-64}
+  WORK=${WORK}_quick; SHIP=$WORK/ship; RESULTS=$WORK/results
+else
+  FRAMES=${FRAMES:-60}; TEST_FRAMES=${TEST_FRAMES:-40}; STEPS=${STEPS:-3000}; RES=${RES:-256}
+fi
+export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1
+mkdir -p "$WORK" "$SHIP" "$RESULTS"
+DATA=${DATA:-$WORK/data_straight}
+dgh() { "$PY" -c 'import sys; from dgh_avatar.cli import main; sys.argv[0] = "dgh"; sys.exit(main())' "$@"; }
+
+echo "== $(date -u +%H:%M:%S) appearance dataset -> $DATA"
+if [ -d "$GEOMETRY" ]; then
+  NUMBA_NUM_THREADS=2 dgh dataset appearance --out "$DATA" --preset cpu --geometry "$GEOMETRY" --frames "$FRAMES" \
+    --test-frames "$TEST_FRAMES" --resolution "$RES" --body-mode none --seed "$SEED"
+else
+  NUMBA_NUM_THREADS=2 dgh dataset appearance --out "$DATA" --preset cpu --style straight --strands 1000 --vertices 24 \
+    --frames "$FRAMES" --test-frames "$TEST_FRAMES" --resolution "$RES" --body-mode none --seed "$SEED"
+fi
+
+train() {  # method
+  dgh train appearance --data "$DATA" --method "$1" --preset cpu --steps "$STEPS" --seed "$SEED" --threads 1 --quiet \
+    --out "$WORK/$1.pt" --json "$WORK/$1.train.json"
+}
+echo "== $(date -u +%H:%M:%S) training full, no_blend | no_tangent_blend, gs3d, haircut ($STEPS steps each)"
+( train full && train no_blend ) > "$WORK/lane_a.log" 2>&1 &
+A=$!
+( train no_tangent_blend && train gs3d && train haircut ) > "$WORK/lane_b.log" 2>&1 &
+B=$!
+wait $A || { echo "lane A failed, see $WORK/lane_a.log"; tail -20 "$WORK/lane_a.log"; exit 1; }
+wait $B || { echo "lane B failed, see $WORK/lane_b.log"; tail -20 "$WORK/lane_b.log"; exit 1; }
+cat "$WORK/lane_a.log" "$WORK/lane_b.log" | grep -E "^appearance" || true
+
+echo "== $(date -u +%H:%M:%S) export -> $SHIP/appearance_straight.pt"
+"$PY" - "$WORK" "$SHIP" "$DATA" "$STEPS" "$SEED" <<'EOF'
+import json, subprocess, sys, time
+from pathlib import Path
+from dgh_avatar.io_utils import atomic_write
+from dgh_avatar.train.appearance import export_appearance, load_appearance_checkpoint
+work, ship, data, steps, seed = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
+man = json.loads((Path(data) / "manifest.json").read_text())
+try:
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip() or None
+except OSError:
+    commit = None
+runs = {}
+for m in ("full", "no_blend", "no_tangent_blend", "gs3d", "haircut"):
+    info = json.loads((work / f"{m}.train.json").read_text())
+    runs[m] = {"steps": info["steps"], "seconds_per_step": info["seconds_per_step"], "last": info["last"],
+               "parameters": info["parameters"], "lpips_used": info["lpips"]}
+record = {"made_by": "scripts/train_stage2_cpu.sh", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+          "git_commit": commit, "seed": seed, "preset": "cpu", "method": "full", "steps": steps,
+          "dataset": {"path": data, "fingerprint": man["fingerprint"], "info": man.get("info"), "strands": man["strands"],
+                      "vertices": man["vertices"], "splits": {k: {kk: v[kk] for kk in ("frames", "views", "images", "resolution")}
+                                                              for k, v in man["splits"].items()},
+                      "body": man["body"], "config": man["config"]},
+          "runs": runs}
+out = export_appearance(work / "full.pt", ship / "appearance_straight.pt", record=record)
+with atomic_write(ship / "appearance_record.json") as tmp:
+    tmp.write_text(json.dumps(record, indent=1))
+print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {ship / 'appearance_record.json'}")
+EOF
+
+echo "== $(date -u +%H:%M:%S) evaluation -> $RESULTS"
+NUMBA_NUM_THREADS=2 dgh eval appearance --data "$DATA" --name straight --full "$WORK/full.pt" --no-blend "$WORK/no_blend.pt" \
+  --no-tangent-blend "$WORK/no_tangent_blend.pt" --gs3d "$WORK/gs3d.pt" --haircut "$WORK/haircut.pt" \
+  --out "$RESULTS" --threads 2 --quiet --command-note "scripts/train_stage2_cpu.sh (STEPS=$STEPS FRAMES=$FRAMES TEST_FRAMES=$TEST_FRAMES SEED=$SEED)"
+echo "== $(date -u +%H:%M:%S) done"
