@@ -7,7 +7,8 @@ Convention:
     ``no_sdf`` (models trained without the SDF loss), ``xpbd`` (the simulator's own output, i.e. the
     ground truth: the upper bound, zero error by construction; its penetration is the data's), and
     ``full_projected`` (``full`` with the optional collision / length projection on the output, so
-    that its effect is reported separately). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
+    that its effect is reported separately), ``coarse_projected`` (the coarse model with the same
+    projection: what the SDK's shipped hair layer runs by default). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
     Chamfer and flow in units of the groom's bounding-box diagonal; Chamfer not squared;
     penetration = share of points with body SDF < 0 under the exact body SDF of the data).
 
@@ -29,10 +30,11 @@ import numpy as np
 from ..metrics import UNITS, chamfer_distance, flow_error_per_step, l2_per_frame
 from ..models.volumes import body_sdf
 
-METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected")
+METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected")
 LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours w/o motion (coarse only)", "full": "Ours full",
           "no_attention": "Ours w/o atten.", "no_sdf": "Ours w/o SDF", "xpbd": "XPBD (ground truth)",
-          "full_projected": "Ours full + projection"}
+          "full_projected": "Ours full + projection",
+          "coarse_projected": "Ours coarse + projection (the SDK default)"}
 
 
 @dataclass
@@ -54,6 +56,7 @@ class Checkpoints:
             "no_attention": (c, self.fine_no_attention, "none") if c and self.fine_no_attention else None,
             "no_sdf": (self.coarse_no_sdf, self.fine_no_sdf or f, "none") if self.coarse_no_sdf and (self.fine_no_sdf or f) else None,
             "full_projected": (c, f, "output") if c and f else None,
+            "coarse_projected": (c, None, "output") if c else None,
         }
 
 
@@ -189,7 +192,7 @@ def markdown_report(report: dict, command: str | None = None) -> str:
     if "full_projected" in a and "full" in a:
         lines += ["## Effect of the optional projection (collision push-out + segment lengths)", "",
                   "| Setting | L2 Error | Chamfer | Flow error | Penetration |", "|---|---|---|---|---|"]
-        for m in ("full", "full_projected"):
+        for m in [m for m in ("full", "full_projected", "coarse", "coarse_projected") if m in a]:
             lines.append(f"| {LABELS[m]} | {_f(a[m]['l2'])} | {_f(a[m]['chamfer'])} | {_f(a[m]['flow'], 5)} | "
                          f"{a[m]['penetration']:.2%} |")
         lines.append("")
