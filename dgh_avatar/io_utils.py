@@ -29,6 +29,14 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def make_shareable(path: str | os.PathLike) -> None:
+    """Give a file the permissions of a normally created one (``0666 & ~umask``): ``mkstemp``
+    makes 0600 files, and checkpoints or reports are data to share (and to ship in the package)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
 def json_default(o):
     """``json.dumps(default=...)`` for the numpy scalars/arrays and paths our reports contain."""
     import numpy as np

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..io_utils import atomic_write
+from ..io_utils import atomic_write, make_shareable
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
 
@@ -55,9 +55,7 @@ def save_appearance_checkpoint(path, *, config: dict, model: dict, optimizer: di
            "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {}}
     with atomic_write(path) as tmp:
         torch.save(obj, tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        make_shareable(tmp)
     return path
 
 

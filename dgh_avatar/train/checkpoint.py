@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from ..io_utils import atomic_write
+from ..io_utils import atomic_write, make_shareable
 from ..models.config import ConfigError, check_same_architecture, config_from_dict
 from ..volume import Grid
 
@@ -40,10 +40,7 @@ def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: 
            "optimizer": optimizer, "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {}}
     with atomic_write(path) as tmp:
         torch.save(obj, tmp)
-        # mkstemp makes 0600 files; checkpoints are data to share (and to ship in the package)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        make_shareable(tmp)
     return path
 
 
