@@ -26,20 +26,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dgh_avatar.camera import Camera  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_render import best_of  # noqa: E402  (one timing helper for every bench)
+
 CKPT = Path(__file__).resolve().parents[1] / "dgh_avatar" / "checkpoints" / "appearance_straight.pt"
-
-
-def best_of(fn, repeat: int) -> tuple[float, float]:
-    """(best wall seconds, process CPU seconds of that run) after one warm-up call."""
-    fn()
-    best, cpu = float("inf"), float("nan")
-    for _ in range(repeat):
-        t, c = time.perf_counter(), time.process_time()
-        fn()
-        w = time.perf_counter() - t
-        if w < best:
-            best, cpu = w, time.process_time() - c
-    return best, cpu
 
 
 def demo_appearance():

@@ -94,7 +94,7 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         f = frames.get("hair")
         if f is not None and f.strands is not None:
             pts = np.asarray(f.strands, np.float64)
-            if rest_len is not None and pts.shape[:2] == rest_len.shape[:1] + (rest_len.shape[1] + 1,):
+            if canonical is not None and pts.shape == np.shape(canonical):
                 seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
                 per_frame["length_error"].append(float(np.mean(np.abs(seg - rest_len) / np.maximum(rest_len, 1e-9))))
                 rigid = pose.apply(np.asarray(canonical, np.float64))

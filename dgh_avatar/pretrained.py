@@ -73,18 +73,17 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     interpolates a denser groom from the guides (:func:`dgh_avatar.guides.densify_guides`).
     ``projection`` defaults to ``"output"``: the returned strands are pushed out of the body and
     their segment lengths restored (:meth:`HairDynamics.project`); the network's own output, which
-    the recurrence keeps using, is unchanged. On the shipped straight model this takes the share of
-    hair points inside the toy body from about 2% to under 0.01%.
+    the recurrence keeps using, is unchanged. In results/deformation.md it takes the share of hair
+    points inside the body from 10.5% / 17.5% (coarse, straight / ponytail) to 0.28% / 0.08%.
 
     ``fine``: also run the shipped fine stage (off by default). The shipped fine models are good
     one step ahead from true states (teacher forcing: L2 0.0085 of the groom diagonal where the
-    coarse model has 0.026) but drift when fed their own outputs (exposure bias): over 40 held-out
-    frames the coarse model alone is at 0.74x the rigid baseline's L2 and coarse + fine at 1.77x
-    (results/deformation.md). Until a fine model trained on its own rollouts ships, the coarse
+    coarse model has 0.026) but drift when fed their own outputs (exposure bias): in
+    results/deformation.md (straight groom) the coarse model alone is at 0.66x the rigid baseline's
+    L2 and coarse + fine at 1.44x. Until a fine model trained on its own rollouts ships, the coarse
     model is the better hair.
     """
     from .groom import Groom
-    from .guides import densify_guides
     from .layer import HairLayer, RigidHairLayer
 
     if model not in ("auto", "learned", "rigid"):
@@ -95,7 +94,7 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
         layer = HairLayer.from_checkpoints(paths.coarse, paths.fine if fine else None, paths.appearance if appearance else None,
                                            body=body, projection=projection, device=device)
         guides = layer.dynamics.canonical
-        dense = _render_groom(guides, render_strands, seed, densify_guides)
+        dense = _render_groom(guides, render_strands, seed)
         if dense is not None:
             layer = HairLayer(layer.dynamics, layer.appearance, render_groom=dense)
         return layer
@@ -107,11 +106,11 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
         from .toy import make_groom
 
         canonical = make_groom(style, num_strands=render_strands or 1000, seed=seed).resample(24).points
-    dense = _render_groom(canonical, render_strands, seed, densify_guides)
+    dense = _render_groom(canonical, render_strands, seed)
     return RigidHairLayer(Groom.from_points(dense if dense is not None else canonical, name=f"toy_{style}"))
 
 
-def _render_groom(guides: np.ndarray, n: int | None, seed: int, densify) -> np.ndarray | None:
+def _render_groom(guides: np.ndarray, n: int | None, seed: int) -> np.ndarray | None:
     if n is None or n == len(guides):
         return None
     if n <= 0:
@@ -119,7 +118,9 @@ def _render_groom(guides: np.ndarray, n: int | None, seed: int, densify) -> np.n
     if n < len(guides):
         idx = np.sort(np.random.default_rng(seed).choice(len(guides), n, replace=False))
         return guides[idx]
-    return densify(guides, n, seed=seed)
+    from .guides import densify_guides
+
+    return densify_guides(guides, n, seed=seed)
 
 
 def load_demo_avatar(style: str = "straight", strands: int | None = 1000, model: Model = "auto",

@@ -130,8 +130,7 @@ def test_layered_avatar_with_learned_hair_exports_strands(tmp_path, ckpts, data)
 
     layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], body=data.body)
     avatar = LayeredAvatar(toy_body_gaussians(count=500, seed=0), {"hair": layer})
-    motion = data.sequences[0].motion().resample_frames(3) if hasattr(data.sequences[0].motion(), "resample_frames") \
-        else random_motion(3, seed=1)
+    motion = random_motion(3, seed=1)
     seen = []
     rec = avatar.export_sequence(motion, tmp_path / "seq", on_frame=lambda i, c, fr: seen.append((i, len(c))))
     assert [i for i, _ in seen] == list(range(len(motion)))
