@@ -1,18 +1,21 @@
 #!/usr/bin/env bash
-# Trains the shipped Stage II appearance checkpoint (cpu preset) for the toy straight groom, the two
-# ablations and the two baselines with the same step budget, and writes the evaluation
-# (results/appearance.{json,md}, results/appearance_strip.png).
+# Trains the shipped Stage II appearance checkpoint (cpu preset) for one toy groom (GROOM=straight,
+# the default, or GROOM=ponytail), the two ablations and the two baselines with the same step budget,
+# and writes the evaluation of every groom trained so far (results/appearance.{json,md},
+# results/appearance_strip.png; per groom and averaged).
 #
 #   1. appearance dataset: strand ground-truth renders (256^2, white background, no body) of the
-#      straight groom's XPBD motion from a geometry dataset (GEOMETRY, default /work/data/geo_cpu_small:
-#      1000 strands x 24 vertices): FRAMES training frames spread over its train sequences x 24 rig
-#      views, TEST_FRAMES frames of its first held-out sequence from a rising orbit (novel views).
-#      Without GEOMETRY the motion is simulated here (`dgh dataset appearance --style straight`).
+#      groom's XPBD motion from a geometry dataset (GEOMETRY; default for straight
+#      /work/data/geo_cpu_small, for ponytail runs/stage1_pony/data_ponytail, both 1000 strands x 24
+#      vertices): FRAMES training frames spread over its train sequences x 24 rig views, TEST_FRAMES
+#      frames of its first held-out sequence from a rising orbit (novel views).
+#      Without GEOMETRY the motion is simulated here (`dgh dataset appearance --style $GROOM`).
 #   2. five trainings, STEPS steps each, in two parallel lanes (one core each):
 #      full, no_blend | no_tangent_blend, gs3d, haircut
-#   3. exports the full model without optimiser state to dgh_avatar/checkpoints/appearance_straight.pt
-#      with dgh_avatar/checkpoints/appearance_record.json (how it was made)
-#   4. `dgh eval appearance` on the test split (unseen motion, novel views)
+#   3. exports the full model without optimiser state to dgh_avatar/checkpoints/appearance_$GROOM.pt
+#      and its entry in dgh_avatar/checkpoints/appearance_record.json (how it was made, per groom)
+#   4. `dgh eval appearance` on the test split (unseen motion, novel views) of every groom whose five
+#      runs exist (straight: runs/stage2_cpu, ponytail: runs/stage2_pony)
 #
 # Resumable: rerun after a kill; the dataset and the trainings continue where they stopped.
 # Time on these 2 cores (shared with the Stage I training): dataset ~2 min; steps (one core each) take ~0.4 s
@@ -21,10 +24,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-WORK=${WORK:-runs/stage2_cpu}
+GROOM=${GROOM:-straight}
+case "$GROOM" in
+  straight) DEFAULT_WORK=runs/stage2_cpu; DEFAULT_GEOMETRY=/work/data/geo_cpu_small ;;
+  ponytail) DEFAULT_WORK=runs/stage2_pony; DEFAULT_GEOMETRY=runs/stage1_pony/data_ponytail ;;
+  *) echo "GROOM must be straight or ponytail, got $GROOM" >&2; exit 2 ;;
+esac
+WORK=${WORK:-$DEFAULT_WORK}
 SHIP=${SHIP:-dgh_avatar/checkpoints}
 RESULTS=${RESULTS:-results}
-GEOMETRY=${GEOMETRY:-/work/data/geo_cpu_small}
+GEOMETRY=${GEOMETRY:-$DEFAULT_GEOMETRY}
 SEED=${SEED:-0}
 if [ "${QUICK:-0}" = 1 ]; then
   FRAMES=${FRAMES:-4}; TEST_FRAMES=${TEST_FRAMES:-3}; STEPS=${STEPS:-6}; RES=${RES:-64}
@@ -34,7 +43,7 @@ else
 fi
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 mkdir -p "$WORK" "$SHIP" "$RESULTS"
-DATA=${DATA:-$WORK/data_straight}
+DATA=${DATA:-$WORK/data_$GROOM}
 dgh() { "$PY" -c 'import sys; from dgh_avatar.cli import main; sys.argv[0] = "dgh"; sys.exit(main())' "$@"; }
 
 echo "== $(date -u +%H:%M:%S) appearance dataset -> $DATA"
@@ -42,7 +51,7 @@ if [ -d "$GEOMETRY" ]; then
   NUMBA_NUM_THREADS=2 dgh dataset appearance --out "$DATA" --preset cpu --geometry "$GEOMETRY" --frames "$FRAMES" \
     --test-frames "$TEST_FRAMES" --resolution "$RES" --body-mode none --seed "$SEED"
 else
-  NUMBA_NUM_THREADS=2 dgh dataset appearance --out "$DATA" --preset cpu --style straight --strands 1000 --vertices 24 \
+  NUMBA_NUM_THREADS=2 dgh dataset appearance --out "$DATA" --preset cpu --style "$GROOM" --strands 1000 --vertices 24 \
     --frames "$FRAMES" --test-frames "$TEST_FRAMES" --resolution "$RES" --body-mode none --seed "$SEED"
 fi
 
@@ -59,13 +68,13 @@ wait $A || { echo "lane A failed, see $WORK/lane_a.log"; tail -20 "$WORK/lane_a.
 wait $B || { echo "lane B failed, see $WORK/lane_b.log"; tail -20 "$WORK/lane_b.log"; exit 1; }
 cat "$WORK/lane_a.log" "$WORK/lane_b.log" | grep -E "^appearance" || true
 
-echo "== $(date -u +%H:%M:%S) export -> $SHIP/appearance_straight.pt"
-"$PY" - "$WORK" "$SHIP" "$DATA" "$STEPS" "$SEED" <<'EOF'
+echo "== $(date -u +%H:%M:%S) export -> $SHIP/appearance_$GROOM.pt"
+"$PY" - "$WORK" "$SHIP" "$DATA" "$STEPS" "$SEED" "$GROOM" <<'EOF'
 import json, subprocess, sys, time
 from pathlib import Path
 from dgh_avatar.io_utils import atomic_write
 from dgh_avatar.train.appearance import export_appearance, load_appearance_checkpoint
-work, ship, data, steps, seed = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
+work, ship, data, steps, seed, groom = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
 man = json.loads((Path(data) / "manifest.json").read_text())
 try:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip() or None
@@ -76,21 +85,42 @@ for m in ("full", "no_blend", "no_tangent_blend", "gs3d", "haircut"):
     info = json.loads((work / f"{m}.train.json").read_text())
     runs[m] = {"steps": info["steps"], "seconds_per_step": info["seconds_per_step"], "last": info["last"],
                "parameters": info["parameters"], "lpips_used": info["lpips"]}
-record = {"made_by": "scripts/train_stage2_cpu.sh", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+record = {"made_by": f"GROOM={groom} scripts/train_stage2_cpu.sh", "groom": groom, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
           "git_commit": commit, "seed": seed, "preset": "cpu", "method": "full", "steps": steps,
           "dataset": {"path": data, "fingerprint": man["fingerprint"], "info": man.get("info"), "strands": man["strands"],
                       "vertices": man["vertices"], "splits": {k: {kk: v[kk] for kk in ("frames", "views", "images", "resolution")}
                                                               for k, v in man["splits"].items()},
                       "body": man["body"], "config": man["config"]},
           "runs": runs}
-out = export_appearance(work / "full.pt", ship / "appearance_straight.pt", record=record)
-with atomic_write(ship / "appearance_record.json") as tmp:
-    tmp.write_text(json.dumps(record, indent=1))
-print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {ship / 'appearance_record.json'}")
+out = export_appearance(work / "full.pt", ship / f"appearance_{groom}.pt", record=record)
+rec_path = ship / "appearance_record.json"
+records = json.loads(rec_path.read_text()) if rec_path.exists() else {}
+if "made_by" in records:  # the first format held the straight groom's record alone
+    records = {"straight": records}
+records[groom] = record
+with atomic_write(rec_path) as tmp:
+    tmp.write_text(json.dumps(records, indent=1))
+print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and the {groom!r} entry of {rec_path}")
 EOF
 
 echo "== $(date -u +%H:%M:%S) evaluation -> $RESULTS"
-NUMBA_NUM_THREADS=2 dgh eval appearance --data "$DATA" --name straight --full "$WORK/full.pt" --no-blend "$WORK/no_blend.pt" \
-  --no-tangent-blend "$WORK/no_tangent_blend.pt" --gs3d "$WORK/gs3d.pt" --haircut "$WORK/haircut.pt" \
-  --out "$RESULTS" --threads 2 --quiet --command-note "scripts/train_stage2_cpu.sh (STEPS=$STEPS FRAMES=$FRAMES TEST_FRAMES=$TEST_FRAMES SEED=$SEED)"
+# every groom whose five runs exist (their default work folders, or this run's WORK for this groom)
+SPEC=$WORK/eval_spec.json
+"$PY" - "$SPEC" "$GROOM" "$WORK" "$DATA" <<'EOF'
+import json, sys
+from pathlib import Path
+spec_path, groom, work, data = sys.argv[1:5]
+methods = ("full", "no_blend", "no_tangent_blend", "gs3d", "haircut")
+places = {"straight": ("runs/stage2_cpu", "runs/stage2_cpu/data_straight"),
+          "ponytail": ("runs/stage2_pony", "runs/stage2_pony/data_ponytail")}
+places[groom] = (work, data)
+grooms = {}
+for g, (w, d) in places.items():
+    if all((Path(w) / f"{m}.pt").exists() for m in methods) and (Path(d) / "manifest.json").exists():
+        grooms[g] = {"data": d, "checkpoints": {m: f"{w}/{m}.pt" for m in methods}}
+Path(spec_path).write_text(json.dumps({"grooms": grooms}, indent=1))
+print("evaluating", ", ".join(grooms))
+EOF
+NUMBA_NUM_THREADS=2 dgh eval appearance --spec "$SPEC" --out "$RESULTS" --threads 2 --quiet \
+  --command-note "GROOM=straight scripts/train_stage2_cpu.sh, then GROOM=ponytail scripts/train_stage2_cpu.sh (STEPS=$STEPS FRAMES=$FRAMES TEST_FRAMES=$TEST_FRAMES SEED=$SEED; each run evaluates every groom trained so far)"
 echo "== $(date -u +%H:%M:%S) done"

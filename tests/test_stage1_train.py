@@ -241,3 +241,74 @@ def test_torchrun_ddp_two_processes_stay_in_sync(tmp_path):
     assert info["replica_max_difference"] == 0.0
     ck = load_checkpoint(tmp_path / "ddp.pt")
     assert len(ck["rng"]) == 2 and ck["meta"]["world_size"] == 2
+
+
+def test_rollout_chains_run_the_model_as_inference_does(trained):
+    """A chain started at frame 0 holds exactly the states streaming inference produces (coarse at
+    t = 0, the t = 1 case, then the recurrence), and restarts after ``length`` frames."""
+    from dgh_avatar.train.stage1 import RolloutChains, VolumeMaker
+
+    train = trained["train"]
+    coarse = build_model(load_checkpoint(trained["coarse"].checkpoint))
+    fine = build_model(load_checkpoint(trained["fine"].checkpoint))
+    vm = VolumeMaker(fine.grid, train.body, fine.cfg.volume.truncation_voxels)
+    chains = RolloutChains(1, length=5, gt_start=0.0)  # always the inference start
+    rng = np.random.default_rng(0)
+    c = chains.take(0, train, vm, coarse, rng)
+    i = c["seq"]
+    s = train.sequences[i]
+    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, trained["fine"].checkpoint, body=train.body,
+                                        projection="none")
+    dyn.reset()
+    ref = [dyn.step(s.pose(t)).reshape(-1, 3) for t in range(6)]
+    assert c["t"] == 1 and c["t1"]
+    np.testing.assert_allclose(c["p1"], ref[0], atol=1e-5)
+    for t in range(1, 6):
+        chains.advance(0, fine, coarse, vm, train)
+        c = chains.chains[0]
+        assert c["t"] == t + 1 and c["age"] == t and not c["t1"]
+        np.testing.assert_allclose(c["p1"], ref[t], atol=1e-4)
+        np.testing.assert_allclose(c["prev"], ref[t] - ref[t - 1], atol=1e-4)
+    assert chains.take(0, train, vm, coarse, rng)["age"] == 0  # length reached: a new chain
+
+
+def test_fine_training_with_rollout_chains_resumes_exactly(tmp_path, trained):
+    train = trained["train"]
+    cfg = preset("toy", "fine", steps=6, points_per_step=512, log_every=2, save_every=100, rollout_probability=1.0,
+                 rollout_length=4)
+    kw = dict(progress=False, seed=3, coarse_checkpoint=trained["coarse"].checkpoint)
+    a = train_stage1("fine", train, cfg, tmp_path / "a.pt", **kw)
+    assert all(r["rollout_share"] == 1.0 for r in _log(a.log))
+    train_stage1("fine", train, cfg, tmp_path / "b.pt", stop_after=4, **kw)  # "killed" mid-chain
+    ck = load_checkpoint(tmp_path / "b.pt")
+    # one slot (toy preset: one frame per step), used at every step: started at step 1, advanced 4 times
+    assert [c["age"] for c in ck["train_state"]["rollout_chains"][0]] == [4]
+    b = train_stage1("fine", train, cfg, tmp_path / "b.pt", **kw)
+    assert b.start_step == 4
+    sa, sb = load_checkpoint(a.checkpoint)["model"], load_checkpoint(b.checkpoint)["model"]
+    for k in sa:
+        assert torch.allclose(sa[k], sb[k], atol=1e-6), k
+
+
+def test_init_from_another_flow_base_starts_at_constant_velocity(tmp_path, trained):
+    train = trained["train"]
+    src = trained["fine"].checkpoint  # flow_base "anchor"
+    cfg = preset("toy", "fine", steps=0, flow_base="previous", **FAST)
+    r = train_stage1("fine", train, cfg, tmp_path / "prev.pt", progress=False, init_from=src,
+                     coarse_checkpoint=trained["coarse"].checkpoint)
+    ck = load_checkpoint(r.checkpoint)
+    assert ck["meta"]["initialised_from"]["path"] == str(src) and ck["step"] == 0
+    a, b = load_checkpoint(src)["model"], ck["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("e_hair."))  # the encoders come along
+    model = build_model(ck)
+    g = torch.Generator().manual_seed(0)
+    R = model.resolution[0]
+    vol = torch.rand(1, R, R, R, generator=g) * 0.05
+    pts = torch.from_numpy(train.canonical.reshape(-1, 3)[:50].copy())[None]
+    prev = torch.randn(1, 50, 3, generator=g) * 1e-3
+    flow = model(vol, vol, vol, pts, torch.zeros(1, 6), prev, torch.randn(1, 50, 3, generator=g) * 1e-3)
+    torch.testing.assert_close(flow, prev)  # D* = 0: the previous flow carried on
+    other = synthetic_data(num_sequences=3, frames=10, num_strands=50, num_vertices=12, seed=9)
+    with pytest.raises(CheckpointError, match="groom"):
+        train_stage1("fine", other, preset("toy", "fine", steps=0, anchor="none", flow_base="zero", **FAST),
+                     tmp_path / "x.pt", progress=False, init_from=src)

@@ -174,7 +174,15 @@ class FineConfig(_Stage1Base):
     # training
     input_noise: float = 1.5  # RMS of noise added to the t-1 state, in units of the data's RMS change of flow per frame
     t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
-    rollout_probability: float = 0.0  # share of samples whose t-1 state is the model's own one-step prediction
+    # self-rollout training (a deviation from the paper, against exposure bias): a share
+    # rollout_probability of the samples takes its t-2 / t-1 states from the model's own recurrence.
+    # rollout_length = 1: the t-1 state is one model step from ground-truth t-3, t-2. L > 1: every
+    # batch slot keeps a persistent chain of the model's outputs that runs up to L frames before it
+    # restarts (at frame 0 as inference does, or from ground truth at a random frame); a chain
+    # advances one frame each time it is used, so either way a rollout sample costs one extra
+    # no-grad step over all points.
+    rollout_probability: float = 0.0
+    rollout_length: int = 1
 
     _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",
                    "pose_features", "anchor", "flow_base")
@@ -191,6 +199,8 @@ class FineConfig(_Stage1Base):
             raise ConfigError("attention_dim must be divisible by attention_heads")
         if self.input_noise < 0 or not (0 <= self.t1_probability <= 1) or not (0 <= self.rollout_probability <= 1):
             raise ConfigError("input_noise must be >= 0, t1_probability and rollout_probability in [0, 1]")
+        if self.rollout_length < 1:
+            raise ConfigError(f"rollout_length must be >= 1, got {self.rollout_length}")
 
     def attention_level(self) -> int:
         """Encoder level (1-based) where cross-attention runs: the first whose resolution is <= attention_resolution."""

@@ -6,7 +6,11 @@ Convention:
 
         {"format": "dgh-stage1", "version": 1, "kind": "coarse" | "fine",
          "config": CoarseConfig/FineConfig.to_dict(), "model": state_dict, "optimizer": state_dict | None,
-         "step": int, "rng": [per-rank RNG state] | None, "meta": {...}, "metrics": {...}}
+         "step": int, "rng": [per-rank RNG state] | None, "meta": {...}, "metrics": {...},
+         "train_state": {...} | None}
+
+    ``train_state`` holds what else a resumed run needs to continue exactly (the fine stage's
+    per-rank self-rollout chains).
 
     ``meta`` holds what inference needs besides the weights: the head-centric grid, the training
     groom's hash, strand and vertex counts and bounding-box diagonal, the settled canonical groom
@@ -34,10 +38,12 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: dict, optimizer: dict | None = None,
-                    step: int = 0, rng: list | None = None, meta: dict | None = None, metrics: dict | None = None) -> Path:
+                    step: int = 0, rng: list | None = None, meta: dict | None = None, metrics: dict | None = None,
+                    train_state: dict | None = None) -> Path:
     path = Path(path)
     obj = {"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "model": model,
-           "optimizer": optimizer, "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {}}
+           "optimizer": optimizer, "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {},
+           "train_state": train_state}
     with atomic_write(path) as tmp:
         torch.save(obj, tmp)
         make_shareable(tmp)

@@ -80,6 +80,9 @@ def _config(kind: str, a):
             over["use_attention"] = False
         if a.anchor is not None:
             over["anchor"] = a.anchor
+        for k in ("rollout_probability", "rollout_length", "input_noise", "flow_base"):
+            if getattr(a, k, None) is not None:
+                over[k] = getattr(a, k)
     return preset(a.preset, kind, **over)
 
 
@@ -93,7 +96,8 @@ def cmd_train(a) -> int:
         cfg = _config(kind, a)
         data = _load_data(a.data, "train", a.seed, a.test_sequences, a.limit_sequences, a.style)
         res = train_stage1(kind, data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet,
-                           log=a.log, plot=a.plot, coarse_checkpoint=getattr(a, "coarse", None))
+                           log=a.log, plot=a.plot, coarse_checkpoint=getattr(a, "coarse", None),
+                           init_from=a.init_from)
     except (CheckpointError, DataError, ValueError) as e:
         print(f"dgh train {kind}: {e}", file=sys.stderr)
         return 2
@@ -162,6 +166,8 @@ def _train_parser(sub, stage: str, help_: str) -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="frames per step")
     p.add_argument("--save-every", type=int, default=None, help="checkpoint interval in steps")
     p.add_argument("--fresh", action="store_true", help="start over even if --out exists")
+    p.add_argument("--init-from", metavar="CKPT", default=None,
+                   help="start a new run from this checkpoint's weights (same groom and layer shapes; fine-tuning)")
     p.add_argument("--log", metavar="JSONL", help="metrics log (default: next to --out)")
     p.add_argument("--plot", metavar="PNG", help="loss curve (default: next to --out)")
     _common(p)
@@ -183,6 +189,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,
                    help="per-point anchor input of D* (default: the preset's, 'rigid'; 'none' is the paper's input set)")
     f.add_argument("--coarse", metavar="CKPT", help="coarse checkpoint (needed with --anchor coarse)")
+    f.add_argument("--flow-base", choices=["zero", "previous", "anchor"], default=None,
+                   help="what D* predicts on top of (default: the preset's, 'anchor'; 'previous' = an acceleration)")
+    f.add_argument("--rollout-probability", type=float, default=None, metavar="P",
+                   help="share of samples whose previous states are the model's own recurrent outputs (default 0)")
+    f.add_argument("--rollout-length", type=int, default=None, metavar="L",
+                   help="1: one model step from ground truth; L > 1: persistent self-rollout chains of up to L frames")
+    f.add_argument("--input-noise", type=float, default=None, metavar="X",
+                   help="noise on the t-1 state, RMS in units of the data's per-frame change of flow (default 1.5)")
     from .appearance import add_train_parser as _add_train_appearance  # Stage II: dgh train appearance
 
     _add_train_appearance(_TRAIN_SUB)

@@ -19,7 +19,13 @@ Convention:
     of flow per frame is added to the t-1 state, and the target flow is taken from the noisy state, so that the recurrent
     inference learns to correct its own drift (the "training noise" of learned simulators,
     Sanchez-Gonzalez et al. 2020; a deviation from the paper, which does not say how it keeps the
-    recurrence stable).
+    recurrence stable). Against the exposure bias that noise alone does not remove (teacher-forced,
+    the fine model beats the coarse one; fed its own outputs it drifts), a share
+    ``rollout_probability`` of the samples takes its previous states from the model's own recurrence:
+    one step from ground truth (``rollout_length = 1``) or persistent chains (:class:`RolloutChains`,
+    ``rollout_length > 1``) that run the model recurrently as inference does, advanced one frame per
+    use (the "pushforward" idea of Brandstetter et al. 2022, with the chains' states a few optimiser
+    steps old).
 
     Runs are resumable: a checkpoint (see :mod:`dgh_avatar.train.checkpoint`) is written every
     ``save_every`` steps, at the end and on Ctrl-C, with the optimiser and the per-rank RNG state,
@@ -355,22 +361,90 @@ def fine_step_all(model, coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: i
     return (p1 + flow[0].numpy()).astype(np.float32)
 
 
+class RolloutChains:
+    """Persistent self-rollout chains for fine-stage training, one per batch slot.
+
+    A chain holds the model's own recurrent states ``p2, p1 [N, 3]`` (frames t-2, t-1 of sequence
+    ``seq``) and the flow ``prev`` between them, and the frame ``t`` its next sample predicts. It
+    starts either as inference does (frame 0 = the coarse model's output, then the t = 1 case with
+    V^{t-2} = V^{t-1} and zero flow) or, with probability ``gt_start``, from ground truth at a random
+    frame; it advances by one model step each time it is used and restarts after ``length`` frames
+    or at the end of its sequence. The states (torch tensors) go into the training checkpoint, so
+    that a resumed run continues the same chains."""
+
+    def __init__(self, slots: int, length: int, gt_start: float = 0.5):
+        self.length, self.gt_start = int(length), float(gt_start)
+        self.chains: list[dict | None] = [None] * int(slots)
+
+    def state(self) -> list[dict | None]:
+        return [None if c is None else {k: (torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v)
+                                        for k, v in c.items()} for c in self.chains]
+
+    def load(self, states: list) -> None:
+        if len(states) != len(self.chains):
+            return  # another batch size: start fresh chains
+        self.chains = [None if c is None else {k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in c.items()}
+                       for c in states]
+
+    def _restart(self, data: Stage1Data, vm: VolumeMaker, coarse, rng: np.random.Generator) -> dict:
+        lens = np.array([len(s) for s in data.sequences])
+        i = int(rng.choice(len(lens), p=lens / lens.sum()))
+        s = data.sequences[i]
+        if len(s) >= 3 and (coarse is None or rng.random() < self.gt_start):
+            t0 = int(rng.integers(1, len(s) - 1))
+            p2 = s.positions[t0 - 1].reshape(-1, 3).astype(np.float32)
+            p1 = s.positions[t0].reshape(-1, 3).astype(np.float32)
+            return {"seq": i, "t": t0 + 1, "p2": p2, "p1": p1, "prev": p1 - p2, "age": 0, "t1": False}
+        pose = s.pose(0)
+        p1 = (coarse_predict(coarse, vm, data.rigid(i, 0).reshape(-1, 3), vm.body_sdf(pose), pose) if coarse is not None
+              else s.positions[0].reshape(-1, 3)).astype(np.float32)
+        return {"seq": i, "t": 1, "p2": p1, "p1": p1, "prev": np.zeros_like(p1), "age": 0, "t1": True}
+
+    def take(self, slot: int, data: Stage1Data, vm: VolumeMaker, coarse, rng: np.random.Generator) -> dict:
+        c = self.chains[slot]
+        if (c is None or c["seq"] >= len(data.sequences) or c["age"] >= self.length
+                or c["t"] >= len(data.sequences[c["seq"]])):
+            c = self.chains[slot] = self._restart(data, vm, coarse, rng)
+        return c
+
+    def advance(self, slot: int, model, coarse, vm: VolumeMaker, data: Stage1Data) -> None:
+        """One recurrent model step of the chain in ``slot`` (no gradients, all points)."""
+        c = self.chains[slot]
+        p = fine_step_all(model, coarse, vm, data, c["seq"], c["t"], c["p2"], c["p1"], c["prev"])
+        self.chains[slot] = {"seq": c["seq"], "t": c["t"] + 1, "p2": c["p1"], "p1": p, "prev": p - c["p1"],
+                             "age": c["age"] + 1, "t1": False}
+
+
 def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator,
-               noise_scale: float, coarse=None, model=None) -> dict[str, torch.Tensor]:
+               noise_scale: float, coarse=None, model=None, chains: RolloutChains | None = None) -> dict[str, torch.Tensor]:
     """One fine-stage batch; ``noise_scale`` (metres) is the data's RMS change of flow per frame.
-    ``model``: the model being trained, for the self-rollout samples (``cfg.rollout_probability``)."""
+    ``model``: the model being trained, for the self-rollout samples (``cfg.rollout_probability``);
+    ``chains``: the persistent rollout chains (``cfg.rollout_length > 1``)."""
     B = cfg.frames_per_step
     n = max(cfg.points_per_step // B, 1)
     keys = ("hair2", "hair1", "body", "points", "prev_flow", "target", "pose") + (("anchor",) if cfg.anchor != "none" else ())
     out: dict[str, list] = {k: [] for k in keys}
     min_t = 1 if any(len(s) == 2 for s in data.sequences) else 2
-    for i, t in _pick_frames(data, rng, B, min_t):
+    rolled = 0
+    for slot, (i, t) in enumerate(_pick_frames(data, rng, B, min_t)):
+        if chains is not None and model is not None and rng.random() < cfg.rollout_probability:
+            c = chains.take(slot, data, vm, coarse, rng)
+            i, t, t1_case = c["seq"], c["t"], c["t1"]
+            sigma = cfg.input_noise * noise_scale / math.sqrt(3.0)
+            noise = rng.normal(0.0, sigma, c["p1"].shape) if cfg.input_noise > 0 else 0.0
+            p1n = (c["p1"] + noise).astype(np.float32)
+            p2 = p1n if t1_case else c["p2"]
+            prev = np.zeros_like(p1n) if t1_case else p1n - p2
+            chains.advance(slot, model, coarse, vm, data)  # from the clean state, as inference runs
+            rolled += 1
+            _append_fine_sample(out, data, vm, cfg, rng, coarse, i, t, p1n, p2, prev, t1_case, n)
+            continue
         s = data.sequences[i]
         t1_case = t == 1 or rng.random() < cfg.t1_probability
         if t1_case:
             t = 1 if len(s) > 1 else t
         p1 = s.positions[t - 1].reshape(-1, 3).astype(np.float64)
-        if (not t1_case and t >= 3 and model is not None and cfg.rollout_probability > 0
+        if (not t1_case and t >= 3 and model is not None and chains is None and cfg.rollout_probability > 0
                 and rng.random() < cfg.rollout_probability):
             # pushforward: the t-1 state is the model's own prediction from ground-truth t-3, t-2, so
             # that training sees (and learns to correct) the errors the recurrence feeds back
@@ -385,24 +459,33 @@ def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.rando
         else:
             p2 = s.positions[t - 2].reshape(-1, 3)
             prev = p1n - p2
-        idx = _subset(rng, p1n.shape[0], n)
-        hv1 = vm.hair(p1n)
-        out["hair1"].append(hv1)
-        out["hair2"].append(hv1 if t1_case else vm.hair(p2))
-        out["body"].append(vm.body_sdf(s.pose(t)))
-        out["points"].append(p1n[idx])
-        out["prev_flow"].append(prev[idx])
-        out["target"].append(s.positions[t].reshape(-1, 3)[idx] - p1n[idx])
-        out["pose"].append(pose_vector(s.rotvecs[t], s.translations[t]).numpy())
-        if cfg.anchor == "rigid":
-            out["anchor"].append(data.rigid(i, t).reshape(-1, 3)[idx] - p1n[idx])
-        elif cfg.anchor == "coarse":
-            if coarse is None:
-                raise ValueError("a fine model with the 'coarse' anchor is trained with a coarse model (coarse_checkpoint)")
-            rigid = data.rigid(i, t).reshape(-1, 3)
-            c = coarse_predict(coarse, vm, rigid, out["body"][-1], s.pose(t), idx)
-            out["anchor"].append(c - p1n[idx])
-    return {k: torch.from_numpy(np.stack(v)).float() for k, v in out.items()}
+        _append_fine_sample(out, data, vm, cfg, rng, coarse, i, t, p1n, p2, prev, t1_case, n)
+    batch = {k: torch.from_numpy(np.stack(v)).float() for k, v in out.items()}
+    batch["rollout_share"] = torch.tensor(rolled / B)
+    return batch
+
+
+def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator, coarse,
+                        i: int, t: int, p1n: np.ndarray, p2: np.ndarray, prev: np.ndarray, t1_case: bool, n: int) -> None:
+    """Add one (t-2, t-1 -> t) sample of sequence ``i`` with the given t-1 / t-2 states to ``out``."""
+    s = data.sequences[i]
+    idx = _subset(rng, p1n.shape[0], n)
+    hv1 = vm.hair(p1n)
+    out["hair1"].append(hv1)
+    out["hair2"].append(hv1 if t1_case else vm.hair(p2))
+    out["body"].append(vm.body_sdf(s.pose(t)))
+    out["points"].append(p1n[idx])
+    out["prev_flow"].append(prev[idx])
+    out["target"].append(s.positions[t].reshape(-1, 3)[idx] - p1n[idx])
+    out["pose"].append(pose_vector(s.rotvecs[t], s.translations[t]).numpy())
+    if cfg.anchor == "rigid":
+        out["anchor"].append(data.rigid(i, t).reshape(-1, 3)[idx] - p1n[idx])
+    elif cfg.anchor == "coarse":
+        if coarse is None:
+            raise ValueError("a fine model with the 'coarse' anchor is trained with a coarse model (coarse_checkpoint)")
+        rigid = data.rigid(i, t).reshape(-1, 3)
+        c = coarse_predict(coarse, vm, rigid, out["body"][-1], s.pose(t), idx)
+        out["anchor"].append(c - p1n[idx])
 
 
 @torch.no_grad()
@@ -540,7 +623,8 @@ def plot_log(log: str | os.PathLike, png: str | os.PathLike, title: str = "") ->
 def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, out: str | os.PathLike, *,
                  seed: int = 0, resume: bool = True, progress: bool = True, log: str | os.PathLike | None = None,
                  plot: str | os.PathLike | None = None, stop_after: int | None = None,
-                 coarse_checkpoint: str | os.PathLike | None = None) -> TrainResult:
+                 coarse_checkpoint: str | os.PathLike | None = None,
+                 init_from: str | os.PathLike | None = None) -> TrainResult:
     """Train (or continue training) a Stage I model; the checkpoint is written to ``out``.
 
     ``resume``: continue from ``out`` when it exists (its architecture must match ``cfg`` and its
@@ -548,7 +632,12 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     ``log`` / ``plot``: metrics JSONL and loss-curve PNG paths (default: next to ``out``).
     ``stop_after``: stop after this many steps of this call (tests of kill-and-resume).
     ``coarse_checkpoint``: the coarse model that gives the anchors of a fine model with
-    ``anchor="coarse"`` (it must come from the same groom)."""
+    ``anchor="coarse"`` (it must come from the same groom).
+    ``init_from``: a new run starts from this checkpoint's weights (same stage, groom, grid and
+    layer shapes; fine-tuning, e.g. a fine model with another ``flow_base``). Its scale buffers are
+    recomputed for ``cfg``; when the fine stage's ``flow_base`` differs, the MLP's output layer is
+    zeroed, so the new model starts from its base flow alone (for ``"previous"``: constant
+    velocity). Ignored when ``out`` is resumed."""
     if kind not in ("coarse", "fine"):
         raise ValueError(f"kind must be 'coarse' or 'fine', got {kind!r}")
     if cfg.kind != kind:
@@ -610,6 +699,9 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                             "anchor": math.hypot(scales.get("residual_scale", scales["displacement_scale"]), noise)}[cfg.flow_base]
             scales["output_scale"] = output_scale
             model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale, output_scale)
+        if init_from is not None:
+            _init_weights(model, init_from, kind, cfg, data)
+            meta_init = {"path": str(init_from)}
         step0 = 0
     model.train()
     vm = VolumeMaker(grid, data.body, cfg.volume.truncation_voxels)
@@ -624,6 +716,12 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             restore_rng(states[rank], rng)
         else:  # another world size: continue with fresh, still deterministic streams
             rng = np.random.default_rng([seed, rank, step0])
+    chains = None
+    if kind == "fine" and cfg.rollout_length > 1 and cfg.rollout_probability > 0:
+        chains = RolloutChains(cfg.frames_per_step, cfg.rollout_length)
+        saved = (ck or {}).get("train_state") or {}
+        if len(saved.get("rollout_chains") or []) == world:
+            chains.load(saved["rollout_chains"][rank])
     net = model
     if distributed:
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -639,14 +737,17 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     }
     if coarse_meta is not None:
         meta["coarse_checkpoint"] = coarse_meta
+    if ck is None and init_from is not None:
+        meta["initialised_from"] = meta_init
     meta["world_size"] = world
     meta["torch"] = str(torch.__version__)
 
     def save(step: int, last: dict) -> None:
         states = _gather(rng_state(rng), world)
+        extra = {"rollout_chains": _gather(chains.state(), world)} if chains is not None else None
         if rank == 0:
             save_checkpoint(out, kind=kind, config=cfg.to_dict(), model=model.state_dict(), optimizer=opt.state_dict(),
-                            step=step, rng=states, meta=meta, metrics=last)
+                            step=step, rng=states, meta=meta, metrics=last, train_state=extra)
 
     if rank == 0:
         if ck is not None:
@@ -673,9 +774,11 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                 t_data = time.perf_counter() - t0
                 loss, m = coarse_loss(net, batch, cfg, grid)
             else:
-                batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse, model)
+                batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse, model, chains)
+                share = float(batch.pop("rollout_share"))
                 t_data = time.perf_counter() - t0
                 loss, m = fine_loss(net, batch)
+                m["rollout_share"] = share
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at step {step}: {m}")
             opt.zero_grad(set_to_none=True)
@@ -721,6 +824,25 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     return TrainResult(kind, str(out), step, step0, time.perf_counter() - t_start, loop_s / max(done, 1),
                        count_parameters(model), last, str(log_path), str(png_path) if png_path.exists() else None,
                        world, diff)
+
+
+def _init_weights(model, path, kind: str, cfg, data: Stage1Data) -> None:
+    """Copy another checkpoint's weights into a freshly built ``model`` (see ``init_from``)."""
+    src = load_checkpoint(path, kind)
+    if src["meta"].get("groom_hash") != data.groom_hash:
+        raise CheckpointError(f"{path}: init checkpoint was trained on groom {src['meta'].get('groom_hash')}, "
+                              f"the data come from groom {data.groom_hash}")
+    if Grid.from_dict(src["meta"]["grid"]).to_dict() != model.grid.to_dict():
+        raise CheckpointError(f"{path}: init checkpoint uses another head-centric grid than this run")
+    own = model.state_dict()
+    weights = {k: v for k, v in src["model"].items() if not k.endswith("_scale")}
+    bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
+    if bad or set(own) - set(weights) - {k for k in own if k.endswith("_scale")}:
+        raise CheckpointError(f"{path}: init checkpoint's layers do not fit this config ({', '.join(bad[:4]) or 'missing layers'})")
+    model.load_state_dict(weights, strict=False)
+    if kind == "fine" and src["config"].get("flow_base") != cfg.flow_base:
+        torch.nn.init.zeros_(model.mlp.last.weight)
+        torch.nn.init.zeros_(model.mlp.last.bias)
 
 
 def _plain(d):
