@@ -312,3 +312,30 @@ def test_init_from_another_flow_base_starts_at_constant_velocity(tmp_path, train
     with pytest.raises(CheckpointError, match="groom"):
         train_stage1("fine", other, preset("toy", "fine", steps=0, anchor="none", flow_base="zero", **FAST),
                      tmp_path / "x.pt", progress=False, init_from=src)
+
+
+def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, data):
+    """A background run (which ignores SIGINT) stopped with SIGTERM keeps its steps."""
+    import signal
+    import time
+
+    out = tmp_path / "c.pt"
+    code = ("import sys, torch; torch.set_num_threads(1)\n"
+            "from dgh_avatar.models.config import preset\n"
+            "from dgh_avatar.train.stage1 import synthetic_data, train_stage1\n"
+            "d = synthetic_data(num_sequences=3, frames=10, num_strands=60, num_vertices=12, seed=2)\n"
+            "train_stage1('coarse', d, preset('toy', 'coarse', steps=100000, points_per_step=256, log_every=1,"
+            " save_every=100000), sys.argv[1], progress=False)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], cwd=REPO)
+    log = out.with_suffix(".metrics.jsonl")
+    deadline = time.time() + 300
+    while time.time() < deadline and not (log.exists() and len(log.read_text().splitlines()) >= 3):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) != 0  # stopped, not finished
+    step = load_checkpoint(out)["step"]
+    assert step >= 3  # the steps done before the signal were saved (no save_every checkpoint was due)
+    d = synthetic_data(num_sequences=3, frames=10, num_strands=60, num_vertices=12, seed=2)
+    r = train_stage1("coarse", d, preset("toy", "coarse", steps=step + 2, points_per_step=256, log_every=1,
+                                         save_every=100000), out, progress=False)
+    assert r.start_step == step and r.steps == step + 2

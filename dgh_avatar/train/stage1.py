@@ -28,7 +28,7 @@ Convention:
     steps old).
 
     Runs are resumable: a checkpoint (see :mod:`dgh_avatar.train.checkpoint`) is written every
-    ``save_every`` steps, at the end and on Ctrl-C, with the optimiser and the per-rank RNG state,
+    ``save_every`` steps, at the end and on Ctrl-C or SIGTERM, with the optimiser and the per-rank RNG state,
     so that a resumed run draws the same batches as an uninterrupted one. The metrics log (JSONL,
     one line per ``log_every`` steps) is cut back to the checkpoint's step on resume, and a loss
     curve PNG is drawn from it. Under ``torchrun`` (``WORLD_SIZE`` > 1) the model is wrapped in
@@ -57,7 +57,7 @@ from ..models.mlp import count_parameters, pose_vector
 from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_distance_volume, head_grid
 from ..volume import Grid, sample_features
 from .checkpoint import (CheckpointError, build_model, check_compatible, load_checkpoint, restore_rng, rng_state,
-                         save_checkpoint)
+                         save_checkpoint, sigterm_as_interrupt)
 
 Kind = Literal["coarse", "fine"]
 
@@ -767,44 +767,45 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     t_loop = time.perf_counter()
     noise_scale = float(scales.get("acceleration_scale") or scales["flow_scale"])
     try:
-        while step < end:
-            t0 = time.perf_counter()
-            if kind == "coarse":
-                batch = coarse_batch(data, vm, cfg, rng)
-                t_data = time.perf_counter() - t0
-                loss, m = coarse_loss(net, batch, cfg, grid)
-            else:
-                batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse, model, chains)
-                share = float(batch.pop("rollout_share"))
-                t_data = time.perf_counter() - t0
-                loss, m = fine_loss(net, batch)
-                m["rollout_share"] = share
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss at step {step}: {m}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            m["data_s"] = t_data
-            m["step_s"] = time.perf_counter() - t0
-            for k, v in m.items():
-                acc.setdefault(k, []).append(v)
-            # rows at multiples of log_every and at the very end, so that a resumed run writes the
-            # same rows as an uninterrupted one
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                last = {k: float(np.mean(v)) for k, v in acc.items()}
-                acc = {}
-                if rank == 0:
-                    with open(log_path, "a") as f:
-                        f.write(json.dumps({"step": step, **last, "lr": cfg.lr, "time": time.time()}) + "\n")
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{last['loss']:.3g}", s_step=f"{last['step_s']:.2f}")
-            if bar is not None:
-                bar.update(1)
-            if step % cfg.save_every == 0 and step < end:
-                save(step, last)
+        with sigterm_as_interrupt():  # kill / scheduler stop: save, then stop
+            while step < end:
+                t0 = time.perf_counter()
+                if kind == "coarse":
+                    batch = coarse_batch(data, vm, cfg, rng)
+                    t_data = time.perf_counter() - t0
+                    loss, m = coarse_loss(net, batch, cfg, grid)
+                else:
+                    batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse, model, chains)
+                    share = float(batch.pop("rollout_share"))
+                    t_data = time.perf_counter() - t0
+                    loss, m = fine_loss(net, batch)
+                    m["rollout_share"] = share
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"non-finite loss at step {step}: {m}")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                opt.step()
+                step += 1
+                m["data_s"] = t_data
+                m["step_s"] = time.perf_counter() - t0
+                for k, v in m.items():
+                    acc.setdefault(k, []).append(v)
+                # rows at multiples of log_every and at the very end, so that a resumed run writes the
+                # same rows as an uninterrupted one
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    last = {k: float(np.mean(v)) for k, v in acc.items()}
+                    acc = {}
+                    if rank == 0:
+                        with open(log_path, "a") as f:
+                            f.write(json.dumps({"step": step, **last, "lr": cfg.lr, "time": time.time()}) + "\n")
+                        if bar is not None:
+                            bar.set_postfix(loss=f"{last['loss']:.3g}", s_step=f"{last['step_s']:.2f}")
+                if bar is not None:
+                    bar.update(1)
+                if step % cfg.save_every == 0 and step < end:
+                    save(step, last)
     except KeyboardInterrupt:
         save(step, last)
         if bar is not None:
