@@ -138,6 +138,7 @@ class HairDynamics:
         self._prev1: np.ndarray | None = None  # P^{t-1} [N, 3]
         self._prev2: np.ndarray | None = None
         self._flow: np.ndarray | None = None
+        self._coarse_hist: list[np.ndarray] = []  # C^{t-2}, C^{t-1}: the fine stage's states when history="coarse"
 
     def _check_pose(self, pose: HeadPose) -> None:
         if not isinstance(pose, HeadPose):
@@ -168,6 +169,10 @@ class HairDynamics:
     @torch.no_grad()
     def _fine(self, pose: HeadPose, tm: dict) -> tuple[np.ndarray, np.ndarray]:
         p1, p2, flow = self._prev1, self._prev2, self._flow
+        if self.fine.cfg.history == "coarse":  # the coarse model's outputs for the two previous poses
+            p1 = self._coarse_hist[-1]
+            p2 = self._coarse_hist[-2] if len(self._coarse_hist) > 1 else None
+            flow = p1 - p2 if p2 is not None else np.zeros_like(p1)
         t0 = time.perf_counter()
         hv1 = hair_distance_volume(p1, self.grid, self.truncation)
         hv2 = hv1 if p2 is None else hair_distance_volume(p2, self.grid, self.truncation)
@@ -185,7 +190,9 @@ class HairDynamics:
             anchor = pose.apply(self.canonical).reshape(-1, 3).astype(np.float32) - p1
         tm["points"] += time.perf_counter() - t0
         if mode == "coarse":
-            anchor = self._coarse(pose, tm) - p1
+            c = self._coarse(pose, tm)
+            self._coarse_hist = (self._coarse_hist + [c])[-2:]
+            anchor = c - p1
         t0 = time.perf_counter()
         new_flow = np.empty_like(p1)
         for s in range(0, p1.shape[0], self.chunk):
@@ -204,6 +211,7 @@ class HairDynamics:
         if self.t == 0 or self.fine is None:
             pts = self._coarse(pose, tm)
             flow = np.zeros_like(pts)
+            self._coarse_hist = [pts]
             if self.fine is not None:  # t = 1 uses the t = 0 result for both past frames
                 self._prev2 = None
         else:

@@ -339,3 +339,25 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, data):
     r = train_stage1("coarse", d, preset("toy", "coarse", steps=step + 2, points_per_step=256, log_every=1,
                                          save_every=100000), out, progress=False)
     assert r.start_step == step and r.steps == step + 2
+
+
+def test_coarse_history_fine_model_depends_on_the_last_three_poses_only(tmp_path, trained):
+    train = trained["train"]
+    cfg = preset("toy", "fine", steps=5, history="coarse", **FAST)
+    r = train_stage1("fine", train, cfg, tmp_path / "h.pt", progress=False, coarse_checkpoint=trained["coarse"].checkpoint)
+    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, r.checkpoint, body=train.body, projection="none")
+    a, b = train.sequences[0], train.sequences[1]
+    poses_a = [a.pose(t) for t in range(6)]
+    poses_b = [b.pose(t) for t in range(3)] + poses_a[3:]  # another past, the same last three poses
+    def roll(d, poses):
+        d.reset()
+        return [d.step(q) for q in poses]
+
+    out_a, out_b = roll(dyn, poses_a), roll(dyn, poses_b)
+    np.testing.assert_allclose(out_a[5], out_b[5], atol=1e-5)
+    assert np.abs(out_a[2] - out_b[2]).max() > 1e-3  # (the earlier frames do differ)
+    own = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, trained["fine"].checkpoint, body=train.body,
+                                        projection="none")
+    assert np.abs(roll(own, poses_a)[5] - roll(own, poses_b)[5]).max() > 1e-4  # the recurrence remembers
+    with pytest.raises(ValueError, match="rollout"):
+        preset("toy", "fine", history="coarse", rollout_probability=0.5)

@@ -171,6 +171,11 @@ class FineConfig(_Stage1Base):
     # "previous" (D* is the change of flow, an acceleration added to the previous flow).
     anchor: str = "coarse"
     flow_base: str = "anchor"
+    # where the t-2 / t-1 states come from at inference (and in training): "own" (the paper: the
+    # model's previous outputs, a recurrence) or "coarse" (the coarse model's outputs for the two
+    # previous poses, a deviation: no recurrence, so nothing to drift and no exposure bias, but the
+    # hair's dynamic state is seen only through the last three poses)
+    history: str = "own"
     # training
     input_noise: float = 1.5  # RMS of noise added to the t-1 state, in units of the data's RMS change of flow per frame
     t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
@@ -185,7 +190,7 @@ class FineConfig(_Stage1Base):
     rollout_length: int = 1
 
     _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",
-                   "pose_features", "anchor", "flow_base")
+                   "pose_features", "anchor", "flow_base", "history")
 
     def validate(self) -> None:
         super().validate()
@@ -193,6 +198,12 @@ class FineConfig(_Stage1Base):
             raise ConfigError(f"anchor must be 'none', 'rigid' or 'coarse', got {self.anchor!r}")
         if self.flow_base not in ("zero", "previous", "anchor"):
             raise ConfigError(f"flow_base must be 'zero', 'previous' or 'anchor', got {self.flow_base!r}")
+        if self.history not in ("own", "coarse"):
+            raise ConfigError(f"history must be 'own' or 'coarse', got {self.history!r}")
+        if self.history == "coarse" and self.anchor != "coarse":
+            raise ConfigError("history='coarse' needs anchor='coarse' (both come from the coarse model)")
+        if self.history == "coarse" and self.rollout_probability > 0:
+            raise ConfigError("history='coarse' has no recurrence to roll out: set rollout_probability to 0")
         if self.anchor == "none" and self.flow_base == "anchor":
             raise ConfigError("flow_base='anchor' needs an anchor ('coarse' or 'rigid')")
         if self.attention_dim % self.attention_heads:
@@ -264,6 +275,11 @@ def check_same_architecture(saved: dict[str, Any], cfg) -> None:
     """Raise :class:`ConfigError` naming every architecture field where ``saved`` (a checkpoint's
     config dict) differs from ``cfg``."""
     want = cfg.arch_dict()
+    if saved.get("kind") == cfg.kind:  # fields added since the checkpoint was written take their defaults
+        try:
+            saved = {**saved, **type(cfg).from_dict(saved).arch_dict()}
+        except (ConfigError, TypeError):
+            pass
     diffs = [f"{k}: checkpoint {saved.get(k)!r} vs requested {want[k]!r}" for k in want if saved.get(k) != want[k]]
     if diffs:
         raise ConfigError("checkpoint was made with a different model configuration:\n  " + "\n  ".join(diffs))

@@ -80,7 +80,7 @@ def _config(kind: str, a):
             over["use_attention"] = False
         if a.anchor is not None:
             over["anchor"] = a.anchor
-        for k in ("rollout_probability", "rollout_length", "input_noise", "flow_base"):
+        for k in ("rollout_probability", "rollout_length", "input_noise", "flow_base", "history"):
             if getattr(a, k, None) is not None:
                 over[k] = getattr(a, k)
     return preset(a.preset, kind, **over)
@@ -191,6 +191,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--coarse", metavar="CKPT", help="coarse checkpoint (needed with --anchor coarse)")
     f.add_argument("--flow-base", choices=["zero", "previous", "anchor"], default=None,
                    help="what D* predicts on top of (default: the preset's, 'anchor'; 'previous' = an acceleration)")
+    f.add_argument("--history", choices=["own", "coarse"], default=None,
+                   help="previous states: the model's own outputs (default, the paper's recurrence) or the coarse "
+                        "model's outputs at the previous poses (no recurrence)")
     f.add_argument("--rollout-probability", type=float, default=None, metavar="P",
                    help="share of samples whose previous states are the model's own recurrent outputs (default 0)")
     f.add_argument("--rollout-length", type=int, default=None, metavar="L",

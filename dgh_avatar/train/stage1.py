@@ -25,7 +25,8 @@ Convention:
     one step from ground truth (``rollout_length = 1``) or persistent chains (:class:`RolloutChains`,
     ``rollout_length > 1``) that run the model recurrently as inference does, advanced one frame per
     use (the "pushforward" idea of Brandstetter et al. 2022, with the chains' states a few optimiser
-    steps old).
+    steps old). With ``history="coarse"`` the previous states are the coarse model's outputs at the
+    previous poses, exactly what inference feeds (no noise is added: nothing drifts).
 
     Runs are resumable: a checkpoint (see :mod:`dgh_avatar.train.checkpoint`) is written every
     ``save_every`` steps, at the end and on Ctrl-C or SIGTERM, with the optimiser and the per-rank RNG state,
@@ -443,6 +444,11 @@ def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.rando
         t1_case = t == 1 or rng.random() < cfg.t1_probability
         if t1_case:
             t = 1 if len(s) > 1 else t
+        if cfg.history == "coarse":  # the states inference will see: the coarse model at the previous poses
+            p1n = _coarse_all(coarse, vm, data, i, t - 1)
+            p2 = p1n if t1_case else _coarse_all(coarse, vm, data, i, t - 2)
+            _append_fine_sample(out, data, vm, cfg, rng, coarse, i, t, p1n, p2, p1n - p2, t1_case, n)
+            continue
         p1 = s.positions[t - 1].reshape(-1, 3).astype(np.float64)
         if (not t1_case and t >= 3 and model is not None and chains is None and cfg.rollout_probability > 0
                 and rng.random() < cfg.rollout_probability):
@@ -463,6 +469,14 @@ def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.rando
     batch = {k: torch.from_numpy(np.stack(v)).float() for k, v in out.items()}
     batch["rollout_share"] = torch.tensor(rolled / B)
     return batch
+
+
+def _coarse_all(coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: int) -> np.ndarray:
+    """The coarse model's positions of all points of sequence ``i`` at frame ``t`` -> [N, 3] float32."""
+    if coarse is None:
+        raise ValueError("a fine model with history='coarse' is trained with a coarse model (coarse_checkpoint)")
+    pose = data.sequences[i].pose(t)
+    return coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(pose), pose).astype(np.float32)
 
 
 def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator, coarse,
