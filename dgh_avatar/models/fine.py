@@ -30,6 +30,14 @@ Convention:
       ``P^t = P^{t-1} + flow`` supervised by the flow MSE. On toy-scale runs (about 10 training
       sequences, 1000 steps) only ``"anchor"`` kept 60-frame rollouts near the coarse model;
       ``"zero"`` and ``"previous"`` integrate their per-frame errors and drift (see the issue note).
+    * ``history`` (a third, opt-in deviation): ``"own"`` (default, the paper) feeds the model's own
+      previous outputs back; ``"coarse"`` feeds the coarse model's outputs at the two previous poses
+      instead, a non-recurrent model that cannot drift but sees the dynamics only through three poses.
+
+    The recurrence's own drift is handled in training, not here: see the self-rollout chains of
+    :mod:`dgh_avatar.train.stage1`. (A pilot on the straight groom: warm-started from the anchor
+    model with ``flow_base="previous"``, the chains diverged to ~17 cm RMS within 75 steps; the
+    anchor model trained on the chains improved.)
 """
 from __future__ import annotations
 
