@@ -39,6 +39,7 @@ from ..io_utils import atomic_write, make_shareable
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
 from .checkpoint import sigterm_as_interrupt
+from .loop import optimizer_step
 
 FORMAT = "dgh-appearance"
 VERSION = 1
@@ -367,13 +368,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
                     lp = lpips(img, gt, differentiable=True)
                     loss = loss + cfg.lambda_lpips * lp
                     m["lpips"] = float(lp.detach())
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"non-finite loss at step {step}: {m}")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
+                optimizer_step(opt, model, loss, cfg.grad_clip, step, m)
                 step += 1
                 mse = float((img.detach() - gt).pow(2).mean())
                 m.update(loss=float(loss.detach()), psnr_box=10 * math.log10(1 / max(mse, 1e-12)), step_s=time.perf_counter() - t0)

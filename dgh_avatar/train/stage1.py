@@ -59,6 +59,7 @@ from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_dist
 from ..volume import Grid, sample_features
 from .checkpoint import (CheckpointError, build_model, check_compatible, load_checkpoint, restore_rng, rng_state,
                          save_checkpoint, sigterm_as_interrupt)
+from .loop import optimizer_step
 
 Kind = Literal["coarse", "fine"]
 
@@ -794,13 +795,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                     t_data = time.perf_counter() - t0
                     loss, m = fine_loss(net, batch)
                     m["rollout_share"] = share
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"non-finite loss at step {step}: {m}")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
+                optimizer_step(opt, model, loss, cfg.grad_clip, step, m)
                 step += 1
                 m["data_s"] = t_data
                 m["step_s"] = time.perf_counter() - t0
