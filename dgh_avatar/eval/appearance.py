@@ -111,7 +111,7 @@ def to_markdown(report: dict, command: str | None = None) -> str:
              "LPIPS: " + ("computed (AlexNet)." if report["lpips_available"] else
                           "unavailable (no AlexNet / LPIPS weights in the torch hub cache); models trained with L1 + SSIM only.") + "\n"]
 
-    def table(title, names):
+    def table(title, names, m):
         out = [f"## {title}\n", "| method | PSNR (dB) | SSIM | LPIPS | PSNR in hair mask (dB) |", "|---|---|---|---|---|"]
         for n in names:
             if n in m:
@@ -119,8 +119,13 @@ def to_markdown(report: dict, command: str | None = None) -> str:
                 out.append(f"| {LABELS.get(n, n)} (`{n}`) | {_fmt(r['psnr'])} | {_fmt(r['ssim'], 4)} | {_fmt(r['lpips'], 4)} | {_fmt(r['psnr_mask'])} |")
         return out + [""]
 
-    lines += table("Table 1: ours vs baselines", TABLE1)
-    lines += table("Table 3: ablations (tangent input, curvature blending)", TABLE3)
+    grooms = report["grooms"]
+    where = f" (average over the grooms {', '.join(grooms)})" if len(grooms) > 1 else ""
+    lines += table("Table 1: ours vs baselines" + where, TABLE1, m)
+    lines += table("Table 3: ablations (tangent input, curvature blending)" + where, TABLE3, m)
+    if len(grooms) > 1:  # and each groom on its own
+        for groom, g in grooms.items():
+            lines += table(f"Groom `{groom}`: Tables 1 and 3", TABLE1 + tuple(n for n in TABLE3 if n not in TABLE1), g["methods"])
     if report.get("differences"):
         lines.append("Differences: " + ", ".join(f"{k} = {v:+.2f} dB" for k, v in report["differences"].items()) + "\n")
     for groom, g in report["grooms"].items():
