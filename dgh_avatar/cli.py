@@ -216,7 +216,7 @@ def cmd_demo(a) -> int:
                          "fine": str(shipped[a.style].fine) if hair.dynamics.fine is not None else None,
                          "appearance": str(shipped[a.style].appearance) if hair.appearance is not None else None}
                         if learned else None),
-        "stage1": ("coarse + fine" if hair.dynamics.fine is not None else "coarse only (--fine adds the fine stage)")
+        "stage1": ("coarse + fine" if hair.dynamics.fine is not None else "coarse only (--no-fine)")
                   if learned else None,
         "projection": hair.dynamics.projection if learned else None,
         "groom": {"style": a.style, "rendered_strands": hair.num_strands if learned else hair.groom.num_strands,
@@ -319,8 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--body-gaussians", type=int, default=20000)
     d.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
                    help="hair model: learned (shipped checkpoints), rigid, auto = learned when shipped")
-    d.add_argument("--fine", dest="use_fine", action="store_true",
-                   help="also run the shipped fine stage (off by default: it drifts over long rollouts, see README)")
+    d.add_argument("--fine", dest="use_fine", action=argparse.BooleanOptionalAction, default=True,
+                   help="run the shipped fine stage after the coarse one (default; --no-fine: coarse only, about "
+                        "half the time per frame)")
     d.set_defaults(func=cmd_demo)
 
     g = sub.add_parser("groom", help="procedural grooms; convert and inspect strand files")
@@ -373,8 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--style", default="straight", help="toy groom / shipped checkpoints (straight, ponytail)")
     an.add_argument("--coarse", default=None, metavar="CKPT", help="your Stage I coarse checkpoint (dgh train coarse)")
     an.add_argument("--fine", default=None, metavar="CKPT", help="your Stage I fine checkpoint")
-    an.add_argument("--use-fine", dest="use_fine", action="store_true",
-                    help="also run the shipped fine stage (off by default: it drifts over long rollouts, see README)")
+    an.add_argument("--use-fine", dest="use_fine", action=argparse.BooleanOptionalAction, default=True,
+                    help="with the shipped checkpoints: run the fine stage too (default; --no-use-fine: coarse only)")
     an.add_argument("--appearance", default=None, metavar="CKPT", help="your Stage II checkpoint")
     an.add_argument("--projection", default="output", choices=("none", "output", "state"),
                     help="after the network: push hair out of the body and restore segment lengths "

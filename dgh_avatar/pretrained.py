@@ -62,7 +62,7 @@ def checkpoint_paths(style: str = "straight") -> PretrainedPaths:
 
 
 def load_hair_layer(style: str = "straight", model: Model = "auto", render_strands: int | None = None,
-                    appearance: bool = True, body=None, projection: str = "output", fine: bool = False,
+                    appearance: bool = True, body=None, projection: str = "output", fine: bool = True,
                     seed: int = 0, device: str = "cpu"):
     """A hair layer for a toy groom style.
 
@@ -76,12 +76,10 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     the recurrence keeps using, is unchanged. In results/deformation.md it takes the share of hair
     points inside the body from 10.5% / 17.5% (coarse, straight / ponytail) to 0.28% / 0.08%.
 
-    ``fine``: also run the shipped fine stage (off by default). The shipped fine models are good
-    one step ahead from true states (teacher forcing: L2 0.0085 of the groom diagonal where the
-    coarse model has 0.026) but drift when fed their own outputs (exposure bias): in
-    results/deformation.md (straight groom) the coarse model alone is at 0.66x the rigid baseline's
-    L2 and coarse + fine at 1.44x. Until a fine model trained on its own rollouts ships, the coarse
-    model is the better hair.
+    ``fine``: run the shipped fine stage after the coarse one (default; ``False``: coarse only, about
+    half the time per frame). The shipped fine models were trained on their own recurrent rollouts
+    (self-rollout chains, scripts/ship_stage1.sh phase 2); before that they drifted when fed their
+    own outputs. The measured figures of both choices are in results/deformation.md and the README.
     """
     from .groom import Groom
     from .layer import HairLayer, RigidHairLayer
@@ -125,7 +123,7 @@ def _render_groom(guides: np.ndarray, n: int | None, seed: int) -> np.ndarray | 
 
 def load_demo_avatar(style: str = "straight", strands: int | None = 1000, model: Model = "auto",
                      body_gaussians: int = 20000, appearance: bool = True, projection: str = "output",
-                     fine: bool = False, seed: int = 0):
+                     fine: bool = True, seed: int = 0):
     """The toy avatar (body Gaussians that turn their head) with a hair layer: what ``dgh demo`` and
     ``dgh view --live`` show. ``strands`` is the rendered strand count (None: all guides)."""
     from .layer import LayeredAvatar

@@ -151,8 +151,8 @@ def test_pretrained_lookup_and_fallbacks(monkeypatch, ckpts, data):
     assert list(found) == ["tiny"] and found["tiny"].fine is not None and found["tiny"].appearance is None
     layer = pretrained.load_hair_layer("tiny", model="learned", body=data.body)
     assert isinstance(layer, HairLayer) and layer.num_strands == data.canonical.shape[0]
-    assert layer.dynamics.fine is None and layer.dynamics.projection == "output"  # the shipped defaults
-    assert pretrained.load_hair_layer("tiny", model="learned", body=data.body, fine=True).dynamics.fine is not None
+    assert layer.dynamics.fine is not None and layer.dynamics.projection == "output"  # the shipped defaults
+    assert pretrained.load_hair_layer("tiny", model="learned", body=data.body, fine=False).dynamics.fine is None
     fewer = pretrained.load_hair_layer("tiny", model="learned", render_strands=20, body=data.body)
     assert fewer.num_strands == 20 and fewer.dynamics.num_strands == data.canonical.shape[0]
     rigid = pretrained.load_hair_layer("tiny", model="rigid")
