@@ -7,8 +7,8 @@ Convention:
     ``no_sdf`` (models trained without the SDF loss), ``xpbd`` (the simulator's own output, i.e. the
     ground truth: the upper bound, zero error by construction; its penetration is the data's), and
     ``full_projected`` (``full`` with the optional collision / length projection on the output, so
-    that its effect is reported separately), ``coarse_projected`` (the coarse model with the same
-    projection: what the SDK's shipped hair layer runs by default). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
+    that its effect is reported separately: what the SDK's shipped hair layer runs by default),
+    ``coarse_projected`` (the coarse model with the same projection). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
     Chamfer and flow in units of the groom's bounding-box diagonal; Chamfer not squared;
     penetration = share of points with body SDF < 0 under the exact body SDF of the data).
 
@@ -33,8 +33,8 @@ from ..models.volumes import body_sdf
 METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected")
 LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours w/o motion (coarse only)", "full": "Ours full",
           "no_attention": "Ours w/o atten.", "no_sdf": "Ours w/o SDF", "xpbd": "XPBD (ground truth)",
-          "full_projected": "Ours full + projection",
-          "coarse_projected": "Ours coarse + projection (the SDK default)"}
+          "full_projected": "Ours full + projection (the SDK default)",
+          "coarse_projected": "Ours coarse + projection"}
 
 
 @dataclass
