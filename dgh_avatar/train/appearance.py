@@ -38,8 +38,7 @@ import torch
 from ..io_utils import atomic_write, make_shareable
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
-from .checkpoint import sigterm_as_interrupt
-from .loop import optimizer_step
+from .loop import optimizer_step, saved_on_interrupt
 
 FORMAT = "dgh-appearance"
 VERSION = 1
@@ -342,56 +341,50 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
     last: dict = dict(ck["metrics"]) if ck is not None and ck.get("metrics") else {}
     step = step0
     t_loop = time.perf_counter()
-    try:
-        with sigterm_as_interrupt():  # kill / scheduler stop: save, then stop
-            while step < end:
-                t0 = time.perf_counter()
-                if cfg.neural:
-                    i = int(rng.integers(len(ds)))
-                    frame, view = i // ds.num_views, i % ds.num_views
-                else:
-                    frame, view = 0, int(rng.integers(ds.num_views))
-                s = ds.sample(frame, view)
-                gt = torch.from_numpy(s.image)
-                lr = lr0 * cfg.lr_final_ratio ** (step / max(cfg.steps, 1))
-                for g in opt.param_groups:
-                    g["lr"] = lr
-                o = model(s.points, s.camera.position, volume=vols.get(("train", frame), s.points))
-                r = render_output(o, s.camera, background)
-                y0, y1, x0, x1 = loss_window(s.mask, r.alpha.detach())
-                img, gt = r.rgb[y0:y1, x0:x1], gt[y0:y1, x0:x1]
-                l1 = (img - gt).abs().mean()
-                ls = ssim_loss(img, gt)
-                loss = cfg.lambda_l1 * l1 + cfg.lambda_ssim * ls
-                m = {"l1": float(l1.detach()), "ssim": 1.0 - float(ls.detach())}
-                if use_lpips:
-                    lp = lpips(img, gt, differentiable=True)
-                    loss = loss + cfg.lambda_lpips * lp
-                    m["lpips"] = float(lp.detach())
-                optimizer_step(opt, model, loss, cfg.grad_clip, step, m)
-                step += 1
-                mse = float((img.detach() - gt).pow(2).mean())
-                m.update(loss=float(loss.detach()), psnr_box=10 * math.log10(1 / max(mse, 1e-12)), step_s=time.perf_counter() - t0)
-                for k, v in m.items():
-                    acc.setdefault(k, []).append(v)
-                if step % cfg.log_every == 0 or step == cfg.steps:
-                    last = {k: float(np.mean(v)) for k, v in acc.items()}
-                    acc = {}
-                    with open(log_path, "a") as f:
-                        f.write(json.dumps({"step": step, **last, "lr": lr, "time": time.time()}) + "\n")
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{last['loss']:.4g}", psnr_box=f"{last['psnr_box']:.2f}", s_step=f"{last['step_s']:.2f}")
+    with saved_on_interrupt(lambda: save(step, last), bar):  # Ctrl-C / kill: save, then stop
+        while step < end:
+            t0 = time.perf_counter()
+            if cfg.neural:
+                i = int(rng.integers(len(ds)))
+                frame, view = i // ds.num_views, i % ds.num_views
+            else:
+                frame, view = 0, int(rng.integers(ds.num_views))
+            s = ds.sample(frame, view)
+            gt = torch.from_numpy(s.image)
+            lr = lr0 * cfg.lr_final_ratio ** (step / max(cfg.steps, 1))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            o = model(s.points, s.camera.position, volume=vols.get(("train", frame), s.points))
+            r = render_output(o, s.camera, background)
+            y0, y1, x0, x1 = loss_window(s.mask, r.alpha.detach())
+            img, gt = r.rgb[y0:y1, x0:x1], gt[y0:y1, x0:x1]
+            l1 = (img - gt).abs().mean()
+            ls = ssim_loss(img, gt)
+            loss = cfg.lambda_l1 * l1 + cfg.lambda_ssim * ls
+            m = {"l1": float(l1.detach()), "ssim": 1.0 - float(ls.detach())}
+            if use_lpips:
+                lp = lpips(img, gt, differentiable=True)
+                loss = loss + cfg.lambda_lpips * lp
+                m["lpips"] = float(lp.detach())
+            optimizer_step(opt, model, loss, cfg.grad_clip, step, m)
+            step += 1
+            mse = float((img.detach() - gt).pow(2).mean())
+            m.update(loss=float(loss.detach()), psnr_box=10 * math.log10(1 / max(mse, 1e-12)), step_s=time.perf_counter() - t0)
+            for k, v in m.items():
+                acc.setdefault(k, []).append(v)
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                last = {k: float(np.mean(v)) for k, v in acc.items()}
+                acc = {}
+                with open(log_path, "a") as f:
+                    f.write(json.dumps({"step": step, **last, "lr": lr, "time": time.time()}) + "\n")
                 if bar is not None:
-                    bar.update(1)
-                if step % cfg.sample_every == 0 or step == cfg.steps:
-                    sample_png(step)
-                if step % cfg.save_every == 0 and step < end:
-                    save(step, last)
-    except KeyboardInterrupt:
-        save(step, last)
-        if bar is not None:
-            bar.close()
-        raise
+                    bar.set_postfix(loss=f"{last['loss']:.4g}", psnr_box=f"{last['psnr_box']:.2f}", s_step=f"{last['step_s']:.2f}")
+            if bar is not None:
+                bar.update(1)
+            if step % cfg.sample_every == 0 or step == cfg.steps:
+                sample_png(step)
+            if step % cfg.save_every == 0 and step < end:
+                save(step, last)
     if bar is not None:
         bar.close()
     loop_s = time.perf_counter() - t_loop

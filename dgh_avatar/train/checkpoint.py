@@ -19,10 +19,7 @@ Convention:
 """
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -131,22 +128,3 @@ def export_for_inference(src: str | os.PathLike, dst: str | os.PathLike, keep_ca
     return save_checkpoint(dst, kind=ck["kind"], config=ck["config"], model=model, optimizer=None, step=ck["step"],
                            rng=None, meta=meta, metrics=ck.get("metrics") or {})
 
-
-@contextlib.contextmanager
-def sigterm_as_interrupt():
-    """Within the block, SIGTERM raises KeyboardInterrupt, so that the training loops' Ctrl-C path
-    (save a checkpoint, then stop) also serves ``kill`` and job schedulers; background jobs started
-    from a script ignore SIGINT, so SIGTERM is their way to stop a run without losing steps.
-    Outside the main thread it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)

@@ -1,6 +1,11 @@
 """Pieces shared by the training loops (Stage I and Stage II)."""
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
+from typing import Callable
+
 import torch
 
 
@@ -15,3 +20,37 @@ def optimizer_step(opt: torch.optim.Optimizer, model: torch.nn.Module, loss: tor
     if grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     opt.step()
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM raises KeyboardInterrupt, so that the training loops' Ctrl-C path
+    (save a checkpoint, then stop) also serves ``kill`` and job schedulers; background jobs started
+    from a script ignore SIGINT, so SIGTERM is their way to stop a run without losing steps.
+    Outside the main thread it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+@contextlib.contextmanager
+def saved_on_interrupt(save: Callable[[], None], bar=None):
+    """The training loop's body: on Ctrl-C or SIGTERM call ``save()`` (a checkpoint of the current
+    step), close the progress ``bar`` and stop with KeyboardInterrupt, so that no step is lost."""
+    try:
+        with sigterm_as_interrupt():
+            yield
+    except KeyboardInterrupt:
+        save()
+        if bar is not None:
+            bar.close()
+        raise

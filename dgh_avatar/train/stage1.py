@@ -58,8 +58,8 @@ from ..models.mlp import count_parameters, pose_vector
 from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_distance_volume, head_grid
 from ..volume import Grid, sample_features
 from .checkpoint import (CheckpointError, build_model, check_compatible, load_checkpoint, restore_rng, rng_state,
-                         save_checkpoint, sigterm_as_interrupt)
-from .loop import optimizer_step
+                         save_checkpoint)
+from .loop import optimizer_step, saved_on_interrupt
 
 Kind = Literal["coarse", "fine"]
 
@@ -716,7 +716,6 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale, output_scale)
         if init_from is not None:
             _init_weights(model, init_from, kind, cfg, data)
-            meta_init = {"path": str(init_from)}
         step0 = 0
     model.train()
     vm = VolumeMaker(grid, data.body, cfg.volume.truncation_voxels)
@@ -753,7 +752,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     if coarse_meta is not None:
         meta["coarse_checkpoint"] = coarse_meta
     if ck is None and init_from is not None:
-        meta["initialised_from"] = meta_init
+        meta["initialised_from"] = {"path": str(init_from)}
     meta["world_size"] = world
     meta["torch"] = str(torch.__version__)
 
@@ -781,45 +780,39 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     step = step0
     t_loop = time.perf_counter()
     noise_scale = float(scales.get("acceleration_scale") or scales["flow_scale"])
-    try:
-        with sigterm_as_interrupt():  # kill / scheduler stop: save, then stop
-            while step < end:
-                t0 = time.perf_counter()
-                if kind == "coarse":
-                    batch = coarse_batch(data, vm, cfg, rng)
-                    t_data = time.perf_counter() - t0
-                    loss, m = coarse_loss(net, batch, cfg, grid)
-                else:
-                    batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse, model, chains)
-                    share = float(batch.pop("rollout_share"))
-                    t_data = time.perf_counter() - t0
-                    loss, m = fine_loss(net, batch)
-                    m["rollout_share"] = share
-                optimizer_step(opt, model, loss, cfg.grad_clip, step, m)
-                step += 1
-                m["data_s"] = t_data
-                m["step_s"] = time.perf_counter() - t0
-                for k, v in m.items():
-                    acc.setdefault(k, []).append(v)
-                # rows at multiples of log_every and at the very end, so that a resumed run writes the
-                # same rows as an uninterrupted one
-                if step % cfg.log_every == 0 or step == cfg.steps:
-                    last = {k: float(np.mean(v)) for k, v in acc.items()}
-                    acc = {}
-                    if rank == 0:
-                        with open(log_path, "a") as f:
-                            f.write(json.dumps({"step": step, **last, "lr": cfg.lr, "time": time.time()}) + "\n")
-                        if bar is not None:
-                            bar.set_postfix(loss=f"{last['loss']:.3g}", s_step=f"{last['step_s']:.2f}")
-                if bar is not None:
-                    bar.update(1)
-                if step % cfg.save_every == 0 and step < end:
-                    save(step, last)
-    except KeyboardInterrupt:
-        save(step, last)
-        if bar is not None:
-            bar.close()
-        raise
+    with saved_on_interrupt(lambda: save(step, last), bar):  # Ctrl-C / kill: save, then stop
+        while step < end:
+            t0 = time.perf_counter()
+            if kind == "coarse":
+                batch = coarse_batch(data, vm, cfg, rng)
+                t_data = time.perf_counter() - t0
+                loss, m = coarse_loss(net, batch, cfg, grid)
+            else:
+                batch = fine_batch(data, vm, cfg, rng, noise_scale, coarse, model, chains)
+                share = float(batch.pop("rollout_share"))
+                t_data = time.perf_counter() - t0
+                loss, m = fine_loss(net, batch)
+                m["rollout_share"] = share
+            optimizer_step(opt, model, loss, cfg.grad_clip, step, m)
+            step += 1
+            m["data_s"] = t_data
+            m["step_s"] = time.perf_counter() - t0
+            for k, v in m.items():
+                acc.setdefault(k, []).append(v)
+            # rows at multiples of log_every and at the very end, so that a resumed run writes the
+            # same rows as an uninterrupted one
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                last = {k: float(np.mean(v)) for k, v in acc.items()}
+                acc = {}
+                if rank == 0:
+                    with open(log_path, "a") as f:
+                        f.write(json.dumps({"step": step, **last, "lr": cfg.lr, "time": time.time()}) + "\n")
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{last['loss']:.3g}", s_step=f"{last['step_s']:.2f}")
+            if bar is not None:
+                bar.update(1)
+            if step % cfg.save_every == 0 and step < end:
+                save(step, last)
     if bar is not None:
         bar.close()
     loop_s = time.perf_counter() - t_loop
