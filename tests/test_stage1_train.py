@@ -136,6 +136,9 @@ def test_resume_continues_the_same_run(tmp_path, data):
     # a finished run is a no-op
     c = train_stage1("coarse", data, cfg, tmp_path / "b.pt", progress=False, seed=5)
     assert c.steps == 12 and c.start_step == 12
+    # its step time still comes from the run's log, not from this call's zero steps
+    assert c.log_seconds_per_step > 0
+    assert c.log_seconds_per_step == pytest.approx(np.mean([r["step_s"] for r in lb]))
 
 
 def test_checkpoint_errors(tmp_path, trained, data):

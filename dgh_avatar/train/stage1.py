@@ -600,6 +600,9 @@ class TrainResult:
     plot: str | None
     world_size: int = 1
     replica_max_difference: float = 0.0
+    # mean step time over the whole run's metrics log, resumed parts included (``seconds_per_step``
+    # is this call's only: 0 when a finished run is called again)
+    log_seconds_per_step: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -824,9 +827,13 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         except Exception as e:  # a plot must never lose a training run
             print(f"warning: loss plot failed: {e}")
     done = step - step0
+    log_step_s = None
+    if rank == 0 and log_path.exists():
+        times = [r["step_s"] for r in map(json.loads, filter(str.strip, log_path.read_text().splitlines())) if "step_s" in r]
+        log_step_s = float(np.mean(times)) if times else None
     return TrainResult(kind, str(out), step, step0, time.perf_counter() - t_start, loop_s / max(done, 1),
                        count_parameters(model), last, str(log_path), str(png_path) if png_path.exists() else None,
-                       world, diff)
+                       world, diff, log_step_s)
 
 
 def _init_weights(model, path, kind: str, cfg, data: Stage1Data) -> None:
