@@ -11,8 +11,11 @@ Convention:
 
     ``view_origin`` is the camera centre the colour is predicted for (D is view dependent);
     ``None`` uses the front camera of the training rig: ``meta["default_view_origin"]``, the hair
-    centre plus the rig's camera distance along +z (in front of the avatar's face). ``pose`` is
-    accepted for the SDK's signature and not used: the hair volume carries the motion.
+    centre plus the rig's camera distance along +z (in front of the avatar's face). The hair
+    volume carries the motion; ``pose`` (the frame's :class:`~dgh_avatar.motion.HeadPose`) is
+    needed only by models with a canonical-root input (``cfg.pe_root > 0``, the shipped ``cpu``
+    ones): they take ``roots [S, 3]``, each strand's root at the identity head pose, and derive
+    them from ``pose`` when not given (roots are pinned to the scalp).
 """
 from __future__ import annotations
 
@@ -52,9 +55,14 @@ class HairAppearance:
         o = self.meta.get("default_view_origin")
         return np.asarray(o if o is not None else [0.0, 1.6, 2.0], np.float32)
 
-    def gaussians(self, strands, view_origin=None, pose=None) -> GaussianCloud:
+    @property
+    def needs_roots(self) -> bool:
+        """Whether the model takes canonical strand roots (then pass ``pose`` or ``roots``)."""
+        return bool(getattr(self.cfg, "uses_roots", False))
+
+    def gaussians(self, strands, view_origin=None, pose=None, roots=None) -> GaussianCloud:
         """Hair Gaussians of one frame (see the module docstring)."""
-        from .models.appearance import _check_points
+        from .models.appearance import _check_points, canonical_roots
 
         p = strands.detach().cpu().float() if isinstance(strands, torch.Tensor) else torch.as_tensor(np.asarray(strands, np.float32))
         p = _check_points(p)
@@ -62,6 +70,12 @@ class HairAppearance:
             raise ValueError(f"strands have {p.shape[1]} vertices but the appearance checkpoint was trained with "
                              f"{self.num_vertices} (resample the groom to {self.num_vertices} vertices)")
         origin = self.default_view_origin() if view_origin is None else view_origin
+        if self.needs_roots and roots is None:
+            if pose is None:
+                raise ValueError("this appearance model takes the canonical strand roots: pass pose= (the frame's "
+                                 "HeadPose) or roots= ([S, 3] roots at the identity pose)")
+            roots = canonical_roots(p, pose)
         with torch.no_grad():
-            out = self.model(p.to(self.device), torch.as_tensor(np.asarray(origin, np.float32)).to(self.device))
+            out = self.model(p.to(self.device), torch.as_tensor(np.asarray(origin, np.float32)).to(self.device),
+                             roots=roots)
         return out.to_cloud(p.shape[0], p.shape[1] - 1)

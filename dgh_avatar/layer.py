@@ -157,7 +157,8 @@ class HairLayer:
         tm["interpolate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         if self.appearance is not None:
-            cloud = self.appearance.gaussians(pts, view_origin=self.view_origin, pose=pose)
+            cloud = self.appearance.gaussians(pts, view_origin=self.view_origin, pose=pose,
+                                              roots=self.canonical[:, 0])  # strand identity for D (pe_root models)
         else:
             cloud = strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw)
         tm["appearance"] = time.perf_counter() - t0

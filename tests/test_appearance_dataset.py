@@ -184,3 +184,10 @@ def test_cli_from_a_geometry_dataset(tmp_path):
     assert d.manifest["info"]["geometry_dataset"] == str(tmp_path / "geo")
     te = AppearanceDataset(tmp_path / "app", "test")
     assert te.motion() is not None and len(te.motion()) == 2
+    # canonical strand roots (the appearance model's strand identity): posed roots moved back by the
+    # frame's head pose are the groom's rest roots, in both splits
+    rest = geometry.GeometryDataset(tmp_path / "geo").groom().points[:, 0]
+    moved = max(np.abs(s.points[:, :, 0] - rest).max() for s in (d, te))
+    assert moved > 1e-3  # the roots do move with the head
+    np.testing.assert_allclose(d.roots, rest, atol=1e-5)
+    np.testing.assert_allclose(te.roots, rest, atol=1e-5)

@@ -216,3 +216,47 @@ def test_loss_window_covers_hair_and_rendered_gaussians():
     alpha[35, 40] = 0.5  # a stray Gaussian outside the hair is still inside the loss box
     assert loss_window(mask, alpha, margin=8) == (12, 44, 2, 49)
     assert loss_window(np.zeros((64, 64)), torch.zeros(64, 64)) == (0, 64, 0, 64)
+
+
+def test_canonical_root_input_identifies_strands():
+    from dgh_avatar.models.appearance import check_same_architecture
+
+    base, pts = toy_model()
+    model, _ = toy_model(pe_root=3)
+    assert model.cfg.input_dim() == base.cfg.input_dim() + 3 * (1 + 2 * 3) and model.cfg.uses_roots
+    assert not appearance_preset("toy", "gs3d", pe_root=3).uses_roots  # baselines have no D
+    o = torch.tensor([0.0, 1.6, 1.0])
+    with pytest.raises(ValueError, match="canonical strand roots"):
+        model(pts, o)
+    with pytest.raises(ValueError, match=r"roots must be \[6, 3\]"):
+        model(pts, o, roots=torch.zeros(5, 3))
+    roots = pts[:, 0].clone()
+    a = model(pts, o, roots=roots)
+    moved = roots.clone()
+    moved[2] += torch.tensor([0.01, 0.0, -0.01])
+    b = model(pts, o, roots=moved)
+    M = pts.shape[1] - 1
+    diff = (a.sh - b.sh).abs().amax(dim=(1, 2)).reshape(6, M)
+    # only strand 2's Gaussians change (blending mixes within a strand, never across strands)
+    assert diff[2].min() > 1e-6 and torch.cat([diff[:2], diff[3:]]).max() == 0
+    # models without the input ignore roots
+    assert torch.equal(base(pts, o).sh, base(pts, o, roots=moved).sh)
+    with pytest.raises(AppearanceConfigError, match="pe_root"):
+        appearance_preset("toy", pe_root=-1)
+    # a checkpoint config written before the field existed reads as pe_root = 0
+    old = {k: v for k, v in base.cfg.to_dict().items() if k != "pe_root"}
+    check_same_architecture(old, base.cfg)
+    with pytest.raises(AppearanceConfigError, match="pe_root"):
+        check_same_architecture(old, model.cfg)
+
+
+def test_canonical_roots_undo_the_head_pose():
+    from dgh_avatar.models.appearance import canonical_roots
+    from dgh_avatar.motion import HeadPose
+
+    pts = strands().numpy()
+    pose = HeadPose.from_euler(yaw=35.0, pitch=-12.0, roll=8.0, translation=(0.02, -0.01, 0.03))
+    posed = pose.apply(pts)
+    assert np.abs(posed[:, 0] - pts[:, 0]).max() > 0.01
+    np.testing.assert_allclose(canonical_roots(posed, pose), pts[:, 0], atol=1e-6)
+    np.testing.assert_allclose(canonical_roots(torch.from_numpy(posed)), posed[:, 0], atol=0)

@@ -143,3 +143,24 @@ def test_eval_writes_tables_json_and_strip_via_cli(data, tmp_path):
 
     strip = np.asarray(Image.open(tmp_path / "res" / "appearance_strip.png"))
     assert strip.shape[0] == (14 + 2) + (32 + 2) and strip.shape[1] == 4 * 32 + 3 * 2
+
+
+def test_root_input_model_trains_and_takes_roots_from_the_pose(data, tmp_path):
+    from dgh_avatar.motion import HeadPose
+
+    out = tmp_path / "r.pt"
+    res = train_appearance(data, cfg_for(steps=6, pe_root=3), out, progress=False, message=None)
+    assert res.steps == 6
+    app = HairAppearance.from_checkpoint(out)
+    assert app.needs_roots and app.cfg.pe_root == 3
+    ds = AppearanceDataset(data, "test")
+    s = ds[1]
+    np.testing.assert_allclose(ds.roots, swinging_strands(1)[0][:, 0], atol=0)  # no poses: frame 0's roots
+    with pytest.raises(ValueError, match="pass pose="):
+        app.gaussians(s.points, view_origin=s.camera.position)
+    model, _ = build_from_checkpoint(load_appearance_checkpoint(out))
+    with torch.no_grad():
+        ref = model(s.points, s.camera.position, roots=ds.roots)
+    by_roots = app.gaussians(s.points, view_origin=s.camera.position, roots=ds.roots)
+    by_pose = app.gaussians(s.points, view_origin=s.camera.position, pose=HeadPose.identity())
+    assert torch.allclose(by_roots.sh, ref.sh, atol=1e-6) and torch.allclose(by_pose.sh, ref.sh, atol=1e-6)

@@ -442,6 +442,15 @@ class AppearanceDataset:
         else:
             self._cams = [Camera.from_dict(c) for c in cj["cameras"]]
         self.kinds = cj.get("kinds")
+        self.roots = self._canonical_roots()
+
+    def _canonical_roots(self) -> np.ndarray:
+        """Canonical strand roots [S, 3]: frame 0's roots moved back by its head pose (the roots are
+        pinned to the scalp), or frame 0's roots as they are when the sequence has no poses."""
+        from ..models.appearance import canonical_roots
+
+        m = self.motion()
+        return canonical_roots(self.points[0], None if m is None else m[0])
 
     def __len__(self) -> int:
         return self.num_frames * self.num_views

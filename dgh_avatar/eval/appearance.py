@@ -70,7 +70,7 @@ def evaluate_appearance(runs: dict, split: str = "test", max_images: int | None 
             for i in it:
                 s = ds[int(i)]
                 with torch.no_grad():
-                    o = model(s.points, s.camera.position, volume=vols.get(s.frame, s.points))
+                    o = model(s.points, s.camera.position, volume=vols.get(s.frame, s.points), roots=ds.roots)
                     img = render_output(o, s.camera, bg).rgb.clamp(0, 1).numpy()
                 region = hair_region(s.mask)
                 lp = lpips(img, s.image)

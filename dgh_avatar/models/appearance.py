@@ -18,6 +18,14 @@ Convention:
     D's input per Gaussian: ``[E_hair(V)(p), E(p_norm), E(t), E(d)]`` where ``p_norm`` is the
     mean in grid-normalised [-1, 1] coordinates, ``t`` the unit segment tangent and ``d`` the
     unit view direction from the camera centre to the mean (NeRF encodings, with the input).
+    With ``pe_root > 0`` (the ``cpu`` preset; not in the paper, 0 for ``paper`` and ``toy``)
+    ``E(r_norm)`` is appended: ``r`` is the **canonical root** of the Gaussian's strand (its
+    root in the head frame, i.e. at the identity head pose; roots are pinned to the scalp, so
+    this is the same in every frame), grid-normalised like ``p``. It tells D *which* strand a
+    Gaussian belongs to, so per-strand colour (which every real groom and the ground-truth
+    renderer have) can be learned as a smooth function on the scalp, while everything that
+    moves still comes from the volume feature, tangent and view inputs. The caller passes
+    ``roots [S, 3]``; :meth:`HairAppearance.gaussians` derives them from the head pose.
     Output (``(K + ... )``): 48 SH coefficients (16 per channel), the length scale factor (squashed
     into ``[min_length_factor, max_length_factor]``) and the opacity (a sigmoid); 50 numbers, the
     paper's last layer. The ``paper`` preset has the paper's widths [169, 256, 256, 256, 128, 50]
@@ -97,6 +105,7 @@ class AppearanceModelConfig:
     pe_pos: int = 4
     pe_tangent: int = 2
     pe_view: int = 2
+    pe_root: int = 0  # frequencies of E(canonical strand root); 0 = no root input (the paper)
     mlp_hidden: tuple[int, ...] = (32, 32)
     mlp_skips: tuple[int, ...] = ()
     leaky_slope: float = 0.2
@@ -119,7 +128,7 @@ class AppearanceModelConfig:
     sample_every: int = 50
 
     ARCH_FIELDS = ("method", "volume_resolution", "volume_padding", "truncation_voxels", "unet_base", "unet_levels",
-                   "unet_output_level", "feature_channels", "pe_pos", "pe_tangent", "pe_view", "mlp_hidden",
+                   "unet_output_level", "feature_channels", "pe_pos", "pe_tangent", "pe_view", "pe_root", "mlp_hidden",
                    "mlp_skips", "leaky_slope", "radius", "length_rule", "min_length_factor", "max_length_factor",
                    "init_opacity")
 
@@ -141,7 +150,13 @@ class AppearanceModelConfig:
 
     def input_dim(self) -> int:
         d = self.feature_channels + positional_encoding_dim(3, self.pe_pos) + positional_encoding_dim(3, self.pe_view)
+        d += positional_encoding_dim(3, self.pe_root) if self.uses_roots else 0
         return d + (positional_encoding_dim(3, self.pe_tangent) if self.use_tangent else 0)
+
+    @property
+    def uses_roots(self) -> bool:
+        """Whether D takes the canonical strand roots (``pe_root > 0``, neural methods only)."""
+        return self.neural and self.pe_root > 0
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -155,6 +170,8 @@ class AppearanceModelConfig:
             raise AppearanceConfigError(f"mlp_hidden needs a layer and mlp_skips {self.mlp_skips} must index 1..{len(self.mlp_hidden) - 1}")
         if not 0 < self.min_length_factor < 1 < self.max_length_factor:
             raise AppearanceConfigError("need 0 < min_length_factor < 1 < max_length_factor")
+        if self.pe_root < 0:
+            raise AppearanceConfigError("pe_root must be >= 0 (0: no canonical root input)")
         if not 0 < self.init_opacity < 1 or self.radius <= 0:
             raise AppearanceConfigError("init_opacity must be in (0, 1) and radius > 0")
         segment_scale(torch.ones(1), self.length_rule)  # raises for an unknown rule
@@ -217,6 +234,10 @@ def appearance_preset(name: str, method: str = "full", **overrides) -> Appearanc
 
 def check_same_architecture(saved: dict[str, Any], cfg: AppearanceModelConfig) -> None:
     want = cfg.arch_dict()
+    try:  # fields added since the checkpoint was written take their defaults (what it was built with)
+        saved = {**saved, **AppearanceModelConfig.from_dict(saved).arch_dict()}
+    except (AppearanceConfigError, TypeError):
+        pass
     diffs = [f"{k}: checkpoint {saved.get(k)!r} vs requested {want[k]!r}" for k in want if saved.get(k) != want[k]]
     if diffs:
         raise AppearanceConfigError("checkpoint was made with a different appearance configuration:\n  " + "\n  ".join(diffs))
@@ -315,6 +336,26 @@ def _geometry(points: Tensor, cfg: AppearanceModelConfig):
     return mid, tan, length, R, matrix_to_quat(R)
 
 
+def _check_roots(roots, S: int, device) -> Tensor:
+    if roots is None:
+        raise ValueError("this appearance model takes the canonical strand roots (pe_root > 0): pass roots=[S, 3] "
+                         "(each strand's root at the identity head pose; HairAppearance.gaussians derives them from the pose)")
+    r = torch.as_tensor(np.asarray(roots) if not isinstance(roots, Tensor) else roots, dtype=torch.float32).to(device)
+    if r.shape != (S, 3) or not torch.isfinite(r).all():
+        raise ValueError(f"roots must be [{S}, 3] finite canonical root positions (one per strand), got {list(r.shape)}")
+    return r
+
+
+def canonical_roots(points, pose=None) -> np.ndarray:
+    """Canonical (head-frame) roots ``[S, 3]`` of posed strands ``points [S, V, 3]``: the roots
+    moved back by the inverse of ``pose`` (a :class:`~dgh_avatar.motion.HeadPose`; ``None`` = the
+    identity). Exact for roots pinned to the scalp, which every frame of the simulator has."""
+    r = np.asarray(points.detach().cpu() if isinstance(points, Tensor) else points, np.float64)[:, 0]
+    if pose is None:
+        return r.astype(np.float32)
+    return ((r - pose.pivot - pose.translation) @ pose.rotation + pose.pivot).astype(np.float32)
+
+
 def _view_dirs(means: Tensor, origin: Tensor) -> Tensor:
     d = means - origin
     return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
@@ -372,7 +413,9 @@ class AppearanceModel(nn.Module):
         v = volume.to(self.grid_min.device).float().clamp(-t, t)[None, None] / t
         return self.encoder(v)
 
-    def forward(self, points, view_origin, volume: Tensor | None = None, feature_grid: Tensor | None = None) -> AppearanceOutput:
+    def forward(self, points, view_origin, volume: Tensor | None = None, feature_grid: Tensor | None = None,
+                roots=None) -> AppearanceOutput:
+        """``roots [S, 3]``: canonical strand roots, needed when ``cfg.pe_root > 0`` (else ignored)."""
         import torch.nn.functional as F
 
         cfg = self.cfg
@@ -380,6 +423,8 @@ class AppearanceModel(nn.Module):
         origin = _check_origin(view_origin, points.device)
         S, V = points.shape[:2]
         M = V - 1
+        if cfg.uses_roots:
+            roots = _check_roots(roots, S, points.device)
         mid, tan, length, R, quats = _geometry(points, cfg)
         if feature_grid is None:
             feature_grid = self.features(self.hair_volume(points) if volume is None else volume)
@@ -392,6 +437,9 @@ class AppearanceModel(nn.Module):
         if cfg.use_tangent:
             parts.append(positional_encoding(tan.reshape(S * M, 3), cfg.pe_tangent))
         parts.append(positional_encoding(d, cfg.pe_view))
+        if cfg.uses_roots:
+            r = self.normalized(roots)[:, None].expand(S, M, 3).reshape(S * M, 3)
+            parts.append(positional_encoding(r, cfg.pe_root))
         out = self.mlp(torch.cat(parts, -1))  # [N, 50]
         sh = out[:, : 3 * NUM_SH].reshape(S * M, NUM_SH, 3)
         lo, hi = cfg.min_length_factor, cfg.max_length_factor
@@ -493,7 +541,8 @@ class PerGaussianAppearance(nn.Module):
     def shape(self) -> tuple[int, int]:
         return int(self.canonical.shape[0]), int(self.canonical.shape[1])
 
-    def forward(self, points, view_origin, volume=None, feature_grid=None) -> AppearanceOutput:
+    def forward(self, points, view_origin, volume=None, feature_grid=None, roots=None) -> AppearanceOutput:
+        """``volume``, ``feature_grid`` and ``roots`` are accepted for the neural model's signature and unused."""
         from ..sh import rotate_sh
 
         cfg = self.cfg

@@ -314,7 +314,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
             picks = [(ds, "train", 0, 0)] + ([(test_ds, "test", test_ds.num_frames // 2, 0)] if test_ds is not None else [])
             for d, split, f, v in picks:
                 s = d.sample(f, v)
-                o = model(s.points, s.camera.position, volume=vols.get((split, f), s.points))
+                o = model(s.points, s.camera.position, volume=vols.get((split, f), s.points), roots=d.roots)
                 imgs += [s.image, render_output(o, s.camera, background).rgb.numpy()]
         _save_png(sample_dir / f"step_{step:06d}.png", image_strip(imgs))
 
@@ -354,7 +354,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
             lr = lr0 * cfg.lr_final_ratio ** (step / max(cfg.steps, 1))
             for g in opt.param_groups:
                 g["lr"] = lr
-            o = model(s.points, s.camera.position, volume=vols.get(("train", frame), s.points))
+            o = model(s.points, s.camera.position, volume=vols.get(("train", frame), s.points), roots=ds.roots)
             r = render_output(o, s.camera, background)
             y0, y1, x0, x1 = loss_window(s.mask, r.alpha.detach())
             img, gt = r.rgb[y0:y1, x0:x1], gt[y0:y1, x0:x1]
@@ -417,7 +417,7 @@ def cmd_train_appearance(a) -> int:
         torch.set_num_threads(int(a.threads))
     try:
         cfg = appearance_preset(a.preset, a.method, steps=a.steps, lr=a.lr, save_every=a.save_every,
-                                sample_every=a.sample_every)
+                                sample_every=a.sample_every, pe_root=a.pe_root)
         if a.no_lpips:
             cfg = cfg.replace(lambda_lpips=0.0)
         res = train_appearance(a.data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet, log=a.log,
@@ -452,6 +452,8 @@ def add_train_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
     p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate of D (default: the preset's)")
+    p.add_argument("--pe-root", type=int, default=None, metavar="L",
+                   help="frequencies of D's canonical strand-root input (0: none, as in the paper; default: the preset's)")
     p.add_argument("--save-every", type=int, default=None)
     p.add_argument("--sample-every", type=int, default=None, help="sample render PNG interval in steps")
     p.add_argument("--samples", metavar="DIR", default=None, help="sample PNG folder (default: next to --out)")
