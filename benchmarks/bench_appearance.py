@@ -70,7 +70,8 @@ def run(quick: bool = False, repeat: int = 3) -> list[dict]:
     rows = []
     cam0 = Camera.orbit(centre, dist, 30.0, 10.0, width=256, height=256, fov_y_deg=30.0)
     origin = cam0.position.numpy()
-    sec, cpu = best_of(lambda: app.gaussians(pts, view_origin=origin), repeat)
+    roots = pts[:, 0]  # the bench strands are the canonical groom: their roots are the canonical roots
+    sec, cpu = best_of(lambda: app.gaussians(pts, view_origin=origin, roots=roots), repeat)
     base = "appearance_infer_2k_strands"
     rows.append({"name": base, "params": dict(params, cpu_seconds=cpu), "seconds": sec, "per_second": 1.0 / sec,
                  "baseline": None, "ratio": None})
@@ -79,7 +80,7 @@ def run(quick: bool = False, repeat: int = 3) -> list[dict]:
         cam = Camera.orbit(centre, dist, 30.0, 10.0, width=res, height=res, fov_y_deg=30.0)
 
         def frame(cam=cam):
-            cloud = app.gaussians(pts, view_origin=cam.position.numpy())
+            cloud = app.gaussians(pts, view_origin=cam.position.numpy(), roots=roots)
             with torch.no_grad():
                 render_cloud(cloud, cam, background=torch.ones(3), return_depth=False)
 

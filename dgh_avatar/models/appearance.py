@@ -79,13 +79,16 @@ class AppearanceConfigError(ValueError):
 class AppearanceModelConfig:
     """Stage II model and training settings (plain values: stored inside every checkpoint).
 
-    ========  =======  ==============  =============  ===================  =============
-    preset    volume   U-Net levels    PE p / t / d   D widths             lr
-    ========  =======  ==============  =============  ===================  =============
-    toy       16^3     2 (feat. 8^3)   4 / 2 / 2      in, 32, 32, 50       3e-3 (tests)
-    cpu       32^3     3 (feat. 16^3)  6 / 4 / 4      109, 64, 64, 64, 50  3e-3 (shipped)
-    paper     128^3    4 (full res.)   10 / 7 / 7     169, 256, 256, 256, 128, 50  1e-4
-    ========  =======  ==============  =============  ===================  =============
+    ========  =======  ==============  =================  ============================  =====
+    preset    volume   U-Net levels    PE p / t / d / r   D widths                      lr
+    ========  =======  ==============  =================  ============================  =====
+    toy       16^3     2 (feat. 8^3)   4 / 2 / 2 / -      in, 32, 32, 50                3e-3
+    cpu       32^3     3 (feat. 16^3)  6 / 4 / 4 / 8      160, 128, 128, 128, 50        3e-3
+    paper     128^3    4 (full res.)   10 / 7 / 7 / -     169, 256, 256, 256, 128, 50   1e-4
+    ========  =======  ==============  =================  ============================  =====
+
+    (``r``: the canonical-root input, ``pe_root``. The shipped ``cpu`` checkpoints made before it
+    existed were 109, 64, 64, 64, 50 without roots; their configs still load.)
 
     ``toy`` and ``cpu`` use a higher learning rate than the paper's 1e-4 (and an exponential decay
     to ``lr_final_ratio`` of it) because they train for minutes, not 26 hours: a documented
@@ -205,15 +208,18 @@ class AppearanceModelConfig:
         out.validate()
         return out
 
+    # what shapes a per-Gaussian baseline (it has no E_hair and no D)
+    BASELINE_ARCH_FIELDS = ("method", "radius", "length_rule", "min_length_factor", "max_length_factor", "init_opacity")
+
     def arch_dict(self) -> dict[str, Any]:
         d = self.to_dict()
-        return {k: d[k] for k in self.ARCH_FIELDS}
+        return {k: d[k] for k in (self.ARCH_FIELDS if self.neural else self.BASELINE_ARCH_FIELDS)}
 
 
 _PRESETS: dict[str, dict[str, Any]] = {
     "toy": dict(),
     "cpu": dict(volume_resolution=32, unet_levels=3, unet_output_level=1, pe_pos=6, pe_tangent=4, pe_view=4,
-                mlp_hidden=(64, 64, 64), mlp_skips=(), lr=3e-3, steps=500, log_every=25, save_every=250,
+                pe_root=8, mlp_hidden=(128, 128, 128), mlp_skips=(), lr=3e-3, steps=500, log_every=25, save_every=250,
                 sample_every=250),
     "paper": dict(volume_resolution=128, unet_levels=4, unet_output_level=0, pe_pos=10, pe_tangent=7, pe_view=7,
                   mlp_hidden=(256, 256, 256, 128), mlp_skips=(), lr=1e-4, lr_final_ratio=1.0, steps=200_000,
