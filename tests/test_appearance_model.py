@@ -260,3 +260,14 @@ def test_canonical_roots_undo_the_head_pose():
     assert np.abs(posed[:, 0] - pts[:, 0]).max() > 0.01
     np.testing.assert_allclose(canonical_roots(posed, pose), pts[:, 0], atol=1e-6)
     np.testing.assert_allclose(canonical_roots(torch.from_numpy(posed)), posed[:, 0], atol=0)
+
+
+def test_baseline_architecture_check_ignores_the_neural_fields():
+    from dgh_avatar.models.appearance import check_same_architecture
+
+    old = appearance_preset("cpu", "gs3d", pe_root=0, mlp_hidden=(64, 64, 64)).to_dict()
+    check_same_architecture(old, appearance_preset("cpu", "gs3d"))  # D's widths do not shape a baseline
+    with pytest.raises(AppearanceConfigError, match="radius"):
+        check_same_architecture(old, appearance_preset("cpu", "gs3d", radius=1e-3))
+    with pytest.raises(AppearanceConfigError, match="mlp_hidden"):
+        check_same_architecture(appearance_preset("cpu", "full", mlp_hidden=(64, 64, 64)).to_dict(), appearance_preset("cpu"))
