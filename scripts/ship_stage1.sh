@@ -12,10 +12,11 @@
 #   phase 3: the coarse models were still improving fast when phase 1 stopped (training point MSE
 #            0.53x -> 0.34x the rigid baseline's over its last 500 steps), so both coarse models of
 #            each groom (with and without SDF loss) continue their runs (copied to runs/stage1_p3) to
-#            twice their steps, and both fine models continue their phase-2 runs on the new coarse
+#            1.5x their steps, and both fine models continue their phase-2 runs on the new coarse
 #            model's anchors (same chain recipe) for P3_FINE_STEPS_<groom> steps in all;
 # then both grooms are evaluated on their held-out sequences (the first EVAL_SEQUENCES, first
-# EVAL_FRAMES frames each). Resumable: rerun after a kill. Bigger budgets: raise the STEPS_* values.
+# EVAL_FRAMES frames each). Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1 and 2 once they
+# are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -25,10 +26,11 @@ ROLL=${ROLL:-runs/stage1_roll}
 ROLL_STEPS_straight=${ROLL_STEPS_straight:-1100}   # phase 1 ends at 800 fine steps
 ROLL_STEPS_ponytail=${ROLL_STEPS_ponytail:-600}    # phase 1 ends at 400
 P3=${P3:-runs/stage1_p3}
-P3_COARSE_STEPS_straight=${P3_COARSE_STEPS_straight:-2400}  # phase 1 ends at 1200
-P3_COARSE_STEPS_ponytail=${P3_COARSE_STEPS_ponytail:-1200}  # phase 1 ends at 600
-P3_FINE_STEPS_straight=${P3_FINE_STEPS_straight:-1300}      # phase 2 ends at 1100
-P3_FINE_STEPS_ponytail=${P3_FINE_STEPS_ponytail:-800}       # phase 2 ends at 600
+P3_COARSE_STEPS_straight=${P3_COARSE_STEPS_straight:-1800}  # phase 1 ends at 1200
+P3_COARSE_STEPS_ponytail=${P3_COARSE_STEPS_ponytail:-900}  # phase 1 ends at 600
+P3_FINE_STEPS_straight=${P3_FINE_STEPS_straight:-1200}      # phase 2 ends at 1100
+P3_FINE_STEPS_ponytail=${P3_FINE_STEPS_ponytail:-700}       # phase 2 ends at 600
+if [ "${FROM_PHASE:-1}" -le 2 ]; then  # FROM_PHASE=3 skips the finished phases (their reruns are slow no-ops)
 GROOMS=straight WORK=runs/stage1_cpu SEQUENCES=100 FRAMES=100 STRANDS=2000 STEPS_COARSE=1200 STEPS_FINE=800 EVAL=0 \
   bash scripts/train_stage1_cpu.sh
 GROOMS=ponytail WORK=runs/stage1_pony SEQUENCES=30 FRAMES=60 STRANDS=1000 STEPS_COARSE=600 STEPS_FINE=400 EVAL=0 \
@@ -71,6 +73,7 @@ json.dump(rec, open(tmp, "w"), indent=1, default=str)
 os.replace(tmp, path)
 print("exported the phase-2 fine models and updated", path)
 PYEOF
+fi  # FROM_PHASE
 
 echo "== phase 3: longer coarse training, fine models continued on its anchors -> $P3"
 mkdir -p "$P3"
