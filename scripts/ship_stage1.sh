@@ -9,8 +9,16 @@
 #            their phase-1 runs (copied to runs/stage1_roll) with self-rollout chains
 #            (rollout_probability 0.75, chains of up to 40 frames, input noise 3): the phase-1 fine
 #            models drifted on their own outputs (exposure bias; see dgh_avatar/train/stage1.py);
+#   phase 3: the coarse models were still improving when phase 1 stopped (held-out L2 of the straight
+#            coarse model: 0.0317 at 1200 steps, 0.0281 at 1800; its noisy training loss hid it), so both coarse models of
+#            each groom (with and without SDF loss) continue their runs (copied to runs/stage1_p3) to
+#            1.5x their steps, and both fine models continue their phase-2 runs on the new coarse
+#            model's anchors (same chain recipe) for P3_FINE_STEPS_<groom> steps in all; only the
+#            straight groom was continued (the ponytail's phase-3 budgets equal its earlier ones, so its
+#            phase-3 runs are copies of the phase-1/2 runs);
 # then both grooms are evaluated on their held-out sequences (the first EVAL_SEQUENCES, first
-# EVAL_FRAMES frames each). Resumable: rerun after a kill. Bigger budgets: raise the STEPS_* values.
+# EVAL_FRAMES frames each). Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1 and 2 once they
+# are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -19,6 +27,12 @@ EVAL_FRAMES=${EVAL_FRAMES:-40}
 ROLL=${ROLL:-runs/stage1_roll}
 ROLL_STEPS_straight=${ROLL_STEPS_straight:-1100}   # phase 1 ends at 800 fine steps
 ROLL_STEPS_ponytail=${ROLL_STEPS_ponytail:-600}    # phase 1 ends at 400
+P3=${P3:-runs/stage1_p3}
+P3_COARSE_STEPS_straight=${P3_COARSE_STEPS_straight:-1800}  # phase 1 ends at 1200
+P3_COARSE_STEPS_ponytail=${P3_COARSE_STEPS_ponytail:-600}   # phase 1 ends at 600: the ponytail is not continued (CPU time)
+P3_FINE_STEPS_straight=${P3_FINE_STEPS_straight:-1200}      # phase 2 ends at 1100
+P3_FINE_STEPS_ponytail=${P3_FINE_STEPS_ponytail:-600}       # phase 2 ends at 600
+if [ "${FROM_PHASE:-1}" -le 2 ]; then  # FROM_PHASE=3 skips the finished phases (their reruns are slow no-ops)
 GROOMS=straight WORK=runs/stage1_cpu SEQUENCES=100 FRAMES=100 STRANDS=2000 STEPS_COARSE=1200 STEPS_FINE=800 EVAL=0 \
   bash scripts/train_stage1_cpu.sh
 GROOMS=ponytail WORK=runs/stage1_pony SEQUENCES=30 FRAMES=60 STRANDS=1000 STEPS_COARSE=600 STEPS_FINE=400 EVAL=0 \
@@ -60,11 +74,54 @@ tmp = path + ".tmp"
 json.dump(rec, open(tmp, "w"), indent=1, default=str)
 os.replace(tmp, path)
 print("exported the phase-2 fine models and updated", path)
+PYEOF
+fi  # FROM_PHASE
+
+echo "== phase 3: longer coarse training, fine models continued on its anchors -> $P3"
+mkdir -p "$P3"
+cont() {  # source-folder groom variant kind steps flags...: copy the run once, then continue it
+  local src=$1 g=$2 v=$3 kind=$4 steps=$5; shift 5
+  if [ ! -f "$P3/${g}_${v}.pt" ]; then
+    cp "$src/${g}_${v}.pt" "$P3/${g}_${v}.pt"
+    cp "$src/${g}_${v}.metrics.jsonl" "$P3/${g}_${v}.metrics.jsonl"
+  fi
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train "$kind" --out "$P3/${g}_${v}.pt" --steps "$steps" --preset cpu \
+    --seed 0 --threads 1 --quiet --json "$P3/${g}_${v}.json" "$@"
+}
+for g in straight ponytail; do
+  work=runs/stage1_cpu; [ "$g" = ponytail ] && work=runs/stage1_pony
+  cs="P3_COARSE_STEPS_$g"; fs="P3_FINE_STEPS_$g"
+  cont "$work" "$g" coarse coarse "${!cs}" --data "$work/data_$g" &
+  cont "$work" "$g" coarse_nosdf coarse "${!cs}" --data "$work/data_$g" --no-sdf &
+  wait
+  chains=(--data "$work/data_$g" --coarse "$P3/${g}_coarse.pt" --rollout-probability 0.75 --rollout-length 40 --input-noise 3)
+  cont "$ROLL" "$g" fine fine "${!fs}" "${chains[@]}" &
+  cont "$ROLL" "$g" fine_noatt fine "${!fs}" "${chains[@]}" --no-attention &
+  wait
+done
+"$PY" - "$P3" <<'PYEOF'
+import json, os, sys, time
+from dgh_avatar.train.checkpoint import export_for_inference
+p3 = sys.argv[1]
+path = "dgh_avatar/checkpoints/stage1_record.json"
+rec = json.load(open(path))
 spec = {"grooms": {}}
 for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony")):
-    spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{work}/{g}_coarse.pt",
-                         "fine": f"{roll}/{g}_fine.pt", "coarse_no_sdf": f"{work}/{g}_coarse_nosdf.pt",
-                         "fine_no_attention": f"{roll}/{g}_fine_noatt.pt"}
+    export_for_inference(f"{p3}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
+    export_for_inference(f"{p3}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
+    for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
+        rec["grooms"][g][f"{v}_phase3"] = json.load(open(f"{p3}/{g}_{v}.json"))
+    rec["grooms"][g]["phase3"] = {"date": time.strftime("%Y-%m-%d"), "work": p3,
+                                  "note": "coarse and coarse_nosdf continue their phase-1 runs; fine and fine_noatt continue "
+                                          "their phase-2 runs on the new coarse model (scripts/ship_stage1.sh phase 3); the "
+                                          "shipped checkpoints are coarse_phase3 and fine_phase3"}
+    spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{p3}/{g}_coarse.pt",
+                         "fine": f"{p3}/{g}_fine.pt", "coarse_no_sdf": f"{p3}/{g}_coarse_nosdf.pt",
+                         "fine_no_attention": f"{p3}/{g}_fine_noatt.pt"}
+tmp = path + ".tmp"
+json.dump(rec, open(tmp, "w"), indent=1, default=str)
+os.replace(tmp, path)
+print("exported the phase-3 coarse and fine models and updated", path)
 json.dump(spec, open("results/deformation_spec.json", "w"), indent=1)
 PYEOF
 OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec results/deformation_spec.json \
