@@ -58,7 +58,7 @@ class HairAppearance:
     @property
     def needs_roots(self) -> bool:
         """Whether the model takes canonical strand roots (then pass ``pose`` or ``roots``)."""
-        return bool(getattr(self.cfg, "uses_roots", False))
+        return self.cfg.uses_roots
 
     def gaussians(self, strands, view_origin=None, pose=None, roots=None) -> GaussianCloud:
         """Hair Gaussians of one frame (see the module docstring)."""

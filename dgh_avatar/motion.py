@@ -68,6 +68,12 @@ class HeadPose:
         out = (p.astype(np.float64) - self.pivot) @ self.rotation.T + self.pivot + self.translation
         return out.astype(p.dtype if np.issubdtype(p.dtype, np.floating) else np.float64)
 
+    def apply_inverse(self, points: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`apply`: posed points [..., 3] -> head frame (identity pose) [..., 3]."""
+        p = np.asarray(points)
+        out = (p.astype(np.float64) - self.pivot - self.translation) @ self.rotation + self.pivot
+        return out.astype(p.dtype if np.issubdtype(p.dtype, np.floating) else np.float64)
+
     def vector(self) -> np.ndarray:
         """Pose as the network input the paper calls H: axis-angle (3) + translation (3)."""
         return np.concatenate([self.rotvec, self.translation]).astype(np.float32)

@@ -32,6 +32,16 @@ P3_COARSE_STEPS_straight=${P3_COARSE_STEPS_straight:-1800}  # phase 1 ends at 12
 P3_COARSE_STEPS_ponytail=${P3_COARSE_STEPS_ponytail:-600}   # phase 1 ends at 600: the ponytail is not continued (CPU time)
 P3_FINE_STEPS_straight=${P3_FINE_STEPS_straight:-1200}      # phase 2 ends at 1100
 P3_FINE_STEPS_ponytail=${P3_FINE_STEPS_ponytail:-600}       # phase 2 ends at 600
+CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2 and 3
+cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
+  local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
+  if [ ! -f "$dst/${g}_${v}.pt" ]; then
+    cp "$src/${g}_${v}.pt" "$dst/${g}_${v}.pt"
+    cp "$src/${g}_${v}.metrics.jsonl" "$dst/${g}_${v}.metrics.jsonl"
+  fi
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train "$kind" --out "$dst/${g}_${v}.pt" --steps "$steps" --preset cpu \
+    --seed 0 --threads 1 --quiet --json "$dst/${g}_${v}.json" "$@"
+}
 if [ "${FROM_PHASE:-1}" -le 2 ]; then  # FROM_PHASE=3 skips the finished phases (their reruns are slow no-ops)
 GROOMS=straight WORK=runs/stage1_cpu SEQUENCES=100 FRAMES=100 STRANDS=2000 STEPS_COARSE=1200 STEPS_FINE=800 EVAL=0 \
   bash scripts/train_stage1_cpu.sh
@@ -40,67 +50,47 @@ GROOMS=ponytail WORK=runs/stage1_pony SEQUENCES=30 FRAMES=60 STRANDS=1000 STEPS_
 
 echo "== phase 2: self-rollout fine-tuning -> $ROLL"
 mkdir -p "$ROLL"
-roll() {  # groom work variant extra-flags...
-  local g=$1 work=$2 v=$3; shift 3
-  local steps_var="ROLL_STEPS_$g"
-  if [ ! -f "$ROLL/${g}_${v}.pt" ]; then  # start from the phase-1 run (its log continues too)
-    cp "$work/${g}_${v}.pt" "$ROLL/${g}_${v}.pt"
-    cp "$work/${g}_${v}.metrics.jsonl" "$ROLL/${g}_${v}.metrics.jsonl"
-  fi
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train fine --data "$work/data_$g" --coarse "$work/${g}_coarse.pt" \
-    --out "$ROLL/${g}_${v}.pt" --steps "${!steps_var}" --preset cpu --seed 0 --threads 1 --quiet \
-    --rollout-probability 0.75 --rollout-length 40 --input-noise 3 --json "$ROLL/${g}_${v}.json" "$@"
-}
 for g in straight ponytail; do
   work=runs/stage1_cpu; [ "$g" = ponytail ] && work=runs/stage1_pony
-  roll "$g" "$work" fine &
-  roll "$g" "$work" fine_noatt --no-attention &
+  rs="ROLL_STEPS_$g"
+  p2=(--data "$work/data_$g" --coarse "$work/${g}_coarse.pt" "${CHAINS[@]}")
+  cont "$work" "$ROLL" "$g" fine fine "${!rs}" "${p2[@]}" &
+  cont "$work" "$ROLL" "$g" fine_noatt fine "${!rs}" "${p2[@]}" --no-attention &
   wait
 done
 "$PY" - "$ROLL" <<'PYEOF'
-import json, os, sys, time
-from dgh_avatar.train.checkpoint import export_for_inference
+import json, sys, time
+from dgh_avatar.io_utils import write_json
 roll = sys.argv[1]
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
-for g in ("straight", "ponytail"):
-    export_for_inference(f"{roll}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
+for g in ("straight", "ponytail"):  # recorded only: phase 3 continues these runs and exports the result
     for v in ("fine", "fine_noatt"):
         rec["grooms"][g][f"{v}_rollout"] = json.load(open(f"{roll}/{g}_{v}.json"))
     rec["grooms"][g]["phase2"] = {"date": time.strftime("%Y-%m-%d"), "work": roll,
                                   "note": "fine and fine_noatt continue their phase-1 runs with self-rollout chains "
-                                          "(scripts/ship_stage1.sh phase 2); the shipped fine model is fine_rollout"}
-tmp = path + ".tmp"
-json.dump(rec, open(tmp, "w"), indent=1, default=str)
-os.replace(tmp, path)
-print("exported the phase-2 fine models and updated", path)
+                                          "(scripts/ship_stage1.sh phase 2); phase 3 continues them"}
+write_json(path, rec, indent=1)
+print("recorded the phase-2 runs in", path)
 PYEOF
 fi  # FROM_PHASE
 
 echo "== phase 3: longer coarse training, fine models continued on its anchors -> $P3"
 mkdir -p "$P3"
-cont() {  # source-folder groom variant kind steps flags...: copy the run once, then continue it
-  local src=$1 g=$2 v=$3 kind=$4 steps=$5; shift 5
-  if [ ! -f "$P3/${g}_${v}.pt" ]; then
-    cp "$src/${g}_${v}.pt" "$P3/${g}_${v}.pt"
-    cp "$src/${g}_${v}.metrics.jsonl" "$P3/${g}_${v}.metrics.jsonl"
-  fi
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train "$kind" --out "$P3/${g}_${v}.pt" --steps "$steps" --preset cpu \
-    --seed 0 --threads 1 --quiet --json "$P3/${g}_${v}.json" "$@"
-}
 for g in straight ponytail; do
   work=runs/stage1_cpu; [ "$g" = ponytail ] && work=runs/stage1_pony
   cs="P3_COARSE_STEPS_$g"; fs="P3_FINE_STEPS_$g"
-  cont "$work" "$g" coarse coarse "${!cs}" --data "$work/data_$g" &
-  cont "$work" "$g" coarse_nosdf coarse "${!cs}" --data "$work/data_$g" --no-sdf &
+  cont "$work" "$P3" "$g" coarse coarse "${!cs}" --data "$work/data_$g" &
+  cont "$work" "$P3" "$g" coarse_nosdf coarse "${!cs}" --data "$work/data_$g" --no-sdf &
   wait
-  chains=(--data "$work/data_$g" --coarse "$P3/${g}_coarse.pt" --rollout-probability 0.75 --rollout-length 40 --input-noise 3)
-  cont "$ROLL" "$g" fine fine "${!fs}" "${chains[@]}" &
-  cont "$ROLL" "$g" fine_noatt fine "${!fs}" "${chains[@]}" --no-attention &
+  p3=(--data "$work/data_$g" --coarse "$P3/${g}_coarse.pt" "${CHAINS[@]}")
+  cont "$ROLL" "$P3" "$g" fine fine "${!fs}" "${p3[@]}" &
+  cont "$ROLL" "$P3" "$g" fine_noatt fine "${!fs}" "${p3[@]}" --no-attention &
   wait
 done
 "$PY" - "$P3" <<'PYEOF'
-import json, os, sys, time
+import json, sys, time
+from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
 p3 = sys.argv[1]
 path = "dgh_avatar/checkpoints/stage1_record.json"
@@ -118,11 +108,9 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
     spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{p3}/{g}_coarse.pt",
                          "fine": f"{p3}/{g}_fine.pt", "coarse_no_sdf": f"{p3}/{g}_coarse_nosdf.pt",
                          "fine_no_attention": f"{p3}/{g}_fine_noatt.pt"}
-tmp = path + ".tmp"
-json.dump(rec, open(tmp, "w"), indent=1, default=str)
-os.replace(tmp, path)
+write_json(path, rec, indent=1)
 print("exported the phase-3 coarse and fine models and updated", path)
-json.dump(spec, open("results/deformation_spec.json", "w"), indent=1)
+write_json("results/deformation_spec.json", spec, indent=1)
 PYEOF
 OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec results/deformation_spec.json \
   --max-sequences "$EVAL_SEQUENCES" --max-frames "$EVAL_FRAMES" --out results --json results/deformation.json --seed 0 \

@@ -168,6 +168,11 @@ def test_head_pose_apply_about_pivot():
     assert np.allclose(pose.apply(np.array([0.0, 1.5, 0.0])), [0.0, 1.5, 0.0])
     M = pose.matrix()
     assert np.allclose(M[:3, :3] @ [0.0, 1.5, 0.1] + M[:3, 3], [0.1, 1.5, 0.0])
+    moved = HeadPose.from_euler(yaw=30, pitch=-20, roll=10, pivot=(0, 1.5, 0), translation=(0.02, 0.0, -0.03))
+    pts = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    back = moved.apply_inverse(moved.apply(pts))
+    assert back.dtype == np.float32 and np.allclose(back, pts, atol=1e-6)
+    assert np.allclose(pose.apply_inverse(np.array([0.1, 1.5, 0.0])), [0.0, 1.5, 0.1], atol=1e-9)
     with pytest.raises(MotionError):
         HeadPose(np.full((3, 3), np.nan), np.zeros(3), np.zeros(3))
 

@@ -357,9 +357,7 @@ def canonical_roots(points, pose=None) -> np.ndarray:
     moved back by the inverse of ``pose`` (a :class:`~dgh_avatar.motion.HeadPose`; ``None`` = the
     identity). Exact for roots pinned to the scalp, which every frame of the simulator has."""
     r = np.asarray(points.detach().cpu() if isinstance(points, Tensor) else points, np.float64)[:, 0]
-    if pose is None:
-        return r.astype(np.float32)
-    return ((r - pose.pivot - pose.translation) @ pose.rotation + pose.pivot).astype(np.float32)
+    return (r if pose is None else pose.apply_inverse(r)).astype(np.float32)
 
 
 def _view_dirs(means: Tensor, origin: Tensor) -> Tensor:

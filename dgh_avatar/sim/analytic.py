@@ -52,7 +52,7 @@ def torso_sdf(p: np.ndarray) -> np.ndarray:
 def posed_sdf(p: np.ndarray, pose=None) -> np.ndarray:
     """Exact posed body SDF: min(head part in the head frame, torso in the world)."""
     p = np.asarray(p, np.float64)
-    ph = p if pose is None else (p - pose.pivot - pose.translation) @ pose.rotation + pose.pivot
+    ph = p if pose is None else pose.apply_inverse(p)
     return np.minimum(head_sdf(ph), torso_sdf(p))
 
 
