@@ -13,9 +13,10 @@
 #            coarse model: 0.0317 at 1200 steps, 0.0281 at 1800; its noisy training loss hid it), so both coarse models of
 #            each groom (with and without SDF loss) continue their runs (copied to runs/stage1_p3) to
 #            1.5x their steps, and both fine models continue their phase-2 runs on the new coarse
-#            model's anchors (same chain recipe) for P3_FINE_STEPS_<groom> steps in all; only the
-#            straight groom was continued (the ponytail's phase-3 budgets equal its earlier ones, so its
-#            phase-3 runs are copies of the phase-1/2 runs);
+#            model's anchors (same chain recipe) for P3_FINE_STEPS_<groom> steps in all. The straight
+#            coarse models go 1200 -> 1800 steps (session 4); the ponytail's, stopped at 600 while their
+#            training loss was still falling steeply, go 600 -> 1500 (session 5; P3_GROOMS=ponytail ran
+#            only that groom's phase 3, the straight one being done);
 # then both grooms are evaluated on their held-out sequences (the first EVAL_SEQUENCES, first
 # EVAL_FRAMES frames each). Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1 and 2 once they
 # are done). Bigger budgets: raise the STEPS_* values.
@@ -29,9 +30,10 @@ ROLL_STEPS_straight=${ROLL_STEPS_straight:-1100}   # phase 1 ends at 800 fine st
 ROLL_STEPS_ponytail=${ROLL_STEPS_ponytail:-600}    # phase 1 ends at 400
 P3=${P3:-runs/stage1_p3}
 P3_COARSE_STEPS_straight=${P3_COARSE_STEPS_straight:-1800}  # phase 1 ends at 1200
-P3_COARSE_STEPS_ponytail=${P3_COARSE_STEPS_ponytail:-600}   # phase 1 ends at 600: the ponytail is not continued (CPU time)
+P3_COARSE_STEPS_ponytail=${P3_COARSE_STEPS_ponytail:-1500}  # phase 1 ends at 600
 P3_FINE_STEPS_straight=${P3_FINE_STEPS_straight:-1200}      # phase 2 ends at 1100
-P3_FINE_STEPS_ponytail=${P3_FINE_STEPS_ponytail:-600}       # phase 2 ends at 600
+P3_FINE_STEPS_ponytail=${P3_FINE_STEPS_ponytail:-700}       # phase 2 ends at 600
+P3_GROOMS=${P3_GROOMS:-straight ponytail}  # whose phase-3 trainings to run (both are exported and evaluated)
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2 and 3
 cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
   local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
@@ -77,7 +79,7 @@ fi  # FROM_PHASE
 
 echo "== phase 3: longer coarse training, fine models continued on its anchors -> $P3"
 mkdir -p "$P3"
-for g in straight ponytail; do
+for g in $P3_GROOMS; do
   work=runs/stage1_cpu; [ "$g" = ponytail ] && work=runs/stage1_pony
   cs="P3_COARSE_STEPS_$g"; fs="P3_FINE_STEPS_$g"
   cont "$work" "$P3" "$g" coarse coarse "${!cs}" --data "$work/data_$g" &
