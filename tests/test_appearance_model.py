@@ -34,7 +34,7 @@ def toy_model(method="full", pts=None, **kw):
     pts = strands() if pts is None else pts
     grid = head_grid(pts.numpy(), pts.reshape(-1, 3).mean(0).numpy(), cfg.volume_resolution, cfg.volume_padding)
     torch.manual_seed(0)
-    return build_appearance_model(cfg, grid, canonical=pts, roots=pts[:, 0]), pts
+    return build_appearance_model(cfg, grid, canonical=pts), pts
 
 
 def test_presets_and_paper_widths():
@@ -271,74 +271,3 @@ def test_baseline_architecture_check_ignores_the_neural_fields():
         check_same_architecture(old, appearance_preset("cpu", "gs3d", radius=1e-3))
     with pytest.raises(AppearanceConfigError, match="mlp_hidden"):
         check_same_architecture(appearance_preset("cpu", "full", mlp_hidden=(64, 64, 64)).to_dict(), appearance_preset("cpu"))
-
-
-def test_gaussian_offsets_adjust_each_gaussian_and_follow_its_strand():
-    from dgh_avatar.models.appearance import check_same_architecture
-
-    model, pts = toy_model("no_blend", gaussian_offsets=True)
-    base, _ = toy_model("no_blend")
-    S, M = pts.shape[0], pts.shape[1] - 1
-    assert model.offsets.shape == (S, M, 5) and model.cfg.uses_roots and not model.cfg.uses_root_encoding
-    assert model.cfg.input_dim() == base.cfg.input_dim()  # offsets add no input to D
-    o = torch.tensor([0.0, 1.6, 1.0])
-    roots = pts[:, 0].clone()
-    a = model(pts, o, roots=roots)
-    with torch.no_grad():
-        model.offsets[2, 3] = torch.tensor([0.5, -0.25, 0.0, 0.3, -0.4])
-    b = model(pts, o, roots=roots)
-    j = 2 * M + 3
-    changed = ((a.sh - b.sh).abs().amax(dim=(1, 2)) > 0) | ((a.opacities - b.opacities).abs() > 0)
-    assert changed.nonzero().flatten().tolist() == [j]
-    torch.testing.assert_close(b.sh[j, 0] - a.sh[j, 0], torch.tensor([0.5, -0.25, 0.0]))
-    torch.testing.assert_close(b.sh[j, 1:], a.sh[j, 1:])
-    logit = torch.logit(a.opacities[j].double())
-    torch.testing.assert_close(b.opacities[j].double(), torch.sigmoid(logit - 0.4), rtol=0, atol=1e-6)
-    # the length factor lives in (lo, hi) through a sigmoid: new = lo + (hi - lo) sigmoid(z + 0.3)
-    lo, hi = model.cfg.min_length_factor, model.cfg.max_length_factor
-    seg = segment_frames(pts)[2].reshape(-1)[j]
-    from dgh_avatar.strand_gaussians import segment_scale
-
-    rule = segment_scale(seg.reshape(1), model.cfg.length_rule)[0]
-    factor_a = (a.log_scales[j, 0].exp() / rule).double()
-    z_a = torch.logit((factor_a - lo) / (hi - lo))
-    factor_b = lo + (hi - lo) * torch.sigmoid(z_a + 0.3)
-    torch.testing.assert_close(b.log_scales[j, 0].exp().double(), factor_b * rule.double(), rtol=1e-5, atol=0)
-    # strands given in another order (same roots, permuted) take their own offsets: the same Gaussians, permuted
-    perm = torch.tensor([5, 3, 1, 0, 2, 4])
-    c = model(pts[perm], o, roots=roots[perm])
-    torch.testing.assert_close(c.sh.reshape(S, M, NUM_SH, 3), b.sh.reshape(S, M, NUM_SH, 3)[perm])
-    torch.testing.assert_close(c.opacities.reshape(S, M), b.opacities.reshape(S, M)[perm])
-    # another groom: each strand takes the offsets of the training strand with the nearest root
-    near = roots[[2, 2, 0]] + torch.tensor([[1e-3, 0, 0], [0, 0, -2e-3], [0, 1e-3, 0]])
-    got = model.offsets_for(near, M)
-    torch.testing.assert_close(got, model.offsets.detach()[[2, 2, 0]])
-    # and a different segment count resamples along the strand by arc-length share
-    with torch.no_grad():
-        model.offsets.zero_()
-        model.offsets[0, :, 0] = torch.arange(M, dtype=torch.float32)  # M = 6: 0..5
-    half = model.offsets_for(roots, M // 2)[0, :, 0]  # segments at shares 1/6, 1/2, 5/6 -> u = 0.5, 2.5, 4.5
-    torch.testing.assert_close(half, torch.tensor([0.5, 2.5, 4.5]))
-    double = model.offsets_for(roots, 2 * M)[0, :, 0]  # u = (j + 0.5) / 2 - 0.5, clamped to [0, 5]
-    torch.testing.assert_close(double, torch.tensor([0.0, 0.25, 0.75, 1.25, 1.75, 2.25, 2.75, 3.25, 3.75, 4.25, 4.75, 5.0]))
-    # inputs and checkpoints
-    with pytest.raises(ValueError, match="canonical strand roots"):
-        model(pts, o)
-    with pytest.raises(AppearanceConfigError, match="canonical roots"):
-        build_appearance_model(model.cfg, model.grid, canonical=pts)
-    old = {k: v for k, v in base.cfg.to_dict().items() if k != "gaussian_offsets"}  # written before the field
-    check_same_architecture(old, base.cfg)
-    with pytest.raises(AppearanceConfigError, match="gaussian_offsets"):
-        check_same_architecture(old, model.cfg)
-
-
-def test_gaussian_offsets_get_gradients_through_blending_and_the_rasterizer():
-    model, pts = toy_model("full", gaussian_offsets=True)
-    cam = Camera.orbit(pts.reshape(-1, 3).mean(0).numpy(), 0.6, 20.0, 10.0, width=24, height=24, fov_y_deg=40)
-    out = model(pts, cam.position, roots=pts[:, 0])
-    img = rasterize(out.means, out.quats, out.log_scales.exp(), out.opacities, sh=out.sh, camera=cam,
-                    background=torch.ones(3), return_depth=False).rgb
-    (img - 0.2).abs().mean().backward()
-    g = model.offsets.grad
-    assert g is not None and g.abs().sum() > 0
-    assert g[..., :3].abs().sum() > 0 and g[..., 4].abs().sum() > 0  # colour and opacity both learn

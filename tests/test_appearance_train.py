@@ -164,33 +164,3 @@ def test_root_input_model_trains_and_takes_roots_from_the_pose(data, tmp_path):
     by_roots = app.gaussians(s.points, view_origin=s.camera.position, roots=ds.roots)
     by_pose = app.gaussians(s.points, view_origin=s.camera.position, pose=HeadPose.identity())
     assert torch.allclose(by_roots.sh, ref.sh, atol=1e-6) and torch.allclose(by_pose.sh, ref.sh, atol=1e-6)
-
-
-def test_offset_model_trains_at_the_per_gaussian_rate_and_round_trips(data, tmp_path):
-    out = tmp_path / "off.pt"
-    cfg = cfg_for(steps=8, gaussian_offsets=True)
-    res = train_appearance(data, cfg, out, progress=False, message=None)
-    assert res.steps == 8
-    ck = load_appearance_checkpoint(out)
-    groups = ck["optimizer"]["param_groups"]
-    decay = cfg.lr_final_ratio ** (7 / 8)  # the last step's rate
-    assert [g["base_lr"] for g in groups] == [cfg.lr, cfg.lr_per_gaussian]
-    assert math.isclose(groups[1]["lr"], cfg.lr_per_gaussian * decay, rel_tol=1e-9)
-    assert ck["model"]["offsets"].abs().max() > 0  # they were trained
-    ds = AppearanceDataset(data, "test")
-    s = ds[1]
-    model, _ = build_from_checkpoint(ck)
-    with torch.no_grad():
-        ref = model(s.points, s.camera.position, roots=ds.roots)
-    app = HairAppearance.from_checkpoint(export_appearance(out, tmp_path / "ship.pt"))
-    assert app.needs_roots
-    got = app.gaussians(s.points, view_origin=s.camera.position, roots=ds.roots)
-    assert torch.allclose(got.sh, ref.sh, atol=1e-6) and torch.allclose(got.opacities(), ref.opacities, atol=1e-5)
-    # resume continues the same run (two groups restored)
-    res2 = train_appearance(data, cfg.replace(steps=10), out, progress=False, message=None)
-    assert res2.start_step == 8 and res2.steps == 10
-    # a checkpoint whose weights lost the offsets is refused with a clear error
-    bad = dict(ck)
-    bad["model"] = {k: v for k, v in ck["model"].items() if k != "offsets"}
-    with pytest.raises(AppearanceCheckpointError, match="offsets"):
-        build_from_checkpoint(bad)

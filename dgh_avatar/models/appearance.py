@@ -26,17 +26,6 @@ Convention:
     renderer have) can be learned as a smooth function on the scalp, while everything that
     moves still comes from the volume feature, tangent and view inputs. The caller passes
     ``roots [S, 3]``; :meth:`HairAppearance.gaussians` derives them from the head pose.
-
-    Per-Gaussian offsets (``gaussian_offsets``; the ``cpu`` preset, not ``paper`` or ``toy``): the
-    paper's D "adjusts Gaussian parameters" of Gaussians that are transformed from the canonical
-    model to every frame. With this on, every canonical Gaussian (segment ``i`` of training strand
-    ``s``) also has its own learned parameters: offsets added to D's pre-activation SH DC colour
-    (3), length-factor logit and opacity logit, before blending. They start at 0 and are trained
-    with ``lr_per_gaussian`` (the baselines' rate) beside D. D keeps everything that changes with
-    motion and view; the offsets hold the static per-Gaussian detail (per-strand colour) that a
-    smooth MLP blurs. They belong to the training groom: for another groom each strand takes the
-    offsets of the training strand with the nearest canonical root, resampled along the strand by
-    arc-length share when its segment count differs (:meth:`AppearanceModel.offsets_for`).
     Output (``(K + ... )``): 48 SH coefficients (16 per channel), the length scale factor (squashed
     into ``[min_length_factor, max_length_factor]``) and the opacity (a sigmoid); 50 numbers, the
     paper's last layer. The ``paper`` preset has the paper's widths [169, 256, 256, 256, 128, 50]
@@ -120,7 +109,6 @@ class AppearanceModelConfig:
     pe_tangent: int = 2
     pe_view: int = 2
     pe_root: int = 0  # frequencies of E(canonical strand root); 0 = no root input (the paper)
-    gaussian_offsets: bool = False  # per-Gaussian DC colour / length / opacity offsets (see the module docstring)
     mlp_hidden: tuple[int, ...] = (32, 32)
     mlp_skips: tuple[int, ...] = ()
     leaky_slope: float = 0.2
@@ -143,7 +131,7 @@ class AppearanceModelConfig:
     sample_every: int = 50
 
     ARCH_FIELDS = ("method", "volume_resolution", "volume_padding", "truncation_voxels", "unet_base", "unet_levels",
-                   "unet_output_level", "feature_channels", "pe_pos", "pe_tangent", "pe_view", "pe_root", "gaussian_offsets", "mlp_hidden",
+                   "unet_output_level", "feature_channels", "pe_pos", "pe_tangent", "pe_view", "pe_root", "mlp_hidden",
                    "mlp_skips", "leaky_slope", "radius", "length_rule", "min_length_factor", "max_length_factor",
                    "init_opacity")
 
@@ -165,17 +153,12 @@ class AppearanceModelConfig:
 
     def input_dim(self) -> int:
         d = self.feature_channels + positional_encoding_dim(3, self.pe_pos) + positional_encoding_dim(3, self.pe_view)
-        d += positional_encoding_dim(3, self.pe_root) if self.uses_root_encoding else 0
+        d += positional_encoding_dim(3, self.pe_root) if self.uses_roots else 0
         return d + (positional_encoding_dim(3, self.pe_tangent) if self.use_tangent else 0)
 
     @property
     def uses_roots(self) -> bool:
-        """Whether the model takes the canonical strand roots: for E(root) (``pe_root > 0``) or to find
-        each strand's per-Gaussian offsets (``gaussian_offsets``); neural methods only."""
-        return self.neural and (self.pe_root > 0 or self.gaussian_offsets)
-
-    @property
-    def uses_root_encoding(self) -> bool:
+        """Whether D takes the canonical strand roots (``pe_root > 0``, neural methods only)."""
         return self.neural and self.pe_root > 0
 
     def validate(self) -> None:
@@ -361,7 +344,7 @@ def _geometry(points: Tensor, cfg: AppearanceModelConfig):
 
 def _check_roots(roots, S: int, device) -> Tensor:
     if roots is None:
-        raise ValueError("this appearance model takes the canonical strand roots (pe_root > 0 or per-Gaussian offsets): pass roots=[S, 3] "
+        raise ValueError("this appearance model takes the canonical strand roots (pe_root > 0): pass roots=[S, 3] "
                          "(each strand's root at the identity head pose; HairAppearance.gaussians derives them from the pose)")
     r = torch.as_tensor(np.asarray(roots) if not isinstance(roots, Tensor) else roots, dtype=torch.float32).to(device)
     if r.shape != (S, 3) or not torch.isfinite(r).all():
@@ -387,12 +370,7 @@ class AppearanceModel(nn.Module):
     """E_hair + D (+ curvature blending): see the module docstring. ``init_color`` is the
     linear-sRGB-agnostic image colour the SH DC term starts at (the mean hair pixel colour)."""
 
-    NUM_OFFSETS = 5  # SH DC r, g, b; length-factor logit; opacity logit
-
-    def __init__(self, cfg: AppearanceModelConfig, grid: Grid, init_color=(0.4, 0.3, 0.2), offset_roots=None,
-                 offset_segments: int | None = None):
-        """``offset_roots [S, 3]`` (canonical roots of the training strands) and ``offset_segments``
-        (their segment count) size the per-Gaussian offsets; needed when ``cfg.gaussian_offsets``."""
+    def __init__(self, cfg: AppearanceModelConfig, grid: Grid, init_color=(0.4, 0.3, 0.2)):
         super().__init__()
         from .mlp import ImplicitMLP
         from .unet3d import UNet3D
@@ -414,17 +392,6 @@ class AppearanceModel(nn.Module):
             lo, hi = cfg.min_length_factor, cfg.max_length_factor
             b[3 * NUM_SH] = math.log((1 - lo) / (hi - 1))  # factor 1 at start
             b[3 * NUM_SH + 1] = math.log(cfg.init_opacity / (1 - cfg.init_opacity))
-        if cfg.gaussian_offsets:
-            if offset_roots is None or offset_segments is None or int(offset_segments) < 1:
-                raise AppearanceConfigError("gaussian_offsets needs the training strands' canonical roots [S, 3] and "
-                                            "segment count")
-            r = torch.as_tensor(np.asarray(offset_roots) if not isinstance(offset_roots, Tensor) else offset_roots,
-                                dtype=torch.float32)
-            if r.dim() != 2 or r.shape[1] != 3 or r.shape[0] < 1 or not torch.isfinite(r).all():
-                raise AppearanceConfigError(f"offset_roots must be [S, 3] finite positions, got {list(r.shape)}")
-            self.register_buffer("offset_roots", r.clone())
-            self.offsets = nn.Parameter(torch.zeros(r.shape[0], int(offset_segments), self.NUM_OFFSETS))
-        self._offset_lookup: tuple[Tensor, Tensor] | None = None  # (roots, nearest training strand): a one-entry cache
 
     @property
     def grid(self) -> Grid:
@@ -450,38 +417,9 @@ class AppearanceModel(nn.Module):
         v = volume.to(self.grid_min.device).float().clamp(-t, t)[None, None] / t
         return self.encoder(v)
 
-    def offsets_for(self, roots: Tensor, num_segments: int) -> Tensor:
-        """Per-Gaussian offsets ``[S', M', 5]`` for strands with canonical roots ``roots [S', 3]`` and
-        ``num_segments`` segments: the training strands' own when the roots are theirs (to 1e-5 m,
-        in order), else those of the training strand with the nearest canonical root, linearly
-        resampled along the strand (segment ``j`` of ``M'`` sits at arc-length share ``(j + 0.5) / M'``)."""
-        R0, off = self.offset_roots, self.offsets
-        if roots.shape == R0.shape and bool(((roots - R0).abs() <= 1e-5).all()):
-            out = off
-        else:
-            cached = self._offset_lookup
-            if cached is not None and cached[0].shape == roots.shape and torch.equal(cached[0], roots):
-                idx = cached[1]
-            else:
-                from scipy.spatial import cKDTree
-
-                _, nn_idx = cKDTree(R0.detach().cpu().numpy()).query(roots.detach().cpu().numpy())
-                idx = torch.as_tensor(nn_idx, dtype=torch.long, device=off.device)
-                self._offset_lookup = (roots.detach().clone(), idx)
-            out = off[idx]
-        M = off.shape[1]
-        if num_segments != M:
-            u = ((torch.arange(num_segments, dtype=torch.float32, device=off.device) + 0.5) * (M / num_segments) - 0.5)
-            u = u.clamp(0, M - 1)
-            i0 = u.floor().long()
-            i1 = (i0 + 1).clamp_max(M - 1)
-            f = (u - i0.float())[None, :, None]
-            out = out[:, i0] * (1 - f) + out[:, i1] * f
-        return out
-
     def forward(self, points, view_origin, volume: Tensor | None = None, feature_grid: Tensor | None = None,
                 roots=None) -> AppearanceOutput:
-        """``roots [S, 3]``: canonical strand roots, needed when ``cfg.uses_roots`` (else ignored)."""
+        """``roots [S, 3]``: canonical strand roots, needed when ``cfg.pe_root > 0`` (else ignored)."""
         import torch.nn.functional as F
 
         cfg = self.cfg
@@ -503,13 +441,10 @@ class AppearanceModel(nn.Module):
         if cfg.use_tangent:
             parts.append(positional_encoding(tan.reshape(S * M, 3), cfg.pe_tangent))
         parts.append(positional_encoding(d, cfg.pe_view))
-        if cfg.uses_root_encoding:
+        if cfg.uses_roots:
             r = self.normalized(roots)[:, None].expand(S, M, 3).reshape(S * M, 3)
             parts.append(positional_encoding(r, cfg.pe_root))
         out = self.mlp(torch.cat(parts, -1))  # [N, 50]
-        if cfg.gaussian_offsets:
-            off = self.offsets_for(roots, M).reshape(S * M, self.NUM_OFFSETS)
-            out = torch.cat([out[:, :3] + off[:, :3], out[:, 3:3 * NUM_SH], out[:, 3 * NUM_SH:] + off[:, 3:]], -1)
         sh = out[:, : 3 * NUM_SH].reshape(S * M, NUM_SH, 3)
         lo, hi = cfg.min_length_factor, cfg.max_length_factor
         factor = lo + (hi - lo) * torch.sigmoid(out[:, 3 * NUM_SH])
@@ -639,17 +574,10 @@ class PerGaussianAppearance(nn.Module):
         return AppearanceOutput(mid.reshape(N, 3), quats, log_scales, opacity, sh, None)
 
 
-def build_appearance_model(cfg: AppearanceModelConfig, grid: Grid, canonical=None, init_color=(0.4, 0.3, 0.2),
-                           roots=None) -> nn.Module:
-    """The model of ``cfg.method``. ``canonical [S, V, 3]`` (the canonical training strands) is
-    needed by the per-Gaussian baselines and, with ``roots [S, 3]`` (their canonical roots), by a
-    neural model with ``gaussian_offsets``."""
+def build_appearance_model(cfg: AppearanceModelConfig, grid: Grid, canonical=None, init_color=(0.4, 0.3, 0.2)) -> nn.Module:
+    """The model of ``cfg.method`` (``canonical [S, V, 3]`` is needed by the per-Gaussian baselines)."""
     if cfg.neural:
-        if not cfg.gaussian_offsets:
-            return AppearanceModel(cfg, grid, init_color)
-        if canonical is None or roots is None:
-            raise AppearanceConfigError("gaussian_offsets needs the canonical strands and their canonical roots")
-        return AppearanceModel(cfg, grid, init_color, offset_roots=roots, offset_segments=int(np.shape(canonical)[1]) - 1)
+        return AppearanceModel(cfg, grid, init_color)
     if canonical is None:
         raise AppearanceConfigError(f"the {cfg.method} baseline needs the canonical strands")
     return PerGaussianAppearance(cfg, canonical, init_color)

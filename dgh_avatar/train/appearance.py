@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from ..io_utils import atomic_write, make_shareable
-from ..models.appearance import (AppearanceConfigError, AppearanceModel, AppearanceModelConfig, appearance_preset,
+from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
 from .loop import optimizer_step, saved_on_interrupt
 
@@ -94,15 +94,8 @@ def build_from_checkpoint(ck: dict):
     if "grid" not in meta:
         raise AppearanceCheckpointError(f"{ck.get('path', 'checkpoint')}: meta has no grid")
     canonical = ck["model"].get("canonical")
-    grid, init_color = Grid.from_dict(meta["grid"]), meta.get("init_color", (0.4, 0.3, 0.2))
-    if cfg.neural and cfg.gaussian_offsets:  # the offsets' size comes from the stored tensors
-        w = ck["model"]
-        if "offset_roots" not in w or "offsets" not in w:
-            raise AppearanceCheckpointError(f"{ck.get('path', 'checkpoint')}: config has gaussian_offsets but the weights "
-                                            "hold no offsets / offset_roots")
-        model = AppearanceModel(cfg, grid, init_color, offset_roots=w["offset_roots"], offset_segments=int(w["offsets"].shape[1]))
-    else:
-        model = build_appearance_model(cfg, grid, canonical=canonical, init_color=init_color)
+    model = build_appearance_model(cfg, Grid.from_dict(meta["grid"]), canonical=canonical,
+                                   init_color=meta.get("init_color", (0.4, 0.3, 0.2)))
     try:
         model.load_state_dict(ck["model"])
     except RuntimeError as e:
@@ -287,7 +280,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
         centre = np.asarray(ds.manifest.get("hair_center", allp.mean(0)))
         grid = head_grid(ds.points, centre, cfg.volume_resolution, cfg.volume_padding)
         init_color = mean_hair_color(ds, seed=seed)
-        model = build_appearance_model(cfg, grid, canonical=canonical, init_color=init_color, roots=ds.roots)
+        model = build_appearance_model(cfg, grid, canonical=canonical, init_color=init_color)
         dist = float(ds.manifest.get("camera_distance", 1.0))
         meta = {"grid": grid.to_dict(), "groom_hash": ghash, "num_strands": int(canonical.shape[0]),
                 "num_vertices": int(canonical.shape[1]), "init_color": init_color, "preset": cfg.preset,
@@ -304,12 +297,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
     meta["torch"] = str(torch.__version__)
     model.train()
     lr0 = cfg.lr if cfg.neural else cfg.lr_per_gaussian
-    # per-Gaussian parameters (a baseline's, or the neural model's offsets) learn at lr_per_gaussian,
-    # the networks at lr; both decay by the same factor (each group's "base_lr")
-    per_gaussian = [p for n, p in model.named_parameters() if n == "offsets"]
-    rest = [p for n, p in model.named_parameters() if n != "offsets"]
-    groups = [{"params": rest, "base_lr": lr0}] + ([{"params": per_gaussian, "base_lr": cfg.lr_per_gaussian}] if per_gaussian else [])
-    opt = torch.optim.Adam(groups, lr=lr0)
+    opt = torch.optim.Adam(model.parameters(), lr=lr0)
     if ck is not None and ck.get("optimizer"):
         opt.load_state_dict(ck["optimizer"])
     if ck is not None and ck.get("rng"):
@@ -363,10 +351,9 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
                 frame, view = 0, int(rng.integers(ds.num_views))
             s = ds.sample(frame, view)
             gt = torch.from_numpy(s.image)
-            decay = cfg.lr_final_ratio ** (step / max(cfg.steps, 1))
-            lr = lr0 * decay
+            lr = lr0 * cfg.lr_final_ratio ** (step / max(cfg.steps, 1))
             for g in opt.param_groups:
-                g["lr"] = g.get("base_lr", lr0) * decay
+                g["lr"] = lr
             o = model(s.points, s.camera.position, volume=vols.get(("train", frame), s.points), roots=ds.roots)
             r = render_output(o, s.camera, background)
             y0, y1, x0, x1 = loss_window(s.mask, r.alpha.detach())
@@ -430,8 +417,7 @@ def cmd_train_appearance(a) -> int:
         torch.set_num_threads(int(a.threads))
     try:
         cfg = appearance_preset(a.preset, a.method, steps=a.steps, lr=a.lr, save_every=a.save_every,
-                                sample_every=a.sample_every, pe_root=a.pe_root,
-                                gaussian_offsets=None if a.gaussian_offsets is None else a.gaussian_offsets == "on")
+                                sample_every=a.sample_every, pe_root=a.pe_root)
         if a.no_lpips:
             cfg = cfg.replace(lambda_lpips=0.0)
         res = train_appearance(a.data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet, log=a.log,
@@ -468,8 +454,6 @@ def add_train_parser(sub) -> None:
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate of D (default: the preset's)")
     p.add_argument("--pe-root", type=int, default=None, metavar="L",
                    help="frequencies of D's canonical strand-root input (0: none, as in the paper; default: the preset's)")
-    p.add_argument("--gaussian-offsets", choices=("on", "off"), default=None,
-                   help="per-Gaussian DC colour / length / opacity offsets beside D (neural methods; default: the preset's)")
     p.add_argument("--save-every", type=int, default=None)
     p.add_argument("--sample-every", type=int, default=None, help="sample render PNG interval in steps")
     p.add_argument("--samples", metavar="DIR", default=None, help="sample PNG folder (default: next to --out)")
