@@ -364,3 +364,26 @@ def test_coarse_history_fine_model_depends_on_the_last_three_poses_only(tmp_path
     assert np.abs(roll(own, poses_a)[5] - roll(own, poses_b)[5]).max() > 1e-4  # the recurrence remembers
     with pytest.raises(ValueError, match="rollout"):
         preset("toy", "fine", history="coarse", rollout_probability=0.5)
+
+
+def test_learning_rate_decay_schedule_and_a_continued_run_decaying_over_its_new_steps(tmp_path, data):
+    from dgh_avatar.models.config import ConfigError
+
+    cfg = preset("toy", "coarse", steps=10, lr=1e-3, lr_final_ratio=0.1, lr_decay_start=4)
+    assert [cfg.lr_at(s) for s in (0, 3, 4)] == [1e-3, 1e-3, 1e-3]
+    assert cfg.lr_at(7) == pytest.approx(1e-3 * 0.1 ** 0.5) and cfg.lr_at(10) == pytest.approx(1e-4)
+    assert preset("toy", "coarse").lr_at(123) == preset("toy", "coarse").lr  # default: constant, the paper's
+    with pytest.raises(ConfigError, match="lr_final_ratio"):
+        preset("toy", "coarse", lr_final_ratio=0.0)
+    # a run trained at a constant rate, then continued with a decay over its new steps only
+    base = preset("toy", "coarse", steps=6, points_per_step=512, log_every=2, save_every=100, lr=1e-3)
+    train_stage1("coarse", data, base, tmp_path / "c.pt", progress=False, seed=1)
+    more = base.replace(steps=12, lr_final_ratio=0.01, lr_decay_start=6)
+    train_stage1("coarse", data, more, tmp_path / "c.pt", progress=False, seed=1)
+    rows = _log(tmp_path / "c.metrics.jsonl")
+    assert [r["step"] for r in rows] == [2, 4, 6, 8, 10, 12]
+    # each row records the rate of the last step it averages (steps are 0-based: row 8 ends with step 7)
+    assert [r["lr"] for r in rows[:3]] == [1e-3] * 3
+    for r in rows[3:]:
+        assert r["lr"] == pytest.approx(more.lr_at(r["step"] - 1))
+    assert load_checkpoint(tmp_path / "c.pt")["optimizer"]["param_groups"][0]["lr"] == pytest.approx(more.lr_at(11))

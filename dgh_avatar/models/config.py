@@ -66,6 +66,10 @@ class _Stage1Base:
     leaky_slope: float = 0.2
     # training
     lr: float = 1e-3
+    # learning-rate decay: constant ``lr`` (the paper) until step ``lr_decay_start``, then exponential
+    # to ``lr * lr_final_ratio`` at ``steps`` (see :meth:`lr_at`); ratio 1 = no decay
+    lr_final_ratio: float = 1.0
+    lr_decay_start: int = 0
     points_per_step: int = 4096
     frames_per_step: int = 1
     steps: int = 300
@@ -105,6 +109,12 @@ class _Stage1Base:
         out.validate()
         return out
 
+    def lr_at(self, step: int) -> float:
+        """Learning rate of the step that starts at ``step`` (0-based)."""
+        if self.lr_final_ratio == 1.0 or step < self.lr_decay_start or self.steps <= self.lr_decay_start:
+            return self.lr
+        return self.lr * self.lr_final_ratio ** ((step - self.lr_decay_start) / (self.steps - self.lr_decay_start))
+
     def arch_dict(self) -> dict[str, Any]:
         d = self.to_dict()
         return {k: d[k] for k in self.arch_fields()}
@@ -131,6 +141,8 @@ class _Stage1Base:
             raise ConfigError(f"mlp_skips {self.mlp_skips} must index hidden layers 1..{len(self.mlp_hidden) - 1}")
         if self.lr <= 0 or self.points_per_step < 1 or self.frames_per_step < 1 or self.steps < 0:
             raise ConfigError("lr, points_per_step and frames_per_step must be positive, steps >= 0")
+        if not 0 < self.lr_final_ratio <= 1 or self.lr_decay_start < 0:
+            raise ConfigError("lr_final_ratio must be in (0, 1] and lr_decay_start >= 0")
         if self.volume.truncation_voxels <= 0 or self.volume.padding < 0:
             raise ConfigError("volume.truncation_voxels must be > 0 and volume.padding >= 0")
 

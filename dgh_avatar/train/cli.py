@@ -67,6 +67,10 @@ def _config(kind: str, a):
         over["steps"] = a.steps
     if a.lr is not None:
         over["lr"] = a.lr
+    if a.lr_final_ratio is not None:
+        over["lr_final_ratio"] = a.lr_final_ratio
+    if a.lr_decay_start is not None:
+        over["lr_decay_start"] = a.lr_decay_start
     if a.points is not None:
         over["points_per_step"] = a.points
     if a.frames is not None:
@@ -162,6 +166,10 @@ def _train_parser(sub, stage: str, help_: str) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
     p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's; paper 1e-4)")
+    p.add_argument("--lr-final-ratio", type=float, default=None, metavar="R",
+                   help="decay the learning rate exponentially to R x lr at the last step (default 1: constant, the paper's)")
+    p.add_argument("--lr-decay-start", type=int, default=None, metavar="STEP",
+                   help="step where the decay starts (default 0; a continued run can decay over its new steps only)")
     p.add_argument("--points", type=int, default=None, help="hair points per step (paper 200k)")
     p.add_argument("--frames", type=int, default=None, help="frames per step")
     p.add_argument("--save-every", type=int, default=None, help="checkpoint interval in steps")

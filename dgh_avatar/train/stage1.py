@@ -725,8 +725,6 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     if ck is not None and ck.get("optimizer"):
         opt.load_state_dict(ck["optimizer"])
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr
     if ck is not None and ck.get("rng"):
         states = ck["rng"]
         if len(states) == world:
@@ -786,6 +784,9 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     with saved_on_interrupt(lambda: save(step, last), bar):  # Ctrl-C / kill: save, then stop
         while step < end:
             t0 = time.perf_counter()
+            lr = cfg.lr_at(step)
+            for g in opt.param_groups:  # the config's schedule, also over a resumed optimiser's saved rate
+                g["lr"] = lr
             if kind == "coarse":
                 batch = coarse_batch(data, vm, cfg, rng)
                 t_data = time.perf_counter() - t0
@@ -809,7 +810,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                 acc = {}
                 if rank == 0:
                     with open(log_path, "a") as f:
-                        f.write(json.dumps({"step": step, **last, "lr": cfg.lr, "time": time.time()}) + "\n")
+                        f.write(json.dumps({"step": step, **last, "lr": lr, "time": time.time()}) + "\n")
                     if bar is not None:
                         bar.set_postfix(loss=f"{last['loss']:.3g}", s_step=f"{last['step_s']:.2f}")
             if bar is not None:
