@@ -17,7 +17,12 @@
 #            coarse models go 1200 -> 1800 steps (session 4); the ponytail's, stopped at 600 while their
 #            training loss was still falling steeply, go 600 -> 1500 (session 5; P3_GROOMS=ponytail ran
 #            only that groom's phase 3, the straight one being done);
-# then both grooms are evaluated on their held-out sequences (the first EVAL_SEQUENCES, first
+#   phase 4: the ponytail's held-out coarse L2 went 0.0395 -> 0.0363 from 600 to 1500 steps and its
+#            training loss was still falling, so its coarse models continue again (copied to
+#            runs/stage1_p4) to P4_COARSE_STEPS_ponytail with the learning rate decaying
+#            exponentially to 0.1x over the new steps (1e-4 -> 1e-5), and its fine models continue
+#            their phase-3 runs on those anchors (same chain recipe);
+# the last phase that trained a groom gives its shipped checkpoints; then both grooms are evaluated on their held-out sequences (the first EVAL_SEQUENCES, first
 # EVAL_FRAMES frames each). Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1 and 2 once they
 # are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
@@ -34,6 +39,10 @@ P3_COARSE_STEPS_ponytail=${P3_COARSE_STEPS_ponytail:-1500}  # phase 1 ends at 60
 P3_FINE_STEPS_straight=${P3_FINE_STEPS_straight:-1200}      # phase 2 ends at 1100
 P3_FINE_STEPS_ponytail=${P3_FINE_STEPS_ponytail:-700}       # phase 2 ends at 600
 P3_GROOMS=${P3_GROOMS:-straight ponytail}  # whose phase-3 trainings to run (both are exported and evaluated)
+P4=${P4:-runs/stage1_p4}
+P4_GROOMS=${P4_GROOMS:-ponytail}  # grooms with a phase 4 (their shipped models come from it)
+P4_COARSE_STEPS_ponytail=${P4_COARSE_STEPS_ponytail:-2100}  # phase 3 ends at 1500
+P4_FINE_STEPS_ponytail=${P4_FINE_STEPS_ponytail:-800}       # phase 3 ends at 700
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2 and 3
 cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
   local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
@@ -44,7 +53,19 @@ cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run 
   OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train "$kind" --out "$dst/${g}_${v}.pt" --steps "$steps" --preset cpu \
     --seed 0 --threads 1 --quiet --json "$dst/${g}_${v}.json" "$@"
 }
-if [ "${FROM_PHASE:-1}" -le 2 ]; then  # FROM_PHASE=3 skips the finished phases (their reruns are slow no-ops)
+work_of() { if [ "$1" = ponytail ]; then echo runs/stage1_pony; else echo runs/stage1_cpu; fi; }
+continue_groom() {  # groom coarse-from fine-from to coarse-steps fine-steps coarse-flags...: phases 3 and 4
+  local g=$1 cfrom=$2 ffrom=$3 dst=$4 cs=$5 fs=$6; shift 6
+  local data; data="$(work_of "$g")/data_$g"
+  cont "$cfrom" "$dst" "$g" coarse coarse "$cs" --data "$data" "$@" &
+  cont "$cfrom" "$dst" "$g" coarse_nosdf coarse "$cs" --data "$data" --no-sdf "$@" &
+  wait
+  local fine=(--data "$data" --coarse "$dst/${g}_coarse.pt" "${CHAINS[@]}")  # fine models on the new anchors
+  cont "$ffrom" "$dst" "$g" fine fine "$fs" "${fine[@]}" &
+  cont "$ffrom" "$dst" "$g" fine_noatt fine "$fs" "${fine[@]}" --no-attention &
+  wait
+}
+if [ "${FROM_PHASE:-1}" -le 2 ]; then  # FROM_PHASE=3 or 4 skips the finished phases (their reruns are slow no-ops)
 GROOMS=straight WORK=runs/stage1_cpu SEQUENCES=100 FRAMES=100 STRANDS=2000 STEPS_COARSE=1200 STEPS_FINE=800 EVAL=0 \
   bash scripts/train_stage1_cpu.sh
 GROOMS=ponytail WORK=runs/stage1_pony SEQUENCES=30 FRAMES=60 STRANDS=1000 STEPS_COARSE=600 STEPS_FINE=400 EVAL=0 \
@@ -77,41 +98,51 @@ print("recorded the phase-2 runs in", path)
 PYEOF
 fi  # FROM_PHASE
 
+if [ "${FROM_PHASE:-1}" -le 3 ]; then
 echo "== phase 3: longer coarse training, fine models continued on its anchors -> $P3"
 mkdir -p "$P3"
 for g in $P3_GROOMS; do
-  work=runs/stage1_cpu; [ "$g" = ponytail ] && work=runs/stage1_pony
   cs="P3_COARSE_STEPS_$g"; fs="P3_FINE_STEPS_$g"
-  cont "$work" "$P3" "$g" coarse coarse "${!cs}" --data "$work/data_$g" &
-  cont "$work" "$P3" "$g" coarse_nosdf coarse "${!cs}" --data "$work/data_$g" --no-sdf &
-  wait
-  p3=(--data "$work/data_$g" --coarse "$P3/${g}_coarse.pt" "${CHAINS[@]}")
-  cont "$ROLL" "$P3" "$g" fine fine "${!fs}" "${p3[@]}" &
-  cont "$ROLL" "$P3" "$g" fine_noatt fine "${!fs}" "${p3[@]}" --no-attention &
-  wait
+  continue_groom "$g" "$(work_of "$g")" "$ROLL" "$P3" "${!cs}" "${!fs}"
 done
-"$PY" - "$P3" <<'PYEOF'
+fi  # FROM_PHASE
+
+echo "== phase 4: the ponytail's coarse models with a decaying learning rate, fine models on their anchors -> $P4"
+mkdir -p "$P4"
+for g in $P4_GROOMS; do
+  cs="P4_COARSE_STEPS_$g"; fs="P4_FINE_STEPS_$g"; c3="P3_COARSE_STEPS_$g"
+  # constant up to the phase-3 end, then 1e-4 -> 1e-5
+  continue_groom "$g" "$P3" "$P3" "$P4" "${!cs}" "${!fs}" --lr-final-ratio 0.1 --lr-decay-start "${!c3}"
+done
+"$PY" - "$P3" "$P4" "$P4_GROOMS" <<'PYEOF'
 import json, sys, time
 from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
-p3 = sys.argv[1]
+p3, p4, p4_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
 for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony")):
-    export_for_inference(f"{p3}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
-    export_for_inference(f"{p3}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
-    for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
-        rec["grooms"][g][f"{v}_phase3"] = json.load(open(f"{p3}/{g}_{v}.json"))
-    rec["grooms"][g]["phase3"] = {"date": time.strftime("%Y-%m-%d"), "work": p3,
+    phase, final = (4, p4) if g in p4_grooms else (3, p3)
+    export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
+    export_for_inference(f"{final}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
+    for ph, folder in ((3, p3),) + (((4, p4),) if phase == 4 else ()):
+        for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
+            rec["grooms"][g][f"{v}_phase{ph}"] = json.load(open(f"{folder}/{g}_{v}.json"))
+    rec["grooms"][g]["phase3"] = {"date": rec["grooms"][g].get("phase3", {}).get("date", time.strftime("%Y-%m-%d")), "work": p3,
                                   "note": "coarse and coarse_nosdf continue their phase-1 runs; fine and fine_noatt continue "
-                                          "their phase-2 runs on the new coarse model (scripts/ship_stage1.sh phase 3); the "
-                                          "shipped checkpoints are coarse_phase3 and fine_phase3"}
-    spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{p3}/{g}_coarse.pt",
-                         "fine": f"{p3}/{g}_fine.pt", "coarse_no_sdf": f"{p3}/{g}_coarse_nosdf.pt",
-                         "fine_no_attention": f"{p3}/{g}_fine_noatt.pt"}
+                                          "their phase-2 runs on the new coarse model (scripts/ship_stage1.sh phase 3)"}
+    if phase == 4:
+        rec["grooms"][g]["phase4"] = {"date": time.strftime("%Y-%m-%d"), "work": p4,
+                                      "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
+                                              "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
+                                              "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 4)"}
+    rec["grooms"][g]["shipped"] = f"coarse_phase{phase} and fine_phase{phase}"
+    spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{final}/{g}_coarse.pt",
+                         "fine": f"{final}/{g}_fine.pt", "coarse_no_sdf": f"{final}/{g}_coarse_nosdf.pt",
+                         "fine_no_attention": f"{final}/{g}_fine_noatt.pt"}
 write_json(path, rec, indent=1)
-print("exported the phase-3 coarse and fine models and updated", path)
+print("exported the shipped coarse and fine models and updated", path)
 write_json("results/deformation_spec.json", spec, indent=1)
 PYEOF
 OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec results/deformation_spec.json \
