@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # How the shipped Stage I checkpoints (dgh_avatar/checkpoints/stage1_*) and their evaluation
 # (results/deformation.{json,md}, results/deformation_flow.png) were made, on the 2-core CPU machine
-# over two working sessions:
+# over four working sessions:
 #   phase 1: a straight groom at the cpu preset's full data size, a ponytail on a smaller dataset
 #            (1000 strands, 30 sequences x 60 frames) and fewer steps (scripts/train_stage1_cpu.sh:
 #            coarse, coarse without SDF loss, fine and fine without attention, teacher-forced);
