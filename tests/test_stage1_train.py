@@ -368,11 +368,14 @@ def test_coarse_history_fine_model_depends_on_the_last_three_poses_only(tmp_path
 
 def test_learning_rate_decay_schedule_and_a_continued_run_decaying_over_its_new_steps(tmp_path, data):
     from dgh_avatar.models.config import ConfigError
+    from dgh_avatar.train.loop import exponential_lr
 
-    cfg = preset("toy", "coarse", steps=10, lr=1e-3, lr_final_ratio=0.1, lr_decay_start=4)
-    assert [cfg.lr_at(s) for s in (0, 3, 4)] == [1e-3, 1e-3, 1e-3]
-    assert cfg.lr_at(7) == pytest.approx(1e-3 * 0.1 ** 0.5) and cfg.lr_at(10) == pytest.approx(1e-4)
-    assert preset("toy", "coarse").lr_at(123) == preset("toy", "coarse").lr  # default: constant, the paper's
+    assert [exponential_lr(1e-3, 0.1, s, 10, start=4) for s in (0, 3, 4)] == [1e-3, 1e-3, 1e-3]
+    assert exponential_lr(1e-3, 0.1, 7, 10, start=4) == pytest.approx(1e-3 * 0.1 ** 0.5)
+    assert exponential_lr(1e-3, 0.1, 10, 10, start=4) == pytest.approx(1e-4)
+    assert exponential_lr(3e-3, 0.1, 250, 500) == pytest.approx(3e-3 * 0.1 ** 0.5)  # Stage II: from step 0
+    cfg = preset("toy", "coarse")
+    assert (cfg.lr_final_ratio, cfg.lr_decay_start) == (1.0, 0)  # default: constant, the paper's
     with pytest.raises(ConfigError, match="lr_final_ratio"):
         preset("toy", "coarse", lr_final_ratio=0.0)
     # a run trained at a constant rate, then continued with a decay over its new steps only
@@ -382,8 +385,9 @@ def test_learning_rate_decay_schedule_and_a_continued_run_decaying_over_its_new_
     train_stage1("coarse", data, more, tmp_path / "c.pt", progress=False, seed=1)
     rows = _log(tmp_path / "c.metrics.jsonl")
     assert [r["step"] for r in rows] == [2, 4, 6, 8, 10, 12]
-    # each row records the rate of the last step it averages (steps are 0-based: row 8 ends with step 7)
+    # each row records the rate of the last step it averages (steps are 0-based: row 8 ends with step 7):
+    # 1e-3 x 0.01 ** ((step - 1 - 6) / 6)
     assert [r["lr"] for r in rows[:3]] == [1e-3] * 3
     for r in rows[3:]:
-        assert r["lr"] == pytest.approx(more.lr_at(r["step"] - 1))
-    assert load_checkpoint(tmp_path / "c.pt")["optimizer"]["param_groups"][0]["lr"] == pytest.approx(more.lr_at(11))
+        assert r["lr"] == pytest.approx(1e-3 * 0.01 ** ((r["step"] - 7) / 6))
+    assert load_checkpoint(tmp_path / "c.pt")["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-3 * 0.01 ** (5 / 6))

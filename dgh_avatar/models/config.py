@@ -67,7 +67,7 @@ class _Stage1Base:
     # training
     lr: float = 1e-3
     # learning-rate decay: constant ``lr`` (the paper) until step ``lr_decay_start``, then exponential
-    # to ``lr * lr_final_ratio`` at ``steps`` (see :meth:`lr_at`); ratio 1 = no decay
+    # to ``lr * lr_final_ratio`` at ``steps`` (train.loop.exponential_lr); ratio 1 = no decay
     lr_final_ratio: float = 1.0
     lr_decay_start: int = 0
     points_per_step: int = 4096
@@ -108,12 +108,6 @@ class _Stage1Base:
             out.volume = vol if isinstance(vol, VolumeConfig) else dataclasses.replace(self.volume, **vol)
         out.validate()
         return out
-
-    def lr_at(self, step: int) -> float:
-        """Learning rate of the step that starts at ``step`` (0-based)."""
-        if self.lr_final_ratio == 1.0 or step < self.lr_decay_start or self.steps <= self.lr_decay_start:
-            return self.lr
-        return self.lr * self.lr_final_ratio ** ((step - self.lr_decay_start) / (self.steps - self.lr_decay_start))
 
     def arch_dict(self) -> dict[str, Any]:
         d = self.to_dict()

@@ -38,7 +38,7 @@ import torch
 from ..io_utils import atomic_write, make_shareable
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
-from .loop import optimizer_step, saved_on_interrupt
+from .loop import exponential_lr, optimizer_step, saved_on_interrupt
 
 FORMAT = "dgh-appearance"
 VERSION = 1
@@ -351,7 +351,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
                 frame, view = 0, int(rng.integers(ds.num_views))
             s = ds.sample(frame, view)
             gt = torch.from_numpy(s.image)
-            lr = lr0 * cfg.lr_final_ratio ** (step / max(cfg.steps, 1))
+            lr = exponential_lr(lr0, cfg.lr_final_ratio, step, cfg.steps)
             for g in opt.param_groups:
                 g["lr"] = lr
             o = model(s.points, s.camera.position, volume=vols.get(("train", frame), s.points), roots=ds.roots)

@@ -9,6 +9,15 @@ from typing import Callable
 import torch
 
 
+def exponential_lr(lr: float, final_ratio: float, step: int, steps: int, start: int = 0) -> float:
+    """Learning rate of the step that starts at ``step`` (0-based): ``lr`` before ``start``, then
+    exponential to ``lr * final_ratio`` at ``steps`` (Stage II decays from step 0; Stage I is
+    constant unless its config sets a ratio below 1, and may start late to decay a continued run)."""
+    if step < start or steps <= start:
+        return lr
+    return lr * final_ratio ** ((step - start) / (steps - start))
+
+
 def optimizer_step(opt: torch.optim.Optimizer, model: torch.nn.Module, loss: torch.Tensor, grad_clip: float,
                    step: int, metrics: dict) -> None:
     """One Adam step on ``loss``; a non-finite loss stops the run (naming the step and its metrics)
