@@ -11,8 +11,8 @@
 #            models drifted on their own outputs (exposure bias; see dgh_avatar/train/stage1.py);
 #   phase 3: the coarse models were still improving when phase 1 stopped (held-out L2 of the straight
 #            coarse model: 0.0317 at 1200 steps, 0.0281 at 1800; its noisy training loss hid it), so both coarse models of
-#            each groom (with and without SDF loss) continue their runs (copied to runs/stage1_p3) to
-#            1.5x their steps, and both fine models continue their phase-2 runs on the new coarse
+#            each groom (with and without SDF loss) continue their runs (copied to runs/stage1_p3)
+#            for P3_COARSE_STEPS_<groom> steps in all, and both fine models continue their phase-2 runs on the new coarse
 #            model's anchors (same chain recipe) for P3_FINE_STEPS_<groom> steps in all. The straight
 #            coarse models go 1200 -> 1800 steps (session 4); the ponytail's, stopped at 600 while their
 #            training loss was still falling steeply, go 600 -> 1500 (session 5; P3_GROOMS=ponytail ran
@@ -22,8 +22,9 @@
 #            runs/stage1_p4) to P4_COARSE_STEPS_ponytail with the learning rate decaying
 #            exponentially to 0.1x over the new steps (1e-4 -> 1e-5), and its fine models continue
 #            their phase-3 runs on those anchors (same chain recipe);
-# the last phase that trained a groom gives its shipped checkpoints; then both grooms are evaluated on their held-out sequences (the first EVAL_SEQUENCES, first
-# EVAL_FRAMES frames each). Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1 and 2 once they
+# the last phase that trained a groom gives its shipped checkpoints; then both grooms are evaluated
+# on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
+# Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1-2, FROM_PHASE=4 phases 1-3, once they
 # are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -43,7 +44,7 @@ P4=${P4:-runs/stage1_p4}
 P4_GROOMS=${P4_GROOMS:-ponytail}  # grooms with a phase 4 (their shipped models come from it)
 P4_COARSE_STEPS_ponytail=${P4_COARSE_STEPS_ponytail:-2100}  # phase 3 ends at 1500
 P4_FINE_STEPS_ponytail=${P4_FINE_STEPS_ponytail:-800}       # phase 3 ends at 700
-CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2 and 3
+CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
   local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
   if [ ! -f "$dst/${g}_${v}.pt" ]; then
