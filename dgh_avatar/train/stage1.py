@@ -59,7 +59,7 @@ from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_dist
 from ..volume import Grid, sample_features
 from .checkpoint import (CheckpointError, build_model, check_compatible, load_checkpoint, restore_rng, rng_state,
                          save_checkpoint)
-from .loop import optimizer_step, saved_on_interrupt
+from .loop import exponential_lr, optimizer_step, saved_on_interrupt
 
 Kind = Literal["coarse", "fine"]
 
@@ -561,6 +561,27 @@ def _init_dist(world: int) -> bool:
     return True
 
 
+def _tears_down_its_process_group(fn):
+    """Destroy the gloo process group that ``fn`` created (under torchrun) when it returns or raises.
+    Left alive, its background threads can abort the process at interpreter exit ("terminate called
+    without an active exception", exit -6) after the run has finished. A group the caller created
+    before is left to the caller."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        import torch.distributed as dist
+
+        owned = _dist_env()[1] > 1 and not (dist.is_available() and dist.is_initialized())
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            if owned and dist.is_initialized():
+                dist.destroy_process_group()
+
+    return wrapper
+
+
 def _gather(obj, world: int) -> list:
     if world <= 1:
         return [obj]
@@ -638,6 +659,7 @@ def plot_log(log: str | os.PathLike, png: str | os.PathLike, title: str = "") ->
     line_plot(series, png, title=title, xlabel="step", ylabel="loss (m^2)", log_y=True)
 
 
+@_tears_down_its_process_group
 def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, out: str | os.PathLike, *,
                  seed: int = 0, resume: bool = True, progress: bool = True, log: str | os.PathLike | None = None,
                  plot: str | os.PathLike | None = None, stop_after: int | None = None,
@@ -784,7 +806,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     with saved_on_interrupt(lambda: save(step, last), bar):  # Ctrl-C / kill: save, then stop
         while step < end:
             t0 = time.perf_counter()
-            lr = cfg.lr_at(step)
+            lr = exponential_lr(cfg.lr, cfg.lr_final_ratio, step, cfg.steps, cfg.lr_decay_start)
             for g in opt.param_groups:  # the config's schedule, also over a resumed optimiser's saved rate
                 g["lr"] = lr
             if kind == "coarse":
