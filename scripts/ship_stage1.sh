@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # How the shipped Stage I checkpoints (dgh_avatar/checkpoints/stage1_*) and their evaluation
 # (results/deformation.{json,md}, results/deformation_flow.png) were made, on the 2-core CPU machine
-# over four working sessions:
+# over five working sessions:
 #   phase 1: a straight groom at the cpu preset's full data size, a ponytail on a smaller dataset
 #            (1000 strands, 30 sequences x 60 frames) and fewer steps (scripts/train_stage1_cpu.sh:
 #            coarse, coarse without SDF loss, fine and fine without attention, teacher-forced);
@@ -22,9 +22,17 @@
 #            runs/stage1_p4) to P4_COARSE_STEPS_ponytail with the learning rate decaying
 #            exponentially to 0.1x over the new steps (1e-4 -> 1e-5), and its fine models continue
 #            their phase-3 runs on those anchors (same chain recipe);
+#   phase 5: phase 4 saturated (held-out coarse L2 0.0362) while the training loss kept falling
+#            (0.20x -> 0.18x rigid): the ponytail was data-limited (27 training sequences x 60
+#            frames, against the straight groom's 81 x 100). A second folder, data_ponytail_more,
+#            adds P5_MORE_SEQUENCES training sequences of the same groom (ids 30..; new motions, the
+#            test split untouched), and all four models continue their phase-4 runs (copied to
+#            runs/stage1_p5) on both folders (`--extra-data`): coarse to P5_COARSE_STEPS_ponytail
+#            with the learning rate restarting at 1e-4 and decaying to 0.1x over the new steps, fine
+#            to P5_FINE_STEPS_ponytail on the new anchors (same chain recipe);
 # the last phase that trained a groom gives its shipped checkpoints; then both grooms are evaluated
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
-# Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1-2, FROM_PHASE=4 phases 1-3, once they
+# Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1-2, FROM_PHASE=4 phases 1-3, FROM_PHASE=5 phases 1-4, once they
 # are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -44,6 +52,11 @@ P4=${P4:-runs/stage1_p4}
 P4_GROOMS=${P4_GROOMS:-ponytail}  # grooms with a phase 4 (their shipped models come from it)
 P4_COARSE_STEPS_ponytail=${P4_COARSE_STEPS_ponytail:-2100}  # phase 3 ends at 1500
 P4_FINE_STEPS_ponytail=${P4_FINE_STEPS_ponytail:-800}       # phase 3 ends at 700
+P5=${P5:-runs/stage1_p5}
+P5_GROOMS=${P5_GROOMS:-ponytail}  # grooms with a phase 5 (their shipped models come from it)
+P5_MORE_SEQUENCES=${P5_MORE_SEQUENCES:-70}                  # the first folder has 30 (27 train)
+P5_COARSE_STEPS_ponytail=${P5_COARSE_STEPS_ponytail:-3000}  # phase 4 ends at 2100
+P5_FINE_STEPS_ponytail=${P5_FINE_STEPS_ponytail:-900}       # phase 4 ends at 800
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
   local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
@@ -55,13 +68,14 @@ cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run 
     --seed 0 --threads 1 --quiet --json "$dst/${g}_${v}.json" "$@"
 }
 work_of() { if [ "$1" = ponytail ]; then echo runs/stage1_pony; else echo runs/stage1_cpu; fi; }
-continue_groom() {  # groom coarse-from fine-from to coarse-steps fine-steps coarse-flags...: phases 3 and 4
+EXTRA=()  # more training data for continue_groom (phase 5: --extra-data DIR)
+continue_groom() {  # groom coarse-from fine-from to coarse-steps fine-steps coarse-flags...: phases 3-5
   local g=$1 cfrom=$2 ffrom=$3 dst=$4 cs=$5 fs=$6; shift 6
   local data; data="$(work_of "$g")/data_$g"
-  cont "$cfrom" "$dst" "$g" coarse coarse "$cs" --data "$data" "$@" &
-  cont "$cfrom" "$dst" "$g" coarse_nosdf coarse "$cs" --data "$data" --no-sdf "$@" &
+  cont "$cfrom" "$dst" "$g" coarse coarse "$cs" --data "$data" "${EXTRA[@]}" "$@" &
+  cont "$cfrom" "$dst" "$g" coarse_nosdf coarse "$cs" --data "$data" "${EXTRA[@]}" --no-sdf "$@" &
   wait
-  local fine=(--data "$data" --coarse "$dst/${g}_coarse.pt" "${CHAINS[@]}")  # fine models on the new anchors
+  local fine=(--data "$data" "${EXTRA[@]}" --coarse "$dst/${g}_coarse.pt" "${CHAINS[@]}")  # fine models on the new anchors
   cont "$ffrom" "$dst" "$g" fine fine "$fs" "${fine[@]}" &
   cont "$ffrom" "$dst" "$g" fine_noatt fine "$fs" "${fine[@]}" --no-attention &
   wait
@@ -108,6 +122,7 @@ for g in $P3_GROOMS; do
 done
 fi  # FROM_PHASE
 
+if [ "${FROM_PHASE:-1}" -le 4 ]; then
 echo "== phase 4: the ponytail's coarse models with a decaying learning rate, fine models on their anchors -> $P4"
 mkdir -p "$P4"
 for g in $P4_GROOMS; do
@@ -115,26 +130,55 @@ for g in $P4_GROOMS; do
   # constant up to the phase-3 end, then 1e-4 -> 1e-5
   continue_groom "$g" "$P3" "$P3" "$P4" "${!cs}" "${!fs}" --lr-final-ratio 0.1 --lr-decay-start "${!c3}"
 done
-"$PY" - "$P3" "$P4" "$P4_GROOMS" <<'PYEOF'
+fi  # FROM_PHASE
+
+echo "== phase 5: more training sequences; the models continue on both folders -> $P5"
+mkdir -p "$P5"
+for g in $P5_GROOMS; do
+  more="$(work_of "$g")/data_${g}_more"
+  # the first folder's settings, with ids after its last one and no test split (python -c, not a
+  # stdin script: the writer's worker processes are spawned); resumable, a no-op once complete
+  NUMBA_NUM_THREADS=1 "$PY" -c '
+import json, sys
+from dgh_avatar.data.geometry import GeometryDataset, GeometryDatasetConfig, write_geometry_dataset
+base, out, n = GeometryDataset(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+d = dict(base.manifest["config"], first_sequence=base.config.num_sequences, num_sequences=n, test_fraction=0.0)
+print(json.dumps(write_geometry_dataset(out, GeometryDatasetConfig.from_dict(d), workers=2, progress=False)))
+' "$(work_of "$g")/data_$g" "$more" "$P5_MORE_SEQUENCES"
+  cs="P5_COARSE_STEPS_$g"; fs="P5_FINE_STEPS_$g"; c4="P4_COARSE_STEPS_$g"
+  EXTRA=(--extra-data "$more")
+  # the rate restarts at 1e-4 at the phase-4 end and decays to 1e-5 (the saved optimiser's rate is overridden)
+  continue_groom "$g" "$P4" "$P4" "$P5" "${!cs}" "${!fs}" --lr-final-ratio 0.1 --lr-decay-start "${!c4}"
+  EXTRA=()
+done
+"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" <<'PYEOF'
 import json, sys, time
 from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
-p3, p4, p4_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split()
+p3, p4, p4_grooms, p5, p5_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split(), sys.argv[4], sys.argv[5].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
 for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony")):
-    phase, final = (4, p4) if g in p4_grooms else (3, p3)
+    phase, final = (5, p5) if g in p5_grooms else (4, p4) if g in p4_grooms else (3, p3)
     export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
     export_for_inference(f"{final}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
-    for ph, folder in ((3, p3),) + (((4, p4),) if phase == 4 else ()):
+    phases = [(3, p3)] + [(4, p4)] * (g in p4_grooms) + [(5, p5)] * (g in p5_grooms)
+    for ph, folder in phases:
         for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
             rec["grooms"][g][f"{v}_phase{ph}"] = json.load(open(f"{folder}/{g}_{v}.json"))
     rec["grooms"][g]["phase3"] = {"date": rec["grooms"][g].get("phase3", {}).get("date", time.strftime("%Y-%m-%d")), "work": p3,
                                   "note": "coarse and coarse_nosdf continue their phase-1 runs; fine and fine_noatt continue "
                                           "their phase-2 runs on the new coarse model (scripts/ship_stage1.sh phase 3)"}
-    if phase == 4:
-        rec["grooms"][g]["phase4"] = {"date": time.strftime("%Y-%m-%d"), "work": p4,
+    if phase == 5:
+        rec["grooms"][g]["phase5"] = {"date": time.strftime("%Y-%m-%d"), "work": p5,
+                                      "note": "all four models continue their phase-4 runs on the dataset plus "
+                                              f"{work}/data_{g}_more (more training sequences of the same groom; "
+                                              "coarse: the learning rate restarts at 1e-4 and decays to 0.1x; fine: on "
+                                              "the new coarse model) (scripts/ship_stage1.sh phase 5)"}
+    if g in p4_grooms:
+        rec["grooms"][g]["phase4"] = {"date": rec["grooms"][g].get("phase4", {}).get("date", time.strftime("%Y-%m-%d")),
+                                      "work": p4,
                                       "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
                                               "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
                                               "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 4)"}

@@ -171,3 +171,32 @@ def test_workers_in_spawned_processes(tmp_path):
         assert np.array_equal(GeometryDataset(tmp_path / "one").load(i).positions,
                               GeometryDataset(tmp_path / "two").load(i).positions)
     assert os.path.exists(tmp_path / "two" / "manifest.json")
+
+
+def test_first_sequence_extends_a_dataset_with_new_motions_of_the_same_groom(tiny_dataset, tmp_path):
+    from dgh_avatar.data.geometry import sequence_seed
+
+    src, _ = tiny_dataset
+    a = GeometryDataset(src)
+    assert "first_sequence" not in a.manifest["config"]  # omitted at 0: older manifests keep their fingerprint
+    more = tmp_path / "more"
+    write_geometry_dataset(more, _tiny(num_sequences=2, first_sequence=3, test_fraction=0.0), progress=False)
+    b = GeometryDataset(more)
+    assert b.sequences("all") == [3, 4] and b.sequences("train") == [3, 4] and b.sequences("test") == []
+    assert b.manifest["config"]["first_sequence"] == 3
+    assert [e["seed"] for e in b.manifest["sequences"]] == [sequence_seed(0, 3), sequence_seed(0, 4)]
+    assert (more / shard_name(3)).exists() and not (more / shard_name(0)).exists()
+    np.testing.assert_array_equal(b.settled, a.settled)  # same groom, settled the same way
+    np.testing.assert_array_equal(b.canonical, a.canonical)
+    # new motions (a motion is a function of its seed): none repeats one of the first folder's
+    assert not {e["seed"] for e in a.manifest["sequences"]} & {e["seed"] for e in b.manifest["sequences"]}
+    # the same ids as in one bigger dataset: sequence 4 is that dataset's sequence 4
+    big = tmp_path / "big"
+    write_geometry_dataset(big, _tiny(num_sequences=5), progress=False)
+    c = GeometryDataset(big)
+    np.testing.assert_array_equal(c.load(4).rotvecs, b.load(4).rotvecs)
+    np.testing.assert_allclose(c.load(4).positions, b.load(4).positions, atol=1e-6)
+    # splits with an offset: the same permutation, shifted
+    assert split_sequences(10, 0.2, 0, first=30) == {k: [i + 30 for i in v] for k, v in split_sequences(10, 0.2, 0).items()}
+    with pytest.raises(GeometryDatasetError, match="first_sequence"):
+        _tiny(first_sequence=-1)

@@ -391,3 +391,37 @@ def test_learning_rate_decay_schedule_and_a_continued_run_decaying_over_its_new_
     for r in rows[3:]:
         assert r["lr"] == pytest.approx(1e-3 * 0.01 ** ((r["step"] - 7) / 6))
     assert load_checkpoint(tmp_path / "c.pt")["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-3 * 0.01 ** (5 / 6))
+
+
+def test_extra_data_adds_training_sequences_of_the_same_groom(tmp_path):
+    """`--extra-data`: a second folder (``first_sequence``) adds training sequences; a continued
+    run records which data each stretch of steps saw; other grooms and overlaps are refused."""
+    from dgh_avatar.data.geometry import preset_config, write_geometry_dataset
+    from dgh_avatar.train.cli import main
+    from dgh_avatar.train.stage1 import load_geometry_data, merge_data
+
+    kw = dict(num_strands=30, num_vertices=8, frames=6, voxel_size=0.012)
+    a, b, other = tmp_path / "a", tmp_path / "b", tmp_path / "other"
+    write_geometry_dataset(a, preset_config("toy", num_sequences=3, test_fraction=0.34, **kw), progress=False)
+    write_geometry_dataset(b, preset_config("toy", num_sequences=2, first_sequence=3, test_fraction=0.0, **kw),
+                           progress=False)
+    write_geometry_dataset(other, preset_config("toy", num_sequences=2, style="short", **kw), progress=False)
+    da, db = load_geometry_data(a, "train"), load_geometry_data(b, "train")
+    merged = merge_data([da, db])
+    assert [s.name for s in merged.sequences] == [s.name for s in da.sequences] + ["seq_00003", "seq_00004"]
+    assert merged.groom_hash == da.groom_hash and merged.summary()["sequences"] == 4
+    assert merged.extra["roots"] == [str(a), str(b)]
+    with pytest.raises(DataError, match="another groom"):
+        merge_data([da, load_geometry_data(other, "train")])
+    with pytest.raises(DataError, match="overlap"):
+        merge_data([da, da])
+
+    out = tmp_path / "c.pt"
+    common = ["train", "coarse", "--data", str(a), "--preset", "toy", "--points", "128", "--out", str(out), "--quiet"]
+    assert main(common + ["--steps", "2"]) == 0
+    assert load_checkpoint(out)["meta"]["data"]["sequences"] == 2
+    assert main(common + ["--steps", "4", "--extra-data", str(b)]) == 0  # continue on more data
+    meta = load_checkpoint(out)["meta"]
+    assert meta["data"]["sequences"] == 4 and meta["data"]["roots"] == [str(a), str(b)]
+    assert [(h["from_step"], h["data"]["sequences"]) for h in meta["data_history"]] == [(0, 2), (2, 4)]
+    assert main(common + ["--steps", "5", "--extra-data", str(other)]) == 2  # another groom: a clear error

@@ -57,6 +57,12 @@ class GeometryDatasetConfig:
         strands are kept when the file has more). num_vertices: vertices per strand (resampled).
     num_sequences x frames at fps: the motion sequences (paper: 100 x 100 at 30 fps).
     test_fraction: share of sequences in the test split (paper: 10 of 100), drawn with ``seed``.
+    first_sequence: id of the first sequence. Sequence ``i`` always has the motion seed
+        ``sequence_seed(seed, i)`` and the groom depends on ``seed`` alone, so a second folder with the
+        same settings and ``first_sequence`` = the first folder's ``num_sequences`` holds *more*
+        sequences of the same groom, none repeating a motion of the first (with ``test_fraction=0``:
+        extra training data that leaves the first folder's test split untouched). Omitted from
+        ``to_dict`` when 0, so manifests written before it existed keep their fingerprint.
     motion_amplitude: scale of the random head-motion ranges (``dgh_avatar.motion.MotionRanges``).
     voxel_size: collider SDF voxel size of the head part (the torso's is 1.5x).
     """
@@ -70,6 +76,7 @@ class GeometryDatasetConfig:
     fps: float = 30.0
     seed: int = 0
     test_fraction: float = 0.1
+    first_sequence: int = 0
     motion_amplitude: float = 1.0
     voxel_size: float = 0.006
     groom_path: str | None = None
@@ -86,10 +93,18 @@ class GeometryDatasetConfig:
             raise GeometryDatasetError(f"test_fraction must be in [0, 1), got {self.test_fraction}")
         if not (self.fps > 0 and self.voxel_size > 0):
             raise GeometryDatasetError("fps and voxel_size must be positive")
+        if self.first_sequence < 0:
+            raise GeometryDatasetError(f"first_sequence must be >= 0, got {self.first_sequence}")
+
+    @property
+    def sequence_ids(self) -> range:
+        return range(self.first_sequence, self.first_sequence + self.num_sequences)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["sim"] = self.sim.to_dict()
+        if d["first_sequence"] == 0:
+            del d["first_sequence"]
         return d
 
     @classmethod
@@ -120,15 +135,16 @@ def preset_config(name: str = "toy", **overrides) -> GeometryDatasetConfig:
     return GeometryDatasetConfig(**kw)
 
 
-def split_sequences(num_sequences: int, test_fraction: float, seed: int) -> dict[str, list[int]]:
-    """Deterministic train/test split (a permutation drawn with ``seed``)."""
+def split_sequences(num_sequences: int, test_fraction: float, seed: int, first: int = 0) -> dict[str, list[int]]:
+    """Deterministic train/test split of the ids ``first .. first + num_sequences - 1`` (a
+    permutation drawn with ``seed``; ``first`` only shifts the ids)."""
     n_test = int(round(num_sequences * test_fraction))
     if test_fraction > 0 and num_sequences > 1:
         n_test = max(1, n_test)
     n_test = min(n_test, num_sequences - 1) if num_sequences > 1 else 0
     perm = np.random.default_rng([seed, 7919]).permutation(num_sequences)
-    test = sorted(int(i) for i in perm[:n_test])
-    train = sorted(int(i) for i in perm[n_test:])
+    test = sorted(int(i) + first for i in perm[:n_test])
+    train = sorted(int(i) + first for i in perm[n_test:])
     return {"train": train, "test": test}
 
 
@@ -307,8 +323,8 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
                 f.unlink()
         old = None
 
-    split = split_sequences(cfg.num_sequences, cfg.test_fraction, cfg.seed)
-    seeds = [sequence_seed(cfg.seed, i) for i in range(cfg.num_sequences)]
+    split = split_sequences(cfg.num_sequences, cfg.test_fraction, cfg.seed, cfg.first_sequence)
+    seeds = {i: sequence_seed(cfg.seed, i) for i in cfg.sequence_ids}
 
     # canonical state: settle once (or reuse the settled groom of the run being resumed)
     t0 = time.perf_counter()
@@ -346,7 +362,7 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
         "body": {"hash": body_hash, "name": getattr(body, "name", "body"), "pivot": np.asarray(body.pivot).tolist()},
         "split": split,
         "sequences": [{"id": i, "file": shard_name(i), "seed": seeds[i],
-                       "split": "test" if i in set(split["test"]) else "train"} for i in range(cfg.num_sequences)],
+                       "split": "test" if i in set(split["test"]) else "train"} for i in cfg.sequence_ids],
         "shapes": {"positions": [cfg.frames, int(groom.num_strands), int(cfg.num_vertices), 3]},
         "settle": settle_info,
         "versions": _versions(),
@@ -357,7 +373,7 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
 
     expect = tuple(manifest["shapes"]["positions"])
     done, todo = [], []
-    for i in range(cfg.num_sequences):
+    for i in cfg.sequence_ids:
         p = root / shard_name(i)
         ok = False
         if p.exists():

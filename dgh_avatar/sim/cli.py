@@ -183,7 +183,7 @@ def cmd_dataset_geometry(a) -> int:
 
     cfg = preset_config(a.preset, style=a.style, num_strands=a.strands, num_vertices=a.vertices,
                         num_sequences=a.sequences, frames=a.frames, fps=a.fps, seed=a.seed,
-                        test_fraction=a.test_fraction, motion_amplitude=a.amplitude,
+                        test_fraction=a.test_fraction, first_sequence=a.first_sequence, motion_amplitude=a.amplitude,
                         groom_path=str(Path(a.groom).resolve()) if a.groom else None, groom_scale=a.groom_scale,
                         body_path=str(Path(a.body).resolve()) if a.body else None)
     cfg.sim = _sim_config(a, cfg.sim)
@@ -249,6 +249,10 @@ def register(subparsers) -> None:
     g.add_argument("--frames", type=int, default=None, help="frames per sequence (default: preset)")
     g.add_argument("--fps", type=float, default=None, help="frame rate (default 30)")
     g.add_argument("--test-fraction", type=float, default=None, help="share of test sequences (default 0.1)")
+    g.add_argument("--first-sequence", type=int, default=None,
+                   help="id of the first sequence (default 0). A folder with the same settings and --first-sequence N "
+                        "extends an N-sequence dataset with new motions of the same groom (with --test-fraction 0: "
+                        "extra training data for `dgh train --extra-data`)")
     g.add_argument("--amplitude", type=float, default=None, help="scale of the random motion ranges (default 1)")
     _sim_args(g)
     g.add_argument("--workers", type=int, default=1, help="processes simulating sequences at once (default 1)")

@@ -93,12 +93,15 @@ def _config(kind: str, a):
 def cmd_train(a) -> int:
     _set_threads(a.threads)
     from .checkpoint import CheckpointError
-    from .stage1 import DataError, train_stage1
+    from .stage1 import DataError, merge_data, train_stage1
 
     kind = a.stage
     try:
         cfg = _config(kind, a)
         data = _load_data(a.data, "train", a.seed, a.test_sequences, a.limit_sequences, a.style)
+        if a.extra_data:
+            data = merge_data([data] + [_load_data(d, "train", a.seed, a.test_sequences, None, a.style)
+                                        for d in a.extra_data])
         res = train_stage1(kind, data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet,
                            log=a.log, plot=a.plot, coarse_checkpoint=getattr(a, "coarse", None),
                            init_from=a.init_from)
@@ -162,6 +165,9 @@ def _data_args(p: argparse.ArgumentParser) -> None:
 def _train_parser(sub, stage: str, help_: str) -> argparse.ArgumentParser:
     p = sub.add_parser(stage, help=help_, description=help_)
     _data_args(p)
+    p.add_argument("--extra-data", metavar="DIR", action="append", default=[],
+                   help="more training sequences of the same groom and body (repeatable; the train split of each, "
+                        "e.g. a `dgh dataset geometry --first-sequence N` folder that extends --data)")
     p.add_argument("--preset", default="cpu", choices=["toy", "cpu", "paper"], help="model/training preset (default cpu)")
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
     p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")

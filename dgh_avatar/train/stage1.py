@@ -184,6 +184,40 @@ def load_geometry_data(root: str | os.PathLike, split: str = "train", limit: int
     return Stage1Data(np.asarray(pts, np.float32), seqs, ds.collider(), name=Path(root).name, extra=_plain(extra))
 
 
+def merge_data(parts: list[Stage1Data]) -> Stage1Data:
+    """One training set from several datasets of the same groom and body (e.g. a folder written
+    with ``first_sequence`` that adds sequences to another): the sequences in the given order.
+
+    Raises :class:`DataError` when the settled grooms differ (the hash of the canonical groom the
+    models take as input), when the bodies differ (by the datasets' body hashes where known) or
+    the frame rates do, and when a sequence occurs in two parts (the datasets overlap)."""
+    if not parts:
+        raise DataError("merge_data: no datasets given")
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    where = lambda d: d.extra.get("root", d.name)  # noqa: E731
+    seen: dict[str, str] = {}
+    for d in parts:
+        if d.groom_hash != first.groom_hash:
+            raise DataError(f"{where(d)}: groom {d.groom_hash} differs from {where(first)}'s {first.groom_hash} "
+                            "(a dataset from another groom cannot add training sequences)")
+        hb, ha = (d.extra.get("dataset_body") or {}).get("hash"), (first.extra.get("dataset_body") or {}).get("hash")
+        if ha and hb and ha != hb:
+            raise DataError(f"{where(d)}: body {hb[:16]} differs from {where(first)}'s {ha[:16]}")
+        if d.sequences[0].fps != first.sequences[0].fps:
+            raise DataError(f"{where(d)}: {d.sequences[0].fps} fps, {where(first)} has {first.sequences[0].fps}")
+        for s in d.sequences:
+            if s.name and s.name in seen:
+                raise DataError(f"{where(d)}: sequence {s.name} is also in {seen[s.name]} (the datasets overlap)")
+            seen[s.name] = where(d)
+    extra = dict(first.extra)
+    extra["roots"] = [where(d) for d in parts]
+    extra["root"] = "+".join(extra["roots"])
+    return Stage1Data(first.canonical, [s for d in parts for s in d.sequences], first.body,
+                      name="+".join(d.name for d in parts), extra=_plain(extra))
+
+
 # ---------------------------------------------------------------------- synthetic data (tests, smoke runs)
 def synthetic_data(num_sequences: int = 4, frames: int = 40, num_strands: int = 300, num_vertices: int = 16,
                    seed: int = 0, style: str = "straight", length: float = 0.25, dynamics: Literal["spring", "xpbd"] = "spring",
@@ -776,6 +810,12 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         meta["coarse_checkpoint"] = coarse_meta
     if ck is None and init_from is not None:
         meta["initialised_from"] = {"path": str(init_from)}
+    if ck is not None and meta.get("data") != _plain(data.summary()):
+        # a continued run on other (e.g. more) data: record what each stretch of steps saw
+        history = list(meta.get("data_history") or [{"from_step": 0, "data": meta.get("data")}])
+        history.append({"from_step": step0, "data": _plain(data.summary())})
+        meta["data_history"] = history
+        meta["data"] = _plain(data.summary())
     meta["world_size"] = world
     meta["torch"] = str(torch.__version__)
 
