@@ -7,7 +7,7 @@
 #   1. appearance dataset: strand ground-truth renders (256^2, white background, no body) of the
 #      groom's XPBD motion from a geometry dataset (GEOMETRY; default for straight
 #      /work/data/geo_cpu_small, for ponytail runs/stage1_pony/data_ponytail, both 1000 strands x 24
-#      vertices): FRAMES training frames spread over its train sequences x 24 rig views, TEST_FRAMES
+#      vertices; written here when missing): FRAMES training frames spread over its train sequences x 24 rig views, TEST_FRAMES
 #      frames of its first held-out sequence from a rising orbit (novel views).
 #      Without GEOMETRY the motion is simulated here (`dgh dataset appearance --style $GROOM`).
 #   2. five trainings, STEPS steps each, in two parallel lanes (one core each):
@@ -46,6 +46,13 @@ mkdir -p "$WORK" "$SHIP" "$RESULTS"
 DATA=${DATA:-$WORK/data_$GROOM}
 dgh() { "$PY" -c 'import sys; from dgh_avatar.cli import main; sys.argv[0] = "dgh"; sys.exit(main())' "$@"; }
 
+if [ ! -d "$GEOMETRY" ] && [ "${QUICK:-0}" != 1 ]; then
+  # a fresh machine: write the geometry source with the settings both shipped datasets were made
+  # with (cpu preset, 1000 strands x 24, 30 sequences x 60 frames, seed 0: ~2 min on 2 cores)
+  echo "== $(date -u +%H:%M:%S) geometry dataset (missing) -> $GEOMETRY"
+  NUMBA_NUM_THREADS=1 dgh dataset geometry --preset cpu --style "$GROOM" --strands 1000 --vertices 24 --sequences 30 \
+    --frames 60 --seed 0 --workers 2 --quiet --out "$GEOMETRY"
+fi
 echo "== $(date -u +%H:%M:%S) appearance dataset -> $DATA"
 if [ -d "$GEOMETRY" ]; then
   NUMBA_NUM_THREADS=2 dgh dataset appearance --out "$DATA" --preset cpu --geometry "$GEOMETRY" --frames "$FRAMES" \
