@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # How the shipped Stage I checkpoints (dgh_avatar/checkpoints/stage1_*) and their evaluation
 # (results/deformation.{json,md}, results/deformation_flow.png) were made, on the 2-core CPU machine
-# over five working sessions:
+# over six working sessions:
 #   phase 1: a straight groom at the cpu preset's full data size, a ponytail on a smaller dataset
 #            (1000 strands, 30 sequences x 60 frames) and fewer steps (scripts/train_stage1_cpu.sh:
 #            coarse, coarse without SDF loss, fine and fine without attention, teacher-forced);
@@ -30,9 +30,14 @@
 #            runs/stage1_p5) on both folders (`--extra-data`): coarse to P5_COARSE_STEPS_ponytail
 #            with the learning rate restarting at 1e-4 and decaying to 0.1x over the new steps, fine
 #            to P5_FINE_STEPS_ponytail on the new anchors (same chain recipe);
+#   phase 6: the straight groom's coarse models do not overfit (training point MSE 0.37x the rigid
+#            baseline's from 1200 to 1800 steps at a constant rate, i.e. RMS ~0.6x, level with the
+#            held-out L2 0.59x), so they continue their phase-3 runs (copied to runs/stage1_p6) to
+#            P6_COARSE_STEPS_straight with the learning rate decaying to 0.1x over the new steps,
+#            and its fine models their phase-3 runs on those anchors (same chain recipe);
 # the last phase that trained a groom gives its shipped checkpoints; then both grooms are evaluated
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
-# Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1-2, FROM_PHASE=4 phases 1-3, FROM_PHASE=5 phases 1-4, once they
+# Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1-2, FROM_PHASE=4 phases 1-3, FROM_PHASE=5 phases 1-4, FROM_PHASE=6 phases 1-5, once they
 # are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -57,6 +62,10 @@ P5_GROOMS=${P5_GROOMS:-ponytail}  # grooms with a phase 5 (their shipped models 
 P5_MORE_SEQUENCES=${P5_MORE_SEQUENCES:-70}                  # the first folder has 30 (27 train)
 P5_COARSE_STEPS_ponytail=${P5_COARSE_STEPS_ponytail:-3000}  # phase 4 ends at 2100
 P5_FINE_STEPS_ponytail=${P5_FINE_STEPS_ponytail:-900}       # phase 4 ends at 800
+P6=${P6:-runs/stage1_p6}
+P6_GROOMS=${P6_GROOMS:-straight}  # grooms with a phase 6 (their shipped models come from it)
+P6_COARSE_STEPS_straight=${P6_COARSE_STEPS_straight:-2400}  # phase 3 ends at 1800
+P6_FINE_STEPS_straight=${P6_FINE_STEPS_straight:-1300}      # phase 3 ends at 1200
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
   local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
@@ -132,6 +141,7 @@ for g in $P4_GROOMS; do
 done
 fi  # FROM_PHASE
 
+if [ "${FROM_PHASE:-1}" -le 5 ]; then
 echo "== phase 5: more training sequences; the models continue on both folders -> $P5"
 mkdir -p "$P5"
 for g in $P5_GROOMS; do
@@ -151,26 +161,41 @@ print(json.dumps(write_geometry_dataset(out, GeometryDatasetConfig.from_dict(d),
   continue_groom "$g" "$P4" "$P4" "$P5" "${!cs}" "${!fs}" --lr-final-ratio 0.1 --lr-decay-start "${!c4}"
   EXTRA=()
 done
-"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" <<'PYEOF'
+fi  # FROM_PHASE
+
+echo "== phase 6: the straight groom's coarse models with a decaying learning rate, fine models on their anchors -> $P6"
+mkdir -p "$P6"
+for g in $P6_GROOMS; do
+  cs="P6_COARSE_STEPS_$g"; fs="P6_FINE_STEPS_$g"; c3="P3_COARSE_STEPS_$g"
+  continue_groom "$g" "$P3" "$P3" "$P6" "${!cs}" "${!fs}" --lr-final-ratio 0.1 --lr-decay-start "${!c3}"
+done
+"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" <<'PYEOF'
 import json, sys, time
 from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
 p3, p4, p4_grooms, p5, p5_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split(), sys.argv[4], sys.argv[5].split()
+p6, p6_grooms = sys.argv[6], sys.argv[7].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
 for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony")):
-    phase, final = (5, p5) if g in p5_grooms else (4, p4) if g in p4_grooms else (3, p3)
+    phase, final = ((6, p6) if g in p6_grooms else (5, p5) if g in p5_grooms else (4, p4) if g in p4_grooms
+                    else (3, p3))
     export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
     export_for_inference(f"{final}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
-    phases = [(3, p3)] + [(4, p4)] * (g in p4_grooms) + [(5, p5)] * (g in p5_grooms)
+    phases = [(3, p3)] + [(4, p4)] * (g in p4_grooms) + [(5, p5)] * (g in p5_grooms) + [(6, p6)] * (g in p6_grooms)
     for ph, folder in phases:
         for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
             rec["grooms"][g][f"{v}_phase{ph}"] = json.load(open(f"{folder}/{g}_{v}.json"))
     rec["grooms"][g]["phase3"] = {"date": rec["grooms"][g].get("phase3", {}).get("date", time.strftime("%Y-%m-%d")), "work": p3,
                                   "note": "coarse and coarse_nosdf continue their phase-1 runs; fine and fine_noatt continue "
                                           "their phase-2 runs on the new coarse model (scripts/ship_stage1.sh phase 3)"}
-    if phase == 5:
+    if phase == 6:
+        rec["grooms"][g]["phase6"] = {"date": time.strftime("%Y-%m-%d"), "work": p6,
+                                      "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
+                                              "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
+                                              "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 6)"}
+    if g in p5_grooms:
         rec["grooms"][g]["phase5"] = {"date": time.strftime("%Y-%m-%d"), "work": p5,
                                       "note": "all four models continue their phase-4 runs on the dataset plus "
                                               f"{work}/data_{g}_more (more training sequences of the same groom; "

@@ -233,7 +233,9 @@ def test_cli_train_and_eval(tmp_path):
 
 
 def test_torchrun_ddp_two_processes_stay_in_sync(tmp_path):
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    # PYTHONFAULTHANDLER: should a rank abort at exit (seen intermittently in full-suite runs, exit -6 after
+    # the run finished), its stderr below shows the Python threads alive at that moment
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO), "PYTHONFAULTHANDLER": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
            "-m", "dgh_avatar.train.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "4",
            "--points", "512", "--out", str(tmp_path / "ddp.pt"), "--json", str(tmp_path / "ddp.json"), "--quiet"]
