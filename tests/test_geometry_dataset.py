@@ -159,6 +159,13 @@ def test_cli_simulate_and_dataset_geometry(tmp_path):
                "--sequences", "2", "--frames", "4", "--out", str(tmp_path / "ds"), "--quiet",
                "--json", str(tmp_path / "ds2.json")])
     assert rc == 0 and json.loads((tmp_path / "ds2.json").read_text())["skipped"] == 2
+    # --first-sequence: a folder that extends "ds" with sequences 2 and 3 of the same groom
+    rc = main(["dataset", "geometry", "--style", "short", "--strands", "20", "--vertices", "6",
+               "--sequences", "2", "--frames", "4", "--first-sequence", "2", "--test-fraction", "0",
+               "--out", str(tmp_path / "more"), "--quiet"])
+    more = GeometryDataset(tmp_path / "more")
+    assert rc == 0 and more.sequences("train") == [2, 3]
+    assert more.manifest["groom"]["hash"] == GeometryDataset(tmp_path / "ds").manifest["groom"]["hash"]
 
 
 @pytest.mark.slow
