@@ -219,3 +219,24 @@ def test_animate_usd_and_strand_exports_match_the_ply_frames(tmp_path):
     hair = cloud.select(cloud.extras["layer"] == 1)
     mid = segment_frames(torch.from_numpy(pts[2]))[0].reshape(-1, 3)
     assert torch.allclose(hair.means, mid, atol=1e-5)
+
+
+def test_threads_option_narrows_torch_and_the_already_imported_numba_pool():
+    """`--threads N` must bind numba too: it is imported (and sized to all cores) before the CLI
+    parses its arguments, so the environment variable alone would not reach it."""
+    import numba
+    import torch
+
+    from dgh_avatar.threads import set_threads
+
+    before = (torch.get_num_threads(), numba.get_num_threads())
+    try:
+        set_threads(1)
+        assert torch.get_num_threads() == 1 and numba.get_num_threads() == 1
+        set_threads(None)  # no option: unchanged
+        assert numba.get_num_threads() == 1
+        with pytest.raises(ValueError, match="threads"):
+            set_threads(-2)
+    finally:
+        torch.set_num_threads(before[0])
+        numba.set_num_threads(before[1])

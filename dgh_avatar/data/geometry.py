@@ -230,9 +230,9 @@ _WORKER: dict = {}
 
 def _worker_init(root: str, threads: int) -> None:
     if threads > 0:
-        import numba
+        from ..threads import set_threads
 
-        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+        set_threads(threads)
     _WORKER.clear()
     _WORKER.update(_build_simulator(Path(root)))
 

@@ -184,8 +184,9 @@ def _label_row(labels, width: int, height: int = 14) -> np.ndarray:
 def cmd_eval_appearance(a) -> int:
     import shlex
 
-    if a.threads:
-        torch.set_num_threads(int(a.threads))
+    from ..threads import set_threads
+
+    set_threads(a.threads)
     if a.spec:
         spec = json.loads(Path(a.spec).read_text())
         runs = spec["grooms"]

@@ -413,8 +413,9 @@ def _plot(log_path: Path, png: Path, title: str) -> None:
 
 # ---------------------------------------------------------------------- CLI
 def cmd_train_appearance(a) -> int:
-    if a.threads:
-        torch.set_num_threads(int(a.threads))
+    from ..threads import set_threads
+
+    set_threads(a.threads)
     try:
         cfg = appearance_preset(a.preset, a.method, steps=a.steps, lr=a.lr, save_every=a.save_every,
                                 sample_every=a.sample_every, pe_root=a.pe_root)

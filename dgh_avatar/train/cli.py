@@ -38,11 +38,9 @@ from ..io_utils import write_json as _write_json  # noqa: E402
 
 
 def _set_threads(n: int | None) -> None:
-    import torch
+    from ..threads import set_threads
 
-    if n:
-        torch.set_num_threads(int(n))
-        os.environ.setdefault("NUMBA_NUM_THREADS", str(n))
+    set_threads(n)
 
 
 def _load_data(spec: str, split: str, seed: int, test_sequences: int, limit: int | None, style: str):
