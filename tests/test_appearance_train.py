@@ -164,3 +164,24 @@ def test_root_input_model_trains_and_takes_roots_from_the_pose(data, tmp_path):
     by_roots = app.gaussians(s.points, view_origin=s.camera.position, roots=ds.roots)
     by_pose = app.gaussians(s.points, view_origin=s.camera.position, pose=HeadPose.identity())
     assert torch.allclose(by_roots.sh, ref.sh, atol=1e-6) and torch.allclose(by_pose.sh, ref.sh, atol=1e-6)
+
+
+def test_a_continued_run_can_decay_its_learning_rate_over_its_new_steps(data, tmp_path):
+    """``lr_decay_start``: a run continued from step 10 to 20 with the decay starting at 10 restarts
+    at the full rate and decays to lr_final_ratio of it at its last step (a second cycle)."""
+    from dgh_avatar.train.loop import exponential_lr
+
+    out = tmp_path / "c.pt"
+    train_appearance(data, cfg_for(steps=10).replace(log_every=1), out, progress=False, message=None)
+    cfg = cfg_for(steps=20, lr_decay_start=10).replace(log_every=1)
+    train_appearance(data, cfg, out, progress=False, message=None)
+    rows = {r["step"]: r["lr"] for r in map(json.loads, (tmp_path / "c.metrics.jsonl").read_text().splitlines())
+            if "lr" in r}
+    lr0, ratio = cfg.lr, cfg.lr_final_ratio
+    # a row of step k logs the rate of its last step, k - 1
+    assert rows[10] == pytest.approx(exponential_lr(lr0, ratio, 9, 10))  # first cycle ends near lr0 * ratio
+    assert rows[11] == pytest.approx(lr0)  # restart
+    assert rows[20] == pytest.approx(exponential_lr(lr0, ratio, 19, 20, 10))
+    assert rows[20] < rows[15] < rows[11]
+    with pytest.raises(Exception, match="lr_decay_start"):
+        cfg_for(lr_decay_start=-1)

@@ -121,6 +121,7 @@ class AppearanceModelConfig:
     lr: float = 3e-3
     lr_per_gaussian: float = 5e-3
     lr_final_ratio: float = 0.1
+    lr_decay_start: int = 0  # the decay runs from this step to the last (a continued run: a second cycle)
     steps: int = 60
     lambda_l1: float = 1.0
     lambda_ssim: float = 0.1
@@ -180,6 +181,8 @@ class AppearanceModelConfig:
         segment_scale(torch.ones(1), self.length_rule)  # raises for an unknown rule
         if self.lr <= 0 or self.lr_per_gaussian <= 0 or self.steps < 0 or not 0 < self.lr_final_ratio <= 1:
             raise AppearanceConfigError("lr, lr_per_gaussian must be > 0, steps >= 0, lr_final_ratio in (0, 1]")
+        if self.lr_decay_start < 0:
+            raise AppearanceConfigError(f"lr_decay_start must be >= 0, got {self.lr_decay_start}")
         if min(self.lambda_l1, self.lambda_ssim, self.lambda_lpips) < 0:
             raise AppearanceConfigError("loss weights must be >= 0")
 

@@ -9,7 +9,7 @@ Convention:
     colour and compared with the ground truth: ``L = l1 * |I - I_gt|_1 + ssim * (1 - SSIM) +
     lpips * LPIPS`` (LPIPS only when its weights are installed, see :func:`dgh_avatar.metrics.lpips`;
     the run log and the checkpoint say whether it was used). Adam, learning rate decayed
-    exponentially from ``lr`` to ``lr * lr_final_ratio`` over ``steps``.
+    exponentially from ``lr`` to ``lr * lr_final_ratio`` between ``lr_decay_start`` (default 0) and ``steps``.
 
     Checkpoints (``torch.save`` of tensors and plain values; ``torch.load(weights_only=True)``)::
 
@@ -351,7 +351,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
                 frame, view = 0, int(rng.integers(ds.num_views))
             s = ds.sample(frame, view)
             gt = torch.from_numpy(s.image)
-            lr = exponential_lr(lr0, cfg.lr_final_ratio, step, cfg.steps)
+            lr = exponential_lr(lr0, cfg.lr_final_ratio, step, cfg.steps, cfg.lr_decay_start)
             for g in opt.param_groups:
                 g["lr"] = lr
             o = model(s.points, s.camera.position, volume=vols.get(("train", frame), s.points), roots=ds.roots)
@@ -418,7 +418,8 @@ def cmd_train_appearance(a) -> int:
     set_threads(a.threads)
     try:
         cfg = appearance_preset(a.preset, a.method, steps=a.steps, lr=a.lr, save_every=a.save_every,
-                                sample_every=a.sample_every, pe_root=a.pe_root)
+                                sample_every=a.sample_every, pe_root=a.pe_root, lr_final_ratio=a.lr_final_ratio,
+                                lr_decay_start=a.lr_decay_start)
         if a.no_lpips:
             cfg = cfg.replace(lambda_lpips=0.0)
         res = train_appearance(a.data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet, log=a.log,
@@ -453,6 +454,11 @@ def add_train_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
     p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate of D (default: the preset's)")
+    p.add_argument("--lr-final-ratio", type=float, default=None, metavar="R",
+                   help="the rate decays exponentially to R x its start at the last step (default: the preset's, 0.1)")
+    p.add_argument("--lr-decay-start", type=int, default=None, metavar="STEP",
+                   help="step where the decay starts, at the full rate (default 0; a continued run with more --steps "
+                        "and STEP = its old end runs a second cycle of the schedule over its new steps)")
     p.add_argument("--pe-root", type=int, default=None, metavar="L",
                    help="frequencies of D's canonical strand-root input (0: none, as in the paper; default: the preset's)")
     p.add_argument("--save-every", type=int, default=None)
