@@ -12,6 +12,10 @@
 #      Without GEOMETRY the motion is simulated here (`dgh dataset appearance --style $GROOM`).
 #   2. five trainings, STEPS steps each, in two parallel lanes (one core each):
 #      full, no_blend | no_tangent_blend, gs3d, haircut
+#      With TOTAL_STEPS > STEPS, all five then continue to TOTAL_STEPS in a second cycle of the
+#      learning-rate schedule (the rate restarts at its start value and decays to 0.1x over the new
+#      steps); the STEPS-step checkpoints are kept in $WORK/cycle1/. The shipped models were made
+#      with STEPS=3000 TOTAL_STEPS=4500 (session 6; the first cycle in session 4).
 #   3. exports the full model without optimiser state to dgh_avatar/checkpoints/appearance_$GROOM.pt
 #      and its entry in dgh_avatar/checkpoints/appearance_record.json (how it was made, per groom)
 #   4. `dgh eval appearance` on the test split (unseen motion, novel views) of every groom whose five
@@ -41,6 +45,7 @@ if [ "${QUICK:-0}" = 1 ]; then
 else
   FRAMES=${FRAMES:-60}; TEST_FRAMES=${TEST_FRAMES:-40}; STEPS=${STEPS:-3000}; RES=${RES:-256}
 fi
+TOTAL_STEPS=${TOTAL_STEPS:-$STEPS}
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 mkdir -p "$WORK" "$SHIP" "$RESULTS"
 DATA=${DATA:-$WORK/data_$GROOM}
@@ -62,11 +67,12 @@ else
     --frames "$FRAMES" --test-frames "$TEST_FRAMES" --resolution "$RES" --body-mode none --seed "$SEED"
 fi
 
-train() {  # method
-  dgh train appearance --data "$DATA" --method "$1" --preset cpu --steps "$STEPS" --seed "$SEED" --threads 1 --quiet \
-    --out "$WORK/$1.pt" --json "$WORK/$1.train.json"
+train() {  # method [steps flags...]: the first cycle, or continue to more steps
+  local m=$1 steps=${2:-$STEPS}; shift; [ $# -gt 0 ] && shift
+  dgh train appearance --data "$DATA" --method "$m" --preset cpu --steps "$steps" --seed "$SEED" --threads 1 --quiet \
+    --out "$WORK/$m.pt" --json "$WORK/$m.train.json" "$@"
 }
-echo "== $(date -u +%H:%M:%S) training full, no_blend | no_tangent_blend, gs3d, haircut ($STEPS steps each)"
+echo "== $(date -u +%H:%M:%S) training full, no_blend | no_tangent_blend, gs3d, haircut ($STEPS steps each; a no-op when done)"
 ( train full && train no_blend ) > "$WORK/lane_a.log" 2>&1 &
 A=$!
 ( train no_tangent_blend && train gs3d && train haircut ) > "$WORK/lane_b.log" 2>&1 &
@@ -74,14 +80,30 @@ B=$!
 wait $A || { echo "lane A failed, see $WORK/lane_a.log"; tail -20 "$WORK/lane_a.log"; exit 1; }
 wait $B || { echo "lane B failed, see $WORK/lane_b.log"; tail -20 "$WORK/lane_b.log"; exit 1; }
 cat "$WORK/lane_a.log" "$WORK/lane_b.log" | grep -E "^appearance" || true
+if [ "$TOTAL_STEPS" -gt "$STEPS" ]; then
+  echo "== $(date -u +%H:%M:%S) second cycle: all five continue to $TOTAL_STEPS steps (rate restarts, decays to 0.1x)"
+  mkdir -p "$WORK/cycle1"
+  for m in full no_blend no_tangent_blend gs3d haircut; do  # keep the first cycle's models (once)
+    [ -f "$WORK/cycle1/$m.pt" ] || cp "$WORK/$m.pt" "$WORK/$m.train.json" "$WORK/$m.metrics.jsonl" "$WORK/cycle1/"
+  done
+  more() { train "$1" "$TOTAL_STEPS" --lr-final-ratio 0.1 --lr-decay-start "$STEPS"; }
+  ( more full && more no_blend ) > "$WORK/lane_a2.log" 2>&1 &
+  A=$!
+  ( more no_tangent_blend && more gs3d && more haircut ) > "$WORK/lane_b2.log" 2>&1 &
+  B=$!
+  wait $A || { echo "lane A failed, see $WORK/lane_a2.log"; tail -20 "$WORK/lane_a2.log"; exit 1; }
+  wait $B || { echo "lane B failed, see $WORK/lane_b2.log"; tail -20 "$WORK/lane_b2.log"; exit 1; }
+  cat "$WORK/lane_a2.log" "$WORK/lane_b2.log" | grep -E "^appearance" || true
+fi
 
 echo "== $(date -u +%H:%M:%S) export -> $SHIP/appearance_$GROOM.pt"
-"$PY" - "$WORK" "$SHIP" "$DATA" "$STEPS" "$SEED" "$GROOM" <<'EOF'
+"$PY" - "$WORK" "$SHIP" "$DATA" "$TOTAL_STEPS" "$SEED" "$GROOM" "$STEPS" <<'EOF'
 import json, subprocess, sys, time
 from pathlib import Path
 from dgh_avatar.io_utils import atomic_write
 from dgh_avatar.train.appearance import export_appearance, load_appearance_checkpoint
 work, ship, data, steps, seed, groom = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
+first_cycle = int(sys.argv[7])
 man = json.loads((Path(data) / "manifest.json").read_text())
 try:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip() or None
@@ -94,6 +116,9 @@ for m in ("full", "no_blend", "no_tangent_blend", "gs3d", "haircut"):
                "parameters": info["parameters"], "lpips_used": info["lpips"]}
 record = {"made_by": f"GROOM={groom} scripts/train_stage2_cpu.sh", "groom": groom, "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
           "git_commit": commit, "seed": seed, "preset": "cpu", "method": "full", "steps": steps,
+          "schedule": ("exponential decay to 0.1x" if steps == first_cycle else
+                       f"exponential decay to 0.1x over steps 0-{first_cycle}, then a second cycle: the rate restarts "
+                       f"and decays to 0.1x over steps {first_cycle}-{steps}"),
           "dataset": {"path": data, "fingerprint": man["fingerprint"], "info": man.get("info"), "strands": man["strands"],
                       "vertices": man["vertices"], "splits": {k: {kk: v[kk] for kk in ("frames", "views", "images", "resolution")}
                                                               for k, v in man["splits"].items()},
@@ -129,5 +154,5 @@ Path(spec_path).write_text(json.dumps({"grooms": grooms}, indent=1))
 print("evaluating", ", ".join(grooms))
 EOF
 NUMBA_NUM_THREADS=2 dgh eval appearance --spec "$SPEC" --out "$RESULTS" --threads 2 --quiet \
-  --command-note "GROOM=straight scripts/train_stage2_cpu.sh, then GROOM=ponytail scripts/train_stage2_cpu.sh (STEPS=$STEPS FRAMES=$FRAMES TEST_FRAMES=$TEST_FRAMES SEED=$SEED; each run evaluates every groom trained so far)"
+  --command-note "GROOM=straight scripts/train_stage2_cpu.sh, then GROOM=ponytail scripts/train_stage2_cpu.sh (STEPS=$STEPS TOTAL_STEPS=$TOTAL_STEPS FRAMES=$FRAMES TEST_FRAMES=$TEST_FRAMES SEED=$SEED; each run evaluates every groom trained so far)"
 echo "== $(date -u +%H:%M:%S) done"
