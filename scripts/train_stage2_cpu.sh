@@ -13,8 +13,8 @@
 #   2. five trainings, STEPS steps each, in two parallel lanes (one core each):
 #      full, no_blend | no_tangent_blend, gs3d, haircut
 #      With TOTAL_STEPS > STEPS, all five then continue to TOTAL_STEPS in a second cycle of the
-#      learning-rate schedule (the rate restarts at its start value and decays to 0.1x over the new
-#      steps); the STEPS-step checkpoints are kept in $WORK/cycle1/. The shipped models were made
+#      learning-rate schedule (the rate restarts at 0.3x its first start value and decays to 0.1x of
+#      that over the new steps); the STEPS-step checkpoints are kept in $WORK/cycle1/. The shipped models were made
 #      with STEPS=3000 TOTAL_STEPS=4500 (session 6; the first cycle in session 4).
 #   3. exports the full model without optimiser state to dgh_avatar/checkpoints/appearance_$GROOM.pt
 #      and its entry in dgh_avatar/checkpoints/appearance_record.json (how it was made, per groom)
@@ -81,12 +81,15 @@ wait $A || { echo "lane A failed, see $WORK/lane_a.log"; tail -20 "$WORK/lane_a.
 wait $B || { echo "lane B failed, see $WORK/lane_b.log"; tail -20 "$WORK/lane_b.log"; exit 1; }
 cat "$WORK/lane_a.log" "$WORK/lane_b.log" | grep -E "^appearance" || true
 if [ "$TOTAL_STEPS" -gt "$STEPS" ]; then
-  echo "== $(date -u +%H:%M:%S) second cycle: all five continue to $TOTAL_STEPS steps (rate restarts, decays to 0.1x)"
+  echo "== $(date -u +%H:%M:%S) second cycle: all five continue to $TOTAL_STEPS steps (rate restarts at 0.3x, decays to 0.1x)"
   mkdir -p "$WORK/cycle1"
   for m in full no_blend no_tangent_blend gs3d haircut; do  # keep the first cycle's models (once)
     [ -f "$WORK/cycle1/$m.pt" ] || cp "$WORK/$m.pt" "$WORK/$m.train.json" "$WORK/$m.metrics.jsonl" "$WORK/cycle1/"
   done
-  more() { train "$1" "$TOTAL_STEPS" --lr-final-ratio 0.1 --lr-decay-start "$STEPS"; }
+  # the second cycle starts at 0.3x the first one's start rates (D 3e-3 -> 1e-3, per-Gaussian 5e-3 -> 1.5e-3),
+  # a rate the first cycle passed through stably: restarting at the full rate diverged (test: the
+  # straight groom's full model fell from 26.2 to 15.7 dB training PSNR within 100 steps)
+  more() { train "$1" "$TOTAL_STEPS" --lr 1e-3 --lr-per-gaussian 1.5e-3 --lr-final-ratio 0.1 --lr-decay-start "$STEPS"; }
   ( more full && more no_blend ) > "$WORK/lane_a2.log" 2>&1 &
   A=$!
   ( more no_tangent_blend && more gs3d && more haircut ) > "$WORK/lane_b2.log" 2>&1 &
@@ -118,7 +121,7 @@ record = {"made_by": f"GROOM={groom} scripts/train_stage2_cpu.sh", "groom": groo
           "git_commit": commit, "seed": seed, "preset": "cpu", "method": "full", "steps": steps,
           "schedule": ("exponential decay to 0.1x" if steps == first_cycle else
                        f"exponential decay to 0.1x over steps 0-{first_cycle}, then a second cycle: the rate restarts "
-                       f"and decays to 0.1x over steps {first_cycle}-{steps}"),
+                       f"at 0.3x the first start and decays to 0.1x of that over steps {first_cycle}-{steps}"),
           "dataset": {"path": data, "fingerprint": man["fingerprint"], "info": man.get("info"), "strands": man["strands"],
                       "vertices": man["vertices"], "splits": {k: {kk: v[kk] for kk in ("frames", "views", "images", "resolution")}
                                                               for k, v in man["splits"].items()},

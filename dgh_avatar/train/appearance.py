@@ -419,7 +419,7 @@ def cmd_train_appearance(a) -> int:
     try:
         cfg = appearance_preset(a.preset, a.method, steps=a.steps, lr=a.lr, save_every=a.save_every,
                                 sample_every=a.sample_every, pe_root=a.pe_root, lr_final_ratio=a.lr_final_ratio,
-                                lr_decay_start=a.lr_decay_start)
+                                lr_decay_start=a.lr_decay_start, lr_per_gaussian=a.lr_per_gaussian)
         if a.no_lpips:
             cfg = cfg.replace(lambda_lpips=0.0)
         res = train_appearance(a.data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet, log=a.log,
@@ -454,6 +454,8 @@ def add_train_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
     p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate of D (default: the preset's)")
+    p.add_argument("--lr-per-gaussian", type=float, default=None,
+                   help="Adam learning rate of the per-Gaussian baselines' parameters (default: the preset's, 5e-3)")
     p.add_argument("--lr-final-ratio", type=float, default=None, metavar="R",
                    help="the rate decays exponentially to R x its start at the last step (default: the preset's, 0.1)")
     p.add_argument("--lr-decay-start", type=int, default=None, metavar="STEP",
