@@ -61,11 +61,11 @@ P5=${P5:-runs/stage1_p5}
 P5_GROOMS=${P5_GROOMS:-ponytail}  # grooms with a phase 5 (their shipped models come from it)
 P5_MORE_SEQUENCES=${P5_MORE_SEQUENCES:-70}                  # the first folder has 30 (27 train)
 P5_COARSE_STEPS_ponytail=${P5_COARSE_STEPS_ponytail:-3000}  # phase 4 ends at 2100
-P5_FINE_STEPS_ponytail=${P5_FINE_STEPS_ponytail:-900}       # phase 4 ends at 800
+P5_FINE_STEPS_ponytail=${P5_FINE_STEPS_ponytail:-1100}      # phase 4 ends at 800
 P6=${P6:-runs/stage1_p6}
 P6_GROOMS=${P6_GROOMS:-straight}  # grooms with a phase 6 (their shipped models come from it)
 P6_COARSE_STEPS_straight=${P6_COARSE_STEPS_straight:-2400}  # phase 3 ends at 1800
-P6_FINE_STEPS_straight=${P6_FINE_STEPS_straight:-1300}      # phase 3 ends at 1200
+P6_FINE_STEPS_straight=${P6_FINE_STEPS_straight:-1600}      # phase 3 ends at 1200
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
   local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
