@@ -22,9 +22,10 @@
 #      runs exist (straight: runs/stage2_cpu, ponytail: runs/stage2_pony)
 #
 # Resumable: rerun after a kill; the dataset and the trainings continue where they stopped.
-# Time on these 2 cores (shared with the Stage I training): dataset ~2 min; steps (one core each) take ~0.4 s
-# (neural) and ~0.15 s (baselines) when the machine is otherwise quiet, up to 10x more when it is crowded;
-# evaluation ~3 min; 1500 steps took 19 min in all, 3000 steps ~35 min.  Quick smoke run: QUICK=1 scripts/train_stage2_cpu.sh
+# Time on these 2 cores: dataset ~2 min; steps (one core each) took 0.50-0.54 s (neural) and 0.16-0.19 s
+# (baselines) in session 6's second cycle, with the two lanes beside Stage I jobs (before --threads also
+# bound numba's pool, crowded runs were up to 10x slower); evaluation ~5 min; the second cycle
+# (1500 steps) took 26 min per groom.  Quick smoke run: QUICK=1 scripts/train_stage2_cpu.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
