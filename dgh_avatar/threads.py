@@ -1,14 +1,12 @@
 """One knob for the CPU threads of this process: torch's intra-op pool and numba's parallel kernels.
 
-``--threads N`` on the CLI means both. Setting ``NUMBA_NUM_THREADS`` is not enough once numba has
+``--threads N`` on the CLI means both. Setting ``NUMBA_NUM_THREADS`` does not work once numba has
 been imported (every ``dgh`` command imports it before parsing its arguments): numba reads that
 variable once, at import, and then starts as many workers as there are cores. Two training jobs
 side by side with ``--threads 1`` each then ran three busy threads on two cores, so numba's pool is
 narrowed at run time instead (it can only shrink below its size at import).
 """
 from __future__ import annotations
-
-import os
 
 
 def set_threads(n: int | None) -> None:
@@ -21,7 +19,9 @@ def set_threads(n: int | None) -> None:
     if n < 1:
         raise ValueError(f"threads must be >= 1, got {n}")
     torch.set_num_threads(n)
-    os.environ.setdefault("NUMBA_NUM_THREADS", str(n))  # for processes this one starts
+    # not via os.environ["NUMBA_NUM_THREADS"]: numba re-reads its config when it compiles, and a
+    # value that differs from the pool it launched raises ("Cannot set NUMBA_NUM_THREADS to a
+    # different value once the threads have been launched")
     try:
         import numba
     except ImportError:  # numba is a dependency; the guard keeps torch-only uses working

@@ -230,9 +230,13 @@ def test_threads_option_narrows_torch_and_the_already_imported_numba_pool():
     from dgh_avatar.threads import set_threads
 
     before = (torch.get_num_threads(), numba.get_num_threads())
+    env = os.environ.get("NUMBA_NUM_THREADS")
     try:
         set_threads(1)
         assert torch.get_num_threads() == 1 and numba.get_num_threads() == 1
+        # the environment is left alone: numba re-reads it when it compiles and refuses a value
+        # that differs from the pool it launched (later tests failed on a fresh clone)
+        assert os.environ.get("NUMBA_NUM_THREADS") == env
         set_threads(None)  # no option: unchanged
         assert numba.get_num_threads() == 1
         with pytest.raises(ValueError, match="threads"):
