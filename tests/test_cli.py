@@ -1,5 +1,6 @@
 """The dgh command line: help, the file commands, and the demo (slow)."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
