@@ -73,14 +73,18 @@ train() {  # method [steps flags...]: the first cycle, or continue to more steps
   dgh train appearance --data "$DATA" --method "$m" --preset cpu --steps "$steps" --seed "$SEED" --threads 1 --quiet \
     --out "$WORK/$m.pt" --json "$WORK/$m.train.json" "$@"
 }
+lanes() {  # trainer log-suffix: the five methods in two lanes (one core each)
+  local fn=$1 sfx=$2
+  ( $fn full && $fn no_blend ) > "$WORK/lane_a$sfx.log" 2>&1 &
+  local A=$!
+  ( $fn no_tangent_blend && $fn gs3d && $fn haircut ) > "$WORK/lane_b$sfx.log" 2>&1 &
+  local B=$!
+  wait $A || { echo "lane A failed, see $WORK/lane_a$sfx.log"; tail -20 "$WORK/lane_a$sfx.log"; exit 1; }
+  wait $B || { echo "lane B failed, see $WORK/lane_b$sfx.log"; tail -20 "$WORK/lane_b$sfx.log"; exit 1; }
+  cat "$WORK/lane_a$sfx.log" "$WORK/lane_b$sfx.log" | grep -E "^appearance" || true
+}
 echo "== $(date -u +%H:%M:%S) training full, no_blend | no_tangent_blend, gs3d, haircut ($STEPS steps each; a no-op when done)"
-( train full && train no_blend ) > "$WORK/lane_a.log" 2>&1 &
-A=$!
-( train no_tangent_blend && train gs3d && train haircut ) > "$WORK/lane_b.log" 2>&1 &
-B=$!
-wait $A || { echo "lane A failed, see $WORK/lane_a.log"; tail -20 "$WORK/lane_a.log"; exit 1; }
-wait $B || { echo "lane B failed, see $WORK/lane_b.log"; tail -20 "$WORK/lane_b.log"; exit 1; }
-cat "$WORK/lane_a.log" "$WORK/lane_b.log" | grep -E "^appearance" || true
+lanes train ""
 if [ "$TOTAL_STEPS" -gt "$STEPS" ]; then
   echo "== $(date -u +%H:%M:%S) second cycle: all five continue to $TOTAL_STEPS steps (rate restarts at 0.3x, decays to 0.1x)"
   mkdir -p "$WORK/cycle1"
@@ -88,16 +92,10 @@ if [ "$TOTAL_STEPS" -gt "$STEPS" ]; then
     [ -f "$WORK/cycle1/$m.pt" ] || cp "$WORK/$m.pt" "$WORK/$m.train.json" "$WORK/$m.metrics.jsonl" "$WORK/cycle1/"
   done
   # the second cycle starts at 0.3x the first one's start rates (D 3e-3 -> 1e-3, per-Gaussian 5e-3 -> 1.5e-3),
-  # a rate the first cycle passed through stably: restarting at the full rate diverged (test: the
+  # a rate the first cycle passed through stably: restarting at the full rate diverged (measured: the
   # straight groom's full model fell from 26.2 to 15.7 dB training PSNR within 100 steps)
   more() { train "$1" "$TOTAL_STEPS" --lr 1e-3 --lr-per-gaussian 1.5e-3 --lr-final-ratio 0.1 --lr-decay-start "$STEPS"; }
-  ( more full && more no_blend ) > "$WORK/lane_a2.log" 2>&1 &
-  A=$!
-  ( more no_tangent_blend && more gs3d && more haircut ) > "$WORK/lane_b2.log" 2>&1 &
-  B=$!
-  wait $A || { echo "lane A failed, see $WORK/lane_a2.log"; tail -20 "$WORK/lane_a2.log"; exit 1; }
-  wait $B || { echo "lane B failed, see $WORK/lane_b2.log"; tail -20 "$WORK/lane_b2.log"; exit 1; }
-  cat "$WORK/lane_a2.log" "$WORK/lane_b2.log" | grep -E "^appearance" || true
+  lanes more 2
 fi
 
 echo "== $(date -u +%H:%M:%S) export -> $SHIP/appearance_$GROOM.pt"
