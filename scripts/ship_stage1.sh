@@ -211,10 +211,13 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
     spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{final}/{g}_coarse.pt",
                          "fine": f"{final}/{g}_fine.pt", "coarse_no_sdf": f"{final}/{g}_coarse_nosdf.pt",
                          "fine_no_attention": f"{final}/{g}_fine_noatt.pt"}
+    if g in p5_grooms:  # the linear reference is fitted to all the training sequences the models saw
+        spec["grooms"][g]["extra_data"] = [f"{work}/data_{g}_more"]
 write_json(path, rec, indent=1)
 print("exported the shipped coarse and fine models and updated", path)
 write_json("results/deformation_spec.json", spec, indent=1)
 PYEOF
 OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec results/deformation_spec.json \
   --max-sequences "$EVAL_SEQUENCES" --max-frames "$EVAL_FRAMES" --out results --json results/deformation.json --seed 0 \
+  --linear-baseline \
   --command-note "scripts/ship_stage1.sh (EVAL_SEQUENCES=$EVAL_SEQUENCES EVAL_FRAMES=$EVAL_FRAMES)"

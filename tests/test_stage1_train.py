@@ -427,3 +427,29 @@ def test_extra_data_adds_training_sequences_of_the_same_groom(tmp_path):
     assert meta["data"]["sequences"] == 4 and meta["data"]["roots"] == [str(a), str(b)]
     assert [(h["from_step"], h["data"]["sequences"]) for h in meta["data_history"]] == [(0, 2), (2, 4)]
     assert main(common + ["--steps", "5", "--extra-data", str(other)]) == 2  # another groom: a clear error
+
+
+def test_head_frame_coarse_model_trains_from_a_world_frame_checkpoint(tmp_path, trained):
+    train = trained["train"]
+    cfg = preset("toy", "coarse", steps=80, point_frame="head", **FAST)
+    r = train_stage1("coarse", train, cfg, tmp_path / "head.pt", progress=False, init_from=trained["coarse"].checkpoint)
+    ck = load_checkpoint(r.checkpoint)
+    assert ck["config"]["point_frame"] == "head"
+    np.testing.assert_allclose(ck["model"]["head_pivot"].numpy(), train.sequences[0].pivot)
+    src = load_checkpoint(trained["coarse"].checkpoint)["model"]
+    assert "head_pivot" not in src  # the world-frame source has none: init_from takes it from the data
+    rows = _log(r.log)
+    ratio = [x["point"] / x["rigid_point"] for x in rows]
+    assert np.mean(ratio[-3:]) < ratio[0]  # the re-meant E(p) inputs are learned again
+    dyn = HairDynamics.from_checkpoints(r.checkpoint, body=train.body)  # inference reads the frame from the checkpoint
+    s = train.sequences[0]
+    out = dyn.step(s.pose(5))
+    assert out.shape == s.positions[5].shape and np.isfinite(out).all()
+    moved = train.sequences[1]
+    pivot = moved.pivot
+    moved.pivot = pivot + 0.1  # the module's shared data: put it back whatever happens
+    try:
+        with pytest.raises(DataError, match="pivots"):
+            train_stage1("coarse", train, cfg, tmp_path / "bad.pt", progress=False)
+    finally:
+        moved.pivot = pivot

@@ -8,7 +8,9 @@ Convention:
     ground truth: the upper bound, zero error by construction; its penetration is the data's), and
     ``full_projected`` (``full`` with the optional collision / length projection on the output, so
     that its effect is reported separately: what the SDK's shipped hair layer runs by default),
-    ``coarse_projected`` (the coarse model with the same projection). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
+    ``coarse_projected`` (the coarse model with the same projection), ``linear`` (a reference that
+    is not DGH: per-point ridge regression on quadratic pose features, fitted to the training split,
+    :mod:`dgh_avatar.eval.pose_space`; evaluated only when training data are given). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
     Chamfer and flow in units of the groom's bounding-box diagonal; Chamfer not squared;
     penetration = share of points with body SDF < 0 under the exact body SDF of the data).
 
@@ -30,11 +32,12 @@ import numpy as np
 from ..metrics import UNITS, chamfer_distance, flow_error_per_step, l2_per_frame
 from ..models.volumes import body_sdf
 
-METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected")
+METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected", "linear")
 LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours w/o motion (coarse only)", "full": "Ours full",
           "no_attention": "Ours w/o atten.", "no_sdf": "Ours w/o SDF", "xpbd": "XPBD (ground truth)",
           "full_projected": "Ours full + projection (the SDK default)",
-          "coarse_projected": "Ours coarse + projection"}
+          "coarse_projected": "Ours coarse + projection",
+          "linear": "Pose-space linear fit (reference, not DGH)"}
 
 
 @dataclass
@@ -71,9 +74,11 @@ def _sequence_metrics(pred: np.ndarray, seq, data, diag: float, chamfer_every: i
 
 
 def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = METHODS, chamfer_every: int = 5,
-                   max_sequences: int | None = None, max_frames: int | None = None, progress: bool = True) -> dict:
+                   max_sequences: int | None = None, max_frames: int | None = None, progress: bool = True,
+                   train=None) -> dict:
     """Evaluate one groom's models on held-out sequences (:class:`~dgh_avatar.train.stage1.Stage1Data`);
-    ``max_frames`` keeps the first frames of each sequence (every method starts from frame 0)."""
+    ``max_frames`` keeps the first frames of each sequence (every method starts from frame 0);
+    ``train``: the training sequences, for the ``linear`` reference (skipped without them)."""
     import dataclasses
 
     from ..dynamics import HairDynamics
@@ -98,6 +103,19 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
     for m in methods:
         t0 = time.perf_counter()
         dyn = None
+        if m == "linear":
+            if train is None:
+                skipped[m] = "no training data given"
+                if bar is not None:
+                    bar.update(len(seqs))
+                continue
+            if train.groom_hash != test.groom_hash:
+                raise ValueError(f"the training data ({train.name}) come from groom {train.groom_hash}, the test data "
+                                 f"from groom {test.groom_hash}")
+            from .pose_space import PoseSpaceLinear
+
+            linear = PoseSpaceLinear.fit(train)
+            t0 = time.perf_counter()  # s / frame counts the prediction, not the fit
         if m in specs:
             if specs[m] is None:
                 skipped[m] = "checkpoint not given"
@@ -116,6 +134,8 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
                 pred = np.stack([s.pose(t).apply(test.canonical) for t in range(len(s))]).astype(np.float32)
             elif m == "xpbd":
                 pred = s.positions
+            elif m == "linear":
+                pred = linear.run(s)
             else:
                 pred = dyn.run(s.motion())
             frames += len(s)
@@ -140,9 +160,10 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
             "checkpoints": checkpoints.__dict__, "methods": out, "per_step": curves, "ratios": ratios, "skipped": skipped}
 
 
-def evaluate_deformation(runs: Mapping[str, tuple[object, Checkpoints]], **kw) -> dict:
-    """Evaluate several grooms ``name -> (test data, checkpoints)``; ``methods`` holds the average over grooms."""
-    grooms = {name: evaluate_groom(test, ck, **kw) for name, (test, ck) in runs.items()}
+def evaluate_deformation(runs: Mapping[str, tuple], **kw) -> dict:
+    """Evaluate several grooms ``name -> (test data, checkpoints)`` or ``(test data, checkpoints, training
+    data)`` (the last for the ``linear`` reference); ``methods`` holds the average over grooms."""
+    grooms = {name: evaluate_groom(r[0], r[1], train=r[2] if len(r) > 2 else None, **kw) for name, r in runs.items()}
     names = [m for m in METHODS if all(m in g["methods"] for g in grooms.values())]
     avg = {m: {k: float(np.mean([g["methods"][m][k] for g in grooms.values()])) for k in ("l2", "chamfer", "flow", "penetration")}
            for m in names}
@@ -189,6 +210,17 @@ def markdown_report(report: dict, command: str | None = None) -> str:
             lines.append(f"| {LABELS[m]} | {_f(a[m]['l2'])} | {_f(a[m]['chamfer'])} | {_f(a[m]['flow'], 5)} | "
                          f"{a[m]['penetration']:.2%} |")
     lines += ["", "Paper (Table 3, L2): w/o SDF 0.1269, w/o motion 0.0964, w/o atten. 0.0909, full 0.0832.", ""]
+    if "linear" in a:
+        lines += ["## Reference: a pose-space linear fit (not DGH)", "",
+                  "Per hair point, ridge regression of its displacement from the rigid groom on quadratic features of "
+                  "the current head pose (gravity in the head frame, axis-angle, translation), fitted in closed form "
+                  "to the training split (`dgh_avatar/eval/pose_space.py`). It is quasi-static like the coarse "
+                  "model but has one weight matrix per point, so it serves the training groom only.", "",
+                  "| Setting | L2 Error | Chamfer | Flow error | Penetration |", "|---|---|---|---|---|"]
+        for m in [m for m in ("linear", "coarse", "full") if m in a]:
+            lines.append(f"| {LABELS[m]} | {_f(a[m]['l2'])} | {_f(a[m]['chamfer'])} | {_f(a[m]['flow'], 5)} | "
+                         f"{a[m]['penetration']:.2%} |")
+        lines.append("")
     if "full_projected" in a and "full" in a:
         lines += ["## Effect of the optional projection (collision push-out + segment lengths)", "",
                   "| Setting | L2 Error | Chamfer | Flow error | Penetration |", "|---|---|---|---|---|"]

@@ -77,6 +77,8 @@ def _config(kind: str, a):
         over["save_every"] = a.save_every
     if kind == "coarse" and a.no_sdf:
         over["lambda_sdf"] = 0.0
+    if kind == "coarse" and a.point_frame is not None:
+        over["point_frame"] = a.point_frame
     if kind == "fine":
         if a.no_attention:
             over["use_attention"] = False
@@ -116,6 +118,16 @@ def cmd_train(a) -> int:
     return 0
 
 
+def _linear_train_data(a, dirs: list[str]):
+    """The training sequences the ``linear`` reference is fitted to (``--linear-baseline``), else None."""
+    if not a.linear_baseline:
+        return None
+    from .stage1 import merge_data
+
+    parts = [_load_data(d, "train", a.seed, a.test_sequences, None, a.style) for d in dirs]
+    return merge_data(parts) if len(parts) > 1 else parts[0]
+
+
 def cmd_eval_deformation(a) -> int:
     _set_threads(a.threads)
     from ..eval.deformation import Checkpoints, evaluate_deformation, write_reports
@@ -125,13 +137,16 @@ def cmd_eval_deformation(a) -> int:
         spec = json.loads(Path(a.spec).read_text())
         for name, s in spec["grooms"].items():
             test = _load_data(s["data"], s.get("split", "test"), a.seed, a.test_sequences, s.get("limit"), a.style)
-            runs[name] = (test, Checkpoints(**{k: s.get(k) for k in ("coarse", "fine", "coarse_no_sdf", "fine_no_attention", "fine_no_sdf")}))
+            train = _linear_train_data(a, [s["data"]] + list(s.get("extra_data", [])))
+            runs[name] = (test, Checkpoints(**{k: s.get(k) for k in ("coarse", "fine", "coarse_no_sdf", "fine_no_attention", "fine_no_sdf")}),
+                          train)
     else:
         if not a.data or not a.coarse:
             print("dgh eval deformation: give --data and --coarse (and --fine ...), or --spec FILE", file=sys.stderr)
             return 2
         test = _load_data(a.data, a.split, a.seed, a.test_sequences, a.limit_sequences, a.style)
-        runs[a.name or test.name] = (test, Checkpoints(a.coarse, a.fine, a.coarse_no_sdf, a.fine_no_attention, a.fine_no_sdf))
+        runs[a.name or test.name] = (test, Checkpoints(a.coarse, a.fine, a.coarse_no_sdf, a.fine_no_attention, a.fine_no_sdf),
+                                     _linear_train_data(a, [a.data]))
     report = evaluate_deformation(runs, chamfer_every=a.chamfer_every, max_sequences=a.max_sequences,
                                   max_frames=a.max_frames, progress=not a.quiet)
     command = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("dgh") else None
@@ -196,6 +211,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.set_defaults(func=lambda a: (t.print_help(), 2)[1])
     c = _train_parser(_TRAIN_SUB, "coarse", "Stage I coarse model: pose-driven deformation (U-Nets + MLP M)")
     c.add_argument("--no-sdf", action="store_true", help="train without the SDF penetration loss (ablation)")
+    c.add_argument("--point-frame", choices=["world", "head"], default=None,
+                   help="frame of the point position E(p) encodes (default: the preset's, 'world', the paper's; "
+                        "'head': the canonical position, the same code in every pose)")
     f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
     f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,
@@ -235,6 +253,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--chamfer-every", type=int, default=5, help="Chamfer on every N-th frame (default 5)")
     d.add_argument("--max-sequences", type=int, default=None, help="evaluate only the first N test sequences")
     d.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames of each sequence")
+    d.add_argument("--linear-baseline", action="store_true",
+                   help="also fit and evaluate the pose-space linear reference on the training split (and a spec "
+                        "groom's extra_data folders); it holds the training data in memory")
     d.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
     _common(d)
     d.set_defaults(func=cmd_eval_deformation)

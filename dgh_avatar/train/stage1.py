@@ -707,8 +707,8 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     ``stop_after``: stop after this many steps of this call (tests of kill-and-resume).
     ``coarse_checkpoint``: the coarse model that gives the anchors of a fine model with
     ``anchor="coarse"`` (it must come from the same groom).
-    ``init_from``: a new run starts from this checkpoint's weights (same stage, groom, grid and
-    layer shapes; fine-tuning, e.g. a fine model with another ``flow_base``). Its scale buffers are
+    ``init_from``: a new run starts from this checkpoint's weights and head-centric grid (same stage,
+    groom and layer shapes; fine-tuning, e.g. a fine model with another ``flow_base``). Its scale buffers are
     recomputed for ``cfg``; when the fine stage's ``flow_base`` differs, the MLP's output layer is
     zeroed, so the new model starts from its base flow alone (for ``"previous"``: constant
     velocity). Ignored when ``out`` is resumed."""
@@ -754,13 +754,15 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                 raise CheckpointError(f"{coarse_checkpoint}: coarse volumes are {coarse.resolution[0]}^3, this fine config "
                                       f"uses {cfg.volume.resolution}^3; train both stages with the same preset")
             grid = coarse.grid
+        elif init_from is not None:  # fine-tuning keeps the source's grid, as a resumed run does (with more data, too)
+            grid = Grid.from_dict(load_checkpoint(init_from, kind)["meta"]["grid"])
         else:
             grid = data_grid(data, cfg.volume.resolution, cfg.volume.padding)
         scales = data_scales(data, seed=seed)
         if kind == "coarse":
             from ..models.coarse import CoarseModel
 
-            model = CoarseModel(cfg, grid, scales["displacement_scale"])
+            model = CoarseModel(cfg, grid, scales["displacement_scale"], pivot=_head_pivot(data))
         else:
             from ..models.fine import FineModel
 
@@ -899,6 +901,18 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                        world, diff, log_step_s)
 
 
+def _head_pivot(data: Stage1Data) -> np.ndarray:
+    """The head pivot all sequences share (a head-frame coarse model stores it)."""
+    pivots = np.stack([s.pivot for s in data.sequences])
+    if np.abs(pivots - pivots[0]).max() > 1e-9:
+        raise DataError(f"dataset {data.name!r}: sequences rotate the head about different pivots "
+                        f"({pivots.min(0).tolist()} .. {pivots.max(0).tolist()})")
+    return pivots[0]
+
+
+_DATA_BUFFERS = ("head_pivot",)  # set from the data, not learned: init_from keeps the new run's
+
+
 def _init_weights(model, path, kind: str, cfg, data: Stage1Data) -> None:
     """Copy another checkpoint's weights into a freshly built ``model`` (see ``init_from``)."""
     src = load_checkpoint(path, kind)
@@ -908,9 +922,10 @@ def _init_weights(model, path, kind: str, cfg, data: Stage1Data) -> None:
     if Grid.from_dict(src["meta"]["grid"]).to_dict() != model.grid.to_dict():
         raise CheckpointError(f"{path}: init checkpoint uses another head-centric grid than this run")
     own = model.state_dict()
-    weights = {k: v for k, v in src["model"].items() if not k.endswith("_scale")}
+    data_buffer = lambda k: k.endswith("_scale") or k in _DATA_BUFFERS  # noqa: E731
+    weights = {k: v for k, v in src["model"].items() if not data_buffer(k)}
     bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
-    if bad or set(own) - set(weights) - {k for k in own if k.endswith("_scale")}:
+    if bad or set(own) - set(weights) - {k for k in own if data_buffer(k)}:
         raise CheckpointError(f"{path}: init checkpoint's layers do not fit this config ({', '.join(bad[:4]) or 'missing layers'})")
     model.load_state_dict(weights, strict=False)
     if kind == "fine" and src["config"].get("flow_base") != cfg.flow_base:
