@@ -29,6 +29,7 @@ import torch
 
 from .groom import Groom
 from .motion import HeadMotion, HeadPose
+from .models.fine import head_motion
 from .models.mlp import pose_vector
 from .models.volumes import BodyLike, body_sdf, body_sdf_volume, hair_distance_volume
 
@@ -139,6 +140,7 @@ class HairDynamics:
         self._prev2: np.ndarray | None = None
         self._flow: np.ndarray | None = None
         self._coarse_hist: list[np.ndarray] = []  # C^{t-2}, C^{t-1}: the fine stage's states when history="coarse"
+        self._poses: list[tuple[np.ndarray, np.ndarray]] = []  # (rotvec, translation) of the frames so far (the last K + 1)
 
     def _check_pose(self, pose: HeadPose) -> None:
         if not isinstance(pose, HeadPose):
@@ -194,12 +196,16 @@ class HairDynamics:
             self._coarse_hist = (self._coarse_hist + [c])[-2:]
             anchor = c - p1
         t0 = time.perf_counter()
+        motion = None
+        if self.fine.cfg.motion_history:  # self._poses ends with this frame's pose (step appends it first)
+            rv, tr = (np.stack(x) for x in zip(*self._poses))
+            motion = torch.from_numpy(head_motion(rv, tr, len(rv) - 1, self.fine.cfg.motion_history))[None].to(self.device)
         new_flow = np.empty_like(p1)
         for s in range(0, p1.shape[0], self.chunk):
             p = torch.from_numpy(p1[s:s + self.chunk])[None].to(self.device)
             fl = torch.from_numpy(flow[s:s + self.chunk])[None].to(self.device)
             an = None if anchor is None else torch.from_numpy(np.ascontiguousarray(anchor[s:s + self.chunk]))[None].to(self.device)
-            new_flow[s:s + self.chunk] = self.fine.decode_points(vflow, vpose, p, pv, fl, an)[0].cpu().numpy()
+            new_flow[s:s + self.chunk] = self.fine.decode_points(vflow, vpose, p, pv, fl, an, motion)[0].cpu().numpy()
         tm["points"] += time.perf_counter() - t0
         return p1 + new_flow, new_flow
 
@@ -208,6 +214,8 @@ class HairDynamics:
         self._check_pose(pose)
         tm = {"volumes": 0.0, "encode": 0.0, "points": 0.0, "projection": 0.0}
         S, V = self.canonical.shape[:2]
+        keep = (self.fine.cfg.motion_history if self.fine is not None else 0) + 1
+        self._poses = (self._poses + [(pose.rotvec, np.asarray(pose.translation, np.float64))])[-keep:]
         if self.t == 0 or self.fine is None:
             pts = self._coarse(pose, tm)
             flow = np.zeros_like(pts)

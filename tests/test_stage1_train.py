@@ -453,3 +453,55 @@ def test_head_frame_coarse_model_trains_from_a_world_frame_checkpoint(tmp_path, 
             train_stage1("coarse", train, cfg, tmp_path / "bad.pt", progress=False)
     finally:
         moved.pivot = pivot
+
+
+def test_head_motion_features_known_answer():
+    from dgh_avatar.models.fine import head_motion
+
+    T, w = 6, 0.05  # a constant turn about the vertical axis and a constant drift along x
+    rv = np.stack([[0.0, w * t, 0.0] for t in range(T)])
+    tr = np.stack([[0.01 * t, 0.0, 0.0] for t in range(T)])
+    m = head_motion(rv, tr, 4, 3).reshape(3, 2, 3)  # newest first: (k, [rotation, translation], xyz)
+    np.testing.assert_allclose(m[:, 0], [[0, w, 0]] * 3, atol=1e-7)  # about the head's own vertical axis too
+    c, s = np.cos(4 * w), np.sin(4 * w)  # the drift seen from the head at t = 4: R^T [0.01, 0, 0]
+    np.testing.assert_allclose(m[:, 1], [[0.01 * c, 0, 0.01 * s]] * 3, atol=1e-7)
+    start = head_motion(rv, tr, 1, 3).reshape(3, 2, 3)  # before frame 0 the head stood still
+    np.testing.assert_allclose(start[0, 0], [0, w, 0], atol=1e-7)
+    assert np.abs(start[1:]).max() == 0
+
+
+def test_fine_model_with_head_motion_starts_from_its_source_and_trains_and_streams_as_it_trains(tmp_path, trained):
+    from dgh_avatar.train.stage1 import RolloutChains, VolumeMaker
+
+    train = trained["train"]
+    s = train.sequences[0]
+    src = trained["fine"].checkpoint
+    cfg = preset("toy", "fine", steps=0, motion_history=3, **FAST)
+    r = train_stage1("fine", train, cfg, tmp_path / "m0.pt", progress=False, init_from=src,
+                     coarse_checkpoint=trained["coarse"].checkpoint)
+    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, body=train.body,  # noqa: E731
+                                                  projection="none").run(s.motion())
+    np.testing.assert_allclose(run(r.checkpoint), run(src), atol=1e-6)  # the new inputs start at zero weight
+    r = train_stage1("fine", train, cfg.replace(steps=30), tmp_path / "m.pt", progress=False, init_from=src,
+                     coarse_checkpoint=trained["coarse"].checkpoint)
+    ck = load_checkpoint(r.checkpoint)
+    assert ck["config"]["motion_history"] == 3 and float(ck["model"]["motion_scale"]) > 0
+    w0 = ck["model"]["mlp.layers.0.weight"]
+    assert w0[:, -18:].abs().max() > 0  # the motion columns were trained
+    # training's one-step path (rollout chains) and streaming inference see the same head motion
+    coarse = build_model(load_checkpoint(trained["coarse"].checkpoint))
+    fine = build_model(ck)
+    vm = VolumeMaker(fine.grid, train.body, fine.cfg.volume.truncation_voxels)
+    chains = RolloutChains(1, length=8, gt_start=0.0)
+    c = chains.take(0, train, vm, coarse, np.random.default_rng(0))
+    seq = train.sequences[c["seq"]]
+    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, r.checkpoint, body=train.body, projection="none")
+    dyn.reset()
+    ref = [dyn.step(seq.pose(t)).reshape(-1, 3) for t in range(6)]
+    for t in range(1, 6):
+        chains.advance(0, fine, coarse, vm, train)
+        np.testing.assert_allclose(chains.chains[0]["p1"], ref[t], atol=1e-4)
+    with pytest.raises(ValueError, match="head motion"):
+        fine.decode_points(*fine.encode(torch.zeros(1, *fine.resolution), torch.zeros(1, *fine.resolution),
+                                        torch.zeros(1, *fine.resolution)),
+                           torch.zeros(1, 4, 3), torch.zeros(1, 6), torch.zeros(1, 4, 3), torch.zeros(1, 4, 3))

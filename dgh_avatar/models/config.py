@@ -190,6 +190,9 @@ class FineConfig(_Stage1Base):
     # previous poses, a deviation: no recurrence, so nothing to drift and no exposure bias, but the
     # hair's dynamic state is seen only through the last three poses)
     history: str = "own"
+    # head motion given to D* (a deviation: the paper's D* sees the pose H^t only): the head's angular
+    # and linear velocity over the last ``motion_history`` frames, in the head frame at t (0 = off)
+    motion_history: int = 0
     # training
     input_noise: float = 1.5  # RMS of noise added to the t-1 state, in units of the data's RMS change of flow per frame
     t1_probability: float = 0.1  # share of training samples drawn as the t = 1 case (t-2 := t-1, flow 0)
@@ -204,7 +207,7 @@ class FineConfig(_Stage1Base):
     rollout_length: int = 1
 
     _extra_arch: ClassVar[tuple[str, ...]] = ("use_attention", "attention_resolution", "attention_heads", "attention_dim", "flow_pe_freqs",
-                   "pose_features", "anchor", "flow_base", "history")
+                   "pose_features", "anchor", "flow_base", "history", "motion_history")
 
     def validate(self) -> None:
         super().validate()
@@ -224,6 +227,8 @@ class FineConfig(_Stage1Base):
             raise ConfigError("attention_dim must be divisible by attention_heads")
         if self.input_noise < 0 or not (0 <= self.t1_probability <= 1) or not (0 <= self.rollout_probability <= 1):
             raise ConfigError("input_noise must be >= 0, t1_probability and rollout_probability in [0, 1]")
+        if self.motion_history < 0:
+            raise ConfigError(f"motion_history must be >= 0, got {self.motion_history}")
         if self.rollout_length < 1:
             raise ConfigError(f"rollout_length must be >= 1, got {self.rollout_length}")
 

@@ -34,6 +34,11 @@ Convention:
       previous outputs back; ``"coarse"`` feeds the coarse model's outputs at the two previous poses
       instead, a non-recurrent model that cannot drift but sees the dynamics only through three poses.
 
+    * ``motion_history`` (opt-in): D* also gets the head's motion over the last K frames,
+      :func:`head_motion` ``[B, 6K]`` (angular and linear velocity per frame, in the head frame at
+      t, divided by the buffer ``motion_scale``, the training data's RMS angular change per frame).
+      The hair's inertia answers to how the head moved, which H^t alone does not tell.
+
     The recurrence's own drift is handled in training, not here: see the self-rollout chains of
     :mod:`dgh_avatar.train.stage1`. (A pilot on the straight groom: warm-started from the anchor
     model with ``flow_base="previous"``, the chains diverged to ~17 cm RMS within 75 steps; the
@@ -41,6 +46,7 @@ Convention:
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -50,6 +56,24 @@ from .coarse import POSE_DIM
 from .config import FineConfig
 from .encodings import positional_encoding, positional_encoding_dim
 from .mlp import GridModule, ImplicitMLP
+
+
+def head_motion(rotvecs: np.ndarray, translations: np.ndarray, t: int, frames: int) -> np.ndarray:
+    """The head's motion before frame ``t`` of a pose sequence (``rotvecs, translations [T, 3]``)
+    -> ``[6 * frames]`` float32: for k = 0 .. frames-1 the rotation vector of ``R^{t-k} (R^{t-k-1})^T``
+    and the translation change ``T^{t-k} - T^{t-k-1}`` (per frame, no fps), both expressed in the
+    head frame at t (``(R^t)^T v``). Frames before the sequence start repeat its first pose (zero
+    motion)."""
+    from scipy.spatial.transform import Rotation
+
+    idx = np.clip(np.arange(t - frames, t + 1), 0, None)  # frames t-K .. t, clamped at the start
+    rv = np.asarray(rotvecs, np.float64)[idx]
+    tr = np.asarray(translations, np.float64)[idx]
+    R = Rotation.from_rotvec(rv)
+    w = (R[1:] * R[:-1].inv()).as_rotvec()  # world frame, oldest first
+    v = tr[1:] - tr[:-1]
+    Rt = R[-1].as_matrix()
+    return np.concatenate([w[::-1] @ Rt, v[::-1] @ Rt], 1).reshape(-1).astype(np.float32)  # newest first
 
 
 def _token_coords(shape: tuple[int, int, int], device, dtype) -> Tensor:
@@ -101,7 +125,7 @@ class LatentCrossAttention(nn.Module):
 
 class FineModel(GridModule):
     def __init__(self, cfg: FineConfig, grid: Grid, flow_scale: float = 0.005, anchor_scale: float = 0.01,
-                 output_scale: float | None = None):
+                 output_scale: float | None = None, motion_scale: float = 0.02):
         super().__init__()
         self._init_stage(cfg, grid)
         C = cfg.feature_channels
@@ -112,11 +136,14 @@ class FineModel(GridModule):
                                                cfg.attention_heads) if cfg.use_attention else None)
         self.in_dim = (C * (2 if cfg.pose_features else 1) + POSE_DIM + positional_encoding_dim(3, cfg.flow_pe_freqs)
                        + positional_encoding_dim(3, cfg.pe_freqs)
-                       + (positional_encoding_dim(3, cfg.flow_pe_freqs) if cfg.anchor != "none" else 0))
+                       + (positional_encoding_dim(3, cfg.flow_pe_freqs) if cfg.anchor != "none" else 0)
+                       + 6 * cfg.motion_history)  # last, so init_from can add these inputs to a model without them
         self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
         self.register_buffer("flow_scale", torch.tensor(float(flow_scale)))
         self.register_buffer("anchor_scale", torch.tensor(float(anchor_scale)))
         self.register_buffer("output_scale", torch.tensor(float(flow_scale if output_scale is None else output_scale)))
+        if cfg.motion_history:  # only then, so that checkpoints without head motion keep their state dict
+            self.register_buffer("motion_scale", torch.tensor(float(motion_scale)))
 
     def encode(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """-> (V_flow [B, C, R, R, R], E_pose(V_pose^t) [B, C, R, R, R] or None)."""
@@ -136,9 +163,10 @@ class FineModel(GridModule):
         return vflow, vpose
 
     def decode_points(self, vflow: Tensor, vpose: Tensor | None, points: Tensor, pose: Tensor, prev_flow: Tensor,
-                      anchor: Tensor | None = None) -> Tensor:
+                      anchor: Tensor | None = None, motion: Tensor | None = None) -> Tensor:
         """-> flow [B, N, 3] (metres) for points at t-1; ``anchor [B, N, 3]`` is the offset to the
-        anchor position at t (required unless ``cfg.anchor == "none"``)."""
+        anchor position at t (required unless ``cfg.anchor == "none"``); ``motion [B, 6K]`` the
+        :func:`head_motion` at t (required when ``cfg.motion_history = K > 0``)."""
         feats = [self.sample(vflow, points)]
         if vpose is not None:
             feats.append(self.sample(vpose, points))
@@ -150,6 +178,12 @@ class FineModel(GridModule):
             if anchor is None:
                 raise ValueError(f"this fine model needs the {self.cfg.anchor!r} anchor offsets")
             parts.append(positional_encoding(anchor / self.anchor_scale, self.cfg.flow_pe_freqs))
+        if self.cfg.motion_history:
+            K = self.cfg.motion_history
+            if motion is None or motion.shape[-1] != 6 * K:
+                raise ValueError(f"this fine model needs the head motion of the last {K} frames ([B, {6 * K}]), got "
+                                 f"{None if motion is None else list(motion.shape)}")
+            parts.append((motion / self.motion_scale)[:, None, :].expand(-1, points.shape[1], -1))
         out = self.mlp(torch.cat(parts, -1)) * self.output_scale
         if self.cfg.flow_base == "previous":
             return prev_flow + out
@@ -158,6 +192,6 @@ class FineModel(GridModule):
         return out
 
     def forward(self, hair_prev2: Tensor | None, hair_prev1: Tensor, body_sdf: Tensor | None, points: Tensor,
-                pose: Tensor, prev_flow: Tensor, anchor: Tensor | None = None) -> Tensor:
+                pose: Tensor, prev_flow: Tensor, anchor: Tensor | None = None, motion: Tensor | None = None) -> Tensor:
         vflow, vpose = self.encode(hair_prev2, hair_prev1, body_sdf)
-        return self.decode_points(vflow, vpose, points, pose, prev_flow, anchor)
+        return self.decode_points(vflow, vpose, points, pose, prev_flow, anchor, motion)

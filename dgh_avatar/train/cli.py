@@ -84,7 +84,7 @@ def _config(kind: str, a):
             over["use_attention"] = False
         if a.anchor is not None:
             over["anchor"] = a.anchor
-        for k in ("rollout_probability", "rollout_length", "input_noise", "flow_base", "history"):
+        for k in ("rollout_probability", "rollout_length", "input_noise", "flow_base", "history", "motion_history"):
             if getattr(a, k, None) is not None:
                 over[k] = getattr(a, k)
     return preset(a.preset, kind, **over)
@@ -221,6 +221,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--coarse", metavar="CKPT", help="coarse checkpoint (needed with --anchor coarse)")
     f.add_argument("--flow-base", choices=["zero", "previous", "anchor"], default=None,
                    help="what D* predicts on top of (default: the preset's, 'anchor'; 'previous' = an acceleration)")
+    f.add_argument("--motion-history", type=int, default=None, metavar="K",
+                   help="give D* the head's angular and linear velocity over the last K frames (default 0: the "
+                        "paper's inputs; with --init-from a model without them starts from that model exactly)")
     f.add_argument("--history", choices=["own", "coarse"], default=None,
                    help="previous states: the model's own outputs (default, the paper's recurrence) or the coarse "
                         "model's outputs at the previous poses (no recurrence)")

@@ -54,6 +54,7 @@ from scipy.spatial.transform import Rotation
 
 from ..motion import HeadMotion, HeadPose
 from ..models.config import CoarseConfig, FineConfig, preset
+from ..models.fine import head_motion
 from ..models.mlp import count_parameters, pose_vector
 from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_distance_volume, head_grid
 from ..volume import Grid, sample_features
@@ -393,8 +394,25 @@ def fine_step_all(model, coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: i
     f = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32))[None]  # noqa: E731
     vflow, vpose = model.encode(f(vm.hair(p2)), f(vm.hair(p1)), f(body) if model.e_pose is not None else None)
     pv = pose_vector(s.rotvecs[t], s.translations[t])[None]
-    flow = model.decode_points(vflow, vpose, f(p1), pv, f(prev), None if anchor is None else f(anchor))
+    flow = model.decode_points(vflow, vpose, f(p1), pv, f(prev), None if anchor is None else f(anchor),
+                               _motion(model.cfg, s, t))
     return (p1 + flow[0].numpy()).astype(np.float32)
+
+
+def _motion(cfg: FineConfig, s: Sequence, t: int) -> torch.Tensor | None:
+    """The head motion D* sees at frame ``t`` of ``s`` ([1, 6K]), or None without ``motion_history``."""
+    if not cfg.motion_history:
+        return None
+    return torch.from_numpy(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))[None]
+
+
+def motion_scale(data: Stage1Data) -> float:
+    """RMS head rotation per frame (radians) of the training data: the unit of the fine model's motion input."""
+    from scipy.spatial.transform import Rotation
+
+    w = [(Rotation.from_rotvec(s.rotvecs[1:]) * Rotation.from_rotvec(s.rotvecs[:-1]).inv()).magnitude()
+         for s in data.sequences if len(s) > 1]
+    return max(float(np.sqrt(np.mean(np.concatenate(w) ** 2))) if w else 0.0, 1e-4)
 
 
 class RolloutChains:
@@ -458,7 +476,8 @@ def fine_batch(data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.rando
     ``chains``: the persistent rollout chains (``cfg.rollout_length > 1``)."""
     B = cfg.frames_per_step
     n = max(cfg.points_per_step // B, 1)
-    keys = ("hair2", "hair1", "body", "points", "prev_flow", "target", "pose") + (("anchor",) if cfg.anchor != "none" else ())
+    keys = (("hair2", "hair1", "body", "points", "prev_flow", "target", "pose") + (("anchor",) if cfg.anchor != "none" else ())
+            + (("motion",) if cfg.motion_history else ()))
     out: dict[str, list] = {k: [] for k in keys}
     min_t = 1 if any(len(s) == 2 for s in data.sequences) else 2
     rolled = 0
@@ -527,6 +546,8 @@ def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineC
     out["prev_flow"].append(prev[idx])
     out["target"].append(s.positions[t].reshape(-1, 3)[idx] - p1n[idx])
     out["pose"].append(pose_vector(s.rotvecs[t], s.translations[t]).numpy())
+    if cfg.motion_history:
+        out["motion"].append(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))
     if cfg.anchor == "rigid":
         out["anchor"].append(data.rigid(i, t).reshape(-1, 3)[idx] - p1n[idx])
     elif cfg.anchor == "coarse":
@@ -569,7 +590,7 @@ def coarse_loss(model, batch: dict, cfg: CoarseConfig, grid: Grid) -> tuple[torc
 
 def fine_loss(model, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
     flow = model(batch["hair2"], batch["hair1"], batch["body"], batch["points"], batch["pose"], batch["prev_flow"],
-                 batch.get("anchor"))
+                 batch.get("anchor"), batch.get("motion"))
     loss = (flow - batch["target"]).square().sum(-1).mean()
     with torch.no_grad():
         zero = batch["target"].square().sum(-1).mean()
@@ -774,7 +795,10 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                             "previous": math.hypot(scales["acceleration_scale"], noise),
                             "anchor": math.hypot(scales.get("residual_scale", scales["displacement_scale"]), noise)}[cfg.flow_base]
             scales["output_scale"] = output_scale
-            model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale, output_scale)
+            if cfg.motion_history:
+                scales["motion_scale"] = motion_scale(data)
+            model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale, output_scale,
+                              scales.get("motion_scale", 0.02))
         if init_from is not None:
             _init_weights(model, init_from, kind, cfg, data)
         step0 = 0
@@ -924,6 +948,12 @@ def _init_weights(model, path, kind: str, cfg, data: Stage1Data) -> None:
     own = model.state_dict()
     data_buffer = lambda k: k.endswith("_scale") or k in _DATA_BUFFERS  # noqa: E731
     weights = {k: v for k, v in src["model"].items() if not data_buffer(k)}
+    added = 6 * (getattr(cfg, "motion_history", 0) - int(src["config"].get("motion_history", 0)))
+    if kind == "fine" and added > 0:  # head-motion inputs come last: copy the old columns, the new ones start at 0
+        for k in [k for k in weights if k.startswith("mlp.layers.") and k.endswith(".weight")]:
+            w, o = weights[k], own[k]
+            if o.shape[0] == w.shape[0] and o.shape[1] == w.shape[1] + added:
+                weights[k] = torch.cat([w, torch.zeros(w.shape[0], added, dtype=w.dtype)], 1)
     bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
     if bad or set(own) - set(weights) - {k for k in own if data_buffer(k)}:
         raise CheckpointError(f"{path}: init checkpoint's layers do not fit this config ({', '.join(bad[:4]) or 'missing layers'})")
