@@ -35,10 +35,18 @@
 #            held-out L2 0.59x), so they continue their phase-3 runs (copied to runs/stage1_p6) to
 #            P6_COARSE_STEPS_straight with the learning rate decaying to 0.1x over the new steps,
 #            and its fine models their phase-3 runs on those anchors (same chain recipe);
-# the last phase that trained a groom gives its shipped checkpoints; then both grooms are evaluated
+#   phase 7 (session 7): the fine stage added little (full L2 0.0300 against coarse 0.0307) and a
+#            pose-space linear fit gained 11% / 22% (straight / ponytail) from the head's recent motion,
+#            which D* never saw (H^t only). Both fine models of the P7_GROOMS start new runs in
+#            runs/stage1_p7 from their shipped weights (--init-from) with P7_MOTION frames of head
+#            motion as an extra input (--motion-history; zero-initialised, so they start as the
+#            shipped models) for P7_FINE_STEPS steps on the same anchors, rate 1e-4 decaying to 0.1x.
+#            Ponytail full model: held-out L2 0.0341 -> 0.0328 (all 3 test sequences x 60 frames:
+#            0.0408 -> 0.0396). The straight groom's was worse (0.0260 -> 0.0269; kept in
+#            runs/s7_motion, not shipped), so P7_GROOMS is the ponytail only;
+# the last phase that trained a model gives its shipped checkpoint; then both grooms are evaluated
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
-# Resumable: rerun after a kill (FROM_PHASE=3 skips phases 1-2, FROM_PHASE=4 phases 1-3, FROM_PHASE=5 phases 1-4, FROM_PHASE=6 phases 1-5, once they
-# are done). Bigger budgets: raise the STEPS_* values.
+# Resumable: rerun after a kill (FROM_PHASE=N skips phases 1..N-1 once they are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -66,9 +74,17 @@ P6=${P6:-runs/stage1_p6}
 P6_GROOMS=${P6_GROOMS:-straight}  # grooms with a phase 6 (their shipped models come from it)
 P6_COARSE_STEPS_straight=${P6_COARSE_STEPS_straight:-2400}  # phase 3 ends at 1800
 P6_FINE_STEPS_straight=${P6_FINE_STEPS_straight:-1600}      # phase 3 ends at 1200
+P7=${P7:-runs/stage1_p7}
+P7_GROOMS=${P7_GROOMS:-ponytail}  # grooms whose shipped fine models come from phase 7 (straight: worse, see above)
+P7_FINE_STEPS=${P7_FINE_STEPS:-600}
+P7_MOTION=${P7_MOTION:-8}
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
+finished() {  # json steps: the run's report says it reached the steps (a rerun would only overwrite it with a 0-step one)
+  [ -f "$1" ] && "$PY" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["steps"] >= int(sys.argv[2]) else 1)' "$1" "$2"
+}
 cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run once (its log continues too), then continue it
   local src=$1 dst=$2 g=$3 v=$4 kind=$5 steps=$6; shift 6
+  if finished "$dst/${g}_${v}.json" "$steps"; then echo "done: $dst/${g}_${v}.pt"; return; fi
   if [ ! -f "$dst/${g}_${v}.pt" ]; then
     cp "$src/${g}_${v}.pt" "$dst/${g}_${v}.pt"
     cp "$src/${g}_${v}.metrics.jsonl" "$dst/${g}_${v}.metrics.jsonl"
@@ -163,18 +179,46 @@ print(json.dumps(write_geometry_dataset(out, GeometryDatasetConfig.from_dict(d),
 done
 fi  # FROM_PHASE
 
+if [ "${FROM_PHASE:-1}" -le 6 ]; then
 echo "== phase 6: the straight groom's coarse models with a decaying learning rate, fine models on their anchors -> $P6"
 mkdir -p "$P6"
 for g in $P6_GROOMS; do
   cs="P6_COARSE_STEPS_$g"; fs="P6_FINE_STEPS_$g"; c3="P3_COARSE_STEPS_$g"
   continue_groom "$g" "$P3" "$P3" "$P6" "${!cs}" "${!fs}" --lr-final-ratio 0.1 --lr-decay-start "${!c3}"
 done
-"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" <<'PYEOF'
+fi  # FROM_PHASE
+
+final_of() {  # the folder of a groom's last coarse phase (the same choice as the export below)
+  case " $P6_GROOMS " in *" $1 "*) echo "$P6"; return;; esac
+  case " $P5_GROOMS " in *" $1 "*) echo "$P5"; return;; esac
+  case " $P4_GROOMS " in *" $1 "*) echo "$P4"; return;; esac
+  echo "$P3"
+}
+motion_run() {  # groom variant flags...: a new fine run with head motion, from the shipped phase's weights
+  local g=$1 v=$2 src; src="$(final_of "$1")"; shift 2
+  if finished "$P7/${g}_${v}.json" "$P7_FINE_STEPS"; then echo "done: $P7/${g}_${v}.pt"; return; fi
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train fine --out "$P7/${g}_${v}.pt" --init-from "$src/${g}_${v}.pt" \
+    --coarse "$src/${g}_coarse.pt" --motion-history "$P7_MOTION" "${CHAINS[@]}" --steps "$P7_FINE_STEPS" --lr 1e-4 \
+    --lr-final-ratio 0.1 --preset cpu --seed 0 --threads 1 --quiet --json "$P7/${g}_${v}.json" "$@"
+}
+if [ "${FROM_PHASE:-1}" -le 7 ]; then
+echo "== phase 7: fine models with the head's motion as an extra input -> $P7"
+mkdir -p "$P7"
+for g in $P7_GROOMS; do
+  data=(--data "$(work_of "$g")/data_$g")
+  case " $P5_GROOMS " in *" $g "*) data+=(--extra-data "$(work_of "$g")/data_${g}_more");; esac
+  motion_run "$g" fine "${data[@]}" &
+  motion_run "$g" fine_noatt "${data[@]}" --no-attention &
+  wait
+done
+fi  # FROM_PHASE
+"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" <<'PYEOF'
 import json, sys, time
 from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
 p3, p4, p4_grooms, p5, p5_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split(), sys.argv[4], sys.argv[5].split()
 p6, p6_grooms = sys.argv[6], sys.argv[7].split()
+p7, p7_grooms = sys.argv[8], sys.argv[9].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
@@ -182,7 +226,15 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
     phase, final = ((6, p6) if g in p6_grooms else (5, p5) if g in p5_grooms else (4, p4) if g in p4_grooms
                     else (3, p3))
     export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
-    export_for_inference(f"{final}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
+    fine_dir = p7 if g in p7_grooms else final
+    export_for_inference(f"{fine_dir}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
+    if g in p7_grooms:
+        for v in ("fine", "fine_noatt"):
+            rec["grooms"][g][f"{v}_phase7"] = json.load(open(f"{p7}/{g}_{v}.json"))
+        rec["grooms"][g]["phase7"] = {"date": time.strftime("%Y-%m-%d"), "work": p7,
+                                      "note": f"fine and fine_noatt start new runs from their phase-{phase} weights "
+                                              "with the head's motion as an extra D* input (--motion-history, "
+                                              "zero-initialised) on the same coarse anchors (scripts/ship_stage1.sh phase 7)"}
     phases = [(3, p3)] + [(4, p4)] * (g in p4_grooms) + [(5, p5)] * (g in p5_grooms) + [(6, p6)] * (g in p6_grooms)
     for ph, folder in phases:
         for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
@@ -207,10 +259,10 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
                                       "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
                                               "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
                                               "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 4)"}
-    rec["grooms"][g]["shipped"] = f"coarse_phase{phase} and fine_phase{phase}"
+    rec["grooms"][g]["shipped"] = f"coarse_phase{phase} and fine_phase{7 if g in p7_grooms else phase}"
     spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{final}/{g}_coarse.pt",
-                         "fine": f"{final}/{g}_fine.pt", "coarse_no_sdf": f"{final}/{g}_coarse_nosdf.pt",
-                         "fine_no_attention": f"{final}/{g}_fine_noatt.pt"}
+                         "fine": f"{fine_dir}/{g}_fine.pt", "coarse_no_sdf": f"{final}/{g}_coarse_nosdf.pt",
+                         "fine_no_attention": f"{fine_dir}/{g}_fine_noatt.pt"}
     if g in p5_grooms:  # the linear reference is fitted to all the training sequences the models saw
         spec["grooms"][g]["extra_data"] = [f"{work}/data_{g}_more"]
 write_json(path, rec, indent=1)
