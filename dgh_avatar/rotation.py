@@ -74,22 +74,6 @@ def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
     )
 
 
-def axis_angle_to_quat(rotvec: Tensor) -> Tensor:
-    """rotvec: [..., 3] -> [..., 4] wxyz. Small angles use the Taylor series of sin(x / 2) / x, so
-    the gradient is finite at the identity."""
-    theta2 = (rotvec * rotvec).sum(-1, keepdim=True)
-    theta = theta2.clamp_min(1e-12).sqrt()
-    small = theta2 < 1e-8
-    half_sinc = torch.where(small, 0.5 - theta2 / 48.0, torch.sin(0.5 * theta) / theta)
-    w = torch.where(small, 1.0 - theta2 / 8.0, torch.cos(0.5 * theta))
-    return torch.cat([w, rotvec * half_sinc], -1)
-
-
-def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
-    """rotvec: [..., 3] -> [..., 3, 3] (differentiable; :func:`axis_angle_to_matrix_np` is its reference)."""
-    return quat_to_matrix(axis_angle_to_quat(rotvec))
-
-
 def axis_angle_to_matrix_np(rotvec: np.ndarray) -> np.ndarray:
     """rotvec: [..., 3] -> [..., 3, 3] (Rodrigues, float64)."""
     from scipy.spatial.transform import Rotation

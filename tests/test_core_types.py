@@ -7,7 +7,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dgh_avatar import Camera, GaussianCloud, Groom, GroomError, HeadMotion, HeadPose, MotionError, merge_layers, random_motion
-from dgh_avatar.rotation import axis_angle_to_matrix, axis_angle_to_matrix_np, matrix_to_quat, quat_to_matrix
+from dgh_avatar.rotation import matrix_to_quat, quat_to_matrix
 from dgh_avatar.sh import C0, C1, eval_sh, rotate_sh, sh_basis, sh_degree_from_bases, sh_to_rgb
 from dgh_avatar.strand_gaussians import segment_scale, strands_to_gaussians
 
@@ -118,17 +118,6 @@ def test_merge_layers_ids():
     cloud, ids = merge_layers({"body": random_cloud(4, 0, extras=False), "hair": random_cloud(3, 3, extras=False)})
     assert ids == {"body": 0, "hair": 1}
     assert cloud.extras["layer"].tolist() == [0, 0, 0, 0, 1, 1, 1] and cloud.sh_degree == 3
-
-
-def test_axis_angle_to_matrix_matches_scipy_and_has_a_finite_gradient_at_identity():
-    rv = torch.tensor(np.concatenate([Rotation.random(50, random_state=4).as_rotvec(),
-                                      [[1e-6, 0, 0], [0, 0, 0], [0, 3e-5, -2e-5], [3.0, 0.5, -0.2]]]))
-    assert torch.allclose(axis_angle_to_matrix(rv), torch.from_numpy(axis_angle_to_matrix_np(rv.numpy())), atol=1e-12)
-    z = torch.zeros(1, 3, dtype=torch.float64, requires_grad=True)
-    axis_angle_to_matrix(z).sum().backward()
-    assert torch.isfinite(z.grad).all()
-    # d R / d rotvec at identity is the cross-product matrix: sum over R's entries gives 0 per axis
-    assert torch.allclose(z.grad, torch.zeros(1, 3, dtype=torch.float64), atol=1e-12)
 
 
 def test_quaternion_matrix_round_trip():

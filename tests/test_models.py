@@ -159,34 +159,6 @@ def test_sampling_half_resolution_feature_grid_at_voxel_centres():
 
 
 # ---------------------------------------------------------------------- configs
-def test_head_frame_coarse_model_encodes_the_canonical_position_in_every_pose():
-    from dgh_avatar.models.mlp import pose_vector
-    from dgh_avatar.motion import HeadPose
-    from dgh_avatar.rotation import axis_angle_to_matrix_np
-
-    cfg = preset("toy", point_frame="head")
-    m = CoarseModel(cfg, _grid(32), pivot=(0.0, 1.5, 0.0)).eval()
-    x = np.random.default_rng(0).uniform(-0.15, 0.15, (20, 3)) + [0, 1.55, 0]
-    for rv, t in (([0.3, -0.5, 0.2], [0.01, 0.02, -0.03]), ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]), ([-1.0, 0.2, 0.1], [0.0, 0.0, 0.0])):
-        pose = HeadPose(axis_angle_to_matrix_np(np.array(rv)), np.array(t), np.array([0.0, 1.5, 0.0]))
-        p = torch.tensor(pose.apply(x), dtype=torch.float32)[None]
-        got = m.encoded_points(p, pose_vector(np.array(rv), np.array(t))[None])[0]
-        assert torch.allclose(got, torch.tensor(x, dtype=torch.float32), atol=1e-6)
-    # the world-frame (paper) model encodes the point as given and has no pivot buffer
-    w = CoarseModel(preset("toy"), _grid(32))
-    assert "head_pivot" not in w.state_dict() and "head_pivot" in m.state_dict()
-    assert torch.equal(w.encoded_points(p, torch.zeros(1, 6)), p)
-    # the frame is part of the architecture: a world-frame checkpoint cannot resume as head-frame
-    with pytest.raises(ConfigError, match="point_frame"):
-        check_same_architecture(preset("toy").to_dict(), cfg)
-    # configs written before the field existed read as the paper's world frame
-    old = preset("toy").to_dict()
-    del old["point_frame"]
-    assert CoarseConfig.from_dict(old).point_frame == "world"
-    with pytest.raises(ConfigError, match="point_frame"):
-        preset("toy", point_frame="camera")
-
-
 def test_config_round_trip_and_errors():
     for kind in ("coarse", "fine"):
         for p in ("toy", "cpu", "paper"):

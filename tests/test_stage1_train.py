@@ -429,30 +429,17 @@ def test_extra_data_adds_training_sequences_of_the_same_groom(tmp_path):
     assert main(common + ["--steps", "5", "--extra-data", str(other)]) == 2  # another groom: a clear error
 
 
-def test_head_frame_coarse_model_trains_from_a_world_frame_checkpoint(tmp_path, trained):
+def test_init_from_keeps_the_source_grid_on_other_data(tmp_path, trained):
+    from dgh_avatar.train.stage1 import data_grid
+
     train = trained["train"]
-    cfg = preset("toy", "coarse", steps=80, point_frame="head", **FAST)
-    r = train_stage1("coarse", train, cfg, tmp_path / "head.pt", progress=False, init_from=trained["coarse"].checkpoint)
-    ck = load_checkpoint(r.checkpoint)
-    assert ck["config"]["point_frame"] == "head"
-    np.testing.assert_allclose(ck["model"]["head_pivot"].numpy(), train.sequences[0].pivot)
-    src = load_checkpoint(trained["coarse"].checkpoint)["model"]
-    assert "head_pivot" not in src  # the world-frame source has none: init_from takes it from the data
-    rows = _log(r.log)
-    ratio = [x["point"] / x["rigid_point"] for x in rows]
-    assert np.mean(ratio[-3:]) < ratio[0]  # the re-meant E(p) inputs are learned again
-    dyn = HairDynamics.from_checkpoints(r.checkpoint, body=train.body)  # inference reads the frame from the checkpoint
-    s = train.sequences[0]
-    out = dyn.step(s.pose(5))
-    assert out.shape == s.positions[5].shape and np.isfinite(out).all()
-    moved = train.sequences[1]
-    pivot = moved.pivot
-    moved.pivot = pivot + 0.1  # the module's shared data: put it back whatever happens
-    try:
-        with pytest.raises(DataError, match="pivots"):
-            train_stage1("coarse", train, cfg, tmp_path / "bad.pt", progress=False)
-    finally:
-        moved.pivot = pivot
+    fewer, _ = split_data(train, 2)  # the same groom, fewer sequences: a grid of its own would differ
+    cfg = preset("toy", "coarse", steps=0, **FAST)
+    assert data_grid(fewer, cfg.volume.resolution, cfg.volume.padding).to_dict() != build_model(
+        load_checkpoint(trained["coarse"].checkpoint)).grid.to_dict()
+    r = train_stage1("coarse", fewer, cfg, tmp_path / "c.pt", progress=False, init_from=trained["coarse"].checkpoint)
+    assert build_model(load_checkpoint(r.checkpoint)).grid.to_dict() == build_model(
+        load_checkpoint(trained["coarse"].checkpoint)).grid.to_dict()
 
 
 def test_head_motion_features_known_answer():

@@ -11,18 +11,12 @@ Convention:
     ``V = cat(E_pose(V_pose), E_hair(V_hair))`` is computed once per frame (:meth:`encode`);
     :meth:`decode_points` then runs M on any number of points (chunk them for large grooms), which
     is what makes the model work for any strand count.
-
-    ``cfg.point_frame = "head"`` (a deviation option) encodes E(p) of the head-frame position
-    ``R^T (p - pivot - t) + pivot`` instead of the world position: the head pivot is a buffer
-    (``head_pivot``, set from the training data), and the displacement stays in world space.
 """
 from __future__ import annotations
 
 import torch
 from torch import Tensor
 
-from ..motion import DEFAULT_PIVOT
-from ..rotation import axis_angle_to_matrix
 from ..volume import Grid
 from .config import CoarseConfig
 from .encodings import positional_encoding, positional_encoding_dim
@@ -32,7 +26,7 @@ POSE_DIM = 6
 
 
 class CoarseModel(GridModule):
-    def __init__(self, cfg: CoarseConfig, grid: Grid, displacement_scale: float = 0.01, pivot=DEFAULT_PIVOT):
+    def __init__(self, cfg: CoarseConfig, grid: Grid, displacement_scale: float = 0.01):
         super().__init__()
         self._init_stage(cfg, grid)
         C = cfg.feature_channels
@@ -42,17 +36,6 @@ class CoarseModel(GridModule):
         self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
         # network outputs are in units of a data scale (RMS displacement of the training data)
         self.register_buffer("displacement_scale", torch.tensor(float(displacement_scale)))
-        if cfg.point_frame == "head":  # only then, so that world-frame checkpoints keep their state dict
-            self.register_buffer("head_pivot", torch.as_tensor(pivot, dtype=torch.float64).reshape(3).clone())
-
-    def encoded_points(self, points: Tensor, pose: Tensor) -> Tensor:
-        """The positions E(p) encodes: ``points [B, N, 3]`` world, or in the head frame (``point_frame``)."""
-        if self.cfg.point_frame == "world":
-            return points
-        R = axis_angle_to_matrix(pose[:, :3])  # [B, 3, 3]
-        c = self.head_pivot.to(points.dtype)
-        # row vectors: (p - pivot - t) @ R is R^T (p - pivot - t)
-        return torch.einsum("bnj,bjk->bnk", points - c - pose[:, None, 3:6], R) + c
 
     def encode(self, hair_dist: Tensor, body_sdf: Tensor) -> Tensor:
         """-> feature grid V [B, 2C, R, R, R]."""
@@ -61,7 +44,7 @@ class CoarseModel(GridModule):
     def decode_points(self, features: Tensor, points: Tensor, pose: Tensor) -> Tensor:
         """features [B, 2C, R, R, R], points [B, N, 3], pose [B, 6] -> displacement [B, N, 3]."""
         v = self.sample(features, points)
-        pe = positional_encoding(self.normalized_points(self.encoded_points(points, pose)), self.cfg.pe_freqs)
+        pe = positional_encoding(self.normalized_points(points), self.cfg.pe_freqs)
         h = pose[:, None, :].expand(-1, points.shape[1], -1)
         return self.mlp(torch.cat([v, pe, h], -1)) * self.displacement_scale
 

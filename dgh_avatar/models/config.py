@@ -147,19 +147,11 @@ class CoarseConfig(_Stage1Base):
     the pose H -> MLP M -> displacement of each rigidly transformed hair point."""
 
     kind: ClassVar[str] = "coarse"
-    # the position M's encoding E(p) is taken of (a deviation option): "world" (the paper: the rigidly
-    # transformed point) or "head" (the same point in the head frame, i.e. its canonical position, so
-    # a hair point has one code in every pose; the pose still enters through H and the volumes)
-    point_frame: str = "world"
     lambda_point: float = 1.0
     lambda_sdf: float = 0.01  # 0 gives the "trained without the SDF loss" ablation
 
-    _extra_arch: ClassVar[tuple[str, ...]] = ("point_frame",)
-
     def validate(self) -> None:
         super().validate()
-        if self.point_frame not in ("world", "head"):
-            raise ConfigError(f"point_frame must be 'world' or 'head', got {self.point_frame!r}")
         if self.lambda_point < 0 or self.lambda_sdf < 0:
             raise ConfigError("loss weights must be >= 0")
 

@@ -58,6 +58,15 @@ from .encodings import positional_encoding, positional_encoding_dim
 from .mlp import GridModule, ImplicitMLP
 
 
+def frame_rotations(rotvecs: np.ndarray) -> np.ndarray:
+    """Head rotation from each frame to the next, ``rotvecs [T, 3]`` -> rotation vectors of
+    ``R^{t+1} (R^t)^T`` ``[T-1, 3]`` (world frame, radians per frame)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(np.asarray(rotvecs, np.float64).reshape(-1, 3))
+    return (R[1:] * R[:-1].inv()).as_rotvec()
+
+
 def head_motion(rotvecs: np.ndarray, translations: np.ndarray, t: int, frames: int) -> np.ndarray:
     """The head's motion before frame ``t`` of a pose sequence (``rotvecs, translations [T, 3]``)
     -> ``[6 * frames]`` float32: for k = 0 .. frames-1 the rotation vector of ``R^{t-k} (R^{t-k-1})^T``
@@ -69,10 +78,9 @@ def head_motion(rotvecs: np.ndarray, translations: np.ndarray, t: int, frames: i
     idx = np.clip(np.arange(t - frames, t + 1), 0, None)  # frames t-K .. t, clamped at the start
     rv = np.asarray(rotvecs, np.float64)[idx]
     tr = np.asarray(translations, np.float64)[idx]
-    R = Rotation.from_rotvec(rv)
-    w = (R[1:] * R[:-1].inv()).as_rotvec()  # world frame, oldest first
+    w = frame_rotations(rv)  # world frame, oldest first
     v = tr[1:] - tr[:-1]
-    Rt = R[-1].as_matrix()
+    Rt = Rotation.from_rotvec(rv[-1]).as_matrix()
     return np.concatenate([w[::-1] @ Rt, v[::-1] @ Rt], 1).reshape(-1).astype(np.float32)  # newest first
 
 

@@ -77,8 +77,6 @@ def _config(kind: str, a):
         over["save_every"] = a.save_every
     if kind == "coarse" and a.no_sdf:
         over["lambda_sdf"] = 0.0
-    if kind == "coarse" and a.point_frame is not None:
-        over["point_frame"] = a.point_frame
     if kind == "fine":
         if a.no_attention:
             over["use_attention"] = False
@@ -93,15 +91,12 @@ def _config(kind: str, a):
 def cmd_train(a) -> int:
     _set_threads(a.threads)
     from .checkpoint import CheckpointError
-    from .stage1 import DataError, merge_data, train_stage1
+    from .stage1 import DataError, train_stage1
 
     kind = a.stage
     try:
         cfg = _config(kind, a)
-        data = _load_data(a.data, "train", a.seed, a.test_sequences, a.limit_sequences, a.style)
-        if a.extra_data:
-            data = merge_data([data] + [_load_data(d, "train", a.seed, a.test_sequences, None, a.style)
-                                        for d in a.extra_data])
+        data = _train_split(a, a.data, a.extra_data or [], a.limit_sequences)
         res = train_stage1(kind, data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet,
                            log=a.log, plot=a.plot, coarse_checkpoint=getattr(a, "coarse", None),
                            init_from=a.init_from)
@@ -118,14 +113,17 @@ def cmd_train(a) -> int:
     return 0
 
 
-def _linear_train_data(a, dirs: list[str]):
-    """The training sequences the ``linear`` reference is fitted to (``--linear-baseline``), else None."""
-    if not a.linear_baseline:
-        return None
+def _train_split(a, spec: str, extra: list[str], limit: int | None = None):
+    """The train split of ``spec`` (its first ``limit`` sequences) merged with those of the ``extra`` folders."""
     from .stage1 import merge_data
 
-    parts = [_load_data(d, "train", a.seed, a.test_sequences, None, a.style) for d in dirs]
-    return merge_data(parts) if len(parts) > 1 else parts[0]
+    data = _load_data(spec, "train", a.seed, a.test_sequences, limit, a.style)
+    return merge_data([data] + [_load_data(d, "train", a.seed, a.test_sequences, None, a.style) for d in extra]) if extra else data
+
+
+def _linear_train_data(a, spec: str, extra: list[str]):
+    """The training sequences the ``linear`` reference is fitted to (``--linear-baseline``), else None."""
+    return _train_split(a, spec, extra) if a.linear_baseline else None
 
 
 def cmd_eval_deformation(a) -> int:
@@ -137,7 +135,7 @@ def cmd_eval_deformation(a) -> int:
         spec = json.loads(Path(a.spec).read_text())
         for name, s in spec["grooms"].items():
             test = _load_data(s["data"], s.get("split", "test"), a.seed, a.test_sequences, s.get("limit"), a.style)
-            train = _linear_train_data(a, [s["data"]] + list(s.get("extra_data", [])))
+            train = _linear_train_data(a, s["data"], list(s.get("extra_data", [])))
             runs[name] = (test, Checkpoints(**{k: s.get(k) for k in ("coarse", "fine", "coarse_no_sdf", "fine_no_attention", "fine_no_sdf")}),
                           train)
     else:
@@ -146,7 +144,7 @@ def cmd_eval_deformation(a) -> int:
             return 2
         test = _load_data(a.data, a.split, a.seed, a.test_sequences, a.limit_sequences, a.style)
         runs[a.name or test.name] = (test, Checkpoints(a.coarse, a.fine, a.coarse_no_sdf, a.fine_no_attention, a.fine_no_sdf),
-                                     _linear_train_data(a, [a.data]))
+                                     _linear_train_data(a, a.data, []))
     report = evaluate_deformation(runs, chamfer_every=a.chamfer_every, max_sequences=a.max_sequences,
                                   max_frames=a.max_frames, progress=not a.quiet)
     command = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("dgh") else None
@@ -211,9 +209,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.set_defaults(func=lambda a: (t.print_help(), 2)[1])
     c = _train_parser(_TRAIN_SUB, "coarse", "Stage I coarse model: pose-driven deformation (U-Nets + MLP M)")
     c.add_argument("--no-sdf", action="store_true", help="train without the SDF penetration loss (ablation)")
-    c.add_argument("--point-frame", choices=["world", "head"], default=None,
-                   help="frame of the point position E(p) encodes (default: the preset's, 'world', the paper's; "
-                        "'head': the canonical position, the same code in every pose)")
     f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
     f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,

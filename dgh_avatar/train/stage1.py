@@ -54,7 +54,7 @@ from scipy.spatial.transform import Rotation
 
 from ..motion import HeadMotion, HeadPose
 from ..models.config import CoarseConfig, FineConfig, preset
-from ..models.fine import head_motion
+from ..models.fine import frame_rotations, head_motion
 from ..models.mlp import count_parameters, pose_vector
 from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_distance_volume, head_grid
 from ..volume import Grid, sample_features
@@ -408,10 +408,7 @@ def _motion(cfg: FineConfig, s: Sequence, t: int) -> torch.Tensor | None:
 
 def motion_scale(data: Stage1Data) -> float:
     """RMS head rotation per frame (radians) of the training data: the unit of the fine model's motion input."""
-    from scipy.spatial.transform import Rotation
-
-    w = [(Rotation.from_rotvec(s.rotvecs[1:]) * Rotation.from_rotvec(s.rotvecs[:-1]).inv()).magnitude()
-         for s in data.sequences if len(s) > 1]
+    w = [np.linalg.norm(frame_rotations(s.rotvecs), axis=-1) for s in data.sequences if len(s) > 1]
     return max(float(np.sqrt(np.mean(np.concatenate(w) ** 2))) if w else 0.0, 1e-4)
 
 
@@ -770,20 +767,21 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         scales = {k: ck["meta"].get(k) for k in ("displacement_scale", "flow_scale", "acceleration_scale")}
         step0 = int(ck["step"])
     else:
+        init_ck = load_checkpoint(init_from, kind) if init_from is not None else None
         if coarse is not None:  # the anchors come from the coarse model: share its grid exactly
             if coarse.resolution != (cfg.volume.resolution,) * 3:
                 raise CheckpointError(f"{coarse_checkpoint}: coarse volumes are {coarse.resolution[0]}^3, this fine config "
                                       f"uses {cfg.volume.resolution}^3; train both stages with the same preset")
             grid = coarse.grid
-        elif init_from is not None:  # fine-tuning keeps the source's grid, as a resumed run does (with more data, too)
-            grid = Grid.from_dict(load_checkpoint(init_from, kind)["meta"]["grid"])
+        elif init_ck is not None:  # fine-tuning keeps the source's grid, as a resumed run does (with more data, too)
+            grid = Grid.from_dict(init_ck["meta"]["grid"])
         else:
             grid = data_grid(data, cfg.volume.resolution, cfg.volume.padding)
         scales = data_scales(data, seed=seed)
         if kind == "coarse":
             from ..models.coarse import CoarseModel
 
-            model = CoarseModel(cfg, grid, scales["displacement_scale"], pivot=_head_pivot(data))
+            model = CoarseModel(cfg, grid, scales["displacement_scale"])
         else:
             from ..models.fine import FineModel
 
@@ -799,8 +797,8 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                 scales["motion_scale"] = motion_scale(data)
             model = FineModel(cfg, grid, scales["flow_scale"], anchor_scale, output_scale,
                               scales.get("motion_scale", 0.02))
-        if init_from is not None:
-            _init_weights(model, init_from, kind, cfg, data)
+        if init_ck is not None:
+            _init_weights(model, init_ck, init_from, kind, cfg, data)
         step0 = 0
     model.train()
     vm = VolumeMaker(grid, data.body, cfg.volume.truncation_voxels)
@@ -925,29 +923,16 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                        world, diff, log_step_s)
 
 
-def _head_pivot(data: Stage1Data) -> np.ndarray:
-    """The head pivot all sequences share (a head-frame coarse model stores it)."""
-    pivots = np.stack([s.pivot for s in data.sequences])
-    if np.abs(pivots - pivots[0]).max() > 1e-9:
-        raise DataError(f"dataset {data.name!r}: sequences rotate the head about different pivots "
-                        f"({pivots.min(0).tolist()} .. {pivots.max(0).tolist()})")
-    return pivots[0]
-
-
-_DATA_BUFFERS = ("head_pivot",)  # set from the data, not learned: init_from keeps the new run's
-
-
-def _init_weights(model, path, kind: str, cfg, data: Stage1Data) -> None:
-    """Copy another checkpoint's weights into a freshly built ``model`` (see ``init_from``)."""
-    src = load_checkpoint(path, kind)
+def _init_weights(model, src: dict, path, kind: str, cfg, data: Stage1Data) -> None:
+    """Copy the weights of another checkpoint ``src`` (loaded from ``path``) into a freshly built ``model``
+    (see ``init_from``)."""
     if src["meta"].get("groom_hash") != data.groom_hash:
         raise CheckpointError(f"{path}: init checkpoint was trained on groom {src['meta'].get('groom_hash')}, "
                               f"the data come from groom {data.groom_hash}")
     if Grid.from_dict(src["meta"]["grid"]).to_dict() != model.grid.to_dict():
         raise CheckpointError(f"{path}: init checkpoint uses another head-centric grid than this run")
     own = model.state_dict()
-    data_buffer = lambda k: k.endswith("_scale") or k in _DATA_BUFFERS  # noqa: E731
-    weights = {k: v for k, v in src["model"].items() if not data_buffer(k)}
+    weights = {k: v for k, v in src["model"].items() if not k.endswith("_scale")}
     added = 6 * (getattr(cfg, "motion_history", 0) - int(src["config"].get("motion_history", 0)))
     if kind == "fine" and added > 0:  # head-motion inputs come last: copy the old columns, the new ones start at 0
         for k in [k for k in weights if k.startswith("mlp.layers.") and k.endswith(".weight")]:
@@ -955,7 +940,7 @@ def _init_weights(model, path, kind: str, cfg, data: Stage1Data) -> None:
             if o.shape[0] == w.shape[0] and o.shape[1] == w.shape[1] + added:
                 weights[k] = torch.cat([w, torch.zeros(w.shape[0], added, dtype=w.dtype)], 1)
     bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
-    if bad or set(own) - set(weights) - {k for k in own if data_buffer(k)}:
+    if bad or set(own) - set(weights) - {k for k in own if k.endswith("_scale")}:
         raise CheckpointError(f"{path}: init checkpoint's layers do not fit this config ({', '.join(bad[:4]) or 'missing layers'})")
     model.load_state_dict(weights, strict=False)
     if kind == "fine" and src["config"].get("flow_base") != cfg.flow_base:
