@@ -44,6 +44,14 @@
 #            Ponytail full model: held-out L2 0.0341 -> 0.0328 (all 3 test sequences x 60 frames:
 #            0.0408 -> 0.0396). The straight groom's was worse (0.0260 -> 0.0269; kept in
 #            runs/s7_motion, not shipped), so P7_GROOMS is the ponytail only;
+#   phase 8 (session 8): M alone fitted worse with 2 poses per step than with many (a diagnostic:
+#            M without volume features reached held-out L2 0.0289 at 3000 steps with 2 frames per
+#            step, 0.0235 with every point from its own frame). Both coarse models of the P8_GROOMS
+#            start new runs in runs/stage1_p8 from their shipped weights in the decoder stage
+#            (--feature-pool: frozen U-Nets, their features cached for P8_POOL training frames, M on
+#            P8_FRAMES of them per step) for P8_COARSE_STEPS steps at the constant rate 1e-4, and
+#            both fine models continue their shipped runs on the new anchors for P8_FINE_STEPS more
+#            steps (rate 1e-4 decaying to 0.1x over them; same chain recipe);
 # the last phase that trained a model gives its shipped checkpoint; then both grooms are evaluated
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
 # Resumable: rerun after a kill (FROM_PHASE=N skips phases 1..N-1 once they are done). Bigger budgets: raise the STEPS_* values.
@@ -78,6 +86,12 @@ P7=${P7:-runs/stage1_p7}
 P7_GROOMS=${P7_GROOMS:-ponytail}  # grooms whose shipped fine models come from phase 7 (straight: worse, see above)
 P7_FINE_STEPS=${P7_FINE_STEPS:-600}
 P7_MOTION=${P7_MOTION:-8}
+P8=${P8:-runs/stage1_p8}
+P8_GROOMS=${P8_GROOMS:-straight ponytail}  # grooms whose shipped models come from phase 8
+P8_COARSE_STEPS=${P8_COARSE_STEPS:-2000}   # decoder-stage steps (a new run from the shipped coarse weights)
+P8_POOL=${P8_POOL:-2000}                   # pooled training frames (about 2.6 MB each in memory)
+P8_FRAMES=${P8_FRAMES:-64}                 # frames per decoder step (8192 points: 128 per frame)
+P8_FINE_STEPS=${P8_FINE_STEPS:-200}        # new fine steps on the new anchors
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 finished() {  # json steps: the run's report says it reached the steps (a rerun would only overwrite it with a 0-step one)
   [ -f "$1" ] && "$PY" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["steps"] >= int(sys.argv[2]) else 1)' "$1" "$2"
@@ -212,21 +226,64 @@ for g in $P7_GROOMS; do
   wait
 done
 fi  # FROM_PHASE
-"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" <<'PYEOF'
+fine_of() { case " $P7_GROOMS " in *" $1 "*) echo "$P7";; *) final_of "$1";; esac; }
+decoder_run() {  # groom variant flags...: a new decoder-stage coarse run from the shipped coarse weights
+  local g=$1 v=$2 src; src="$(final_of "$1")"; shift 2
+  if finished "$P8/${g}_${v}.json" "$P8_COARSE_STEPS"; then echo "done: $P8/${g}_${v}.pt"; return; fi
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train coarse --out "$P8/${g}_${v}.pt" --init-from "$src/${g}_${v}.pt" \
+    --feature-pool "$P8_POOL" --frames "$P8_FRAMES" --points 8192 --steps "$P8_COARSE_STEPS" --lr 1e-4 --preset cpu \
+    --seed 0 --threads 1 --quiet --json "$P8/${g}_${v}.json" "$@"
+}
+if [ "${FROM_PHASE:-1}" -le 8 ]; then
+echo "== phase 8: decoder stage for the coarse models, fine models continued on their anchors -> $P8"
+mkdir -p "$P8"
+# memory: the straight groom's data (~5 GB) and pool (~5 GB) beside the ponytail's, one coarse variant at a time
+for v in coarse coarse_nosdf; do
+  flags=(); [ "$v" = coarse_nosdf ] && flags=(--no-sdf)
+  for g in $P8_GROOMS; do
+    data=(--data "$(work_of "$g")/data_$g")
+    case " $P5_GROOMS " in *" $g "*) data+=(--extra-data "$(work_of "$g")/data_${g}_more");; esac
+    decoder_run "$g" "$v" "${data[@]}" "${flags[@]}" &
+  done
+  wait
+done
+for g in $P8_GROOMS; do
+  data=(--data "$(work_of "$g")/data_$g")
+  case " $P5_GROOMS " in *" $g "*) data+=(--extra-data "$(work_of "$g")/data_${g}_more");; esac
+  fsrc="$(fine_of "$g")"; done_steps=$("$PY" -c 'import json, sys; print(json.load(open(sys.argv[1]))["steps"])' "$fsrc/${g}_fine.json")
+  motion=(); case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac
+  fine=("${data[@]}" --coarse "$P8/${g}_coarse.pt" "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1
+        --lr-decay-start "$done_steps")
+  cont "$fsrc" "$P8" "$g" fine fine $((done_steps + P8_FINE_STEPS)) "${fine[@]}" &
+  cont "$fsrc" "$P8" "$g" fine_noatt fine $((done_steps + P8_FINE_STEPS)) "${fine[@]}" --no-attention &
+  wait
+done
+fi  # FROM_PHASE
+"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" "$P8" "$P8_GROOMS" <<'PYEOF'
 import json, sys, time
 from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
 p3, p4, p4_grooms, p5, p5_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split(), sys.argv[4], sys.argv[5].split()
 p6, p6_grooms = sys.argv[6], sys.argv[7].split()
 p7, p7_grooms = sys.argv[8], sys.argv[9].split()
+p8, p8_grooms = sys.argv[10], sys.argv[11].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
 for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony")):
     phase, final = ((6, p6) if g in p6_grooms else (5, p5) if g in p5_grooms else (4, p4) if g in p4_grooms
                     else (3, p3))
-    export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
     fine_dir = p7 if g in p7_grooms else final
+    if g in p8_grooms:
+        for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
+            rec["grooms"][g][f"{v}_phase8"] = json.load(open(f"{p8}/{g}_{v}.json"))
+        rec["grooms"][g]["phase8"] = {"date": time.strftime("%Y-%m-%d"), "work": p8,
+                                      "note": f"coarse and coarse_nosdf start new runs from their phase-{phase} weights in "
+                                              "the decoder stage (--feature-pool: frozen U-Nets, M on many cached frames per "
+                                              f"step); fine and fine_noatt continue their {fine_dir} runs on the new coarse "
+                                              "model (scripts/ship_stage1.sh phase 8)"}
+        final = fine_dir = p8
+    export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
     export_for_inference(f"{fine_dir}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
     if g in p7_grooms:
         for v in ("fine", "fine_noatt"):
@@ -259,7 +316,8 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
                                       "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
                                               "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
                                               "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 4)"}
-    rec["grooms"][g]["shipped"] = f"coarse_phase{phase} and fine_phase{7 if g in p7_grooms else phase}"
+    rec["grooms"][g]["shipped"] = ("coarse_phase8 and fine_phase8" if g in p8_grooms else
+                                   f"coarse_phase{phase} and fine_phase{7 if g in p7_grooms else phase}")
     spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{final}/{g}_coarse.pt",
                          "fine": f"{fine_dir}/{g}_fine.pt", "coarse_no_sdf": f"{final}/{g}_coarse_nosdf.pt",
                          "fine_no_attention": f"{fine_dir}/{g}_fine_noatt.pt"}

@@ -492,3 +492,51 @@ def test_fine_model_with_head_motion_starts_from_its_source_and_trains_and_strea
         fine.decode_points(*fine.encode(torch.zeros(1, *fine.resolution), torch.zeros(1, *fine.resolution),
                                         torch.zeros(1, *fine.resolution)),
                            torch.zeros(1, 4, 3), torch.zeros(1, 6), torch.zeros(1, 4, 3), torch.zeros(1, 4, 3))
+
+
+def test_decoder_stage_freezes_the_encoders_caches_exact_features_and_improves_the_fit(tmp_path, trained):
+    from dgh_avatar.train.stage1 import FeaturePool, VolumeMaker, coarse_predict
+
+    train = trained["train"]
+    src = load_checkpoint(trained["coarse"].checkpoint)
+    model = build_model(src)
+    vm = VolumeMaker(model.grid, train.body, model.cfg.volume.truncation_voxels)
+    pool = FeaturePool(model, train, vm, 6, seed=3)
+    assert len(pool) == 6 and len(set(pool.frames)) == 6
+    i, t = pool.frames[2]
+    s = train.sequences[i]
+    body = vm.body_sdf(s.pose(t))
+    with torch.no_grad():
+        live = model.encode(torch.from_numpy(vm.hair(train.rigid(i, t).reshape(-1, 3)))[None], torch.from_numpy(body)[None])[0]
+    assert torch.allclose(pool.features[2].float(), live, atol=2e-3 * live.abs().max().item())  # float16 storage
+    assert torch.allclose(pool.body[2].float(), torch.from_numpy(body), atol=1e-3)
+    assert FeaturePool(model, train, vm, 6, seed=3).frames == pool.frames  # a resume rebuilds the same pool
+
+    cfg = preset("toy", "coarse", steps=120, feature_pool=40, frames_per_step=16, points_per_step=1024, log_every=10,
+                 save_every=1000)
+    r = train_stage1("coarse", train, cfg, tmp_path / "dec.pt", progress=False, init_from=trained["coarse"].checkpoint)
+    new = load_checkpoint(r.checkpoint)["model"]
+    for k, v in src["model"].items():
+        if k.startswith(("e_hair.", "e_pose.")):
+            assert torch.equal(new[k], v), k  # frozen
+    assert any(not torch.equal(new[k], src["model"][k]) for k in new if k.startswith("mlp."))
+    # the decoder stage continues from the jointly trained model and fits the training data better
+    diag = train.bbox_diagonal()
+    before, after = build_model(src), build_model(load_checkpoint(r.checkpoint))
+    err = {"before": [], "after": []}
+    for i, s in enumerate(train.sequences):
+        for t in range(2, len(s), 4):
+            rig = train.rigid(i, t).reshape(-1, 3)
+            bv = vm.body_sdf(s.pose(t))
+            for name, m in (("before", before), ("after", after)):
+                err[name].append(l2_error(coarse_predict(m, vm, rig, bv, s.pose(t)), s.positions[t].reshape(-1, 3), diag))
+    assert np.mean(err["after"]) < 0.97 * np.mean(err["before"])
+    # killed and resumed: the same run (the pool comes from its own random stream)
+    train_stage1("coarse", train, cfg.replace(steps=20), tmp_path / "a.pt", progress=False, seed=4,
+                 init_from=trained["coarse"].checkpoint)
+    train_stage1("coarse", train, cfg.replace(steps=20), tmp_path / "b.pt", progress=False, seed=4, stop_after=9,
+                 init_from=trained["coarse"].checkpoint)
+    train_stage1("coarse", train, cfg.replace(steps=20), tmp_path / "b.pt", progress=False, seed=4)
+    sa, sb = load_checkpoint(tmp_path / "a.pt")["model"], load_checkpoint(tmp_path / "b.pt")["model"]
+    for k in sa:
+        assert torch.allclose(sa[k], sb[k], atol=1e-6), k

@@ -48,5 +48,10 @@ class CoarseModel(GridModule):
         h = pose[:, None, :].expand(-1, points.shape[1], -1)
         return self.mlp(torch.cat([v, pe, h], -1)) * self.displacement_scale
 
-    def forward(self, hair_dist: Tensor, body_sdf: Tensor, points: Tensor, pose: Tensor) -> Tensor:
-        return self.decode_points(self.encode(hair_dist, body_sdf), points, pose)
+    def forward(self, hair_dist: Tensor | None, body_sdf: Tensor | None, points: Tensor, pose: Tensor,
+                features: Tensor | None = None) -> Tensor:
+        """Displacement of ``points``; ``features``: a precomputed V (then the volumes are not used;
+        training with frozen encoders calls it this way so that DistributedDataParallel sees the call)."""
+        if features is None:
+            features = self.encode(hair_dist, body_sdf)
+        return self.decode_points(features, points, pose)

@@ -149,11 +149,21 @@ class CoarseConfig(_Stage1Base):
     kind: ClassVar[str] = "coarse"
     lambda_point: float = 1.0
     lambda_sdf: float = 0.01  # 0 gives the "trained without the SDF loss" ablation
+    # decoder stage (training only; the model is unchanged): with ``feature_pool = N > 0`` the U-Nets
+    # are frozen, their feature grids V for N training frames (drawn once from the seed) are computed
+    # at the start and kept in memory (float16), and each step trains M alone on
+    # ``frames_per_step`` frames of the pool with ``points_per_step / frames_per_step`` points each.
+    # Why: a step of joint training sees only 2 poses (every frame costs two U-Net passes), and on
+    # this data M's fit is limited by that pose diversity, not by the point count (see
+    # dgh_avatar/train/stage1.py, decoder_batch). About 3 MB of memory per pooled frame.
+    feature_pool: int = 0
 
     def validate(self) -> None:
         super().validate()
         if self.lambda_point < 0 or self.lambda_sdf < 0:
             raise ConfigError("loss weights must be >= 0")
+        if self.feature_pool < 0:
+            raise ConfigError("feature_pool must be >= 0")
 
 
 @dataclass

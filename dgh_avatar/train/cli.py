@@ -77,6 +77,8 @@ def _config(kind: str, a):
         over["save_every"] = a.save_every
     if kind == "coarse" and a.no_sdf:
         over["lambda_sdf"] = 0.0
+    if kind == "coarse" and a.feature_pool is not None:
+        over["feature_pool"] = a.feature_pool
     if kind == "fine":
         if a.no_attention:
             over["use_attention"] = False
@@ -209,6 +211,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.set_defaults(func=lambda a: (t.print_help(), 2)[1])
     c = _train_parser(_TRAIN_SUB, "coarse", "Stage I coarse model: pose-driven deformation (U-Nets + MLP M)")
     c.add_argument("--no-sdf", action="store_true", help="train without the SDF penetration loss (ablation)")
+    c.add_argument("--feature-pool", type=int, default=None, metavar="N",
+                   help="decoder stage: freeze the U-Nets, cache their features for N training frames and train M "
+                        "alone on --frames of them per step (about 3 MB per frame; use after joint training, e.g. "
+                        "with --init-from)")
     f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
     f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,

@@ -555,6 +555,72 @@ def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineC
         out["anchor"].append(c - p1n[idx])
 
 
+class FeaturePool:
+    """The decoder stage's cache (``CoarseConfig.feature_pool``): the frozen encoders' feature grids
+    V ``[N, 2C, r, r, r]`` and the body SDF volumes ``[N, R, R, R]`` (both float16; metres for the
+    SDF) of N training frames, with their ``frames [(sequence, t)]``.
+
+    The frames are drawn from their own random stream (``seed``), not the training one, so a resumed
+    run rebuilds the same pool and continues exactly. Features are computed with the model in its
+    current mode; the U-Nets have no state that depends on it (instance norm without running
+    statistics), so they equal what inference computes."""
+
+    def __init__(self, model, data: Stage1Data, vm: VolumeMaker, size: int, seed: int = 0, progress: bool = False):
+        frames = [(i, t) for i, s in enumerate(data.sequences) for t in range(len(s))]
+        rng = np.random.default_rng([seed, 0xFEA7])
+        pick = np.sort(rng.choice(len(frames), min(int(size), len(frames)), replace=False))
+        self.frames = [frames[j] for j in pick]
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(self.frames), desc="decoder stage: encoding the feature pool", unit="frame", dynamic_ncols=True)
+        # filled in place: a list of per-frame tensors and a stack would need twice the memory, and
+        # the freed 2 MB blocks stay in the process's heap
+        self.features: torch.Tensor | None = None
+        self.body: torch.Tensor | None = None
+        with torch.no_grad():
+            for k, (i, t) in enumerate(self.frames):
+                body = vm.body_sdf(data.sequences[i].pose(t))
+                hair = vm.hair(data.rigid(i, t).reshape(-1, 3))
+                v = model.encode(torch.from_numpy(hair)[None], torch.from_numpy(body)[None])[0]
+                if self.features is None:
+                    self.features = torch.empty((len(self.frames),) + tuple(v.shape), dtype=torch.float16)
+                    self.body = torch.empty((len(self.frames),) + body.shape, dtype=torch.float16)
+                self.features[k] = v
+                self.body[k] = torch.from_numpy(body)
+                if bar is not None:
+                    bar.update(1)
+        if bar is not None:
+            bar.close()
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+def decoder_batch(data: Stage1Data, pool: FeaturePool, cfg: CoarseConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """A decoder-stage batch: ``frames_per_step`` pooled frames (with replacement), ``points_per_step
+    / frames_per_step`` random hair points of each. Many frames per step is the point: the diagnostic
+    behind it (M alone on the straight groom, 3000 steps of 8192 points) reached a held-out L2 of
+    0.0235 with every point from its own frame and 0.0289 with 2 frames per step."""
+    B = cfg.frames_per_step
+    n = max(cfg.points_per_step // B, 1)
+    take = rng.integers(0, len(pool), size=B)
+    pts, gt, pose = [], [], []
+    for j in take:
+        i, t = pool.frames[int(j)]
+        s = data.sequences[i]
+        can = data.canonical.reshape(-1, 3)
+        idx = _subset(rng, can.shape[0], n)
+        pts.append(s.pose(t).apply(can[idx]).astype(np.float32))  # = data.rigid(i, t)[idx], without the whole groom
+        gt.append(s.positions[t].reshape(-1, 3)[idx])
+        pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
+    idx = torch.from_numpy(take)
+    f = lambda xs: torch.from_numpy(np.stack(xs)).float()  # noqa: E731
+    return {"features": pool.features[idx].float(), "body": pool.body[idx].float(), "points": f(pts), "gt": f(gt),
+            "pose": torch.stack(pose)}
+
+
 @torch.no_grad()
 def coarse_predict(coarse, vm: VolumeMaker, rigid: np.ndarray, body_volume: np.ndarray, pose: HeadPose,
                    idx: np.ndarray | None = None) -> np.ndarray:
@@ -572,7 +638,7 @@ def sdf_at(body_volume: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch
 
 
 def coarse_loss(model, batch: dict, cfg: CoarseConfig, grid: Grid) -> tuple[torch.Tensor, dict[str, float]]:
-    disp = model(batch["hair"], batch["body"], batch["points"], batch["pose"])
+    disp = model(batch.get("hair"), batch["body"], batch["points"], batch["pose"], features=batch.get("features"))
     p_hat = batch["points"] + disp
     point = (p_hat - batch["gt"]).square().sum(-1).mean()
     sdf = sdf_at(batch["body"], grid, p_hat)
@@ -817,6 +883,11 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         saved = (ck or {}).get("train_state") or {}
         if len(saved.get("rollout_chains") or []) == world:
             chains.load(saved["rollout_chains"][rank])
+    pool = None
+    if kind == "coarse" and cfg.feature_pool > 0:  # decoder stage: frozen U-Nets, M on many pooled frames per step
+        for enc in (model.e_hair, model.e_pose):
+            enc.requires_grad_(False)
+        pool = FeaturePool(model, data, vm, cfg.feature_pool, seed, progress and rank == 0)
     net = model
     if distributed:
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -874,7 +945,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             for g in opt.param_groups:  # the config's schedule, also over a resumed optimiser's saved rate
                 g["lr"] = lr
             if kind == "coarse":
-                batch = coarse_batch(data, vm, cfg, rng)
+                batch = coarse_batch(data, vm, cfg, rng) if pool is None else decoder_batch(data, pool, cfg, rng)
                 t_data = time.perf_counter() - t0
                 loss, m = coarse_loss(net, batch, cfg, grid)
             else:
