@@ -13,6 +13,13 @@ Convention:
     metres; the body SDF at ``p_hat`` is the trilinear sample of the posed body volume
     (differentiable). Fine loss: ``mean ||flow_hat - (P^t - P^{t-1})||^2``.
 
+    Decoder stage of the coarse model (``CoarseConfig.feature_pool > 0``, a training schedule that
+    is not in the paper; the model is unchanged): the U-Nets are frozen and their feature grids
+    for a fixed pool of training frames are computed once (:class:`FeaturePool`), so a step can
+    spread its points over many frames (:func:`decoder_batch`) at the cost of the MLP alone. Joint
+    training pays two U-Net passes per frame and so sees only a few poses per step, which limits
+    how well M fits the pose dependence.
+
     Fine-stage training samples (t-2, t-1, t) triples of ground-truth frames (teacher forcing, as
     the paper), plus a share ``t1_probability`` of the t = 1 case that inference starts with
     (t-2 := t-1, previous flow 0). Noise of RMS length ``input_noise`` times the data's RMS change
