@@ -1,0 +1,77 @@
+"""How well does the coarse stage's MLP M fit the pose dependence, and what limits it? (a diagnostic)
+
+M alone (cpu-preset widths, E(p) with 8 frequencies + the pose; no volume features) is trained on
+the displacement from the rigid groom of a fixed subset of strands, with every point from its own
+random training frame (``--fpb 0``) or with ``--fpb F`` frames per step, as joint training must
+(each frame there costs two U-Net passes). Prints training and held-out L2 (mean point distance /
+bbox diagonal). Session 8, straight groom, 300 strands, 3000 steps of 8192 points at 1e-4:
+held-out 0.0235 (``--fpb 0``) vs 0.0289 (``--fpb 2``), rigid 0.0500; ``--pose matrix --out head``
+0.0236. This is what motivated the decoder stage (``dgh train coarse --feature-pool``).
+
+    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0
+    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 2
+"""
+import sys, time, argparse
+import numpy as np, torch
+from scipy.spatial.transform import Rotation
+from pathlib import Path
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from dgh_avatar.train.stage1 import load_geometry_data
+from dgh_avatar.models.mlp import ImplicitMLP
+from dgh_avatar.models.encodings import positional_encoding
+p = argparse.ArgumentParser()
+p.add_argument("--data", default="runs/stage1_cpu/data_straight", help="geometry dataset (train and test splits)")
+p.add_argument("--pose", default="rotvec"); p.add_argument("--out", default="world"); p.add_argument("--pe", default="world")
+p.add_argument("--steps", type=int, default=2000); p.add_argument("--hidden", default="256,256,128,64")
+p.add_argument("--lr", type=float, default=1e-4); p.add_argument("--strands", type=int, default=300)
+p.add_argument("--batch", type=int, default=8192); p.add_argument("--fpb", type=int, default=0, help="frames per batch (0: any)")
+a = p.parse_args()
+torch.manual_seed(0); torch.set_num_threads(1)
+tr = load_geometry_data(a.data, "train"); te = load_geometry_data(a.data, "test")
+S = tr.canonical.shape[0]
+st = np.random.default_rng(0).choice(S, min(S, a.strands), replace=False)
+can = tr.canonical[st].reshape(-1, 3)
+lo = np.concatenate([tr.canonical.reshape(-1,3)]).min(0) - 0.3; hi = tr.canonical.reshape(-1,3).max(0) + 0.3
+def collect(d):
+    R, P, Y = [], [], []
+    for s in d.sequences:
+        for t in range(len(s)):
+            pose = s.pose(t); rig = pose.apply(can)
+            R.append(s.rotvecs[t]); P.append(rig); Y.append(s.positions[t][st].reshape(-1, 3) - rig)
+    return np.array(R, np.float32), np.array(P, np.float32), np.array(Y, np.float32)
+Rtr, Ptr, Ytr = collect(tr); Rte, Pte, Yte = collect(te)
+Mtr = Rotation.from_rotvec(Rtr).as_matrix().astype(np.float32); Mte = Rotation.from_rotvec(Rte).as_matrix().astype(np.float32)
+diag = tr.bbox_diagonal(); scale = float(np.sqrt((Ytr**2).sum(-1).mean()))
+print("frames", len(Rtr), "points/frame", can.shape[0], "rms disp", scale, "rigid L2", np.linalg.norm(Yte, axis=-1).mean()/diag, flush=True)
+cen = torch.tensor(0.5*(lo+hi)); half = torch.tensor(0.5*(hi-lo))
+canT = torch.tensor(can)
+def feats(fi, pi, R, M, P):
+    rv = torch.tensor(R[fi]); m = torch.tensor(M[fi]); pw = torch.tensor(P[fi, pi])
+    x = canT[pi] if a.pe == "canonical" else pw
+    pe = positional_encoding((x - cen) / half, 8)
+    h = rv if a.pose == "rotvec" else m.reshape(-1, 9)
+    return torch.cat([pe, h], -1), m
+D = 51 + (3 if a.pose == "rotvec" else 9)
+mlp = ImplicitMLP(D, tuple(int(v) for v in a.hidden.split(",")), 3, (2,), 0.2)
+opt = torch.optim.Adam(mlp.parameters(), a.lr)
+rng = np.random.default_rng(1); N = can.shape[0]
+def predict(x, m):
+    y = mlp(x) * scale
+    return torch.einsum("bij,bj->bi", m, y) if a.out == "head" else y
+def evaluate(R, M, P, Y, nf=200):
+    fi = np.linspace(0, len(R)-1, nf).astype(int); err = []
+    with torch.no_grad():
+        for f in fi:
+            x, m = feats(np.full(N, f), np.arange(N), R, M, P)
+            err.append((predict(x, m) - torch.tensor(Y[f])).norm(dim=-1).mean().item())
+    return np.mean(err) / diag
+t0 = time.time()
+for step in range(1, a.steps + 1):
+    if a.fpb: fr = rng.integers(0, len(Rtr), a.fpb); fi = np.repeat(fr, a.batch // a.fpb)
+    else: fi = rng.integers(0, len(Rtr), a.batch)
+    pi = rng.integers(0, N, a.batch)
+    x, m = feats(fi, pi, Rtr, Mtr, Ptr)
+    loss = ((predict(x, m) - torch.tensor(Ytr[fi, pi]))**2).sum(-1).mean() / scale**2
+    opt.zero_grad(); loss.backward(); opt.step()
+    if step % 500 == 0 or step == a.steps:
+        print(f"step {step} loss {loss.item():.4f} train L2 {evaluate(Rtr,Mtr,Ptr,Ytr):.4f} test L2 {evaluate(Rte,Mte,Pte,Yte):.4f} {time.time()-t0:.0f}s", flush=True)
