@@ -31,7 +31,7 @@ tr = load_geometry_data(a.data, "train"); te = load_geometry_data(a.data, "test"
 S = tr.canonical.shape[0]
 st = np.random.default_rng(0).choice(S, min(S, a.strands), replace=False)
 can = tr.canonical[st].reshape(-1, 3)
-lo = np.concatenate([tr.canonical.reshape(-1,3)]).min(0) - 0.3; hi = tr.canonical.reshape(-1,3).max(0) + 0.3
+lo = tr.canonical.reshape(-1, 3).min(0) - 0.3; hi = tr.canonical.reshape(-1, 3).max(0) + 0.3  # E(p) box
 def collect(d):
     R, P, Y = [], [], []
     for s in d.sequences:

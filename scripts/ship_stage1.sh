@@ -107,6 +107,10 @@ cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run 
     --seed 0 --threads 1 --quiet --json "$dst/${g}_${v}.json" "$@"
 }
 work_of() { if [ "$1" = ponytail ]; then echo runs/stage1_pony; else echo runs/stage1_cpu; fi; }
+data_of() {  # groom: sets data=(--data DIR [--extra-data MORE]), every training folder of the groom (phase 5 added one)
+  data=(--data "$(work_of "$1")/data_$1")
+  case " $P5_GROOMS " in *" $1 "*) data+=(--extra-data "$(work_of "$1")/data_${1}_more");; esac
+}
 EXTRA=()  # more training data for continue_groom (phase 5: --extra-data DIR)
 continue_groom() {  # groom coarse-from fine-from to coarse-steps fine-steps coarse-flags...: phases 3-5
   local g=$1 cfrom=$2 ffrom=$3 dst=$4 cs=$5 fs=$6; shift 6
@@ -219,8 +223,7 @@ if [ "${FROM_PHASE:-1}" -le 7 ]; then
 echo "== phase 7: fine models with the head's motion as an extra input -> $P7"
 mkdir -p "$P7"
 for g in $P7_GROOMS; do
-  data=(--data "$(work_of "$g")/data_$g")
-  case " $P5_GROOMS " in *" $g "*) data+=(--extra-data "$(work_of "$g")/data_${g}_more");; esac
+  data_of "$g"
   motion_run "$g" fine "${data[@]}" &
   motion_run "$g" fine_noatt "${data[@]}" --no-attention &
   wait
@@ -241,15 +244,13 @@ mkdir -p "$P8"
 for v in coarse coarse_nosdf; do
   flags=(); [ "$v" = coarse_nosdf ] && flags=(--no-sdf)
   for g in $P8_GROOMS; do
-    data=(--data "$(work_of "$g")/data_$g")
-    case " $P5_GROOMS " in *" $g "*) data+=(--extra-data "$(work_of "$g")/data_${g}_more");; esac
+    data_of "$g"
     decoder_run "$g" "$v" "${data[@]}" "${flags[@]}" &
   done
   wait
 done
 for g in $P8_GROOMS; do
-  data=(--data "$(work_of "$g")/data_$g")
-  case " $P5_GROOMS " in *" $g "*) data+=(--extra-data "$(work_of "$g")/data_${g}_more");; esac
+  data_of "$g"
   fsrc="$(fine_of "$g")"; done_steps=$("$PY" -c 'import json, sys; print(json.load(open(sys.argv[1]))["steps"])' "$fsrc/${g}_fine.json")
   motion=(); case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac
   fine=("${data[@]}" --coarse "$P8/${g}_coarse.pt" "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1

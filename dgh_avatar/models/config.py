@@ -155,7 +155,8 @@ class CoarseConfig(_Stage1Base):
     # ``frames_per_step`` frames of the pool with ``points_per_step / frames_per_step`` points each.
     # Why: a step of joint training sees only 2 poses (every frame costs two U-Net passes), and on
     # this data M's fit is limited by that pose diversity, not by the point count (see
-    # dgh_avatar/train/stage1.py, decoder_batch). About 3 MB of memory per pooled frame.
+    # dgh_avatar/train/stage1.py, decoder_batch). Memory per pooled frame at the cpu preset: 2 MB of
+    # features + 0.5 MB of SDF (from the shapes).
     feature_pool: int = 0
 
     def validate(self) -> None:

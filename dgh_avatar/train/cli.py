@@ -213,7 +213,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--no-sdf", action="store_true", help="train without the SDF penetration loss (ablation)")
     c.add_argument("--feature-pool", type=int, default=None, metavar="N",
                    help="decoder stage: freeze the U-Nets, cache their features for N training frames and train M "
-                        "alone on --frames of them per step (about 3 MB per frame; use after joint training, e.g. "
+                        "alone on --frames of them per step (about 2.5 MB per frame at the cpu preset; use after joint training, e.g. "
                         "with --init-from)")
     f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
     f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")

@@ -150,9 +150,11 @@ class Stage1Data:
         c = self.canonical.reshape(-1, 3)
         return float(np.linalg.norm(c.max(0) - c.min(0)))
 
-    def rigid(self, seq: int, t: int) -> np.ndarray:
-        """[S, V, 3] canonical groom rigidly attached to the head at frame t."""
-        return self.sequences[seq].pose(t).apply(self.canonical).astype(np.float32)
+    def rigid(self, seq: int, t: int, idx: np.ndarray | None = None) -> np.ndarray:
+        """[S, V, 3] canonical groom rigidly attached to the head at frame t; with ``idx`` only those
+        points of the flattened groom, ``[n, 3]`` (without transforming the whole groom)."""
+        can = self.canonical if idx is None else self.canonical.reshape(-1, 3)[idx]
+        return self.sequences[seq].pose(t).apply(can).astype(np.float32)
 
     def summary(self) -> dict:
         S, V = self.canonical.shape[:2]
@@ -613,13 +615,13 @@ def decoder_batch(data: Stage1Data, pool: FeaturePool, cfg: CoarseConfig, rng: n
     B = cfg.frames_per_step
     n = max(cfg.points_per_step // B, 1)
     take = rng.integers(0, len(pool), size=B)
+    total = data.canonical.shape[0] * data.canonical.shape[1]
     pts, gt, pose = [], [], []
     for j in take:
         i, t = pool.frames[int(j)]
         s = data.sequences[i]
-        can = data.canonical.reshape(-1, 3)
-        idx = _subset(rng, can.shape[0], n)
-        pts.append(s.pose(t).apply(can[idx]).astype(np.float32))  # = data.rigid(i, t)[idx], without the whole groom
+        idx = _subset(rng, total, n)
+        pts.append(data.rigid(i, t, idx))
         gt.append(s.positions[t].reshape(-1, 3)[idx])
         pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
     idx = torch.from_numpy(take)
