@@ -112,7 +112,21 @@ def cmd_train(a) -> int:
         print(f"{kind}: step {res.steps} ({res.steps - res.start_step} this run, {res.seconds_per_step:.3f} s/step), "
               f"loss {res.last.get('loss', float('nan')):.4g}; checkpoint {res.checkpoint}")
         _write_json(a.json, info)
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        _exit_distributed_worker(0)
     return 0
+
+
+def _exit_distributed_worker(rc: int) -> None:
+    """End a torchrun worker without the interpreter's teardown. Even with the process group
+    destroyed (``train.stage1._tears_down_its_process_group``), a rank intermittently aborts while
+    the interpreter shuts down ("terminate called without an active exception", exit -6; seen about
+    once in a few full-suite runs, after the checkpoint, its report and the log were all written).
+    torchrun then reports the whole run as failed. Everything of the run is on disk by now (written
+    atomically), so the worker flushes its streams and leaves with ``os._exit``."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def _train_split(a, spec: str, extra: list[str], limit: int | None = None):
