@@ -326,6 +326,52 @@ def sample_features(volume, grid: Grid, points, padding_mode: Literal["border", 
     return out[:, :, :, 0, 0].transpose(1, 2)  # [B, C, N, 1, 1] -> [B, N, C]
 
 
+def gather_features(pool, frames, grid: Grid, points):
+    """:func:`sample_features` (trilinear, ``padding_mode="border"``) into selected volumes of a
+    stack, reading only the 8 corner voxels of each point.
+
+    pool: Tensor    # [N, C, Rx, Ry, Rz], any floating dtype (e.g. a float16 cache); not copied
+    frames: Tensor  # [B] int64, which volume of the stack each batch row samples
+    points: Tensor  # [B, n, 3] world coordinates
+    returns Tensor  # [B, n, C] in the points' dtype (float32 for float32 points)
+
+    Equal to ``sample_features(pool[frames].to(points.dtype), grid, points)`` (the tests compare
+    them, values and gradients). Why it exists: the decoder stage samples ~100 points from each of
+    64 cached frames per step, and converting those frames' whole float16 grids to float32 for
+    ``grid_sample`` took ~0.3 s a step on one core, most of the step. Differentiable with
+    respect to ``points`` (the interpolation weights); ``pool`` is treated as a constant."""
+    import torch
+
+    if pool.dim() != 5:
+        raise VolumeError(f"gather_features expects pool [N, C, Rx, Ry, Rz], got {list(pool.shape)}")
+    grid.check_volume(pool, "pool")
+    if points.dim() != 3 or points.shape[-1] != 3 or frames.shape != points.shape[:1]:
+        raise VolumeError(f"points must be [B, n, 3] with frames [B], got points {list(points.shape)}, frames {list(frames.shape)}")
+    res = torch.tensor(grid.shape, dtype=points.dtype, device=points.device)
+    # grid_sample with align_corners=False: normalised -1 is the outer face of voxel 0 (index -0.5)
+    x = ((grid.world_to_normalized(points) + 1.0) * res - 1.0) / 2.0
+    x = torch.minimum(x.clamp(min=0.0), res - 1)  # border padding: clamp the sample point
+    i0 = torch.minimum(x.detach().floor(), (res - 2).clamp(min=0)).long()
+    f = x - i0.to(x.dtype)  # [B, n, 3]
+    hi = torch.tensor(grid.shape, device=points.device) - 1
+    i1 = torch.minimum(i0 + 1, hi)
+    N, C = pool.shape[:2]
+    flat = pool.reshape(N, C, -1)
+    Ry, Rz = grid.shape[1], grid.shape[2]
+    rows = frames.to(torch.long)[:, None]
+    out = None
+    for dx in (0, 1):
+        ix, wx = (i1[..., 0], f[..., 0]) if dx else (i0[..., 0], 1 - f[..., 0])
+        for dy in (0, 1):
+            iy, wy = (i1[..., 1], f[..., 1]) if dy else (i0[..., 1], 1 - f[..., 1])
+            for dz in (0, 1):
+                iz, wz = (i1[..., 2], f[..., 2]) if dz else (i0[..., 2], 1 - f[..., 2])
+                corner = flat[rows, :, (ix * Ry + iy) * Rz + iz].to(points.dtype)  # [B, n, C]
+                term = corner * (wx * wy * wz)[..., None]
+                out = term if out is None else out + term
+    return out
+
+
 # ---------------------------------------------------------------------- volumes from geometry
 def points_to_distance_volume(points: np.ndarray, grid: Grid, truncation: float | None = None,
                               radius: float = 0.0, workers: int = -1) -> np.ndarray:

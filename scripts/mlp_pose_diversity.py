@@ -23,7 +23,7 @@ p = argparse.ArgumentParser()
 p.add_argument("--data", default="runs/stage1_cpu/data_straight", help="geometry dataset (train and test splits)")
 p.add_argument("--pose", default="rotvec"); p.add_argument("--out", default="world"); p.add_argument("--pe", default="world")
 p.add_argument("--steps", type=int, default=2000); p.add_argument("--hidden", default="256,256,128,64")
-p.add_argument("--lr", type=float, default=1e-4); p.add_argument("--strands", type=int, default=300)
+p.add_argument("--lr", type=float, default=1e-4); p.add_argument("--lr-final", type=float, default=None, help="decay geometrically to this rate (default: constant)"); p.add_argument("--strands", type=int, default=300)
 p.add_argument("--batch", type=int, default=8192); p.add_argument("--fpb", type=int, default=0, help="frames per batch (0: any)")
 a = p.parse_args()
 torch.manual_seed(0); torch.set_num_threads(1)
@@ -54,6 +54,8 @@ def feats(fi, pi, R, M, P):
 D = 51 + (3 if a.pose == "rotvec" else 9)
 mlp = ImplicitMLP(D, tuple(int(v) for v in a.hidden.split(",")), 3, (2,), 0.2)
 opt = torch.optim.Adam(mlp.parameters(), a.lr)
+gamma = 1.0 if a.lr_final is None else (a.lr_final / a.lr) ** (1.0 / a.steps)
+sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
 rng = np.random.default_rng(1); N = can.shape[0]
 def predict(x, m):
     y = mlp(x) * scale
@@ -72,6 +74,6 @@ for step in range(1, a.steps + 1):
     pi = rng.integers(0, N, a.batch)
     x, m = feats(fi, pi, Rtr, Mtr, Ptr)
     loss = ((predict(x, m) - torch.tensor(Ytr[fi, pi]))**2).sum(-1).mean() / scale**2
-    opt.zero_grad(); loss.backward(); opt.step()
+    opt.zero_grad(); loss.backward(); opt.step(); sched.step()
     if step % 500 == 0 or step == a.steps:
         print(f"step {step} loss {loss.item():.4f} train L2 {evaluate(Rtr,Mtr,Ptr,Ytr):.4f} test L2 {evaluate(Rte,Mte,Pte,Yte):.4f} {time.time()-t0:.0f}s", flush=True)

@@ -52,6 +52,14 @@
 #            P8_FRAMES of them per step) for P8_COARSE_STEPS steps at the constant rate 1e-4, and
 #            both fine models continue their shipped runs on the new anchors for P8_FINE_STEPS more
 #            steps (rate 1e-4 decaying to 0.1x over them; same chain recipe);
+#   phase 9 (session 9): M was still optimisation-limited (its training L2 is as high as its
+#            held-out L2, and a diagnostic with the rate decaying to 0.1x did worse than a constant
+#            rate: 0.0252 vs 0.0235 at 3000 steps). The decoder step got ~3x cheaper
+#            (volume.gather_features reads 8 corners per point from the float16 cache instead of
+#            converting 64 whole frames), so both coarse models of the P9_GROOMS continue their
+#            phase-8 runs (copied to runs/stage1_p9; the same pool, constant 1e-4) to
+#            P9_COARSE_STEPS steps, and both fine models continue their phase-8 runs on the new
+#            anchors for P9_FINE_STEPS more steps (1e-4 decaying to 0.1x over them);
 # the last phase that trained a model gives its shipped checkpoint; then both grooms are evaluated
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
 # Resumable: rerun after a kill (FROM_PHASE=N skips phases 1..N-1 once they are done). Bigger budgets: raise the STEPS_* values.
@@ -92,6 +100,10 @@ P8_COARSE_STEPS=${P8_COARSE_STEPS:-2000}   # decoder-stage steps (a new run from
 P8_POOL=${P8_POOL:-2000}                   # pooled training frames (about 2.6 MB each in memory)
 P8_FRAMES=${P8_FRAMES:-64}                 # frames per decoder step (8192 points: 128 per frame)
 P8_FINE_STEPS=${P8_FINE_STEPS:-200}        # new fine steps on the new anchors
+P9=${P9:-runs/stage1_p9}
+P9_GROOMS=${P9_GROOMS:-straight ponytail}  # grooms whose shipped models come from phase 9
+P9_COARSE_STEPS=${P9_COARSE_STEPS:-8000}   # decoder-stage steps in all (phase 8 ends at 2000)
+P9_FINE_STEPS=${P9_FINE_STEPS:-300}        # new fine steps on the new anchors
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 finished() {  # json steps: the run's report says it reached the steps (a rerun would only overwrite it with a 0-step one)
   [ -f "$1" ] && "$PY" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["steps"] >= int(sys.argv[2]) else 1)' "$1" "$2"
@@ -230,6 +242,7 @@ for g in $P7_GROOMS; do
 done
 fi  # FROM_PHASE
 fine_of() { case " $P7_GROOMS " in *" $1 "*) echo "$P7";; *) final_of "$1";; esac; }
+fine_steps_of() { "$PY" -c 'import json, sys; print(json.load(open(sys.argv[1]))["steps"])' "$1"; }  # json -> steps
 decoder_run() {  # groom variant flags...: a new decoder-stage coarse run from the shipped coarse weights
   local g=$1 v=$2 src; src="$(final_of "$1")"; shift 2
   if finished "$P8/${g}_${v}.json" "$P8_COARSE_STEPS"; then echo "done: $P8/${g}_${v}.pt"; return; fi
@@ -251,7 +264,7 @@ for v in coarse coarse_nosdf; do
 done
 for g in $P8_GROOMS; do
   data_of "$g"
-  fsrc="$(fine_of "$g")"; done_steps=$("$PY" -c 'import json, sys; print(json.load(open(sys.argv[1]))["steps"])' "$fsrc/${g}_fine.json")
+  fsrc="$(fine_of "$g")"; done_steps=$(fine_steps_of "$fsrc/${g}_fine.json")
   motion=(); case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac
   fine=("${data[@]}" --coarse "$P8/${g}_coarse.pt" "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1
         --lr-decay-start "$done_steps")
@@ -260,7 +273,28 @@ for g in $P8_GROOMS; do
   wait
 done
 fi  # FROM_PHASE
-"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" "$P8" "$P8_GROOMS" <<'PYEOF'
+if [ "${FROM_PHASE:-1}" -le 9 ]; then
+echo "== phase 9: longer decoder stage (cheaper steps), fine models continued on their anchors -> $P9"
+mkdir -p "$P9"
+decoder=(--feature-pool "$P8_POOL" --frames "$P8_FRAMES" --points 8192 --lr 1e-4)  # phase 8's decoder settings
+for g in $P9_GROOMS; do  # one lane per groom (memory: never two straight pools at once), both variants in turn
+  data_of "$g"
+  ( cont "$P8" "$P9" "$g" coarse coarse "$P9_COARSE_STEPS" "${data[@]}" "${decoder[@]}" &&
+    cont "$P8" "$P9" "$g" coarse_nosdf coarse "$P9_COARSE_STEPS" "${data[@]}" "${decoder[@]}" --no-sdf ) &
+done
+wait
+for g in $P9_GROOMS; do
+  data_of "$g"
+  done_steps=$(fine_steps_of "$P8/${g}_fine.json")
+  motion=(); case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac
+  fine=("${data[@]}" --coarse "$P9/${g}_coarse.pt" "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1
+        --lr-decay-start "$done_steps")
+  cont "$P8" "$P9" "$g" fine fine $((done_steps + P9_FINE_STEPS)) "${fine[@]}" &
+  cont "$P8" "$P9" "$g" fine_noatt fine $((done_steps + P9_FINE_STEPS)) "${fine[@]}" --no-attention &
+  wait
+done
+fi  # FROM_PHASE
+"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" "$P8" "$P8_GROOMS" "$P9" "$P9_GROOMS" <<'PYEOF'
 import json, sys, time
 from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
@@ -268,6 +302,7 @@ p3, p4, p4_grooms, p5, p5_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split()
 p6, p6_grooms = sys.argv[6], sys.argv[7].split()
 p7, p7_grooms = sys.argv[8], sys.argv[9].split()
 p8, p8_grooms = sys.argv[10], sys.argv[11].split()
+p9, p9_grooms = sys.argv[12], sys.argv[13].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
@@ -284,6 +319,14 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
                                               f"step); fine and fine_noatt continue their {fine_dir} runs on the new coarse "
                                               "model (scripts/ship_stage1.sh phase 8)"}
         final = fine_dir = p8
+    if g in p9_grooms:
+        for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
+            rec["grooms"][g][f"{v}_phase9"] = json.load(open(f"{p9}/{g}_{v}.json"))
+        rec["grooms"][g]["phase9"] = {"date": time.strftime("%Y-%m-%d"), "work": p9,
+                                      "note": f"all four models continue their {p8} runs: coarse and coarse_nosdf in the "
+                                              "decoder stage (same pool, constant rate) for more steps, fine and fine_noatt "
+                                              "on the new coarse model (scripts/ship_stage1.sh phase 9)"}
+        final = fine_dir = p9
     export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
     export_for_inference(f"{fine_dir}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
     if g in p7_grooms:
@@ -317,7 +360,8 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
                                       "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
                                               "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
                                               "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 4)"}
-    rec["grooms"][g]["shipped"] = ("coarse_phase8 and fine_phase8" if g in p8_grooms else
+    rec["grooms"][g]["shipped"] = ("coarse_phase9 and fine_phase9" if g in p9_grooms else
+                                   "coarse_phase8 and fine_phase8" if g in p8_grooms else
                                    f"coarse_phase{phase} and fine_phase{7 if g in p7_grooms else phase}")
     spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{final}/{g}_coarse.pt",
                          "fine": f"{fine_dir}/{g}_fine.pt", "coarse_no_sdf": f"{final}/{g}_coarse_nosdf.pt",

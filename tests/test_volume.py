@@ -8,6 +8,7 @@ import torch
 from dgh_avatar.volume import (
     Grid,
     VolumeError,
+    gather_features,
     mesh_sdf_volume,
     points_to_distance_volume,
     points_to_distance_volume_reference,
@@ -107,6 +108,35 @@ def test_sample_features_is_differentiable():
     idx = np.random.default_rng(5).uniform(0.1, 0.9, (7, 3)) * (np.array(GRID.shape) - 1)
     pts = torch.tensor(GRID.grid_to_world(idx), dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda v, q: sample_features(v, GRID, q), (vol, pts), eps=1e-6, atol=1e-5)
+
+
+def test_gather_features_equals_sample_features_on_the_selected_volumes_values_and_gradients():
+    rng = np.random.default_rng(7)
+    pool = torch.from_numpy(rng.normal(size=(5, 3) + GRID.shape).astype(np.float32)).half()  # a float16 cache
+    frames = torch.tensor([4, 0, 4, 2])
+    # inside, outside (border clamp) and on the outermost voxel centres
+    p = rng.uniform(GRID.min - 0.3, GRID.max + 0.3, (4, 200, 3))
+    p[:, :8] = GRID.grid_to_world(rng.integers(0, 2, (4, 8, 3)) * (np.array(GRID.shape) - 1))
+    pts = torch.tensor(p, dtype=torch.float32, requires_grad=True)
+    got = gather_features(pool, frames, GRID, pts)
+    ref = sample_features(pool[frames].float(), GRID, pts)
+    assert got.shape == (4, 200, 3) and got.dtype == torch.float32
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+    w = torch.from_numpy(rng.normal(size=(4, 200, 3)).astype(np.float32))
+    g_got = torch.autograd.grad((got * w).sum(), pts)[0]
+    g_ref = torch.autograd.grad((ref * w).sum(), pts)[0]
+    # on the outermost voxel centres the border clamp has a kink; the two pick different one-sided
+    # derivatives there, so gradients are compared off those points (values are compared everywhere)
+    torch.testing.assert_close(g_got[:, 8:], g_ref[:, 8:], atol=1e-3, rtol=1e-4)
+    # float64 gradcheck inside the grid (the weights are the only differentiable path)
+    pool64 = pool.double()
+    inner = torch.tensor(GRID.grid_to_world(rng.uniform(0.1, 0.9, (2, 7, 3)) * (np.array(GRID.shape) - 1)),
+                         dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda q: gather_features(pool64, frames[:2], GRID, q), (inner,), eps=1e-6, atol=1e-5)
+    with pytest.raises(VolumeError, match="frames"):
+        gather_features(pool, frames[:3], GRID, pts)
+    with pytest.raises(VolumeError, match="spatial shape"):
+        gather_features(pool[..., :-1], frames, GRID, pts)
 
 
 def test_distance_volume_matches_brute_force():

@@ -41,17 +41,19 @@ class CoarseModel(GridModule):
         """-> feature grid V [B, 2C, R, R, R]."""
         return torch.cat([self.e_pose(self.normalize_volume(body_sdf)), self.e_hair(self.normalize_volume(hair_dist))], 1)
 
-    def decode_points(self, features: Tensor, points: Tensor, pose: Tensor) -> Tensor:
-        """features [B, 2C, R, R, R], points [B, N, 3], pose [B, 6] -> displacement [B, N, 3]."""
-        v = self.sample(features, points)
+    def decode_points(self, features: Tensor | None, points: Tensor, pose: Tensor, sampled: Tensor | None = None) -> Tensor:
+        """features [B, 2C, R, R, R], points [B, N, 3], pose [B, 6] -> displacement [B, N, 3].
+        ``sampled [B, N, 2C]``: the features already sampled at ``points`` (then ``features`` is not used)."""
+        v = self.sample(features, points) if sampled is None else sampled
         pe = positional_encoding(self.normalized_points(points), self.cfg.pe_freqs)
         h = pose[:, None, :].expand(-1, points.shape[1], -1)
         return self.mlp(torch.cat([v, pe, h], -1)) * self.displacement_scale
 
     def forward(self, hair_dist: Tensor | None, body_sdf: Tensor | None, points: Tensor, pose: Tensor,
-                features: Tensor | None = None) -> Tensor:
-        """Displacement of ``points``; ``features``: a precomputed V (then the volumes are not used;
-        training with frozen encoders calls it this way so that DistributedDataParallel sees the call)."""
-        if features is None:
+                features: Tensor | None = None, sampled: Tensor | None = None) -> Tensor:
+        """Displacement of ``points``; ``features``: a precomputed V, or ``sampled``: V already sampled
+        at the points (then the volumes are not used; training with frozen encoders calls it this way
+        so that DistributedDataParallel sees the call)."""
+        if features is None and sampled is None:
             features = self.encode(hair_dist, body_sdf)
-        return self.decode_points(features, points, pose)
+        return self.decode_points(features, points, pose, sampled)

@@ -64,7 +64,7 @@ from ..models.config import CoarseConfig, FineConfig, preset
 from ..models.fine import frame_rotations, head_motion
 from ..models.mlp import count_parameters, pose_vector
 from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_distance_volume, head_grid
-from ..volume import Grid, sample_features
+from ..volume import Grid, gather_features, sample_features
 from .checkpoint import (CheckpointError, build_model, check_compatible, load_checkpoint, restore_rng, rng_state,
                          save_checkpoint)
 from .loop import exponential_lr, optimizer_step, saved_on_interrupt
@@ -594,6 +594,7 @@ class FeaturePool:
                 hair = vm.hair(data.rigid(i, t).reshape(-1, 3))
                 v = model.encode(torch.from_numpy(hair)[None], torch.from_numpy(body)[None])[0]
                 if self.features is None:
+                    self.feature_grid = Grid(model.grid_min.cpu().numpy(), model.grid_max.cpu().numpy(), tuple(v.shape[1:]))  # as model.sample
                     self.features = torch.empty((len(self.frames),) + tuple(v.shape), dtype=torch.float16)
                     self.body = torch.empty((len(self.frames),) + body.shape, dtype=torch.float16)
                 self.features[k] = v
@@ -626,8 +627,10 @@ def decoder_batch(data: Stage1Data, pool: FeaturePool, cfg: CoarseConfig, rng: n
         pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
     idx = torch.from_numpy(take)
     f = lambda xs: torch.from_numpy(np.stack(xs)).float()  # noqa: E731
-    return {"features": pool.features[idx].float(), "body": pool.body[idx].float(), "points": f(pts), "gt": f(gt),
-            "pose": torch.stack(pose)}
+    points = f(pts)
+    # only the corners the points need are read from the float16 cache (gather_features' docstring)
+    return {"sampled": gather_features(pool.features, idx, pool.feature_grid, points), "body_pool": pool.body,
+            "frames": idx, "points": points, "gt": f(gt), "pose": torch.stack(pose)}
 
 
 @torch.no_grad()
@@ -647,10 +650,14 @@ def sdf_at(body_volume: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch
 
 
 def coarse_loss(model, batch: dict, cfg: CoarseConfig, grid: Grid) -> tuple[torch.Tensor, dict[str, float]]:
-    disp = model(batch.get("hair"), batch["body"], batch["points"], batch["pose"], features=batch.get("features"))
+    disp = model(batch.get("hair"), batch.get("body"), batch["points"], batch["pose"], features=batch.get("features"),
+                 sampled=batch.get("sampled"))
     p_hat = batch["points"] + disp
     point = (p_hat - batch["gt"]).square().sum(-1).mean()
-    sdf = sdf_at(batch["body"], grid, p_hat)
+    if "body_pool" in batch:  # decoder stage: the cached body volumes [N, R, R, R] of the batch's frames
+        sdf = gather_features(batch["body_pool"][:, None], batch["frames"], grid, p_hat)[..., 0]
+    else:
+        sdf = sdf_at(batch["body"], grid, p_hat)
     sdf_pen = torch.relu(-sdf).mean()
     loss = cfg.lambda_point * point + (cfg.lambda_sdf * sdf_pen if cfg.lambda_sdf > 0 else 0.0)
     with torch.no_grad():
