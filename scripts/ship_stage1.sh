@@ -58,7 +58,7 @@
 #            (volume.gather_features reads 8 corners per point from the float16 cache instead of
 #            converting 64 whole frames), so both coarse models of the P9_GROOMS continue their
 #            phase-8 runs (copied to runs/stage1_p9; the same pool, constant 1e-4) to
-#            P9_COARSE_STEPS steps, and both fine models continue their phase-8 runs on the new
+#            P9_COARSE_STEPS steps (the rate decaying to 0.1x from P9_DECAY_START), and both fine models continue their phase-8 runs on the new
 #            anchors for P9_FINE_STEPS more steps (1e-4 decaying to 0.1x over them);
 # the last phase that trained a model gives its shipped checkpoint; then both grooms are evaluated
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
@@ -102,7 +102,8 @@ P8_FRAMES=${P8_FRAMES:-64}                 # frames per decoder step (8192 point
 P8_FINE_STEPS=${P8_FINE_STEPS:-200}        # new fine steps on the new anchors
 P9=${P9:-runs/stage1_p9}
 P9_GROOMS=${P9_GROOMS:-straight ponytail}  # grooms whose shipped models come from phase 9
-P9_COARSE_STEPS=${P9_COARSE_STEPS:-8000}   # decoder-stage steps in all (phase 8 ends at 2000)
+P9_COARSE_STEPS=${P9_COARSE_STEPS:-10000}  # decoder-stage steps in all (phase 8 ends at 2000)
+P9_DECAY_START=${P9_DECAY_START:-8000}     # constant 1e-4 up to here, then decaying to 1e-5 at P9_COARSE_STEPS
 P9_FINE_STEPS=${P9_FINE_STEPS:-300}        # new fine steps on the new anchors
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 finished() {  # json steps: the run's report says it reached the steps (a rerun would only overwrite it with a 0-step one)
@@ -243,6 +244,17 @@ done
 fi  # FROM_PHASE
 fine_of() { case " $P7_GROOMS " in *" $1 "*) echo "$P7";; *) final_of "$1";; esac; }
 fine_steps_of() { "$PY" -c 'import json, sys; print(json.load(open(sys.argv[1]))["steps"])' "$1"; }  # json -> steps
+fine_continue() {  # from-folder to-folder groom more-steps: both fine models continue their from-folder runs
+  local src=$1 dst=$2 g=$3 more=$4 done_steps motion=()  # on to-folder's coarse model, 1e-4 decaying to 0.1x
+  data_of "$g"
+  done_steps=$(fine_steps_of "$src/${g}_fine.json")
+  case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac
+  local fine=("${data[@]}" --coarse "$dst/${g}_coarse.pt" "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1
+              --lr-decay-start "$done_steps")
+  cont "$src" "$dst" "$g" fine fine $((done_steps + more)) "${fine[@]}" &
+  cont "$src" "$dst" "$g" fine_noatt fine $((done_steps + more)) "${fine[@]}" --no-attention &
+  wait
+}
 decoder_run() {  # groom variant flags...: a new decoder-stage coarse run from the shipped coarse weights
   local g=$1 v=$2 src; src="$(final_of "$1")"; shift 2
   if finished "$P8/${g}_${v}.json" "$P8_COARSE_STEPS"; then echo "done: $P8/${g}_${v}.pt"; return; fi
@@ -262,37 +274,20 @@ for v in coarse coarse_nosdf; do
   done
   wait
 done
-for g in $P8_GROOMS; do
-  data_of "$g"
-  fsrc="$(fine_of "$g")"; done_steps=$(fine_steps_of "$fsrc/${g}_fine.json")
-  motion=(); case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac
-  fine=("${data[@]}" --coarse "$P8/${g}_coarse.pt" "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1
-        --lr-decay-start "$done_steps")
-  cont "$fsrc" "$P8" "$g" fine fine $((done_steps + P8_FINE_STEPS)) "${fine[@]}" &
-  cont "$fsrc" "$P8" "$g" fine_noatt fine $((done_steps + P8_FINE_STEPS)) "${fine[@]}" --no-attention &
-  wait
-done
+for g in $P8_GROOMS; do fine_continue "$(fine_of "$g")" "$P8" "$g" "$P8_FINE_STEPS"; done
 fi  # FROM_PHASE
 if [ "${FROM_PHASE:-1}" -le 9 ]; then
 echo "== phase 9: longer decoder stage (cheaper steps), fine models continued on their anchors -> $P9"
 mkdir -p "$P9"
-decoder=(--feature-pool "$P8_POOL" --frames "$P8_FRAMES" --points 8192 --lr 1e-4)  # phase 8's decoder settings
+decoder=(--feature-pool "$P8_POOL" --frames "$P8_FRAMES" --points 8192 --lr 1e-4  # phase 8's decoder settings
+         --lr-final-ratio 0.1 --lr-decay-start "$P9_DECAY_START")
 for g in $P9_GROOMS; do  # one lane per groom (memory: never two straight pools at once), both variants in turn
   data_of "$g"
   ( cont "$P8" "$P9" "$g" coarse coarse "$P9_COARSE_STEPS" "${data[@]}" "${decoder[@]}" &&
     cont "$P8" "$P9" "$g" coarse_nosdf coarse "$P9_COARSE_STEPS" "${data[@]}" "${decoder[@]}" --no-sdf ) &
 done
 wait
-for g in $P9_GROOMS; do
-  data_of "$g"
-  done_steps=$(fine_steps_of "$P8/${g}_fine.json")
-  motion=(); case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac
-  fine=("${data[@]}" --coarse "$P9/${g}_coarse.pt" "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1
-        --lr-decay-start "$done_steps")
-  cont "$P8" "$P9" "$g" fine fine $((done_steps + P9_FINE_STEPS)) "${fine[@]}" &
-  cont "$P8" "$P9" "$g" fine_noatt fine $((done_steps + P9_FINE_STEPS)) "${fine[@]}" --no-attention &
-  wait
-done
+for g in $P9_GROOMS; do fine_continue "$P8" "$P9" "$g" "$P9_FINE_STEPS"; done
 fi  # FROM_PHASE
 "$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" "$P8" "$P8_GROOMS" "$P9" "$P9_GROOMS" <<'PYEOF'
 import json, sys, time
