@@ -74,7 +74,7 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     ``projection`` defaults to ``"output"``: the returned strands are pushed out of the body and
     their segment lengths restored (:meth:`HairDynamics.project`); the network's own output, which
     the recurrence keeps using, is unchanged. In results/deformation.md it takes the share of hair
-    points inside the body from 9.9% / 7.1% (coarse + fine, straight / ponytail) to 0.24% / 0.006%.
+    points inside the body from 9.8% / 9.3% (coarse + fine, straight / ponytail) to 0.23% / 0.013%.
 
     ``fine``: run the shipped fine stage after the coarse one (default; ``False``: coarse only, about
     half the time per frame). The shipped fine models were trained on their own recurrent rollouts
