@@ -319,7 +319,8 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
             rec["grooms"][g][f"{v}_phase9"] = json.load(open(f"{p9}/{g}_{v}.json"))
         rec["grooms"][g]["phase9"] = {"date": time.strftime("%Y-%m-%d"), "work": p9,
                                       "note": f"all four models continue their {p8} runs: coarse and coarse_nosdf in the "
-                                              "decoder stage (same pool, constant rate) for more steps, fine and fine_noatt "
+                                              "decoder stage (same pool; constant 1e-4, then decaying to 0.1x over the last "
+                                              "2000 steps) for more steps, fine and fine_noatt "
                                               "on the new coarse model (scripts/ship_stage1.sh phase 9)"}
         final = fine_dir = p9
     export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
