@@ -301,27 +301,29 @@ p9, p9_grooms = sys.argv[12], sys.argv[13].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
+
+
+def record_phase(g, n, folder, note):  # the four run reports of phase n and what the phase did
+    for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
+        rec["grooms"][g][f"{v}_phase{n}"] = json.load(open(f"{folder}/{g}_{v}.json"))
+    rec["grooms"][g][f"phase{n}"] = {"date": time.strftime("%Y-%m-%d"), "work": folder,
+                                     "note": f"{note} (scripts/ship_stage1.sh phase {n})"}
+
+
 for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony")):
     phase, final = ((6, p6) if g in p6_grooms else (5, p5) if g in p5_grooms else (4, p4) if g in p4_grooms
                     else (3, p3))
     fine_dir = p7 if g in p7_grooms else final
     if g in p8_grooms:
-        for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
-            rec["grooms"][g][f"{v}_phase8"] = json.load(open(f"{p8}/{g}_{v}.json"))
-        rec["grooms"][g]["phase8"] = {"date": time.strftime("%Y-%m-%d"), "work": p8,
-                                      "note": f"coarse and coarse_nosdf start new runs from their phase-{phase} weights in "
-                                              "the decoder stage (--feature-pool: frozen U-Nets, M on many cached frames per "
-                                              f"step); fine and fine_noatt continue their {fine_dir} runs on the new coarse "
-                                              "model (scripts/ship_stage1.sh phase 8)"}
+        record_phase(g, 8, p8, f"coarse and coarse_nosdf start new runs from their phase-{phase} weights in the "
+                               "decoder stage (--feature-pool: frozen U-Nets, M on many cached frames per step); "
+                               f"fine and fine_noatt continue their {fine_dir} runs on the new coarse model")
         final = fine_dir = p8
     if g in p9_grooms:
-        for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
-            rec["grooms"][g][f"{v}_phase9"] = json.load(open(f"{p9}/{g}_{v}.json"))
-        rec["grooms"][g]["phase9"] = {"date": time.strftime("%Y-%m-%d"), "work": p9,
-                                      "note": f"all four models continue their {p8} runs: coarse and coarse_nosdf in the "
-                                              "decoder stage (same pool; constant 1e-4, then decaying to 0.1x over the last "
-                                              "2000 steps) for more steps, fine and fine_noatt "
-                                              "on the new coarse model (scripts/ship_stage1.sh phase 9)"}
+        c = json.load(open(f"{p9}/{g}_coarse.json"))["config"]  # the schedule the runs had
+        record_phase(g, 9, p9, f"all four models continue their {p8} runs: coarse and coarse_nosdf in the decoder "
+                               f"stage (same pool; {c['lr']:g} constant to step {c['lr_decay_start']}, then decaying to "
+                               f"{c['lr_final_ratio']:g}x at step {c['steps']}), fine and fine_noatt on the new coarse model")
         final = fine_dir = p9
     export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
     export_for_inference(f"{fine_dir}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)

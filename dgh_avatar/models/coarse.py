@@ -50,10 +50,9 @@ class CoarseModel(GridModule):
         return self.mlp(torch.cat([v, pe, h], -1)) * self.displacement_scale
 
     def forward(self, hair_dist: Tensor | None, body_sdf: Tensor | None, points: Tensor, pose: Tensor,
-                features: Tensor | None = None, sampled: Tensor | None = None) -> Tensor:
-        """Displacement of ``points``; ``features``: a precomputed V, or ``sampled``: V already sampled
-        at the points (then the volumes are not used; training with frozen encoders calls it this way
+                sampled: Tensor | None = None) -> Tensor:
+        """Displacement of ``points``; ``sampled``: V already sampled at the points (then the volumes
+        are not used; the decoder stage, with frozen encoders and cached features, calls it this way
         so that DistributedDataParallel sees the call)."""
-        if features is None and sampled is None:
-            features = self.encode(hair_dist, body_sdf)
+        features = self.encode(hair_dist, body_sdf) if sampled is None else None
         return self.decode_points(features, points, pose, sampled)

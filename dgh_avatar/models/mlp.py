@@ -94,14 +94,17 @@ class GridModule(nn.Module):
         hi = self.grid_max.to(points.dtype)
         return 2.0 * (points - lo) / (hi - lo) - 1.0
 
+    def feature_grid(self, shape) -> Grid:
+        """The grid of a feature volume of spatial ``shape (r, r, r)``: the same box as the input
+        grid at its own resolution (the U-Net may stop decoding at R/2)."""
+        return Grid(self.grid_min.cpu().numpy(), self.grid_max.cpu().numpy(), tuple(int(s) for s in shape))
+
     def sample(self, volume: Tensor, points: Tensor) -> Tensor:
-        """Trilinear features of ``volume [B, C, r, r, r]`` at world ``points [B, N, 3]`` -> [B, N, C].
-        The feature grid spans the same box as the input grid at its own resolution ``r`` (the
-        U-Net may stop decoding at R/2)."""
+        """Trilinear features of ``volume [B, C, r, r, r]`` (on :meth:`feature_grid`) at world
+        ``points [B, N, 3]`` -> [B, N, C]."""
         from ..volume import sample_features
 
-        grid = Grid(self.grid_min.cpu().numpy(), self.grid_max.cpu().numpy(), tuple(int(s) for s in volume.shape[2:]))
-        return sample_features(volume, grid, points, padding_mode="border")
+        return sample_features(volume, self.feature_grid(volume.shape[2:]), points, padding_mode="border")
 
 
 def pose_vector(rotvec: np.ndarray | Tensor, translation: np.ndarray | Tensor) -> Tensor:

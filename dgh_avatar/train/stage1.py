@@ -594,7 +594,7 @@ class FeaturePool:
                 hair = vm.hair(data.rigid(i, t).reshape(-1, 3))
                 v = model.encode(torch.from_numpy(hair)[None], torch.from_numpy(body)[None])[0]
                 if self.features is None:
-                    self.feature_grid = Grid(model.grid_min.cpu().numpy(), model.grid_max.cpu().numpy(), tuple(v.shape[1:]))  # as model.sample
+                    self.feature_grid = model.feature_grid(v.shape[1:])
                     self.features = torch.empty((len(self.frames),) + tuple(v.shape), dtype=torch.float16)
                     self.body = torch.empty((len(self.frames),) + body.shape, dtype=torch.float16)
                 self.features[k] = v
@@ -650,8 +650,7 @@ def sdf_at(body_volume: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch
 
 
 def coarse_loss(model, batch: dict, cfg: CoarseConfig, grid: Grid) -> tuple[torch.Tensor, dict[str, float]]:
-    disp = model(batch.get("hair"), batch.get("body"), batch["points"], batch["pose"], features=batch.get("features"),
-                 sampled=batch.get("sampled"))
+    disp = model(batch.get("hair"), batch.get("body"), batch["points"], batch["pose"], sampled=batch.get("sampled"))
     p_hat = batch["points"] + disp
     point = (p_hat - batch["gt"]).square().sum(-1).mean()
     if "body_pool" in batch:  # decoder stage: the cached body volumes [N, R, R, R] of the batch's frames
