@@ -18,12 +18,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dgh_avatar.train.stage1 import load_geometry_data
 from dgh_avatar.models.mlp import ImplicitMLP
-from dgh_avatar.models.encodings import positional_encoding
+from dgh_avatar.models.encodings import positional_encoding, positional_encoding_dim
 p = argparse.ArgumentParser()
 p.add_argument("--data", default="runs/stage1_cpu/data_straight", help="geometry dataset (train and test splits)")
 p.add_argument("--pose", default="rotvec"); p.add_argument("--out", default="world"); p.add_argument("--pe", default="world")
 p.add_argument("--steps", type=int, default=2000); p.add_argument("--hidden", default="256,256,128,64")
 p.add_argument("--lr", type=float, default=1e-4); p.add_argument("--lr-final", type=float, default=None, help="decay geometrically to this rate (default: constant)"); p.add_argument("--strands", type=int, default=300)
+p.add_argument("--pe-freqs", type=int, default=8, help="E(p) frequencies (cpu preset 8, paper 10)")
 p.add_argument("--batch", type=int, default=8192); p.add_argument("--fpb", type=int, default=0, help="frames per batch (0: any)")
 a = p.parse_args()
 torch.manual_seed(0); torch.set_num_threads(1)
@@ -48,10 +49,10 @@ canT = torch.tensor(can)
 def feats(fi, pi, R, M, P):
     rv = torch.tensor(R[fi]); m = torch.tensor(M[fi]); pw = torch.tensor(P[fi, pi])
     x = canT[pi] if a.pe == "canonical" else pw
-    pe = positional_encoding((x - cen) / half, 8)
+    pe = positional_encoding((x - cen) / half, a.pe_freqs)
     h = rv if a.pose == "rotvec" else m.reshape(-1, 9)
     return torch.cat([pe, h], -1), m
-D = 51 + (3 if a.pose == "rotvec" else 9)
+D = positional_encoding_dim(3, a.pe_freqs) + (3 if a.pose == "rotvec" else 9)
 mlp = ImplicitMLP(D, tuple(int(v) for v in a.hidden.split(",")), 3, (2,), 0.2)
 opt = torch.optim.Adam(mlp.parameters(), a.lr)
 gamma = 1.0 if a.lr_final is None else (a.lr_final / a.lr) ** (1.0 / a.steps)

@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
-# Is Stage II's ablation gap (no_blend 0.14-0.28 dB above full in results/appearance.md) larger
-# than the spread between training seeds? Retrains `full` and `no_blend` of one groom with another
-# SEED on the shipped dataset and the shipped two-cycle schedule (scripts/train_stage2_cpu.sh:
-# STEPS=3000, TOTAL_STEPS=4500), one core each, then evaluates the pair on the test split into
-# $WORK/results (the shipped results are not touched). ~40 min on 2 cores (session 9).
+# Are Stage II's ablation gaps (results/appearance.md: no_blend 0.14-0.28 dB above full, full
+# 0.04 dB above no_tangent_blend) larger than the spread between training seeds? Retrains METHODS
+# (default `full no_blend`; the ablation table needs `full no_blend no_tangent_blend`) of one groom
+# with another SEED on the shipped dataset and the shipped two-cycle schedule
+# (scripts/train_stage2_cpu.sh: STEPS=3000, TOTAL_STEPS=4500), in LANES lanes (default 2) of one core each, then
+# evaluates them on the test split into $WORK/results (the shipped results are not touched).
+# A pair took ~35 min (straight) and ~18 min (ponytail) on 2 cores (session 9).
+# scripts/stage2_seed_table.py gathers several seeds into results/appearance_seeds.{json,md}.
 #
 #   GROOM=straight SEED=1 scripts/stage2_seed_check.sh
+#   GROOM=ponytail SEED=2 METHODS="full no_blend no_tangent_blend" scripts/stage2_seed_check.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -26,12 +30,17 @@ run() {  # method: the two cycles of train_stage2_cpu.sh (resumable)
   dgh train appearance "${common[@]}" --steps 3000
   dgh train appearance "${common[@]}" --steps 4500 --lr 1e-3 --lr-per-gaussian 1.5e-3 --lr-final-ratio 0.1 --lr-decay-start 3000
 }
-run full > "$WORK/full.log" 2>&1 &
-A=$!
-run no_blend > "$WORK/no_blend.log" 2>&1 &
-B=$!
-wait $A || { tail -20 "$WORK/full.log"; exit 1; }
-wait $B || { tail -20 "$WORK/no_blend.log"; exit 1; }
-NUMBA_NUM_THREADS=2 OMP_NUM_THREADS=2 dgh eval appearance --data "$DATA" --name "$GROOM" --full "$WORK/full.pt" \
-  --no-blend "$WORK/no_blend.pt" --out "$WORK/results" --json "$WORK/results/appearance.json" --quiet
+METHODS=(${METHODS:-full no_blend})
+LANES=${LANES:-2}  # parallel trainings (1: when two seeds run side by side on the 2 cores)
+lane() {  # lane index: every LANES-th method of METHODS, one after the other
+  local i
+  for ((i = $1; i < ${#METHODS[@]}; i += LANES)); do run "${METHODS[$i]}" > "$WORK/${METHODS[$i]}.log" 2>&1 || return 1; done
+}
+pids=()
+for ((l = 0; l < LANES; l++)); do lane "$l" & pids+=($!); done
+for p in "${pids[@]}"; do wait "$p" || { echo "a training failed, see $WORK/*.log" >&2; exit 1; }; done
+evals=()
+for m in "${METHODS[@]}"; do evals+=("--${m//_/-}" "$WORK/$m.pt"); done
+NUMBA_NUM_THREADS=2 OMP_NUM_THREADS=2 dgh eval appearance --data "$DATA" --name "$GROOM" "${evals[@]}" \
+  --out "$WORK/results" --json "$WORK/results/appearance.json" --quiet
 grep -E "Differences|full_minus" "$WORK/results/appearance.md" || true
