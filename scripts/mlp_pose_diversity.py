@@ -7,9 +7,19 @@ random training frame (``--fpb 0``) or with ``--fpb F`` frames per step, as join
 bbox diagonal). Session 8, straight groom, 300 strands, 3000 steps of 8192 points at 1e-4:
 held-out 0.0235 (``--fpb 0``) vs 0.0289 (``--fpb 2``), rigid 0.0500; ``--pose matrix --out head``
 0.0236. This is what motivated the decoder stage (``dgh train coarse --feature-pool``).
+Session 10 (same data regenerated; the first run reproduced 0.0235 exactly), held-out L2 after 3000
+``--fpb 0`` steps, training L2 in brackets: cpu widths at 1e-4 0.0235 (0.0247); cpu widths at
+``--lr 1e-3 --lr-final 1e-4`` 0.0220 (0.0229); the paper's widths ``--hidden 512,512,256,128`` at
+1e-4 0.0227 (0.0238), ~2.7x slower per step; the paper's widths at 1e-3 -> 1e-4 0.0218 (0.0222).
+The rate gains more than the width, the two together little more than the rate alone, and the
+training L2 stays level with the held-out L2 in every run: neither closes the gap to the per-point
+linear fit of ``dgh eval deformation --linear-baseline`` on the same points and frames (``--linear``:
+0.0153 held-out, 0.0165 training).
 
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 2
+    .venv/bin/python scripts/mlp_pose_diversity.py --linear
+    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0 --steps 3000 --hidden 512,512,256,128 --lr 1e-3 --lr-final 1e-4
 """
 import sys, time, argparse
 import numpy as np, torch
@@ -25,6 +35,7 @@ p.add_argument("--pose", default="rotvec"); p.add_argument("--out", default="wor
 p.add_argument("--steps", type=int, default=2000); p.add_argument("--hidden", default="256,256,128,64")
 p.add_argument("--lr", type=float, default=1e-4); p.add_argument("--lr-final", type=float, default=None, help="decay geometrically to this rate (default: constant)"); p.add_argument("--strands", type=int, default=300)
 p.add_argument("--pe-freqs", type=int, default=8, help="E(p) frequencies (cpu preset 8, paper 10)")
+p.add_argument("--linear", action="store_true", help="only fit the per-point linear reference (dgh_avatar.eval.pose_space) on the training split and print its L2 on the same points and frames")
 p.add_argument("--batch", type=int, default=8192); p.add_argument("--fpb", type=int, default=0, help="frames per batch (0: any)")
 a = p.parse_args()
 torch.manual_seed(0); torch.set_num_threads(1)
@@ -68,6 +79,15 @@ def evaluate(R, M, P, Y, nf=200):
             x, m = feats(np.full(N, f), np.arange(N), R, M, P)
             err.append((predict(x, m) - torch.tensor(Y[f])).norm(dim=-1).mean().item())
     return np.mean(err) / diag
+if a.linear:  # the reference the networks are measured against, on exactly the points and frames evaluate() uses
+    from dgh_avatar.eval.pose_space import PoseSpaceLinear
+    lin = PoseSpaceLinear.fit(tr)
+    def lin_disp(d):  # [frames, points, 3] in collect()'s order
+        return np.concatenate([lin.run(s)[:, st].reshape(len(s), -1, 3) - np.stack([s.pose(t).apply(can) for t in range(len(s))]) for s in d.sequences])
+    for name, d, Y in (("train", tr, Ytr), ("test", te, Yte)):
+        fi = np.linspace(0, len(Y) - 1, 200).astype(int)
+        print(f"linear reference {name} L2 {np.linalg.norm(lin_disp(d)[fi] - Y[fi], axis=-1).mean() / diag:.4f}", flush=True)
+    sys.exit(0)
 t0 = time.time()
 for step in range(1, a.steps + 1):
     if a.fpb: fr = rng.integers(0, len(Rtr), a.fpb); fi = np.repeat(fr, a.batch // a.fpb)
