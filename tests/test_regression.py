@@ -7,8 +7,15 @@ field), and one image rendered with the software rasterizer are compared with th
 
 Tolerances (float32 CPU arithmetic differs slightly across CPUs and thread counts):
     strands: 2e-5 m absolute (the recurrent fine stage re-feeds its outputs; observed run-to-run
-    difference on one machine is 0); PLY fields: 1e-4 absolute on pre-activation values;
-    image: mean |diff| <= 0.5/255 and max |diff| <= 8/255 over pixels.
+    difference on one machine is 0); PLY fields: 1e-4 absolute on pre-activation values of the
+    body Gaussians, 1e-3 of the hair Gaussians; image: mean |diff| <= 0.5/255 and max |diff| <=
+    8/255 over pixels.
+    Why the hair's PLY tolerance is wider: its rotations, and through the appearance MLP's tangent
+    and view inputs its opacities and SH, are functions of segment directions, which turn a
+    position difference into an angle divided by the segment length (~4 mm here). On a fresh
+    machine (session 10, same pinned packages) the strands differed from the references by 2e-6 m
+    and the hair fields by up to 2.8e-4 (quats 1.8e-4, logit opacity 2.8e-4, SH 2.2e-4), while the
+    body fields stayed within 1e-4; the strand tolerance (2e-5 m) alone would allow ~5e-3.
 
 When a change is intended, regenerate the references and commit them with the change:
 
@@ -26,6 +33,7 @@ import torch
 REF = Path(__file__).resolve().parent / "reference"
 UPDATE = os.environ.get("DGH_UPDATE_REFERENCES") == "1"
 FRAMES = (0, 2, 5)
+HAIR_LAYER = 1  # the merged cloud's "layer" extra: 0 the body's Gaussians, 1 the hair's
 SEED = 0
 
 
@@ -106,8 +114,11 @@ def test_merged_ply_frame_matches_reference(chain, tmp_path):
     ref = _load("regression_frame.npz")
     assert int(got["count"]) == int(ref["count"])
     np.testing.assert_array_equal(got["layer"], ref["layer"])
+    hair = got["layer"] == HAIR_LAYER
+    assert hair.any() and (~hair).any()
     for k in ("means", "quats", "log_scales", "logit_opacities", "sh"):
-        np.testing.assert_allclose(got[k], ref[k], rtol=0, atol=1e-4, err_msg=k)
+        np.testing.assert_allclose(got[k][~hair], ref[k][~hair], rtol=0, atol=1e-4, err_msg=f"{k} (body)")
+        np.testing.assert_allclose(got[k][hair], ref[k][hair], rtol=0, atol=1e-3, err_msg=f"{k} (hair)")
 
 
 def test_rendered_image_matches_reference(chain):
