@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # Are Stage II's ablation gaps (results/appearance.md: no_blend 0.14-0.28 dB above full, full
-# 0.04 dB above no_tangent_blend) larger than the spread between training seeds? Retrains METHODS
+# 0.04 dB above no_tangent_blend, averaged over the grooms) larger than the spread between training seeds? Retrains METHODS
 # (default `full no_blend`; the ablation table needs `full no_blend no_tangent_blend`) of one groom
 # with another SEED on the shipped dataset and the shipped two-cycle schedule
 # (scripts/train_stage2_cpu.sh: STEPS=3000, TOTAL_STEPS=4500), in LANES lanes (default 2) of one core each, then
 # evaluates them on the test split into $WORK/results (the shipped results are not touched).
-# A pair took ~35 min (straight) and ~18 min (ponytail) on 2 cores (session 9).
+# A pair took ~35 min (straight) and ~18 min (ponytail) on 2 cores (session 9); two ponytail seeds of
+# all three ablations side by side (LANES=1 each) took 98 min with a third job on the cores (session 10).
 # scripts/stage2_seed_table.py gathers several seeds into results/appearance_seeds.{json,md}.
 #
 #   GROOM=straight SEED=1 scripts/stage2_seed_check.sh

@@ -10,13 +10,12 @@ from scripts/stage2_seed_check.sh.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dgh_avatar.eval.seeds import SeedTableError, seed_markdown, seed_table  # noqa: E402
-from dgh_avatar.io_utils import atomic_write  # noqa: E402
+from dgh_avatar.io_utils import atomic_write, write_json  # noqa: E402
 
 
 def main() -> None:
@@ -38,11 +37,11 @@ def main() -> None:
         [f"--groom {g}" for g in a.groom or []] + [f"--run {s} {j}" for s, j in a.run] + [f"--out {a.out}"])
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(out.with_suffix(".json")) as tmp:
-        tmp.write_text(json.dumps({"command": command, "grooms": table}, indent=1))
+    write_json(out.with_suffix(".json"), {"command": command, "grooms": table}, indent=1)
+    md = seed_markdown(table, command)
     with atomic_write(out.with_suffix(".md")) as tmp:
-        tmp.write_text(seed_markdown(table, command))
-    print(seed_markdown(table, command))
+        tmp.write_text(md)
+    print(md)
 
 
 if __name__ == "__main__":

@@ -20,12 +20,12 @@ GAPS = (("full", "no_blend"), ("no_blend", "no_tangent_blend"), ("full", "no_tan
 METRICS = ("psnr", "ssim", "psnr_mask")
 
 
-def stats(values: list[float]) -> dict:
+def _stats(values: list[float]) -> dict:
     return {"n": len(values), "mean": statistics.fmean(values),
             "sd": statistics.stdev(values) if len(values) > 1 else None, "min": min(values), "max": max(values)}
 
 
-def fingerprint(data: str) -> str | None:
+def _fingerprint(data: str) -> str | None:
     man = Path(data) / "manifest.json"
     return json.loads(man.read_text()).get("fingerprint") if man.is_file() else None
 
@@ -51,7 +51,7 @@ def seed_table(runs: list[tuple[int, Path]], grooms: list[str] | None = None) ->
             if grooms and g not in grooms:
                 continue
             t = table.setdefault(g, {"data": {}, "methods": {}})
-            fp = fingerprint(entry["data"])
+            fp = _fingerprint(entry["data"])
             t["data"][str(seed)] = {"path": entry["data"], "fingerprint": fp, "report": str(path)}
             known = {d["fingerprint"] for d in t["data"].values() if d["fingerprint"]}
             if len(known) > 1:
@@ -67,19 +67,19 @@ def seed_table(runs: list[tuple[int, Path]], grooms: list[str] | None = None) ->
     if not table:
         raise SeedTableError("no groom to report (check --groom and the reports)")
     for g, t in table.items():
-        t["summary"] = {m: {k: stats([v[k] for v in per.values()]) for k in METRICS} for m, per in t["methods"].items()}
+        t["summary"] = {m: {k: _stats([v[k] for v in per.values()]) for k in METRICS} for m, per in t["methods"].items()}
         t["gaps"] = {}
         for a, b in GAPS:
             pa, pb = t["methods"].get(a, {}), t["methods"].get(b, {})
             both = sorted(set(pa) & set(pb), key=int)
             if both:
                 d = {s: pa[s]["psnr"] - pb[s]["psnr"] for s in both}
-                t["gaps"][f"{a}_minus_{b}_psnr"] = {"per_seed": d, **stats(list(d.values())),
+                t["gaps"][f"{a}_minus_{b}_psnr"] = {"per_seed": d, **_stats(list(d.values())),
                                                     "positive_in": sum(v > 0 for v in d.values())}
     return table
 
 
-def fmt(s: dict, digits: int) -> str:
+def _fmt(s: dict, digits: int) -> str:
     sd = "" if s["sd"] is None else f" ± {s['sd']:.{digits}f}"
     return f"{s['mean']:.{digits}f}{sd}"
 
@@ -97,7 +97,7 @@ def seed_markdown(table: dict, command: str) -> str:
             s, per = t["summary"][m], t["methods"][m]
             seeds = ", ".join(sorted(per, key=int))
             each = ", ".join(f"{per[k]['psnr']:.2f}" for k in sorted(per, key=int))
-            lines.append(f"| {m} | {seeds} | {fmt(s['psnr'], 2)} | {fmt(s['ssim'], 4)} | {fmt(s['psnr_mask'], 2)} | {each} |")
+            lines.append(f"| {m} | {seeds} | {_fmt(s['psnr'], 2)} | {_fmt(s['ssim'], 4)} | {_fmt(s['psnr_mask'], 2)} | {each} |")
         if t["gaps"]:
             lines += ["", "| gap (PSNR, dB) | seeds | mean ± sd | per seed | positive in |", "|---|---|---|---|---|"]
             for k, d in t["gaps"].items():
