@@ -161,10 +161,11 @@ class HairDynamics:
         tm["encode"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         pv = pose_vector(pose.rotvec, pose.translation)[None].to(self.device)
+        piv = torch.from_numpy(pose.pivot)
         out = np.empty_like(rigid)
         for s in range(0, rigid.shape[0], self.chunk):
             p = torch.from_numpy(rigid[s:s + self.chunk])[None].to(self.device)
-            out[s:s + self.chunk] = (p + self.coarse.decode_points(feats, p, pv))[0].cpu().numpy()
+            out[s:s + self.chunk] = (p + self.coarse.decode_points(feats, p, pv, pivot=piv))[0].cpu().numpy()
         tm["points"] += time.perf_counter() - t0
         return out
 

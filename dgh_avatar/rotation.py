@@ -74,6 +74,14 @@ def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
     )
 
 
+def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
+    """rotvec: [..., 3] -> [..., 3, 3] (through the unit quaternion; exact and differentiable at angle 0)."""
+    half = 0.5 * rotvec.norm(dim=-1, keepdim=True)
+    # sin(half) / (2 half) = sinc(half / pi) / 2, finite at 0 (torch.sinc is the normalised sinc)
+    xyz = rotvec * (0.5 * torch.sinc(half / torch.pi))
+    return quat_to_matrix(torch.cat([torch.cos(half), xyz], -1))
+
+
 def axis_angle_to_matrix_np(rotvec: np.ndarray) -> np.ndarray:
     """rotvec: [..., 3] -> [..., 3, 3] (Rodrigues, float64)."""
     from scipy.spatial.transform import Rotation

@@ -15,11 +15,17 @@ The rate gains more than the width, the two together little more than the rate a
 training L2 stays level with the held-out L2 in every run: neither closes the gap to the per-point
 linear fit of ``dgh eval deformation --linear-baseline`` on the same points and frames (``--linear``:
 0.0153 held-out, 0.0165 training).
+Session 11, the point's identity as an input (``--pe canonical``: E(p) of the canonical position
+instead of the posed one, which the model computes as E(H^-1 p), ``pe_head_frame``; ``--pe both``:
+both), 3000 ``--fpb 0`` steps, held-out (training): canonical at 1e-4 0.0214 (0.0231), both at 1e-4
+0.0217 (0.0233), canonical at ``--lr 1e-3 --lr-final 1e-4`` 0.0195 (0.0208). The identity gains 9%
+at 1e-4 and 11% at the higher rate; with the rate, 17% over the posed E(p) at 1e-4.
 
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 2
     .venv/bin/python scripts/mlp_pose_diversity.py --linear
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0 --steps 3000 --hidden 512,512,256,128 --lr 1e-3 --lr-final 1e-4
+    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0 --steps 3000 --pe canonical --lr 1e-3 --lr-final 1e-4
 """
 import sys, time, argparse
 import numpy as np, torch
@@ -31,7 +37,7 @@ from dgh_avatar.models.mlp import ImplicitMLP
 from dgh_avatar.models.encodings import positional_encoding, positional_encoding_dim
 p = argparse.ArgumentParser()
 p.add_argument("--data", default="runs/stage1_cpu/data_straight", help="geometry dataset (train and test splits)")
-p.add_argument("--pose", default="rotvec"); p.add_argument("--out", default="world"); p.add_argument("--pe", default="world")
+p.add_argument("--pose", default="rotvec"); p.add_argument("--out", default="world"); p.add_argument("--pe", default="world", choices=("world", "canonical", "both"), help="E(p) of the rigidly transformed point (the model's), of its canonical position, or both concatenated")
 p.add_argument("--steps", type=int, default=2000); p.add_argument("--hidden", default="256,256,128,64")
 p.add_argument("--lr", type=float, default=1e-4); p.add_argument("--lr-final", type=float, default=None, help="decay geometrically to this rate (default: constant)"); p.add_argument("--strands", type=int, default=300)
 p.add_argument("--pe-freqs", type=int, default=8, help="E(p) frequencies (cpu preset 8, paper 10)")
@@ -59,11 +65,11 @@ cen = torch.tensor(0.5*(lo+hi)); half = torch.tensor(0.5*(hi-lo))
 canT = torch.tensor(can)
 def feats(fi, pi, R, M, P):
     rv = torch.tensor(R[fi]); m = torch.tensor(M[fi]); pw = torch.tensor(P[fi, pi])
-    x = canT[pi] if a.pe == "canonical" else pw
-    pe = positional_encoding((x - cen) / half, a.pe_freqs)
+    xs = {"world": [pw], "canonical": [canT[pi]], "both": [pw, canT[pi]]}[a.pe]
+    pe = torch.cat([positional_encoding((x - cen) / half, a.pe_freqs) for x in xs], -1)
     h = rv if a.pose == "rotvec" else m.reshape(-1, 9)
     return torch.cat([pe, h], -1), m
-D = positional_encoding_dim(3, a.pe_freqs) + (3 if a.pose == "rotvec" else 9)
+D = (2 if a.pe == "both" else 1) * positional_encoding_dim(3, a.pe_freqs) + (3 if a.pose == "rotvec" else 9)
 mlp = ImplicitMLP(D, tuple(int(v) for v in a.hidden.split(",")), 3, (2,), 0.2)
 opt = torch.optim.Adam(mlp.parameters(), a.lr)
 gamma = 1.0 if a.lr_final is None else (a.lr_final / a.lr) ** (1.0 / a.steps)

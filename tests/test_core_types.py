@@ -7,7 +7,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dgh_avatar import Camera, GaussianCloud, Groom, GroomError, HeadMotion, HeadPose, MotionError, merge_layers, random_motion
-from dgh_avatar.rotation import matrix_to_quat, quat_to_matrix
+from dgh_avatar.rotation import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix
 from dgh_avatar.sh import C0, C1, eval_sh, rotate_sh, sh_basis, sh_degree_from_bases, sh_to_rgb
 from dgh_avatar.strand_gaussians import segment_scale, strands_to_gaussians
 
@@ -269,3 +269,14 @@ def test_rigid_transform_renders_the_rotated_view():
     # without rotating the SH the image changes: the check above is sensitive to view-dependent colour
     c3 = GaussianCloud(c2.means, c2.quats, c2.log_scales, c2.logit_opacities, c.sh)
     assert (render_cloud(c3, cam2, backend="reference").rgb - a.rgb).abs().max() > 0.02
+
+
+def test_axis_angle_to_matrix_matches_scipy_and_has_a_finite_gradient_at_zero():
+    rv = torch.from_numpy(np.random.default_rng(3).normal(size=(64, 3)) * 1.5)
+    rv[0] = 0.0
+    rv[1] = torch.tensor([1e-9, 0.0, 0.0], dtype=torch.float64)
+    rv[2] = torch.tensor([0.0, math.pi, 0.0], dtype=torch.float64)
+    np.testing.assert_allclose(axis_angle_to_matrix(rv).numpy(), Rotation.from_rotvec(rv.numpy()).as_matrix(), atol=1e-12)
+    z = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    axis_angle_to_matrix(z).sum().backward()
+    assert torch.isfinite(z.grad).all()

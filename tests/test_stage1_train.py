@@ -540,3 +540,58 @@ def test_decoder_stage_freezes_the_encoders_caches_exact_features_and_improves_t
     sa, sb = load_checkpoint(tmp_path / "a.pt")["model"], load_checkpoint(tmp_path / "b.pt")["model"]
     for k in sa:
         assert torch.allclose(sa[k], sb[k], atol=1e-6), k
+
+
+def test_head_frame_points_invert_the_head_pose():
+    from dgh_avatar.models.coarse import CoarseModel
+    from dgh_avatar.models.mlp import pose_vector
+    from dgh_avatar.volume import Grid
+
+    cfg = preset("toy", "coarse", pe_head_frame=True)
+    pivot = (0.02, 1.45, -0.01)
+    m = CoarseModel(cfg, Grid(np.array([-0.4, 1.1, -0.4]), np.array([0.4, 1.9, 0.4]), (32,) * 3), 0.01, pivot)
+    rng = np.random.default_rng(0)
+    can = rng.normal(size=(2, 40, 3)) * 0.1 + [0.0, 1.6, 0.0]
+    poses = [HeadPose.from_euler(0.5, -0.3, 0.2, degrees=False, pivot=pivot, translation=(0.01, 0.02, -0.03)),
+             HeadPose.from_euler(-1.1, 0.4, 0.0, degrees=False, pivot=pivot)]
+    rigid = np.stack([p.apply(c) for p, c in zip(poses, can)])
+    pv = torch.stack([pose_vector(p.rotvec, p.translation) for p in poses]).double()
+    back = m.head_frame_points(torch.from_numpy(rigid), pv)
+    np.testing.assert_allclose(back.numpy(), can, atol=1e-6)  # float32 pose vector
+    # another pivot given at inference (an avatar whose neck sits elsewhere) is used instead
+    other = HeadPose.from_euler(0.3, 0.2, 0.1, degrees=False, pivot=(0.0, 1.3, 0.05))
+    got = m.head_frame_points(torch.from_numpy(other.apply(can[0]))[None], pose_vector(other.rotvec, other.translation)[None].double(),
+                              torch.tensor(other.pivot))
+    np.testing.assert_allclose(got[0].numpy(), can[0], atol=1e-6)
+
+
+def test_coarse_model_with_head_frame_input_starts_from_its_source_and_trains(tmp_path, trained):
+    train = trained["train"]
+    s = train.sequences[0]
+    src = trained["coarse"].checkpoint
+    cfg = preset("toy", "coarse", steps=0, pe_head_frame=True, **FAST)
+    r = train_stage1("coarse", train, cfg, tmp_path / "h0.pt", progress=False, init_from=src)
+    run = lambda c: HairDynamics.from_checkpoints(c, body=train.body, projection="none").run(s.motion())  # noqa: E731
+    np.testing.assert_allclose(run(r.checkpoint), run(src), atol=1e-6)  # the new inputs start at zero weight
+    ck = load_checkpoint(r.checkpoint)
+    np.testing.assert_allclose(ck["model"]["head_pivot"].numpy(), s.pivot)
+    r = train_stage1("coarse", train, cfg.replace(steps=20), tmp_path / "h.pt", progress=False, init_from=src)
+    ck = load_checkpoint(r.checkpoint)
+    assert ck["config"]["pe_head_frame"] is True
+    pe = ck["model"]["mlp.layers.0.weight"].shape[1] - build_model(load_checkpoint(src)).mlp.in_dim
+    assert pe == 3 + 2 * 3 * cfg.pe_freqs and ck["model"]["mlp.layers.0.weight"][:, -pe:].abs().max() > 0
+    # a checkpoint with the input does not load under a config without it, and the reverse
+    with pytest.raises(CheckpointError, match="pe_head_frame"):
+        train_stage1("coarse", train, preset("toy", "coarse", steps=25, **FAST), tmp_path / "h.pt", progress=False)
+    with pytest.raises(CheckpointError, match="do not fit"):
+        train_stage1("coarse", train, preset("toy", "coarse", steps=0, **FAST), tmp_path / "back.pt", progress=False,
+                     init_from=r.checkpoint)
+
+
+def test_a_dataset_with_two_head_pivots_is_refused(data):
+    from dgh_avatar.train.stage1 import Sequence
+
+    s = data.sequences[0]
+    moved = Sequence(s.positions, s.rotvecs, s.translations, s.pivot + [0.0, 0.01, 0.0], s.fps, "moved")
+    with pytest.raises(DataError, match="one head pivot"):
+        Stage1Data(data.canonical, [s, moved], data.body)

@@ -158,6 +158,15 @@ class CoarseConfig(_Stage1Base):
     # dgh_avatar/train/stage1.py, decoder_batch). Memory per pooled frame at the cpu preset: 2 MB of
     # features + 0.5 MB of SDF (from the shapes).
     feature_pool: int = 0
+    # head-frame position input (a deviation from the paper's inputs, opt-in): M also gets E(H^-1 p),
+    # the point moved back by the inverse head pose, i.e. where it sits with the head at rest. For
+    # the rigidly transformed groom that is the canonical position: an identity of the point that
+    # E(p) of the posed point gives only through the pose (diagnostic, scripts/mlp_pose_diversity.py
+    # --pe canonical: M alone fitted 9% better). It stays an implicit function of position, so any
+    # groom and strand count still work.
+    pe_head_frame: bool = False
+
+    _extra_arch: ClassVar[tuple[str, ...]] = ("pe_head_frame",)
 
     def validate(self) -> None:
         super().validate()

@@ -79,6 +79,8 @@ def _config(kind: str, a):
         over["lambda_sdf"] = 0.0
     if kind == "coarse" and a.feature_pool is not None:
         over["feature_pool"] = a.feature_pool
+    if kind == "coarse" and a.pe_head_frame:
+        over["pe_head_frame"] = True
     if kind == "fine":
         if a.no_attention:
             over["use_attention"] = False
@@ -229,6 +231,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="decoder stage: freeze the U-Nets, cache their features for N training frames and train M "
                         "alone on --frames of them per step (about 2.5 MB per frame at the cpu preset; use after joint training, e.g. "
                         "with --init-from)")
+    c.add_argument("--pe-head-frame", action="store_true",
+                   help="M also gets E(H^-1 p), the point with the head at rest (its canonical position; default: the "
+                        "paper's inputs; with --init-from a model without it starts from that model exactly)")
     f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
     f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,

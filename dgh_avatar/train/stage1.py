@@ -62,6 +62,7 @@ from scipy.spatial.transform import Rotation
 from ..motion import HeadMotion, HeadPose
 from ..models.config import CoarseConfig, FineConfig, preset
 from ..models.fine import frame_rotations, head_motion
+from ..models.encodings import positional_encoding_dim
 from ..models.mlp import count_parameters, pose_vector
 from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_distance_volume, head_grid
 from ..volume import Grid, gather_features, sample_features
@@ -137,6 +138,9 @@ class Stage1Data:
             if s.positions.shape[1:] != self.canonical.shape:
                 raise DataError(f"sequence {s.name!r} has hair {list(s.positions.shape[1:])}, the canonical groom is "
                                 f"{list(self.canonical.shape)}: the data come from another groom")
+            if not np.allclose(s.pivot, self.sequences[0].pivot, atol=1e-6):
+                raise DataError(f"sequence {s.name!r} turns the head about {s.pivot.tolist()}, sequence "
+                                f"{self.sequences[0].name!r} about {self.sequences[0].pivot.tolist()}: one dataset has one head pivot")
 
     @property
     def groom_hash(self) -> str:
@@ -862,7 +866,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         if kind == "coarse":
             from ..models.coarse import CoarseModel
 
-            model = CoarseModel(cfg, grid, scales["displacement_scale"])
+            model = CoarseModel(cfg, grid, scales["displacement_scale"], tuple(data.sequences[0].pivot))
         else:
             from ..models.fine import FineModel
 
@@ -1019,8 +1023,13 @@ def _init_weights(model, src: dict, path, kind: str, cfg, data: Stage1Data) -> N
         raise CheckpointError(f"{path}: init checkpoint uses another head-centric grid than this run")
     own = model.state_dict()
     weights = {k: v for k, v in src["model"].items() if not k.endswith("_scale")}
-    added = 6 * (getattr(cfg, "motion_history", 0) - int(src["config"].get("motion_history", 0)))
-    if kind == "fine" and added > 0:  # head-motion inputs come last: copy the old columns, the new ones start at 0
+    if kind == "fine":
+        added = 6 * (cfg.motion_history - int(src["config"].get("motion_history", 0)))
+    else:
+        added = (int(cfg.pe_head_frame) - int(bool(src["config"].get("pe_head_frame", False)))) * positional_encoding_dim(3, cfg.pe_freqs)
+        if added > 0:  # the pivot is the data's (train_stage1 set it), not in the source
+            weights["head_pivot"] = own["head_pivot"]
+    if added > 0:  # head-motion / head-frame inputs come last: copy the old columns, the new ones start at 0
         for k in [k for k in weights if k.startswith("mlp.layers.") and k.endswith(".weight")]:
             w, o = weights[k], own[k]
             if o.shape[0] == w.shape[0] and o.shape[1] == w.shape[1] + added:
