@@ -3,9 +3,13 @@
 results/appearance.json for the shipped seed-0 models, runs/stage2_seed<S>_<groom>/results/appearance.json
 from scripts/stage2_seed_check.sh.
 
-    .venv/bin/python scripts/stage2_seed_table.py --groom ponytail --run 0 results/appearance.json \\
+    .venv/bin/python scripts/stage2_seed_table.py --run 0 results/appearance.json \\
         --run 1 runs/stage2_seed1_ponytail/results/appearance.json --run 2 runs/stage2_seed2_ponytail/results/appearance.json \\
+        --run 1 runs/stage2_seed1_straight/results/appearance.json --run 2 runs/stage2_seed2_straight/results/appearance.json \\
         --out results/appearance_seeds
+
+Seeds are per groom: one seed may appear once per groom (the reports above hold one groom each,
+results/appearance.json both).
 """
 from __future__ import annotations
 
