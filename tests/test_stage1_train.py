@@ -595,3 +595,17 @@ def test_a_dataset_with_two_head_pivots_is_refused(data):
     moved = Sequence(s.positions, s.rotvecs, s.translations, s.pivot + [0.0, 0.01, 0.0], s.fps, "moved")
     with pytest.raises(DataError, match="one head pivot"):
         Stage1Data(data.canonical, [s, moved], data.body)
+
+
+def test_cli_trains_and_evaluates_a_coarse_model_with_the_head_frame_input(tmp_path):
+    from dgh_avatar.train.cli import main
+
+    out = tmp_path / "hf.pt"
+    assert main(["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "2", "--points", "256",
+                 "--pe-head-frame", "--out", str(out), "--json", str(tmp_path / "hf.json"), "--quiet", "--seed", "1"]) == 0
+    assert json.loads((tmp_path / "hf.json").read_text())["config"]["pe_head_frame"] is True
+    assert main(["eval", "deformation", "--data", "synthetic", "--coarse", str(out), "--out", str(tmp_path / "res"),
+                 "--json", str(tmp_path / "e.json"), "--quiet", "--seed", "1", "--max-sequences", "1",
+                 "--chamfer-every", "20"]) == 0
+    rep = json.loads((tmp_path / "e.json").read_text())
+    assert np.isfinite(rep["methods"]["coarse"]["l2"])
