@@ -163,7 +163,8 @@ class CoarseConfig(_Stage1Base):
     # the rigidly transformed groom that is the canonical position: an identity of the point that
     # E(p) of the posed point gives only through the pose (diagnostic, scripts/mlp_pose_diversity.py
     # --pe canonical: M alone fitted 9% better; in the decoder stage from the shipped coarse
-    # weights, 2000 steps, held-out L2 -3% on the straight groom and -0.6% on the ponytail, README).
+    # weights, 2000 steps, held-out L2 -3% on the straight groom and -0.6% on the ponytail; 4000
+    # steps, straight: -4%; README).
     # It stays an implicit function of position, so any groom and strand count still work.
     pe_head_frame: bool = False
 
