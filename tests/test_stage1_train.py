@@ -574,7 +574,9 @@ def test_coarse_model_with_head_frame_input_starts_from_its_source_and_trains(tm
     run = lambda c: HairDynamics.from_checkpoints(c, body=train.body, projection="none").run(s.motion())  # noqa: E731
     np.testing.assert_allclose(run(r.checkpoint), run(src), atol=1e-6)  # the new inputs start at zero weight
     ck = load_checkpoint(r.checkpoint)
-    np.testing.assert_allclose(ck["model"]["head_pivot"].numpy(), s.pivot)
+    np.testing.assert_allclose(build_model(ck).head_pivot.numpy(), s.pivot)  # from the meta
+    with pytest.raises(CheckpointError, match="head pivot"):
+        build_model({**ck, "meta": {k: v for k, v in ck["meta"].items() if k != "pivot"}})
     r = train_stage1("coarse", train, cfg.replace(steps=20), tmp_path / "h.pt", progress=False, init_from=src)
     ck = load_checkpoint(r.checkpoint)
     assert ck["config"]["pe_head_frame"] is True

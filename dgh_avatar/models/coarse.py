@@ -5,8 +5,8 @@ Convention:
     was built with: ``hair_dist [B, R, R, R]`` = distance to the nearest point of the *rigidly
     transformed* canonical hair, ``body_sdf [B, R, R, R]`` = signed distance to the posed body
     (negative inside); ``points [B, N, 3]`` = rigidly transformed canonical hair points (world,
-    metres); ``pose [B, 6]`` = H (axis-angle, translation) about the head pivot (the model's
-    ``head_pivot`` buffer when ``cfg.pe_head_frame``, set from the training data). The output is the displacement
+    metres); ``pose [B, 6]`` = H (axis-angle, translation) about the head pivot (``head_pivot``,
+    the training data's, kept in the checkpoint's meta; only read when ``cfg.pe_head_frame``). The output is the displacement
     ``[B, N, 3]`` (metres) so that the deformed hair is ``points + displacement``.
 
     ``V = cat(E_pose(V_pose), E_hair(V_hair))`` is computed once per frame (:meth:`encode`);
@@ -41,8 +41,8 @@ class CoarseModel(GridModule):
         self.mlp = ImplicitMLP(self.in_dim, cfg.mlp_hidden, 3, cfg.mlp_skips, cfg.leaky_slope)
         # network outputs are in units of a data scale (RMS displacement of the training data)
         self.register_buffer("displacement_scale", torch.tensor(float(displacement_scale)))
-        if cfg.pe_head_frame:  # only then, so that checkpoints without it keep their state dict
-            self.register_buffer("head_pivot", torch.tensor([float(v) for v in head_pivot], dtype=torch.float64))
+        # not a buffer: the checkpoint's meta already holds the data's pivot (build_model passes it)
+        self.head_pivot = torch.tensor([float(v) for v in head_pivot], dtype=torch.float64)
 
     def head_frame_points(self, points: Tensor, pose: Tensor, pivot: Tensor | None = None) -> Tensor:
         """``H^-1 p``: world ``points [B, N, 3]`` moved back by the head pose ``pose [B, 6]``

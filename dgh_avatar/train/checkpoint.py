@@ -95,7 +95,13 @@ def build_model(ck: dict):
     if "grid" not in meta:
         raise CheckpointError(f"{ck.get('path', 'checkpoint')}: meta has no grid")
     grid = Grid.from_dict(meta["grid"])
-    model = CoarseModel(cfg, grid) if cfg.kind == "coarse" else FineModel(cfg, grid)
+    if cfg.kind == "coarse":
+        if getattr(cfg, "pe_head_frame", False) and "pivot" not in meta:
+            raise CheckpointError(f"{ck.get('path', 'checkpoint')}: a model with the head-frame input needs the "
+                                  "training data's head pivot (meta 'pivot'), which this checkpoint lacks")
+        model = CoarseModel(cfg, grid, head_pivot=tuple(meta.get("pivot", (0.0, 0.0, 0.0))))
+    else:
+        model = FineModel(cfg, grid)
     try:
         model.load_state_dict(ck["model"])
     except RuntimeError as e:

@@ -1027,8 +1027,6 @@ def _init_weights(model, src: dict, path, kind: str, cfg, data: Stage1Data) -> N
         added = 6 * (cfg.motion_history - int(src["config"].get("motion_history", 0)))
     else:
         added = (int(cfg.pe_head_frame) - int(bool(src["config"].get("pe_head_frame", False)))) * positional_encoding_dim(3, cfg.pe_freqs)
-        if added > 0:  # the pivot is the data's (train_stage1 set it), not in the source
-            weights["head_pivot"] = own["head_pivot"]
     if added > 0:  # head-motion / head-frame inputs come last: copy the old columns, the new ones start at 0
         for k in [k for k in weights if k.startswith("mlp.layers.") and k.endswith(".weight")]:
             w, o = weights[k], own[k]
