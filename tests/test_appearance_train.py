@@ -81,6 +81,8 @@ def test_resume_after_interruption_continues_the_same_run(data, tmp_path):
     la = [json.loads(x)["step"] for x in (tmp_path / "a.metrics.jsonl").read_text().splitlines()]
     lb = [json.loads(x)["step"] for x in (tmp_path / "b.metrics.jsonl").read_text().splitlines()]
     assert la == lb
+    hosts = load_appearance_checkpoint(b)["meta"]["hosts"]  # resumed on the same machine: one host record
+    assert len(hosts) == 1 and hosts[0]["from_step"] == 0 and hosts[0]["torch"] == str(torch.__version__)
     with pytest.raises(AppearanceCheckpointError, match="different appearance configuration"):
         train_appearance(data, cfg_for("no_blend", steps=12), b, progress=False, message=None)
 

@@ -132,6 +132,8 @@ def test_resume_continues_the_same_run(tmp_path, data):
         assert torch.allclose(sa[k], sb[k], atol=1e-6), k
     la, lb = _log(a.log), _log(b.log)
     assert [r["step"] for r in la] == [r["step"] for r in lb] == [3, 6, 9, 12]
+    hosts = load_checkpoint(b.checkpoint)["meta"]["hosts"]  # resumed on the same machine: one host record
+    assert len(hosts) == 1 and hosts[0]["from_step"] == 0 and hosts[0]["torch"] == str(torch.__version__)
     assert la[-1]["loss"] == pytest.approx(lb[-1]["loss"], rel=1e-5)
     # a finished run is a no-op
     c = train_stage1("coarse", data, cfg, tmp_path / "b.pt", progress=False, seed=5)

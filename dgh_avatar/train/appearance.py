@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..host import host_info, record_host
 from ..io_utils import atomic_write, make_shareable
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
@@ -295,6 +296,7 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
         step0 = 0
     meta["lpips_used"] = bool(use_lpips)
     meta["torch"] = str(torch.__version__)
+    record_host(meta, step0)
     model.train()
     lr0 = cfg.lr if cfg.neural else cfg.lr_per_gaussian
     opt = torch.optim.Adam(model.parameters(), lr=lr0)
@@ -436,6 +438,7 @@ def cmd_train_appearance(a) -> int:
     if a.json:
         info = res.to_dict()
         info["config"] = cfg.to_dict()
+        info["host"] = host_info()
         with atomic_write(a.json) as tmp:
             tmp.write_text(json.dumps(info, indent=2, default=str))
     return 0

@@ -59,6 +59,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from ..host import record_host
 from ..motion import HeadMotion, HeadPose
 from ..models.config import CoarseConfig, FineConfig, preset
 from ..models.fine import frame_rotations, head_motion
@@ -932,6 +933,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         meta["data"] = _plain(data.summary())
     meta["world_size"] = world
     meta["torch"] = str(torch.__version__)
+    record_host(meta, step0)
 
     def save(step: int, last: dict) -> None:
         states = _gather(rng_state(rng), world)

@@ -1,0 +1,67 @@
+"""What machine ran a training: recorded in checkpoints so that results can be traced to hardware.
+
+Why: training is bitwise repeatable on one machine, but the same commands have given different
+models in different sessions on "the same" 2-core CPU (Stage II seed 1, straight groom: 30.80 vs
+30.75 dB). Float results depend on which vector kernels torch, MKL and oneDNN pick, and those
+depend on the CPU's instruction sets, so every training run writes :func:`host_info` into its
+checkpoint meta (``meta["hosts"]``: one entry per stretch of steps that ran on a different host).
+"""
+from __future__ import annotations
+
+import platform
+
+#: instruction-set flags (``/proc/cpuinfo`` names) that change which float kernels run
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16",
+             "amx_tile", "amx_bf16", "amx_int8")
+
+
+def _cpuinfo() -> tuple[str | None, list[str]]:
+    """(model name, the :data:`ISA_FLAGS` the CPU has) from ``/proc/cpuinfo``; (None, []) off Linux."""
+    try:
+        text = open("/proc/cpuinfo", encoding="utf-8", errors="replace").read()
+    except OSError:
+        return None, []
+    model, flags = None, set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and model is None:
+            model = value.strip()
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    return model, [f for f in ISA_FLAGS if f in flags]
+
+
+def host_info() -> dict:
+    """Plain-typed facts about this process's numeric stack (JSON- and ``weights_only``-safe):
+    library versions, the CPU model and instruction sets, torch's chosen CPU kernel level, its
+    thread count, and the CUDA device if one is used."""
+    import numpy
+    import torch
+
+    model, isa = _cpuinfo()
+    info = {
+        "python": platform.python_version(),
+        "torch": str(torch.__version__),
+        "numpy": str(numpy.__version__),
+        "machine": platform.machine(),
+        "cpu": model or platform.processor() or None,
+        "isa": isa,
+        "torch_cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+        "torch_threads": int(torch.get_num_threads()),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+    return info
+
+
+def record_host(meta: dict, step: int) -> dict:
+    """Append this host to ``meta["hosts"]`` (a list of ``{"from_step": step, **host_info()}``)
+    unless the last entry is the same host; returns ``meta``. A resumed run on the same machine adds
+    nothing; a run continued elsewhere records from which step on the other host trained it."""
+    hosts = list(meta.get("hosts") or [])
+    now = host_info()
+    last = {k: v for k, v in hosts[-1].items() if k != "from_step"} if hosts else None
+    if last != now:
+        hosts.append({"from_step": int(step), **now})
+    meta["hosts"] = hosts
+    return meta
