@@ -20,7 +20,8 @@ SEED=${SEED:-1}
 case "$GROOM" in
   straight) DATA=${DATA:-runs/stage2_cpu/data_straight} ;;
   ponytail) DATA=${DATA:-runs/stage2_pony/data_ponytail} ;;
-  *) echo "GROOM must be straight or ponytail, got $GROOM" >&2; exit 2 ;;
+  curly) DATA=${DATA:-runs/stage2_curly/data_curly} ;;
+  *) echo "GROOM must be straight, ponytail or curly, got $GROOM" >&2; exit 2 ;;
 esac
 [ -f "$DATA/manifest.json" ] || { echo "$DATA: no appearance dataset (make it with GROOM=$GROOM scripts/train_stage2_cpu.sh)" >&2; exit 2; }
 WORK=${WORK:-runs/stage2_seed${SEED}_$GROOM}

@@ -2,7 +2,11 @@
 # Trains the shipped Stage II appearance checkpoint (cpu preset) for one toy groom (GROOM=straight,
 # the default, or GROOM=ponytail), the two ablations and the two baselines with the same step budget,
 # and writes the evaluation of every groom trained so far (results/appearance.{json,md},
-# results/appearance_strip.png; per groom and averaged).
+# results/appearance_strip.png; per groom and averaged). GROOM=curly (an experiment, not shipped:
+# the high-curvature case for the curvature blending) is run with its own outputs:
+#   GROOM=curly TOTAL_STEPS=4500 SHIP=runs/stage2_curly/ship RESULTS=runs/stage2_curly/results scripts/train_stage2_cpu.sh
+# (geometry runs/stage1_curly/data_curly, written when missing; ~40 min on 2 cores in session 12),
+# whose report is results/appearance_curly.{json,md} and results/appearance_curly_strip.png.
 #
 #   1. appearance dataset: strand ground-truth renders (256^2, white background, no body) of the
 #      groom's XPBD motion from a geometry dataset (GEOMETRY; default for straight
@@ -33,7 +37,8 @@ GROOM=${GROOM:-straight}
 case "$GROOM" in
   straight) DEFAULT_WORK=runs/stage2_cpu; DEFAULT_GEOMETRY=/work/data/geo_cpu_small ;;
   ponytail) DEFAULT_WORK=runs/stage2_pony; DEFAULT_GEOMETRY=runs/stage1_pony/data_ponytail ;;
-  *) echo "GROOM must be straight or ponytail, got $GROOM" >&2; exit 2 ;;
+  curly) DEFAULT_WORK=runs/stage2_curly; DEFAULT_GEOMETRY=runs/stage1_curly/data_curly ;;
+  *) echo "GROOM must be straight, ponytail or curly, got $GROOM" >&2; exit 2 ;;
 esac
 WORK=${WORK:-$DEFAULT_WORK}
 SHIP=${SHIP:-dgh_avatar/checkpoints}
@@ -140,21 +145,29 @@ EOF
 echo "== $(date -u +%H:%M:%S) evaluation -> $RESULTS"
 # every groom whose five runs exist (their default work folders, or this run's WORK for this groom)
 SPEC=$WORK/eval_spec.json
-"$PY" - "$SPEC" "$GROOM" "$WORK" "$DATA" <<'EOF'
+EVALUATED=$("$PY" - "$SPEC" "$GROOM" "$WORK" "$DATA" <<'EOF'
 import json, sys
 from pathlib import Path
 spec_path, groom, work, data = sys.argv[1:5]
 methods = ("full", "no_blend", "no_tangent_blend", "gs3d", "haircut")
+# the shipped demo grooms are reported together; another groom (curly) is reported alone
 places = {"straight": ("runs/stage2_cpu", "runs/stage2_cpu/data_straight"),
           "ponytail": ("runs/stage2_pony", "runs/stage2_pony/data_ponytail")}
+if groom not in places:
+    places = {}
 places[groom] = (work, data)
 grooms = {}
 for g, (w, d) in places.items():
     if all((Path(w) / f"{m}.pt").exists() for m in methods) and (Path(d) / "manifest.json").exists():
         grooms[g] = {"data": d, "checkpoints": {m: f"{w}/{m}.pt" for m in methods}}
 Path(spec_path).write_text(json.dumps({"grooms": grooms}, indent=1))
-print("evaluating", ", ".join(grooms))
+print(" ".join(grooms))
 EOF
+)
+echo "evaluating $EVALUATED"
+note=""
+outs=""; [ "$RESULTS" = results ] || outs="SHIP=$SHIP RESULTS=$RESULTS "
+for g in $EVALUATED; do note+="${note:+, then }GROOM=$g ${outs}scripts/train_stage2_cpu.sh"; done
 NUMBA_NUM_THREADS=2 dgh eval appearance --spec "$SPEC" --out "$RESULTS" --threads 2 --quiet \
-  --command-note "GROOM=straight scripts/train_stage2_cpu.sh, then GROOM=ponytail scripts/train_stage2_cpu.sh (STEPS=$STEPS TOTAL_STEPS=$TOTAL_STEPS FRAMES=$FRAMES TEST_FRAMES=$TEST_FRAMES SEED=$SEED; each run evaluates every groom trained so far)"
+  --command-note "$note (STEPS=$STEPS TOTAL_STEPS=$TOTAL_STEPS FRAMES=$FRAMES TEST_FRAMES=$TEST_FRAMES SEED=$SEED; each run evaluates every groom trained so far)"
 echo "== $(date -u +%H:%M:%S) done"
