@@ -15,21 +15,23 @@ ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_b
              "amx_tile", "amx_bf16", "amx_int8")
 
 
-def _cpuinfo() -> tuple[str | None, list[str]]:
-    """(model name, the :data:`ISA_FLAGS` the CPU has) from ``/proc/cpuinfo``; (None, []) off Linux."""
+def _cpuinfo() -> tuple[str | None, str | None, list[str]]:
+    """(model name, "vendor family/model/stepping", the :data:`ISA_FLAGS` the CPU has) from the
+    first processor of ``/proc/cpuinfo``; (None, None, []) off Linux. The id tells CPU generations
+    apart where virtual machines report a generic model name."""
     try:
         text = open("/proc/cpuinfo", encoding="utf-8", errors="replace").read()
     except OSError:
-        return None, []
-    model, flags = None, set()
-    for line in text.splitlines():
+        return None, None, []
+    first = text.split("\n\n", 1)[0]
+    fields = {}
+    for line in first.splitlines():
         key, _, value = line.partition(":")
-        key = key.strip()
-        if key == "model name" and model is None:
-            model = value.strip()
-        elif key == "flags" and not flags:
-            flags = set(value.split())
-    return model, [f for f in ISA_FLAGS if f in flags]
+        fields.setdefault(key.strip(), value.strip())
+    ident = [fields.get(k) for k in ("vendor_id", "cpu family", "model", "stepping")]
+    cpu_id = f"{ident[0]} {ident[1]}/{ident[2]}/{ident[3]}" if all(ident) else None
+    flags = set(fields.get("flags", "").split())
+    return fields.get("model name"), cpu_id, [f for f in ISA_FLAGS if f in flags]
 
 
 def host_info() -> dict:
@@ -39,13 +41,14 @@ def host_info() -> dict:
     import numpy
     import torch
 
-    model, isa = _cpuinfo()
+    model, cpu_id, isa = _cpuinfo()
     info = {
         "python": platform.python_version(),
         "torch": str(torch.__version__),
         "numpy": str(numpy.__version__),
         "machine": platform.machine(),
         "cpu": model or platform.processor() or None,
+        "cpu_id": cpu_id,
         "isa": isa,
         "torch_cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
         "torch_threads": int(torch.get_num_threads()),

@@ -13,6 +13,7 @@ def test_host_info_is_plain_and_describes_this_process():
     assert info["torch_threads"] == torch.get_num_threads()
     assert info["torch_cpu_capability"] == str(torch.backends.cpu.get_cpu_capability())
     assert set(info["isa"]) <= set(host.ISA_FLAGS)
+    assert info["cpu_id"] is None or info["cpu_id"].count("/") == 2  # "vendor family/model/stepping"
     assert json.loads(json.dumps(info)) == info  # JSON- and weights_only-safe types only
 
 
