@@ -8,6 +8,7 @@
 # A pair took ~35 min (straight) and ~18 min (ponytail) on 2 cores (session 9); two ponytail seeds of
 # all three ablations side by side (LANES=1 each) took 98 min with a third job on the cores (session 10);
 # one straight seed of all three (LANES=2) took 39-53 min, evaluation included, beside other jobs (session 11).
+# Two curly seeds of all three side by side (LANES=1 each) took 68 min, evaluation included (session 12).
 # scripts/stage2_seed_table.py gathers several seeds into results/appearance_seeds.{json,md}.
 #
 #   GROOM=straight SEED=1 scripts/stage2_seed_check.sh
