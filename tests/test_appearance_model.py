@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from dgh_avatar.camera import Camera
-from dgh_avatar.models.appearance import (NUM_SH, OUT_DIM, AppearanceConfigError, AppearanceModel,
+from dgh_avatar.models.appearance import (NUM_SH, OUT_DIM, AppearanceConfigError, AppearanceModel, AppearanceModelConfig,
                                           PerGaussianAppearance, appearance_preset, blend_reference,
                                           blend_with_previous, build_appearance_model, curvature_weights,
-                                          curvature_weights_reference)
+                                          check_same_architecture, curvature_weights_reference)
 from dgh_avatar.models.volumes import head_grid
 from dgh_avatar.render.rasterize import rasterize
 from dgh_avatar.sh import eval_sh
@@ -115,6 +115,33 @@ def test_full_equals_blended_no_blend_with_the_same_weights():
     assert not torch.allclose(a.sh, b.sh)
     nt, _ = toy_model("no_tangent_blend", pts)
     assert nt.mlp.in_dim == full.mlp.in_dim - 3 * (1 + 2 * full.cfg.pe_tangent)
+
+
+def test_blend_scale_scales_the_paper_weights_and_old_configs_keep_the_paper():
+    full, pts = toy_model("full")
+    half, _ = toy_model("full", pts, blend_scale=0.5)
+    half.load_state_dict(full.state_dict())
+    o = torch.tensor([0.3, 1.7, 0.8])
+    a, b = full(pts, o), half(pts, o)
+    _, tan, _ = segment_frames(pts)
+    assert torch.allclose(a.blend_weights, curvature_weights_reference(tan), atol=1e-6)
+    assert torch.allclose(b.blend_weights, 0.5 * a.blend_weights, atol=1e-7)
+    nob, _ = toy_model("no_blend", pts)
+    nob.load_state_dict(full.state_dict())
+    raw = nob(pts, o)
+    S, M = pts.shape[0], pts.shape[1] - 1
+    want = blend_reference(raw.sh.reshape(S, M, NUM_SH, 3), 0.5 * a.blend_weights).reshape(-1, NUM_SH, 3)
+    assert torch.allclose(b.sh, want, atol=1e-6)
+    old = full.cfg.to_dict()
+    del old["blend_scale"]  # a checkpoint config from before the field: the paper's weights
+    assert AppearanceModelConfig.from_dict(old).blend_scale == 1.0
+    check_same_architecture(old, full.cfg)
+    with pytest.raises(AppearanceConfigError, match="different appearance configuration"):
+        check_same_architecture(old, half.cfg)
+    with pytest.raises(AppearanceConfigError, match="blend_scale"):
+        appearance_preset("toy", "no_blend", blend_scale=0.5)
+    with pytest.raises(AppearanceConfigError, match="blend_scale"):
+        appearance_preset("toy", "full", blend_scale=1.5)
 
 
 def test_gradient_flows_through_rasterizer_to_mlp_and_encoder():

@@ -36,6 +36,9 @@ Convention:
     eps)`` per strand, then ``SH_i <- (1 - w_i) SH_i + w_i SH_{i-1}`` and the same for the
     *activated* opacity, both from the unblended values of the neighbours. The weights depend only
     on the geometry; gradients of the loss reach D through both blended terms.
+    ``blend_scale`` (not in the paper; 1 = the paper) multiplies every ``w_i``: the paper's weight
+    reaches 1 at each strand's sharpest joint, where the segment then shows its predecessor's values
+    instead of a mix; 0.5 caps the mix at an even average.
 
     Methods (:data:`METHODS`):
     ``full`` (the paper), ``no_blend`` (no curvature blending), ``no_tangent_blend`` (no E(t) input
@@ -117,6 +120,9 @@ class AppearanceModelConfig:
     min_length_factor: float = 0.25
     max_length_factor: float = 2.0
     init_opacity: float = 0.9  # also the fixed opacity of gs3d
+    # scales the paper's blending weights (``full`` only): 1 is the paper; 0.5 caps the mix at an even
+    # average of a segment and its predecessor, where the paper's w -> 1 copies the predecessor
+    blend_scale: float = 1.0
     # training
     lr: float = 3e-3
     lr_per_gaussian: float = 5e-3
@@ -134,7 +140,7 @@ class AppearanceModelConfig:
     ARCH_FIELDS = ("method", "volume_resolution", "volume_padding", "truncation_voxels", "unet_base", "unet_levels",
                    "unet_output_level", "feature_channels", "pe_pos", "pe_tangent", "pe_view", "pe_root", "mlp_hidden",
                    "mlp_skips", "leaky_slope", "radius", "length_rule", "min_length_factor", "max_length_factor",
-                   "init_opacity")
+                   "init_opacity", "blend_scale")
 
     def __post_init__(self) -> None:
         self.mlp_hidden = tuple(int(v) for v in self.mlp_hidden)
@@ -176,6 +182,10 @@ class AppearanceModelConfig:
             raise AppearanceConfigError("need 0 < min_length_factor < 1 < max_length_factor")
         if self.pe_root < 0:
             raise AppearanceConfigError("pe_root must be >= 0 (0: no canonical root input)")
+        if not 0 < self.blend_scale <= 1:
+            raise AppearanceConfigError(f"blend_scale must be in (0, 1] (1: the paper's weights), got {self.blend_scale}")
+        if self.blend_scale != 1 and not self.use_blend:
+            raise AppearanceConfigError(f"blend_scale applies to the 'full' method only, not {self.method!r}")
         if not 0 < self.init_opacity < 1 or self.radius <= 0:
             raise AppearanceConfigError("init_opacity must be in (0, 1) and radius > 0")
         segment_scale(torch.ones(1), self.length_rule)  # raises for an unknown rule
@@ -454,7 +464,7 @@ class AppearanceModel(nn.Module):
         opacity = torch.sigmoid(out[:, 3 * NUM_SH + 1])
         weights = None
         if cfg.use_blend:
-            weights = curvature_weights(tan)
+            weights = curvature_weights(tan) * cfg.blend_scale
             sh = blend_with_previous(sh.reshape(S, M, NUM_SH, 3), weights).reshape(S * M, NUM_SH, 3)
             opacity = blend_with_previous(opacity.reshape(S, M), weights).reshape(S * M)
         sx = (segment_scale(length.reshape(S * M), cfg.length_rule) * factor).clamp_min(1e-7)

@@ -420,7 +420,8 @@ def cmd_train_appearance(a) -> int:
     set_threads(a.threads)
     try:
         cfg = appearance_preset(a.preset, a.method, steps=a.steps, lr=a.lr, save_every=a.save_every,
-                                sample_every=a.sample_every, pe_root=a.pe_root, lr_final_ratio=a.lr_final_ratio,
+                                sample_every=a.sample_every, pe_root=a.pe_root, blend_scale=a.blend_scale,
+                                lr_final_ratio=a.lr_final_ratio,
                                 lr_decay_start=a.lr_decay_start, lr_per_gaussian=a.lr_per_gaussian)
         if a.no_lpips:
             cfg = cfg.replace(lambda_lpips=0.0)
@@ -464,6 +465,9 @@ def add_train_parser(sub) -> None:
     p.add_argument("--lr-decay-start", type=int, default=None, metavar="STEP",
                    help="step where the decay starts, at the full rate (default 0; a continued run with more --steps "
                         "and STEP = its old end runs a second cycle of the schedule over its new steps)")
+    p.add_argument("--blend-scale", type=float, default=None, metavar="S",
+                   help="full method: multiply the paper's curvature-blending weights by S in (0, 1] (default 1, the "
+                        "paper; 0.5 caps the mix at an even average with the previous segment)")
     p.add_argument("--pe-root", type=int, default=None, metavar="L",
                    help="frequencies of D's canonical strand-root input (0: none, as in the paper; default: the preset's)")
     p.add_argument("--save-every", type=int, default=None)
