@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..host import host_info, record_host
+from ..host import record_host
 from ..io_utils import atomic_write, make_shareable
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
@@ -439,7 +439,6 @@ def cmd_train_appearance(a) -> int:
     if a.json:
         info = res.to_dict()
         info["config"] = cfg.to_dict()
-        info["host"] = host_info()
         with atomic_write(a.json) as tmp:
             tmp.write_text(json.dumps(info, indent=2, default=str))
     return 0

@@ -34,7 +34,6 @@ def eval_subparsers() -> argparse._SubParsersAction:
     return _EVAL_SUB
 
 
-from ..host import host_info  # noqa: E402
 from ..io_utils import write_json as _write_json  # noqa: E402
 
 
@@ -112,7 +111,6 @@ def cmd_train(a) -> int:
         info = res.to_dict()
         info["config"] = cfg.to_dict()
         info["data"] = data.summary()
-        info["host"] = host_info()
         print(f"{kind}: step {res.steps} ({res.steps - res.start_step} this run, {res.seconds_per_step:.3f} s/step), "
               f"loss {res.last.get('loss', float('nan')):.4g}; checkpoint {res.checkpoint}")
         _write_json(a.json, info)
