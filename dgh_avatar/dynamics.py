@@ -148,6 +148,14 @@ class HairDynamics:
         if not (np.isfinite(pose.rotation).all() and np.isfinite(pose.translation).all()):
             raise DynamicsError("pose has NaN or inf")
 
+    def _head_motion(self, frames: int) -> torch.Tensor | None:
+        """:func:`head_motion` over the last ``frames`` frames ending at this one ([1, 6K]), or None for 0.
+        ``self._poses`` ends with this frame's pose (:meth:`step` appends it first)."""
+        if not frames:
+            return None
+        rv, tr = (np.stack(x) for x in zip(*self._poses))
+        return torch.from_numpy(head_motion(rv, tr, len(rv) - 1, frames))[None].to(self.device)
+
     @torch.no_grad()
     def _coarse(self, pose: HeadPose, tm: dict) -> np.ndarray:
         rigid = pose.apply(self.canonical).reshape(-1, 3).astype(np.float32)
@@ -162,10 +170,11 @@ class HairDynamics:
         t0 = time.perf_counter()
         pv = pose_vector(pose.rotvec, pose.translation)[None].to(self.device)
         piv = torch.from_numpy(pose.pivot)
+        motion = self._head_motion(self.coarse.cfg.motion_history)
         out = np.empty_like(rigid)
         for s in range(0, rigid.shape[0], self.chunk):
             p = torch.from_numpy(rigid[s:s + self.chunk])[None].to(self.device)
-            out[s:s + self.chunk] = (p + self.coarse.decode_points(feats, p, pv, pivot=piv))[0].cpu().numpy()
+            out[s:s + self.chunk] = (p + self.coarse.decode_points(feats, p, pv, pivot=piv, motion=motion))[0].cpu().numpy()
         tm["points"] += time.perf_counter() - t0
         return out
 
@@ -197,10 +206,7 @@ class HairDynamics:
             self._coarse_hist = (self._coarse_hist + [c])[-2:]
             anchor = c - p1
         t0 = time.perf_counter()
-        motion = None
-        if self.fine.cfg.motion_history:  # self._poses ends with this frame's pose (step appends it first)
-            rv, tr = (np.stack(x) for x in zip(*self._poses))
-            motion = torch.from_numpy(head_motion(rv, tr, len(rv) - 1, self.fine.cfg.motion_history))[None].to(self.device)
+        motion = self._head_motion(self.fine.cfg.motion_history)
         new_flow = np.empty_like(p1)
         for s in range(0, p1.shape[0], self.chunk):
             p = torch.from_numpy(p1[s:s + self.chunk])[None].to(self.device)
@@ -215,7 +221,7 @@ class HairDynamics:
         self._check_pose(pose)
         tm = {"volumes": 0.0, "encode": 0.0, "points": 0.0, "projection": 0.0}
         S, V = self.canonical.shape[:2]
-        keep = (self.fine.cfg.motion_history if self.fine is not None else 0) + 1
+        keep = max(self.fine.cfg.motion_history if self.fine is not None else 0, self.coarse.cfg.motion_history) + 1
         self._poses = (self._poses + [(pose.rotvec, np.asarray(pose.translation, np.float64))])[-keep:]
         if self.t == 0 or self.fine is None:
             pts = self._coarse(pose, tm)

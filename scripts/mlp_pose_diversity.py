@@ -20,12 +20,17 @@ instead of the posed one, which the model computes as E(H^-1 p), ``pe_head_frame
 both), 3000 ``--fpb 0`` steps, held-out (training): canonical at 1e-4 0.0214 (0.0231), both at 1e-4
 0.0217 (0.0233), canonical at ``--lr 1e-3 --lr-final 1e-4`` 0.0195 (0.0208). The identity gains 9%
 at 1e-4 and 11% at the higher rate; with the rate, 17% over the posed E(p) at 1e-4.
+Session 13, the head's motion over the last 16 frames as an extra input (``--motion 16``), ponytail
+(27 training sequences), ``--pe canonical --lr 1e-3 --lr-final 1e-4 --steps 3000``: held-out 0.0374
+(training 0.0156) without it, 0.0307 (0.0124) with it (-18%; rigid 0.0709). M alone overfits the
+27 sequences either way; the per-point linear fit on the same inputs reaches 0.0271 on all test frames.
 
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 2
     .venv/bin/python scripts/mlp_pose_diversity.py --linear
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0 --steps 3000 --hidden 512,512,256,128 --lr 1e-3 --lr-final 1e-4
     .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0 --steps 3000 --pe canonical --lr 1e-3 --lr-final 1e-4
+    .venv/bin/python scripts/mlp_pose_diversity.py --data runs/stage1_pony/data_ponytail --fpb 0 --steps 3000 --pe canonical --lr 1e-3 --lr-final 1e-4 --motion 16
 """
 import sys, time, argparse
 import numpy as np, torch
@@ -42,6 +47,7 @@ p.add_argument("--steps", type=int, default=2000); p.add_argument("--hidden", de
 p.add_argument("--lr", type=float, default=1e-4); p.add_argument("--lr-final", type=float, default=None, help="decay geometrically to this rate (default: constant)"); p.add_argument("--strands", type=int, default=300)
 p.add_argument("--pe-freqs", type=int, default=8, help="E(p) frequencies (cpu preset 8, paper 10)")
 p.add_argument("--linear", action="store_true", help="only fit the per-point linear reference (dgh_avatar.eval.pose_space) on the training split and print its L2 on the same points and frames")
+p.add_argument("--motion", type=int, default=0, help="also give M the head motion of the last K frames (dgh_avatar.models.fine.head_motion, scaled by its training RMS)")
 p.add_argument("--batch", type=int, default=8192); p.add_argument("--fpb", type=int, default=0, help="frames per batch (0: any)")
 a = p.parse_args()
 torch.manual_seed(0); torch.set_num_threads(1)
@@ -50,14 +56,19 @@ S = tr.canonical.shape[0]
 st = np.random.default_rng(0).choice(S, min(S, a.strands), replace=False)
 can = tr.canonical[st].reshape(-1, 3)
 lo = tr.canonical.reshape(-1, 3).min(0) - 0.3; hi = tr.canonical.reshape(-1, 3).max(0) + 0.3  # E(p) box
+from dgh_avatar.models.fine import head_motion
 def collect(d):
-    R, P, Y = [], [], []
+    R, P, Y, H = [], [], [], []
     for s in d.sequences:
         for t in range(len(s)):
             pose = s.pose(t); rig = pose.apply(can)
             R.append(s.rotvecs[t]); P.append(rig); Y.append(s.positions[t][st].reshape(-1, 3) - rig)
-    return np.array(R, np.float32), np.array(P, np.float32), np.array(Y, np.float32)
-Rtr, Ptr, Ytr = collect(tr); Rte, Pte, Yte = collect(te)
+            H.append(head_motion(s.rotvecs, s.translations, t, a.motion) if a.motion else np.zeros(0, np.float32))
+    return np.array(R, np.float32), np.array(P, np.float32), np.array(Y, np.float32), np.array(H, np.float32)
+Rtr, Ptr, Ytr, Htr = collect(tr); Rte, Pte, Yte, Hte = collect(te)
+hscale = float(np.sqrt((Htr ** 2).mean())) if a.motion else 1.0
+Htr, Hte = Htr / hscale, Hte / hscale
+HH = {id(Rtr): Htr, id(Rte): Hte}
 Mtr = Rotation.from_rotvec(Rtr).as_matrix().astype(np.float32); Mte = Rotation.from_rotvec(Rte).as_matrix().astype(np.float32)
 diag = tr.bbox_diagonal(); scale = float(np.sqrt((Ytr**2).sum(-1).mean()))
 print("frames", len(Rtr), "points/frame", can.shape[0], "rms disp", scale, "rigid L2", np.linalg.norm(Yte, axis=-1).mean()/diag, flush=True)
@@ -68,8 +79,8 @@ def feats(fi, pi, R, M, P):
     xs = {"world": [pw], "canonical": [canT[pi]], "both": [pw, canT[pi]]}[a.pe]
     pe = torch.cat([positional_encoding((x - cen) / half, a.pe_freqs) for x in xs], -1)
     h = rv if a.pose == "rotvec" else m.reshape(-1, 9)
-    return torch.cat([pe, h], -1), m
-D = (2 if a.pe == "both" else 1) * positional_encoding_dim(3, a.pe_freqs) + (3 if a.pose == "rotvec" else 9)
+    return torch.cat([pe, h, torch.tensor(HH[id(R)][fi])], -1), m
+D = (2 if a.pe == "both" else 1) * positional_encoding_dim(3, a.pe_freqs) + (3 if a.pose == "rotvec" else 9) + 6 * a.motion
 mlp = ImplicitMLP(D, tuple(int(v) for v in a.hidden.split(",")), 3, (2,), 0.2)
 opt = torch.optim.Adam(mlp.parameters(), a.lr)
 gamma = 1.0 if a.lr_final is None else (a.lr_final / a.lr) ** (1.0 / a.steps)

@@ -36,7 +36,7 @@
 #            P6_COARSE_STEPS_straight with the learning rate decaying to 0.1x over the new steps,
 #            and its fine models their phase-3 runs on those anchors (same chain recipe);
 #   phase 7 (session 7): the fine stage added little (full L2 0.0300 against coarse 0.0307) and a
-#            pose-space linear fit gained 12% / 22% (straight / ponytail; scripts/pose_space_history.py) from the head's recent motion,
+#            pose-space linear fit gained 12% / 22% (straight / ponytail; a diagnostic since folded into the `linear_motion` reference of `dgh eval deformation --linear-baseline`) from the head's recent motion,
 #            which D* never saw (H^t only). Both fine models of the P7_GROOMS start new runs in
 #            runs/stage1_p7 from their shipped weights (--init-from) with P7_MOTION frames of head
 #            motion as an extra input (--motion-history; zero-initialised, so they start as the

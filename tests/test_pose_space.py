@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from dgh_avatar.eval.deformation import Checkpoints, evaluate_deformation, markdown_report
-from dgh_avatar.eval.pose_space import PoseSpaceLinear, _quadratic, pose_features
+from dgh_avatar.eval.pose_space import PoseSpaceLinear, _quadratic, motion_features, pose_features
 from dgh_avatar.train.stage1 import split_data, synthetic_data
 
 
@@ -49,3 +49,33 @@ def test_fits_simulated_hair_better_than_rigid_and_reports_as_a_reference(data):
         fit.run(other.sequences[0])
     with pytest.raises(ValueError, match="ridge"):
         PoseSpaceLinear.fit(train, ridge=-1)
+
+
+def test_with_head_motion_recovers_a_displacement_that_depends_on_how_the_head_moved(data):
+    data = synthetic_data(num_sequences=5, frames=20, num_strands=40, num_vertices=8, seed=3)
+    K = 3
+    z = np.concatenate([pose_features(s.rotvecs, s.translations) for s in data.sequences])
+    m = np.concatenate([motion_features(s.rotvecs, s.translations, K) for s in data.sequences])
+    zs = lambda x, a: (x - a.mean(0)) / np.where(a.std(0) > 1e-9, a.std(0), 1.0)  # noqa: E731
+    rng = np.random.default_rng(1)
+    W = rng.normal(0, 0.002, (55, data.canonical.size))
+    Wm = rng.normal(0, 0.002, (6 * K, data.canonical.size))
+    for s in data.sequences:  # a known model: quadratic in the pose plus linear in the last K frames of motion
+        phi = _quadratic(zs(pose_features(s.rotvecs, s.translations), z))
+        mo = zs(motion_features(s.rotvecs, s.translations, K), m)
+        rigid = np.stack([s.pose(t).apply(data.canonical) for t in range(len(s))])
+        s.positions = (rigid + (phi @ W + mo @ Wm).reshape(rigid.shape)).astype(np.float32)
+    s = data.sequences[2]
+    fit = PoseSpaceLinear.fit(data, ridge=0.0, motion_history=K)
+    np.testing.assert_allclose(fit.run(s), s.positions, atol=5e-5)
+    static = PoseSpaceLinear.fit(data, ridge=0.0)  # the pose alone cannot tell how the head got there
+    assert np.abs(static.run(s) - s.positions).max() > 20 * np.abs(fit.run(s) - s.positions).max()
+    assert motion_features(s.rotvecs, s.translations, 0).shape == (len(s), 0)
+    with pytest.raises(ValueError, match="motion_history"):
+        PoseSpaceLinear.fit(data, motion_history=-1)
+    train, test = split_data(data, 2)
+    report = evaluate_deformation({"g": (test, Checkpoints(), train)}, methods=("rigid", "linear", "linear_motion"),
+                                  progress=False, linear_motion_history=K)
+    r = report["grooms"]["g"]["methods"]
+    assert r["linear_motion"]["motion_history"] == K and r["linear_motion"]["l2"] < 0.5 * r["linear"]["l2"]
+    assert "last 3 frames" in markdown_report(report)

@@ -613,3 +613,93 @@ def test_cli_trains_and_evaluates_a_coarse_model_with_the_head_frame_input(tmp_p
                  "--chamfer-every", "20"]) == 0
     rep = json.loads((tmp_path / "e.json").read_text())
     assert np.isfinite(rep["methods"]["coarse"]["l2"])
+
+
+def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_what_inference_sees(tmp_path, trained):
+    from dgh_avatar.train.stage1 import RolloutChains, VolumeMaker, coarse_motion, coarse_predict
+
+    train = trained["train"]
+    s = train.sequences[0]
+    src = trained["coarse"].checkpoint
+    cfg = preset("toy", "coarse", steps=0, motion_history=3, **FAST)
+    r0 = train_stage1("coarse", train, cfg, tmp_path / "m0.pt", progress=False, init_from=src)
+    run = lambda c, f=None: HairDynamics.from_checkpoints(c, f, body=train.body, projection="none").run(s.motion())  # noqa: E731
+    np.testing.assert_allclose(run(r0.checkpoint), run(src), atol=1e-6)  # the new inputs start at zero weight
+    r = train_stage1("coarse", train, cfg.replace(steps=20), tmp_path / "m.pt", progress=False, init_from=src)
+    ck = load_checkpoint(r.checkpoint)
+    assert ck["config"]["motion_history"] == 3 and float(ck["model"]["motion_scale"]) > 0
+    assert ck["model"]["mlp.layers.0.weight"][:, -18:].abs().max() > 0  # the motion columns were trained
+    coarse = build_model(ck)
+    # streaming inference (coarse only) gives what training's coarse_predict gives with the sequence's head motion
+    vm = VolumeMaker(coarse.grid, train.body, coarse.cfg.volume.truncation_voxels)
+    streamed = run(r.checkpoint)
+    for t in (0, 1, 4, 9):
+        pose = s.pose(t)
+        p = coarse_predict(coarse, vm, train.rigid(0, t).reshape(-1, 3), vm.body_sdf(pose), pose, motion=coarse_motion(coarse, s, t))
+        np.testing.assert_allclose(streamed[t].reshape(-1, 3), p, atol=1e-5)
+    # the motion matters: the same pose after another head motion gives another shape
+    assert np.abs(coarse_predict(coarse, vm, train.rigid(0, 9).reshape(-1, 3), vm.body_sdf(s.pose(9)), s.pose(9),
+                                 motion=np.zeros(18, np.float32)) - streamed[9].reshape(-1, 3)).max() > 1e-6
+    with pytest.raises(ValueError, match="head motion of the last 3 frames"):
+        coarse_predict(coarse, vm, train.rigid(0, 1).reshape(-1, 3), vm.body_sdf(s.pose(1)), s.pose(1))
+    # a fine model anchored on it: its training chains see the coarse model's motion input as streaming does
+    fr = train_stage1("fine", train, preset("toy", "fine", steps=0, **FAST), tmp_path / "f.pt", progress=False,
+                      init_from=trained["fine"].checkpoint, coarse_checkpoint=r.checkpoint)
+    fine = build_model(load_checkpoint(fr.checkpoint))
+    chains = RolloutChains(1, length=8, gt_start=0.0)
+    c = chains.take(0, train, vm, coarse, np.random.default_rng(0))
+    seq = train.sequences[c["seq"]]
+    dyn = HairDynamics.from_checkpoints(r.checkpoint, fr.checkpoint, body=train.body, projection="none")
+    dyn.reset()
+    ref = [dyn.step(seq.pose(t)).reshape(-1, 3) for t in range(6)]
+    np.testing.assert_allclose(c["p1"], ref[0], atol=1e-5)
+    for t in range(1, 6):
+        chains.advance(0, fine, coarse, vm, train)
+        np.testing.assert_allclose(chains.chains[0]["p1"], ref[t], atol=1e-4)
+    # the decoder stage gives M the pooled frames' head motion
+    dec = preset("toy", "coarse", steps=6, motion_history=3, feature_pool=8, frames_per_step=4, points_per_step=512,
+                 log_every=2, save_every=1000)
+    rd = train_stage1("coarse", train, dec, tmp_path / "dec.pt", progress=False, init_from=r.checkpoint)
+    dk = load_checkpoint(rd.checkpoint)["model"]
+    assert not torch.equal(dk["mlp.layers.0.weight"][:, -18:], ck["model"]["mlp.layers.0.weight"][:, -18:])
+    # E(H^-1 p) would land before the motion columns: refused, not silently misplaced
+    with pytest.raises(CheckpointError, match="head-frame input"):
+        train_stage1("coarse", train, cfg.replace(pe_head_frame=True), tmp_path / "hm.pt", progress=False,
+                     init_from=r.checkpoint)
+
+
+def test_cli_trains_a_coarse_model_with_head_motion(tmp_path):
+    from dgh_avatar.train.cli import main
+
+    out = tmp_path / "hm.pt"
+    assert main(["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "2", "--points", "256",
+                 "--motion-history", "4", "--out", str(out), "--json", str(tmp_path / "hm.json"), "--quiet", "--seed", "1"]) == 0
+    assert json.loads((tmp_path / "hm.json").read_text())["config"]["motion_history"] == 4
+    assert main(["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "2", "--points", "256",
+                 "--motion-history", "-1", "--out", str(tmp_path / "bad.pt"), "--quiet"]) == 2
+
+
+def test_removing_a_fine_models_attention_keeps_everything_else_and_it_can_continue(tmp_path, trained):
+    from dgh_avatar.train.checkpoint import without_attention
+
+    train = trained["train"]
+    s = train.sequences[0]
+    src = trained["fine"].checkpoint
+    dst = without_attention(src, tmp_path / "noatt.pt")
+    ck = load_checkpoint(dst)
+    assert ck["config"]["use_attention"] is False and not any(k.startswith("attention.") for k in ck["model"])
+    assert ck["step"] == load_checkpoint(src)["step"] and ck["meta"]["attention_removed_from"]["path"] == str(src)
+    # the same function as the source with the attention's residual output at zero
+    parent = load_checkpoint(src)
+    zeroed = {k: (torch.zeros_like(v) if k.startswith("attention.out.") else v) for k, v in parent["model"].items()}
+    torch.save({**parent, "model": zeroed}, tmp_path / "zeroed.pt")
+    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, body=train.body,  # noqa: E731
+                                                  projection="none").run(s.motion())
+    np.testing.assert_allclose(run(dst), run(tmp_path / "zeroed.pt"), atol=1e-6)
+    assert np.abs(run(dst) - run(src)).max() > 0  # the attention did contribute
+    # it continues as a no-attention run (resumed: the step goes on)
+    cfg = preset("toy", "fine", steps=ck["step"] + 5, use_attention=False, **FAST)
+    r = train_stage1("fine", train, cfg, dst, progress=False, coarse_checkpoint=trained["coarse"].checkpoint)
+    assert load_checkpoint(r.checkpoint)["step"] == ck["step"] + 5
+    with pytest.raises(CheckpointError, match="no attention"):
+        without_attention(dst, tmp_path / "again.pt")

@@ -10,7 +10,9 @@ Convention:
     that its effect is reported separately: what the SDK's shipped hair layer runs by default),
     ``coarse_projected`` (the coarse model with the same projection), ``linear`` (a reference that
     is not DGH: per-point ridge regression on quadratic pose features, fitted to the training split,
-    :mod:`dgh_avatar.eval.pose_space`; evaluated only when training data are given). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
+    :mod:`dgh_avatar.eval.pose_space`; evaluated only when training data are given) and
+    ``linear_motion`` (the same fit with the head's motion over the last ``linear_motion_history``
+    frames as more inputs: a causal, non-DGH reference for the dynamics). Metric conventions: :mod:`dgh_avatar.metrics` (L2,
     Chamfer and flow in units of the groom's bounding-box diagonal; Chamfer not squared;
     penetration = share of points with body SDF < 0 under the exact body SDF of the data).
 
@@ -32,12 +34,14 @@ import numpy as np
 from ..metrics import UNITS, chamfer_distance, flow_error_per_step, l2_per_frame
 from ..models.volumes import body_sdf
 
-METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected", "linear")
+METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected", "linear",
+           "linear_motion")
 LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours w/o motion (coarse only)", "full": "Ours full",
           "no_attention": "Ours w/o atten.", "no_sdf": "Ours w/o SDF", "xpbd": "XPBD (ground truth)",
           "full_projected": "Ours full + projection (the SDK default)",
           "coarse_projected": "Ours coarse + projection",
-          "linear": "Pose-space linear fit (reference, not DGH)"}
+          "linear": "Pose-space linear fit (reference, not DGH)",
+          "linear_motion": "Pose-space linear fit + head motion (reference, not DGH)"}
 
 
 @dataclass
@@ -75,10 +79,11 @@ def _sequence_metrics(pred: np.ndarray, seq, data, diag: float, chamfer_every: i
 
 def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = METHODS, chamfer_every: int = 5,
                    max_sequences: int | None = None, max_frames: int | None = None, progress: bool = True,
-                   train=None) -> dict:
+                   train=None, linear_motion_history: int = 16) -> dict:
     """Evaluate one groom's models on held-out sequences (:class:`~dgh_avatar.train.stage1.Stage1Data`);
     ``max_frames`` keeps the first frames of each sequence (every method starts from frame 0);
-    ``train``: the training sequences, for the ``linear`` reference (skipped without them)."""
+    ``train``: the training sequences, for the ``linear`` / ``linear_motion`` references (skipped without
+    them); ``linear_motion_history``: the frames of head motion ``linear_motion`` sees."""
     import dataclasses
 
     from ..dynamics import HairDynamics
@@ -103,7 +108,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
     for m in methods:
         t0 = time.perf_counter()
         dyn = None
-        if m == "linear":
+        if m in ("linear", "linear_motion"):
             if train is None:
                 skipped[m] = "no training data given"
                 if bar is not None:
@@ -114,7 +119,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
                                  f"from groom {test.groom_hash}")
             from .pose_space import PoseSpaceLinear
 
-            linear = PoseSpaceLinear.fit(train)
+            linear = PoseSpaceLinear.fit(train, motion_history=linear_motion_history if m == "linear_motion" else 0)
             t0 = time.perf_counter()  # s / frame counts the prediction, not the fit
         if m in specs:
             if specs[m] is None:
@@ -134,7 +139,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
                 pred = np.stack([s.pose(t).apply(test.canonical) for t in range(len(s))]).astype(np.float32)
             elif m == "xpbd":
                 pred = s.positions
-            elif m == "linear":
+            elif m in ("linear", "linear_motion"):
                 pred = linear.run(s)
             else:
                 pred = dyn.run(s.motion())
@@ -146,6 +151,8 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
         out[m] = {k: float(np.mean([p[k].mean() for p in per if p[k].size])) if any(p[k].size for p in per) else 0.0
                   for k in ("l2", "chamfer", "flow", "penetration")}
         out[m]["seconds_per_frame"] = seconds / max(frames, 1) if m not in ("xpbd",) else None
+        if m == "linear_motion":
+            out[m]["motion_history"] = int(linear_motion_history)
         T = min(len(s) for s in seqs)
         curves[m] = {"flow": np.mean([p["flow"][:T - 1] for p in per], 0).tolist(),
                      "l2": np.mean([p["l2"][:T] for p in per], 0).tolist()}
@@ -210,14 +217,17 @@ def markdown_report(report: dict, command: str | None = None) -> str:
             lines.append(f"| {LABELS[m]} | {_f(a[m]['l2'])} | {_f(a[m]['chamfer'])} | {_f(a[m]['flow'], 5)} | "
                          f"{a[m]['penetration']:.2%} |")
     lines += ["", "Paper (Table 3, L2): w/o SDF 0.1269, w/o motion 0.0964, w/o atten. 0.0909, full 0.0832.", ""]
-    if "linear" in a:
+    if "linear" in a or "linear_motion" in a:
+        K = next((r["methods"]["linear_motion"].get("motion_history") for r in g.values() if "linear_motion" in r["methods"]), None)
         lines += ["## Reference: a pose-space linear fit (not DGH)", "",
                   "Per hair point, ridge regression of its displacement from the rigid groom on quadratic features of "
                   "the current head pose (gravity in the head frame, axis-angle, translation), fitted in closed form "
-                  "to the training split (`dgh_avatar/eval/pose_space.py`). It is quasi-static like the coarse "
-                  "model but has one weight matrix per point, so it serves the training groom only.", "",
+                  "to the training split (`dgh_avatar/eval/pose_space.py`). It is quasi-static like the paper's coarse "
+                  "model but has one weight matrix per point, so it serves the training groom only."
+                  + (f" The second fit also sees the head's angular and linear velocity over the last {K} frames "
+                     "(linear terms): a causal filter of the head motion." if K is not None else ""), "",
                   "| Setting | L2 Error | Chamfer | Flow error | Penetration |", "|---|---|---|---|---|"]
-        for m in [m for m in ("linear", "coarse", "full") if m in a]:
+        for m in [m for m in ("linear", "linear_motion", "coarse", "full") if m in a]:
             lines.append(f"| {LABELS[m]} | {_f(a[m]['l2'])} | {_f(a[m]['chamfer'])} | {_f(a[m]['flow'], 5)} | "
                          f"{a[m]['penetration']:.2%} |")
         lines.append("")

@@ -167,8 +167,16 @@ class CoarseConfig(_Stage1Base):
     # steps, straight: -4%; README).
     # It stays an implicit function of position, so any groom and strand count still work.
     pe_head_frame: bool = False
+    # head-motion input (a deviation from the paper, opt-in): M also gets the head's angular and linear
+    # velocity over the last ``motion_history`` frames (:func:`dgh_avatar.models.fine.head_motion`, as
+    # the fine stage's option of the same name), so the coarse stage is no longer quasi-static.
+    # Why: hair displacement is largely a causal filter of how the head moved; a per-point linear fit
+    # on the current pose plus 16 frames of head motion reaches 0.38x rigid L2 on the ponytail where
+    # the pose alone reaches 0.62x (dgh_avatar/eval/pose_space.py, README). Unlike the recurrent fine
+    # stage it sees no state of its own, so there is nothing to drift.
+    motion_history: int = 0
 
-    _extra_arch: ClassVar[tuple[str, ...]] = ("pe_head_frame",)
+    _extra_arch: ClassVar[tuple[str, ...]] = ("pe_head_frame", "motion_history")
 
     def validate(self) -> None:
         super().validate()
@@ -176,6 +184,8 @@ class CoarseConfig(_Stage1Base):
             raise ConfigError("loss weights must be >= 0")
         if self.feature_pool < 0:
             raise ConfigError("feature_pool must be >= 0")
+        if self.motion_history < 0:
+            raise ConfigError(f"motion_history must be >= 0, got {self.motion_history}")
 
 
 @dataclass

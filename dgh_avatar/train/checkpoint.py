@@ -134,3 +134,24 @@ def export_for_inference(src: str | os.PathLike, dst: str | os.PathLike, keep_ca
     return save_checkpoint(dst, kind=ck["kind"], config=ck["config"], model=model, optimizer=None, step=ck["step"],
                            rng=None, meta=meta, metrics=ck.get("metrics") or {})
 
+
+
+def without_attention(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """A fine checkpoint with its latent cross-attention removed: the "w/o atten." architecture
+    (``use_attention=False``) holding every other weight of ``src``.
+
+    The attention is a residual on the t-1 encoding (:class:`~dgh_avatar.models.fine.LatentCrossAttention`
+    returns ``context + out(...)``), so the result computes exactly what ``src`` computes with the
+    attention's output set to zero. Continuing it (a resumed run with ``--no-attention``) gives an
+    ablation that shares the full model's training up to ``src`` and then trains the same steps
+    without attention. The optimiser state is dropped (its moments belong to the old parameter
+    list); step, scales, meta and RNG state are kept."""
+    ck = load_checkpoint(src, "fine")
+    if not ck["config"].get("use_attention", True):
+        raise CheckpointError(f"{src}: this fine model has no attention to remove")
+    config = {**ck["config"], "use_attention": False}
+    config_from_dict(config)  # still a valid config
+    model = {k: v for k, v in ck["model"].items() if not k.startswith("attention.")}
+    meta = {**ck["meta"], "attention_removed_from": {"path": str(src), "step": int(ck["step"])}}
+    return save_checkpoint(dst, kind="fine", config=config, model=model, optimizer=None, step=ck["step"],
+                           rng=ck.get("rng"), meta=meta, metrics=ck.get("metrics") or {}, train_state=ck.get("train_state"))

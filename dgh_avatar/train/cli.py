@@ -81,6 +81,8 @@ def _config(kind: str, a):
         over["feature_pool"] = a.feature_pool
     if kind == "coarse" and a.pe_head_frame:
         over["pe_head_frame"] = True
+    if kind == "coarse" and a.motion_history is not None:
+        over["motion_history"] = a.motion_history
     if kind == "fine":
         if a.no_attention:
             over["use_attention"] = False
@@ -148,6 +150,9 @@ def cmd_eval_deformation(a) -> int:
     _set_threads(a.threads)
     from ..eval.deformation import Checkpoints, evaluate_deformation, write_reports
 
+    if a.linear_motion_history < 0:
+        print(f"dgh eval deformation: --linear-motion-history must be >= 0, got {a.linear_motion_history}", file=sys.stderr)
+        return 2
     runs = {}
     if a.spec:
         spec = json.loads(Path(a.spec).read_text())
@@ -164,7 +169,8 @@ def cmd_eval_deformation(a) -> int:
         runs[a.name or test.name] = (test, Checkpoints(a.coarse, a.fine, a.coarse_no_sdf, a.fine_no_attention, a.fine_no_sdf),
                                      _linear_train_data(a, a.data, []))
     report = evaluate_deformation(runs, chamfer_every=a.chamfer_every, max_sequences=a.max_sequences,
-                                  max_frames=a.max_frames, progress=not a.quiet)
+                                  max_frames=a.max_frames, progress=not a.quiet,
+                                  linear_motion_history=a.linear_motion_history)
     command = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("dgh") else None
     paths = write_reports(report, a.out, command=command or a.command_note, json_path=a.json)
     a_ = report["methods"]
@@ -234,6 +240,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--pe-head-frame", action="store_true",
                    help="M also gets E(H^-1 p), the point with the head at rest (its canonical position; default: the "
                         "paper's inputs; with --init-from a model without it starts from that model exactly)")
+    c.add_argument("--motion-history", type=int, default=None, metavar="K",
+                   help="M also gets the head's angular and linear velocity over the last K frames, so the coarse "
+                        "stage sees how the head moved (default 0: the paper's quasi-static inputs; with --init-from "
+                        "a model without them starts from that model exactly)")
     f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
     f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,
@@ -277,8 +287,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--max-sequences", type=int, default=None, help="evaluate only the first N test sequences")
     d.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames of each sequence")
     d.add_argument("--linear-baseline", action="store_true",
-                   help="also fit and evaluate the pose-space linear reference on the training split (and a spec "
-                        "groom's extra_data folders); it holds the training data in memory")
+                   help="also fit and evaluate the pose-space linear references on the training split (and a spec "
+                        "groom's extra_data folders): on the current pose, and on it plus the head's recent motion; "
+                        "it holds the training data in memory")
+    d.add_argument("--linear-motion-history", type=int, default=16, metavar="K",
+                   help="frames of head motion the second linear reference sees (default 16)")
     d.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
     _common(d)
     d.set_defaults(func=cmd_eval_deformation)

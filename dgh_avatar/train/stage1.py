@@ -352,7 +352,8 @@ def residual_scales(data: Stage1Data, coarse, vm: "VolumeMaker", seed: int = 0, 
     a, r = [], []
     for i, t in pick:
         s = data.sequences[i]
-        c = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(s.pose(t)), s.pose(t))
+        c = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(s.pose(t)), s.pose(t),
+                           motion=coarse_motion(coarse, s, t))
         a.append(np.mean(np.sum((c - s.positions[t - 1].reshape(-1, 3)) ** 2, -1)))
         r.append(np.mean(np.sum((s.positions[t].reshape(-1, 3) - c) ** 2, -1)))
     return {"anchor_scale": max(math.sqrt(float(np.mean(a))), 1e-5), "residual_scale": max(math.sqrt(float(np.mean(r))), 1e-5)}
@@ -377,7 +378,7 @@ def _subset(rng: np.random.Generator, total: int, n: int) -> np.ndarray:
 def coarse_batch(data: Stage1Data, vm: VolumeMaker, cfg: CoarseConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
     B = cfg.frames_per_step
     n = max(cfg.points_per_step // B, 1)
-    hair, body, pts, gt, pose = [], [], [], [], []
+    hair, body, pts, gt, pose, motion = [], [], [], [], [], []
     for i, t in _pick_frames(data, rng, B, 0):
         s = data.sequences[i]
         p = s.pose(t)
@@ -388,8 +389,13 @@ def coarse_batch(data: Stage1Data, vm: VolumeMaker, cfg: CoarseConfig, rng: np.r
         pts.append(rigid[idx])
         gt.append(s.positions[t].reshape(-1, 3)[idx])
         pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
+        if cfg.motion_history:
+            motion.append(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))
     f = lambda xs: torch.from_numpy(np.stack(xs)).float()  # noqa: E731
-    return {"hair": f(hair), "body": f(body), "points": f(pts), "gt": f(gt), "pose": torch.stack(pose)}
+    out = {"hair": f(hair), "body": f(body), "points": f(pts), "gt": f(gt), "pose": torch.stack(pose)}
+    if cfg.motion_history:
+        out["motion"] = f(motion)
+    return out
 
 
 @torch.no_grad()
@@ -404,7 +410,7 @@ def fine_step_all(model, coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: i
     if model.cfg.anchor == "rigid":
         anchor = data.rigid(i, t).reshape(-1, 3) - p1
     elif model.cfg.anchor == "coarse":
-        anchor = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), body, pose) - p1
+        anchor = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), body, pose, motion=coarse_motion(coarse, s, t)) - p1
     f = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32))[None]  # noqa: E731
     vflow, vpose = model.encode(f(vm.hair(p2)), f(vm.hair(p1)), f(body) if model.e_pose is not None else None)
     pv = pose_vector(s.rotvecs[t], s.translations[t])[None]
@@ -420,8 +426,16 @@ def _motion(cfg: FineConfig, s: Sequence, t: int) -> torch.Tensor | None:
     return torch.from_numpy(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))[None]
 
 
+def coarse_motion(coarse, s: Sequence, t: int) -> np.ndarray | None:
+    """The head motion a coarse model sees at frame ``t`` of ``s`` ([6K]), or None when its config
+    has no ``motion_history`` (or there is no coarse model)."""
+    K = getattr(getattr(coarse, "cfg", None), "motion_history", 0)
+    return head_motion(s.rotvecs, s.translations, t, K) if K else None
+
+
 def motion_scale(data: Stage1Data) -> float:
-    """RMS head rotation per frame (radians) of the training data: the unit of the fine model's motion input."""
+    """RMS head rotation per frame (radians) of the training data: the unit of the motion inputs
+    (the fine model's and the coarse model's ``motion_history``)."""
     w = [np.linalg.norm(frame_rotations(s.rotvecs), axis=-1) for s in data.sequences if len(s) > 1]
     return max(float(np.sqrt(np.mean(np.concatenate(w) ** 2))) if w else 0.0, 1e-4)
 
@@ -461,7 +475,8 @@ class RolloutChains:
             p1 = s.positions[t0].reshape(-1, 3).astype(np.float32)
             return {"seq": i, "t": t0 + 1, "p2": p2, "p1": p1, "prev": p1 - p2, "age": 0, "t1": False}
         pose = s.pose(0)
-        p1 = (coarse_predict(coarse, vm, data.rigid(i, 0).reshape(-1, 3), vm.body_sdf(pose), pose) if coarse is not None
+        p1 = (coarse_predict(coarse, vm, data.rigid(i, 0).reshape(-1, 3), vm.body_sdf(pose), pose,
+                             motion=coarse_motion(coarse, s, 0)) if coarse is not None
               else s.positions[0].reshape(-1, 3)).astype(np.float32)
         return {"seq": i, "t": 1, "p2": p1, "p1": p1, "prev": np.zeros_like(p1), "age": 0, "t1": True}
 
@@ -541,7 +556,8 @@ def _coarse_all(coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: int) -> np
     if coarse is None:
         raise ValueError("a fine model with history='coarse' is trained with a coarse model (coarse_checkpoint)")
     pose = data.sequences[i].pose(t)
-    return coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(pose), pose).astype(np.float32)
+    return coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(pose), pose,
+                          motion=coarse_motion(coarse, data.sequences[i], t)).astype(np.float32)
 
 
 def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator, coarse,
@@ -565,7 +581,7 @@ def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineC
         if coarse is None:
             raise ValueError("a fine model with the 'coarse' anchor is trained with a coarse model (coarse_checkpoint)")
         rigid = data.rigid(i, t).reshape(-1, 3)
-        c = coarse_predict(coarse, vm, rigid, out["body"][-1], s.pose(t), idx)
+        c = coarse_predict(coarse, vm, rigid, out["body"][-1], s.pose(t), idx, motion=coarse_motion(coarse, s, t))
         out["anchor"].append(c - p1n[idx])
 
 
@@ -622,7 +638,7 @@ def decoder_batch(data: Stage1Data, pool: FeaturePool, cfg: CoarseConfig, rng: n
     n = max(cfg.points_per_step // B, 1)
     take = rng.integers(0, len(pool), size=B)
     total = data.canonical.shape[0] * data.canonical.shape[1]
-    pts, gt, pose = [], [], []
+    pts, gt, pose, motion = [], [], [], []
     for j in take:
         i, t = pool.frames[int(j)]
         s = data.sequences[i]
@@ -630,23 +646,31 @@ def decoder_batch(data: Stage1Data, pool: FeaturePool, cfg: CoarseConfig, rng: n
         pts.append(data.rigid(i, t, idx))
         gt.append(s.positions[t].reshape(-1, 3)[idx])
         pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
+        if cfg.motion_history:
+            motion.append(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))
     idx = torch.from_numpy(take)
     f = lambda xs: torch.from_numpy(np.stack(xs)).float()  # noqa: E731
     points = f(pts)
     # only the corners the points need are read from the float16 cache (gather_features' docstring)
-    return {"sampled": gather_features(pool.features, idx, pool.feature_grid, points), "body_pool": pool.body,
-            "frames": idx, "points": points, "gt": f(gt), "pose": torch.stack(pose)}
+    out = {"sampled": gather_features(pool.features, idx, pool.feature_grid, points), "body_pool": pool.body,
+           "frames": idx, "points": points, "gt": f(gt), "pose": torch.stack(pose)}
+    if cfg.motion_history:
+        out["motion"] = f(motion)
+    return out
 
 
 @torch.no_grad()
 def coarse_predict(coarse, vm: VolumeMaker, rigid: np.ndarray, body_volume: np.ndarray, pose: HeadPose,
-                   idx: np.ndarray | None = None) -> np.ndarray:
-    """Coarse-model positions of the rigid points ``rigid [N, 3]`` (or of ``rigid[idx]``) -> [n, 3]."""
+                   idx: np.ndarray | None = None, motion: np.ndarray | None = None) -> np.ndarray:
+    """Coarse-model positions of the rigid points ``rigid [N, 3]`` (or of ``rigid[idx]``) -> [n, 3].
+    ``motion [6K]``: the head motion at this frame, for a model with ``motion_history``
+    (:func:`coarse_motion`)."""
     hv = torch.from_numpy(vm.hair(rigid))[None]
     feats = coarse.encode(hv, torch.from_numpy(np.asarray(body_volume, np.float32))[None])
     p = torch.from_numpy(np.ascontiguousarray(rigid if idx is None else rigid[idx], np.float32))[None]
     pv = pose_vector(pose.rotvec, pose.translation)[None]
-    return (p + coarse.decode_points(feats, p, pv))[0].numpy()
+    m = None if motion is None else torch.from_numpy(np.asarray(motion, np.float32))[None]
+    return (p + coarse.decode_points(feats, p, pv, motion=m))[0].numpy()
 
 
 def sdf_at(body_volume: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
@@ -655,7 +679,8 @@ def sdf_at(body_volume: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch
 
 
 def coarse_loss(model, batch: dict, cfg: CoarseConfig, grid: Grid) -> tuple[torch.Tensor, dict[str, float]]:
-    disp = model(batch.get("hair"), batch.get("body"), batch["points"], batch["pose"], sampled=batch.get("sampled"))
+    disp = model(batch.get("hair"), batch.get("body"), batch["points"], batch["pose"], sampled=batch.get("sampled"),
+                 motion=batch.get("motion"))
     p_hat = batch["points"] + disp
     point = (p_hat - batch["gt"]).square().sum(-1).mean()
     if "body_pool" in batch:  # decoder stage: the cached body volumes [N, R, R, R] of the batch's frames
@@ -867,7 +892,10 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
         if kind == "coarse":
             from ..models.coarse import CoarseModel
 
-            model = CoarseModel(cfg, grid, scales["displacement_scale"], tuple(data.sequences[0].pivot))
+            if cfg.motion_history:
+                scales["motion_scale"] = motion_scale(data)
+            model = CoarseModel(cfg, grid, scales["displacement_scale"], tuple(data.sequences[0].pivot),
+                                scales.get("motion_scale", 0.02))
         else:
             from ..models.fine import FineModel
 
@@ -1028,7 +1056,12 @@ def _init_weights(model, src: dict, path, kind: str, cfg, data: Stage1Data) -> N
     if kind == "fine":
         added = 6 * (cfg.motion_history - int(src["config"].get("motion_history", 0)))
     else:
-        added = (int(cfg.pe_head_frame) - int(bool(src["config"].get("pe_head_frame", False)))) * positional_encoding_dim(3, cfg.pe_freqs)
+        src_head, src_motion = bool(src["config"].get("pe_head_frame", False)), int(src["config"].get("motion_history", 0))
+        if cfg.pe_head_frame and not src_head and src_motion:
+            # E(H^-1 p) sits before the head motion in M's input: new columns would land in the middle
+            raise CheckpointError(f"{path}: cannot add the head-frame input to a model that already has head motion")
+        added = ((int(cfg.pe_head_frame) - int(src_head)) * positional_encoding_dim(3, cfg.pe_freqs)
+                 + 6 * (cfg.motion_history - src_motion))
     if added > 0:  # head-motion / head-frame inputs come last: copy the old columns, the new ones start at 0
         for k in [k for k in weights if k.startswith("mlp.layers.") and k.endswith(".weight")]:
             w, o = weights[k], own[k]
