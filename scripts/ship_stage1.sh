@@ -60,6 +60,24 @@
 #            phase-8 runs (copied to runs/stage1_p9; the same pool, constant 1e-4) to
 #            P9_COARSE_STEPS steps (the rate decaying to 0.1x from P9_DECAY_START), and both fine models continue their phase-8 runs on the new
 #            anchors for P9_FINE_STEPS more steps (1e-4 decaying to 0.1x over them);
+#   phase 10 (session 13): a per-point linear fit on the current pose plus the head's motion over
+#            the last 16 frames reached 0.31x rigid on the ponytail where the pose alone reaches 0.61x
+#            (the linear_motion reference of `dgh eval deformation --linear-baseline`), and M alone
+#            gained 18% from the same input (scripts/mlp_pose_diversity.py --motion 16). The runs of
+#            phases 1-9 are gone (only their exports were kept), so all four models of each of the
+#            P10_GROOMS start from the phase-9 exports (the shipped files at commit P10_FROM_COMMIT,
+#            extracted to runs/stage1_p10/from): coarse, a new decoder-stage run (--init-from; same
+#            pool settings as phase 8) with P10_MOTION frames of head motion as an extra input of M
+#            (--motion-history, zero-initialised) for P10_COARSE_STEPS steps at 1e-3 decaying to
+#            1e-4; coarse_nosdf, the same run without the SDF loss (its U-Nets kept the loss of joint
+#            training, so this ablates the loss in M's last stage); fine, the fine export resumed
+#            (its scales, a fresh optimiser) for P10_FINE_STEPS steps on the new anchors (same chain
+#            recipe, 1e-4 decaying to 0.1x); fine_noatt, the same fine export with its cross-attention
+#            removed (dgh_avatar.train.checkpoint.without_attention: the exact function of the full
+#            model with the attention's residual at zero), continued the same way with --no-attention
+#            (phase 9's fine_noatt runs are gone). Ponytail coarse held-out L2 (scripts/coarse_heldout.py
+#            --every 5): phase 9 0.0349, this recipe 0.0246, the same recipe without the motion input
+#            0.0346;
 # the last phase that trained a model gives its shipped checkpoint; then both grooms are evaluated
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
 # Resumable: rerun after a kill (FROM_PHASE=N skips phases 1..N-1 once they are done). Bigger budgets: raise the STEPS_* values.
@@ -105,6 +123,12 @@ P9_GROOMS=${P9_GROOMS:-straight ponytail}  # grooms whose shipped models come fr
 P9_COARSE_STEPS=${P9_COARSE_STEPS:-10000}  # decoder-stage steps in all (phase 8 ends at 2000)
 P9_DECAY_START=${P9_DECAY_START:-8000}     # constant 1e-4 up to here, then decaying to 1e-5 at P9_COARSE_STEPS
 P9_FINE_STEPS=${P9_FINE_STEPS:-300}        # new fine steps on the new anchors
+P10=${P10:-runs/stage1_p10}
+P10_GROOMS=${P10_GROOMS:-straight ponytail}  # grooms whose shipped models come from phase 10
+P10_FROM_COMMIT=${P10_FROM_COMMIT:-0f1f6f9}  # the commit whose dgh_avatar/checkpoints hold the phase-9 exports
+P10_MOTION=${P10_MOTION:-16}                 # frames of head motion M sees
+P10_COARSE_STEPS=${P10_COARSE_STEPS:-3000}   # decoder-stage steps of the new coarse runs
+P10_FINE_STEPS=${P10_FINE_STEPS:-300}        # fine steps on the new anchors
 CHAINS=(--rollout-probability 0.75 --rollout-length 40 --input-noise 3)  # the self-rollout recipe of phases 2-4
 finished() {  # json steps: the run's report says it reached the steps (a rerun would only overwrite it with a 0-step one)
   [ -f "$1" ] && "$PY" -c 'import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))["steps"] >= int(sys.argv[2]) else 1)' "$1" "$2"
@@ -289,8 +313,50 @@ done
 wait
 for g in $P9_GROOMS; do fine_continue "$P8" "$P9" "$g" "$P9_FINE_STEPS"; done
 fi  # FROM_PHASE
-"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" "$P8" "$P8_GROOMS" "$P9" "$P9_GROOMS" <<'PYEOF'
-import json, sys, time
+if [ "${FROM_PHASE:-1}" -le 10 ]; then
+echo "== phase 10: head motion as an input of the coarse model, from the phase-9 exports -> $P10"
+mkdir -p "$P10/from"
+for g in $P10_GROOMS; do for v in coarse fine; do
+  [ -s "$P10/from/${g}_$v.pt" ] || git show "$P10_FROM_COMMIT:dgh_avatar/checkpoints/stage1_${g}_$v.pt" > "$P10/from/${g}_$v.pt"
+done; done
+p10_coarse() {  # groom variant flags...: a decoder-stage run from the phase-9 coarse export, with the head-motion input
+  local g=$1 v=$2; shift 2
+  if finished "$P10/${g}_${v}.json" "$P10_COARSE_STEPS"; then echo "done: $P10/${g}_${v}.pt"; return; fi
+  data_of "$g"
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train coarse --out "$P10/${g}_${v}.pt" --init-from "$P10/from/${g}_coarse.pt" \
+    "${data[@]}" --feature-pool "$P8_POOL" --frames "$P8_FRAMES" --points 8192 --steps "$P10_COARSE_STEPS" --lr 1e-3 \
+    --lr-final-ratio 0.1 --lr-decay-start 0 --preset cpu --seed 0 --threads 1 --quiet --json "$P10/${g}_${v}.json" \
+    --motion-history "$P10_MOTION" "$@"
+}
+p10_fine() {  # groom variant flags...: the phase-9 fine export (fine_noatt: without its attention) resumed on the new anchors
+  local g=$1 v=$2 done_steps motion=(); shift 2
+  done_steps=$("$PY" -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=True)["step"])' "$P10/from/${g}_fine.pt")
+  if finished "$P10/${g}_${v}.json" $((done_steps + P10_FINE_STEPS)); then echo "done: $P10/${g}_${v}.pt"; return; fi
+  if [ ! -f "$P10/${g}_${v}.pt" ]; then
+    if [ "$v" = fine_noatt ]; then
+      "$PY" -c 'import sys; from dgh_avatar.train.checkpoint import without_attention as w; w(sys.argv[1], sys.argv[2])' \
+        "$P10/from/${g}_fine.pt" "$P10/${g}_${v}.pt"
+    else
+      cp "$P10/from/${g}_fine.pt" "$P10/${g}_${v}.pt"
+    fi
+  fi
+  case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac  # the phase-7 fine input
+  data_of "$g"
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train fine --out "$P10/${g}_${v}.pt" --steps $((done_steps + P10_FINE_STEPS)) \
+    --preset cpu --seed 0 --threads 1 --quiet --json "$P10/${g}_${v}.json" "${data[@]}" --coarse "$P10/${g}_coarse.pt" \
+    "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1 --lr-decay-start "$done_steps" "$@"
+}
+p10_groom() {  # groom: its four runs in turn
+  p10_coarse "$1" coarse && p10_coarse "$1" coarse_nosdf --no-sdf && p10_fine "$1" fine && p10_fine "$1" fine_noatt --no-attention
+}
+# one lane per groom (memory: the straight groom's data and decoder pool take ~10 GB, the ponytail's ~7 GB)
+pids=()
+for g in $P10_GROOMS; do p10_groom "$g" & pids+=($!); done
+for p in "${pids[@]}"; do wait "$p"; done  # a failed lane stops the script (set -e) before the export
+fi  # FROM_PHASE
+"$PY" - "$P3" "$P4" "$P4_GROOMS" "$P5" "$P5_GROOMS" "$P6" "$P6_GROOMS" "$P7" "$P7_GROOMS" "$P8" "$P8_GROOMS" "$P9" "$P9_GROOMS" \
+  "$P10" "$P10_GROOMS" <<'PYEOF'
+import json, os, sys, time
 from dgh_avatar.io_utils import write_json
 from dgh_avatar.train.checkpoint import export_for_inference
 p3, p4, p4_grooms, p5, p5_grooms = sys.argv[1], sys.argv[2], sys.argv[3].split(), sys.argv[4], sys.argv[5].split()
@@ -298,16 +364,27 @@ p6, p6_grooms = sys.argv[6], sys.argv[7].split()
 p7, p7_grooms = sys.argv[8], sys.argv[9].split()
 p8, p8_grooms = sys.argv[10], sys.argv[11].split()
 p9, p9_grooms = sys.argv[12], sys.argv[13].split()
+p10, p10_grooms = sys.argv[14], sys.argv[15].split()
 path = "dgh_avatar/checkpoints/stage1_record.json"
 rec = json.load(open(path))
 spec = {"grooms": {}}
 
 
+def report(key, path):  # a run's report into the record; a phase whose runs are gone keeps what was recorded then
+    if os.path.exists(path):
+        rec["grooms"][g][key] = json.load(open(path))
+    elif key not in rec["grooms"][g]:
+        raise SystemExit(f"{path}: missing, and the record has no {key!r}")
+
+
 def record_phase(g, n, folder, note):  # the four run reports of phase n and what the phase did
-    for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
-        rec["grooms"][g][f"{v}_phase{n}"] = json.load(open(f"{folder}/{g}_{v}.json"))
-    rec["grooms"][g][f"phase{n}"] = {"date": time.strftime("%Y-%m-%d"), "work": folder,
-                                     "note": f"{note} (scripts/ship_stage1.sh phase {n})"}
+    variants = ("coarse", "coarse_nosdf", "fine", "fine_noatt")
+    ran_here = all(os.path.exists(f"{folder}/{g}_{v}.json") for v in variants)
+    for v in variants:
+        report(f"{v}_phase{n}", f"{folder}/{g}_{v}.json")
+    if ran_here or f"phase{n}" not in rec["grooms"][g]:  # else: recorded when it ran
+        rec["grooms"][g][f"phase{n}"] = {"date": time.strftime("%Y-%m-%d"), "work": folder,
+                                         "note": f"{note} (scripts/ship_stage1.sh phase {n})"}
 
 
 for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony")):
@@ -320,34 +397,42 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
                                f"fine and fine_noatt continue their {fine_dir} runs on the new coarse model")
         final = fine_dir = p8
     if g in p9_grooms:
-        c = json.load(open(f"{p9}/{g}_coarse.json"))["config"]  # the schedule the runs had
+        c = (json.load(open(f"{p9}/{g}_coarse.json")) if os.path.exists(f"{p9}/{g}_coarse.json")
+             else rec["grooms"][g]["coarse_phase9"])["config"]  # the schedule the runs had
         record_phase(g, 9, p9, f"all four models continue their {p8} runs: coarse and coarse_nosdf in the decoder "
                                f"stage (same pool; {c['lr']:g} constant to step {c['lr_decay_start']}, then decaying to "
                                f"{c['lr_final_ratio']:g}x at step {c['steps']}), fine and fine_noatt on the new coarse model")
         final = fine_dir = p9
+    if g in p10_grooms:
+        record_phase(g, 10, p10, "the runs of phases 1-9 are gone: all four models start from the phase-9 exports. "
+                                 "coarse and coarse_nosdf: new decoder-stage runs (--init-from) with the head's motion "
+                                 "as an extra input of M (--motion-history); fine: the fine export resumed on the new "
+                                 "coarse model; fine_noatt: the fine export without its attention "
+                                 "(checkpoint.without_attention), resumed the same way with --no-attention")
+        final = fine_dir = p10
     export_for_inference(f"{final}/{g}_coarse.pt", f"dgh_avatar/checkpoints/stage1_{g}_coarse.pt", keep_canonical=True)
     export_for_inference(f"{fine_dir}/{g}_fine.pt", f"dgh_avatar/checkpoints/stage1_{g}_fine.pt", keep_canonical=False)
     if g in p7_grooms:
         for v in ("fine", "fine_noatt"):
-            rec["grooms"][g][f"{v}_phase7"] = json.load(open(f"{p7}/{g}_{v}.json"))
-        rec["grooms"][g]["phase7"] = {"date": time.strftime("%Y-%m-%d"), "work": p7,
+            report(f"{v}_phase7", f"{p7}/{g}_{v}.json")
+        rec["grooms"][g]["phase7"] = {"date": rec["grooms"][g].get("phase7", {}).get("date", time.strftime("%Y-%m-%d")), "work": p7,
                                       "note": f"fine and fine_noatt start new runs from their phase-{phase} weights "
                                               "with the head's motion as an extra D* input (--motion-history, "
                                               "zero-initialised) on the same coarse anchors (scripts/ship_stage1.sh phase 7)"}
     phases = [(3, p3)] + [(4, p4)] * (g in p4_grooms) + [(5, p5)] * (g in p5_grooms) + [(6, p6)] * (g in p6_grooms)
     for ph, folder in phases:
         for v in ("coarse", "coarse_nosdf", "fine", "fine_noatt"):
-            rec["grooms"][g][f"{v}_phase{ph}"] = json.load(open(f"{folder}/{g}_{v}.json"))
+            report(f"{v}_phase{ph}", f"{folder}/{g}_{v}.json")
     rec["grooms"][g]["phase3"] = {"date": rec["grooms"][g].get("phase3", {}).get("date", time.strftime("%Y-%m-%d")), "work": p3,
                                   "note": "coarse and coarse_nosdf continue their phase-1 runs; fine and fine_noatt continue "
                                           "their phase-2 runs on the new coarse model (scripts/ship_stage1.sh phase 3)"}
     if phase == 6:
-        rec["grooms"][g]["phase6"] = {"date": time.strftime("%Y-%m-%d"), "work": p6,
+        rec["grooms"][g]["phase6"] = {"date": rec["grooms"][g].get("phase6", {}).get("date", time.strftime("%Y-%m-%d")), "work": p6,
                                       "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
                                               "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
                                               "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 6)"}
     if g in p5_grooms:
-        rec["grooms"][g]["phase5"] = {"date": time.strftime("%Y-%m-%d"), "work": p5,
+        rec["grooms"][g]["phase5"] = {"date": rec["grooms"][g].get("phase5", {}).get("date", time.strftime("%Y-%m-%d")), "work": p5,
                                       "note": "all four models continue their phase-4 runs on the dataset plus "
                                               f"{work}/data_{g}_more (more training sequences of the same groom; "
                                               "coarse: the learning rate restarts at 1e-4 and decays to 0.1x; fine: on "
@@ -358,7 +443,8 @@ for g, work in (("straight", "runs/stage1_cpu"), ("ponytail", "runs/stage1_pony"
                                       "note": "coarse and coarse_nosdf continue their phase-3 runs with the learning rate "
                                               "decaying to 0.1x over the new steps; fine and fine_noatt continue their "
                                               "phase-3 runs on the new coarse model (scripts/ship_stage1.sh phase 4)"}
-    rec["grooms"][g]["shipped"] = ("coarse_phase9 and fine_phase9" if g in p9_grooms else
+    rec["grooms"][g]["shipped"] = ("coarse_phase10 and fine_phase10" if g in p10_grooms else
+                                   "coarse_phase9 and fine_phase9" if g in p9_grooms else
                                    "coarse_phase8 and fine_phase8" if g in p8_grooms else
                                    f"coarse_phase{phase} and fine_phase{7 if g in p7_grooms else phase}")
     spec["grooms"][g] = {"data": f"{work}/data_{g}", "split": "test", "coarse": f"{final}/{g}_coarse.pt",

@@ -36,7 +36,7 @@ from ..models.volumes import body_sdf
 
 METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected", "linear",
            "linear_motion")
-LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours w/o motion (coarse only)", "full": "Ours full",
+LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours coarse only (the paper's w/o motion: no fine stage)", "full": "Ours full",
           "no_attention": "Ours w/o atten.", "no_sdf": "Ours w/o SDF", "xpbd": "XPBD (ground truth)",
           "full_projected": "Ours full + projection (the SDK default)",
           "coarse_projected": "Ours coarse + projection",
