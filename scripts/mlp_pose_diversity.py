@@ -98,7 +98,7 @@ def evaluate(R, M, P, Y, nf=200):
     return np.mean(err) / diag
 if a.linear:  # the reference the networks are measured against, on exactly the points and frames evaluate() uses
     from dgh_avatar.eval.pose_space import PoseSpaceLinear
-    lin = PoseSpaceLinear.fit(tr)
+    lin = PoseSpaceLinear.fit(tr, motion_history=a.motion)
     def lin_disp(d):  # [frames, points, 3] in collect()'s order
         return np.concatenate([lin.run(s)[:, st].reshape(len(s), -1, 3) - np.stack([s.pose(t).apply(can) for t in range(len(s))]) for s in d.sequences])
     for name, d, Y in (("train", tr, Ytr), ("test", te, Yte)):

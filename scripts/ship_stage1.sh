@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # How the shipped Stage I checkpoints (dgh_avatar/checkpoints/stage1_*) and their evaluation
 # (results/deformation.{json,md}, results/deformation_flow.png) were made, on the 2-core CPU machine
-# over six working sessions:
+# over the project's working sessions:
 #   phase 1: a straight groom at the cpu preset's full data size, a ponytail on a smaller dataset
 #            (1000 strands, 30 sequences x 60 frames) and fewer steps (scripts/train_stage1_cpu.sh:
 #            coarse, coarse without SDF loss, fine and fine without attention, teacher-forced);
@@ -316,9 +316,21 @@ fi  # FROM_PHASE
 if [ "${FROM_PHASE:-1}" -le 10 ]; then
 echo "== phase 10: head motion as an input of the coarse model, from the phase-9 exports -> $P10"
 mkdir -p "$P10/from"
-for g in $P10_GROOMS; do for v in coarse fine; do
-  [ -s "$P10/from/${g}_$v.pt" ] || git show "$P10_FROM_COMMIT:dgh_avatar/checkpoints/stage1_${g}_$v.pt" > "$P10/from/${g}_$v.pt"
-done; done
+for g in $P10_GROOMS; do
+  data_of "$g"
+  for d in "${data[@]}"; do  # the datasets of phases 1 and 5 (FROM_PHASE skips their writers)
+    case "$d" in --*) ;; *) [ -f "$d/manifest.json" ] || { echo "phase 10 needs $d: run phases 1 and 5 (or their dataset commands) first" >&2; exit 2; };; esac
+  done
+  for v in coarse fine; do  # the phase-9 exports: made from this run's phase 9 when it is here, else taken from git
+    [ -s "$P10/from/${g}_$v.pt" ] && continue
+    if [ -f "$P9/${g}_$v.pt" ]; then
+      "$PY" -c 'import sys; from dgh_avatar.train.checkpoint import export_for_inference as e; e(sys.argv[1], sys.argv[2], keep_canonical=sys.argv[3] == "coarse")' \
+        "$P9/${g}_$v.pt" "$P10/from/${g}_$v.pt" "$v"
+    else
+      git show "$P10_FROM_COMMIT:dgh_avatar/checkpoints/stage1_${g}_$v.pt" > "$P10/from/${g}_$v.pt"
+    fi
+  done
+done
 p10_coarse() {  # groom variant flags...: a decoder-stage run from the phase-9 coarse export, with the head-motion input
   local g=$1 v=$2; shift 2
   if finished "$P10/${g}_${v}.json" "$P10_COARSE_STEPS"; then echo "done: $P10/${g}_${v}.pt"; return; fi
@@ -330,14 +342,15 @@ p10_coarse() {  # groom variant flags...: a decoder-stage run from the phase-9 c
 }
 p10_fine() {  # groom variant flags...: the phase-9 fine export (fine_noatt: without its attention) resumed on the new anchors
   local g=$1 v=$2 done_steps motion=(); shift 2
-  done_steps=$("$PY" -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=True)["step"])' "$P10/from/${g}_fine.pt")
+  # '|| return 1': called from an && chain, where set -e does not stop the function
+  done_steps=$("$PY" -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=True)["step"])' "$P10/from/${g}_fine.pt") || return 1
   if finished "$P10/${g}_${v}.json" $((done_steps + P10_FINE_STEPS)); then echo "done: $P10/${g}_${v}.pt"; return; fi
   if [ ! -f "$P10/${g}_${v}.pt" ]; then
     if [ "$v" = fine_noatt ]; then
       "$PY" -c 'import sys; from dgh_avatar.train.checkpoint import without_attention as w; w(sys.argv[1], sys.argv[2])' \
-        "$P10/from/${g}_fine.pt" "$P10/${g}_${v}.pt"
+        "$P10/from/${g}_fine.pt" "$P10/${g}_${v}.pt" || return 1
     else
-      cp "$P10/from/${g}_fine.pt" "$P10/${g}_${v}.pt"
+      cp "$P10/from/${g}_fine.pt" "$P10/${g}_${v}.pt" || return 1
     fi
   fi
   case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac  # the phase-7 fine input

@@ -36,7 +36,7 @@ from ..models.volumes import body_sdf
 
 METHODS = ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected", "coarse_projected", "linear",
            "linear_motion")
-LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours coarse only (the paper's w/o motion: no fine stage)", "full": "Ours full",
+LABELS = {"rigid": "Rigged hair (rigid)", "coarse": "Ours coarse only (no fine stage: the paper's w/o motion row)", "full": "Ours full",
           "no_attention": "Ours w/o atten.", "no_sdf": "Ours w/o SDF", "xpbd": "XPBD (ground truth)",
           "full_projected": "Ours full + projection (the SDK default)",
           "coarse_projected": "Ours coarse + projection",
@@ -169,7 +169,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
 
 def evaluate_deformation(runs: Mapping[str, tuple], **kw) -> dict:
     """Evaluate several grooms ``name -> (test data, checkpoints)`` or ``(test data, checkpoints, training
-    data)`` (the last for the ``linear`` reference); ``methods`` holds the average over grooms."""
+    data)`` (the last for the ``linear`` / ``linear_motion`` references); ``methods`` holds the average over grooms."""
     grooms = {name: evaluate_groom(r[0], r[1], train=r[2] if len(r) > 2 else None, **kw) for name, r in runs.items()}
     names = [m for m in METHODS if all(m in g["methods"] for g in grooms.values())]
     avg = {m: {k: float(np.mean([g["methods"][m][k] for g in grooms.values()])) for k in ("l2", "chamfer", "flow", "penetration")}

@@ -1,4 +1,5 @@
-"""Stage I coarse model (paper section 3.1, Alg. 1 lines 1-10): pose-driven, time-independent deformation.
+"""Stage I coarse model (paper section 3.1, Alg. 1 lines 1-10): pose-driven deformation, time-independent
+unless ``cfg.motion_history`` gives M the head's recent motion (an opt-in deviation).
 
 Convention:
     Inputs are raw volumes in metres on the head-centric :class:`~dgh_avatar.volume.Grid` the model

@@ -171,8 +171,8 @@ class CoarseConfig(_Stage1Base):
     # velocity over the last ``motion_history`` frames (:func:`dgh_avatar.models.fine.head_motion`, as
     # the fine stage's option of the same name), so the coarse stage is no longer quasi-static.
     # Why: hair displacement is largely a causal filter of how the head moved; a per-point linear fit
-    # on the current pose plus 16 frames of head motion reaches 0.38x rigid L2 on the ponytail where
-    # the pose alone reaches 0.62x (dgh_avatar/eval/pose_space.py, README). Unlike the recurrent fine
+    # on the current pose plus 16 frames of head motion reaches 0.31x rigid L2 on the ponytail where
+    # the pose alone reaches 0.61x (dgh_avatar/eval/pose_space.py, README). Unlike the recurrent fine
     # stage it sees no state of its own, so there is nothing to drift.
     motion_history: int = 0
 

@@ -135,7 +135,6 @@ def export_for_inference(src: str | os.PathLike, dst: str | os.PathLike, keep_ca
                            rng=None, meta=meta, metrics=ck.get("metrics") or {})
 
 
-
 def without_attention(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     """A fine checkpoint with its latent cross-attention removed: the "w/o atten." architecture
     (``use_attention=False``) holding every other weight of ``src``.

@@ -142,7 +142,7 @@ def _train_split(a, spec: str, extra: list[str], limit: int | None = None):
 
 
 def _linear_train_data(a, spec: str, extra: list[str]):
-    """The training sequences the ``linear`` reference is fitted to (``--linear-baseline``), else None."""
+    """The training sequences the ``linear`` / ``linear_motion`` references are fitted to (``--linear-baseline``), else None."""
     return _train_split(a, spec, extra) if a.linear_baseline else None
 
 
@@ -150,8 +150,8 @@ def cmd_eval_deformation(a) -> int:
     _set_threads(a.threads)
     from ..eval.deformation import Checkpoints, evaluate_deformation, write_reports
 
-    if a.linear_motion_history < 0:
-        print(f"dgh eval deformation: --linear-motion-history must be >= 0, got {a.linear_motion_history}", file=sys.stderr)
+    if a.linear_motion_history < 1:
+        print(f"dgh eval deformation: --linear-motion-history must be >= 1, got {a.linear_motion_history}", file=sys.stderr)
         return 2
     runs = {}
     if a.spec:
