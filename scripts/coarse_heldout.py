@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dgh_avatar.metrics import l2_error  # noqa: E402
 from dgh_avatar.threads import set_threads  # noqa: E402
 from dgh_avatar.train.checkpoint import build_model, load_checkpoint  # noqa: E402
-from dgh_avatar.train.stage1 import VolumeMaker, coarse_motion, coarse_predict, load_geometry_data  # noqa: E402
+from dgh_avatar.train.stage1 import VolumeMaker, coarse_predict, load_geometry_data, motion_input  # noqa: E402
 
 
 def main() -> None:
@@ -44,7 +44,7 @@ def main() -> None:
             for i, t in frames:
                 s = test.sequences[i]
                 pred = coarse_predict(model, vm, test.rigid(i, t).reshape(-1, 3), vm.body_sdf(s.pose(t)), s.pose(t),
-                                      motion=coarse_motion(model, s, t))
+                                      motion=motion_input(model.cfg, s, t))
                 err.append(l2_error(pred, s.positions[t].reshape(-1, 3), diag))
         print(f"{path}: L2 {np.mean(err):.4f} ({np.mean(err) / np.mean(rigid):.3f}x rigid)", flush=True)
 

@@ -68,18 +68,17 @@ def collect(d):
 Rtr, Ptr, Ytr, Htr = collect(tr); Rte, Pte, Yte, Hte = collect(te)
 hscale = float(np.sqrt((Htr ** 2).mean())) if a.motion else 1.0
 Htr, Hte = Htr / hscale, Hte / hscale
-HH = {id(Rtr): Htr, id(Rte): Hte}
 Mtr = Rotation.from_rotvec(Rtr).as_matrix().astype(np.float32); Mte = Rotation.from_rotvec(Rte).as_matrix().astype(np.float32)
 diag = tr.bbox_diagonal(); scale = float(np.sqrt((Ytr**2).sum(-1).mean()))
 print("frames", len(Rtr), "points/frame", can.shape[0], "rms disp", scale, "rigid L2", np.linalg.norm(Yte, axis=-1).mean()/diag, flush=True)
 cen = torch.tensor(0.5*(lo+hi)); half = torch.tensor(0.5*(hi-lo))
 canT = torch.tensor(can)
-def feats(fi, pi, R, M, P):
+def feats(fi, pi, R, M, P, H):
     rv = torch.tensor(R[fi]); m = torch.tensor(M[fi]); pw = torch.tensor(P[fi, pi])
     xs = {"world": [pw], "canonical": [canT[pi]], "both": [pw, canT[pi]]}[a.pe]
     pe = torch.cat([positional_encoding((x - cen) / half, a.pe_freqs) for x in xs], -1)
     h = rv if a.pose == "rotvec" else m.reshape(-1, 9)
-    return torch.cat([pe, h, torch.tensor(HH[id(R)][fi])], -1), m
+    return torch.cat([pe, h, torch.tensor(H[fi])], -1), m
 D = (2 if a.pe == "both" else 1) * positional_encoding_dim(3, a.pe_freqs) + (3 if a.pose == "rotvec" else 9) + 6 * a.motion
 mlp = ImplicitMLP(D, tuple(int(v) for v in a.hidden.split(",")), 3, (2,), 0.2)
 opt = torch.optim.Adam(mlp.parameters(), a.lr)
@@ -89,11 +88,11 @@ rng = np.random.default_rng(1); N = can.shape[0]
 def predict(x, m):
     y = mlp(x) * scale
     return torch.einsum("bij,bj->bi", m, y) if a.out == "head" else y
-def evaluate(R, M, P, Y, nf=200):
+def evaluate(R, M, P, Y, H, nf=200):
     fi = np.linspace(0, len(R)-1, nf).astype(int); err = []
     with torch.no_grad():
         for f in fi:
-            x, m = feats(np.full(N, f), np.arange(N), R, M, P)
+            x, m = feats(np.full(N, f), np.arange(N), R, M, P, H)
             err.append((predict(x, m) - torch.tensor(Y[f])).norm(dim=-1).mean().item())
     return np.mean(err) / diag
 if a.linear:  # the reference the networks are measured against, on exactly the points and frames evaluate() uses
@@ -110,8 +109,8 @@ for step in range(1, a.steps + 1):
     if a.fpb: fr = rng.integers(0, len(Rtr), a.fpb); fi = np.repeat(fr, a.batch // a.fpb)
     else: fi = rng.integers(0, len(Rtr), a.batch)
     pi = rng.integers(0, N, a.batch)
-    x, m = feats(fi, pi, Rtr, Mtr, Ptr)
+    x, m = feats(fi, pi, Rtr, Mtr, Ptr, Htr)
     loss = ((predict(x, m) - torch.tensor(Ytr[fi, pi]))**2).sum(-1).mean() / scale**2
     opt.zero_grad(); loss.backward(); opt.step(); sched.step()
     if step % 500 == 0 or step == a.steps:
-        print(f"step {step} loss {loss.item():.4f} train L2 {evaluate(Rtr,Mtr,Ptr,Ytr):.4f} test L2 {evaluate(Rte,Mte,Pte,Yte):.4f} {time.time()-t0:.0f}s", flush=True)
+        print(f"step {step} loss {loss.item():.4f} train L2 {evaluate(Rtr,Mtr,Ptr,Ytr,Htr):.4f} test L2 {evaluate(Rte,Mte,Pte,Yte,Hte):.4f} {time.time()-t0:.0f}s", flush=True)

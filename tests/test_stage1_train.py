@@ -616,7 +616,7 @@ def test_cli_trains_and_evaluates_a_coarse_model_with_the_head_frame_input(tmp_p
 
 
 def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_what_inference_sees(tmp_path, trained):
-    from dgh_avatar.train.stage1 import RolloutChains, VolumeMaker, coarse_motion, coarse_predict
+    from dgh_avatar.train.stage1 import RolloutChains, VolumeMaker, coarse_predict, motion_input
 
     train = trained["train"]
     s = train.sequences[0]
@@ -635,7 +635,7 @@ def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_
     streamed = run(r.checkpoint)
     for t in (0, 1, 4, 9):
         pose = s.pose(t)
-        p = coarse_predict(coarse, vm, train.rigid(0, t).reshape(-1, 3), vm.body_sdf(pose), pose, motion=coarse_motion(coarse, s, t))
+        p = coarse_predict(coarse, vm, train.rigid(0, t).reshape(-1, 3), vm.body_sdf(pose), pose, motion=motion_input(coarse.cfg, s, t))
         np.testing.assert_allclose(streamed[t].reshape(-1, 3), p, atol=1e-5)
     # the motion matters: the same pose after another head motion gives another shape
     assert np.abs(coarse_predict(coarse, vm, train.rigid(0, 9).reshape(-1, 3), vm.body_sdf(s.pose(9)), s.pose(9),

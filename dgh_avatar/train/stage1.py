@@ -353,7 +353,7 @@ def residual_scales(data: Stage1Data, coarse, vm: "VolumeMaker", seed: int = 0, 
     for i, t in pick:
         s = data.sequences[i]
         c = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(s.pose(t)), s.pose(t),
-                           motion=coarse_motion(coarse, s, t))
+                           motion=motion_input(coarse.cfg, s, t))
         a.append(np.mean(np.sum((c - s.positions[t - 1].reshape(-1, 3)) ** 2, -1)))
         r.append(np.mean(np.sum((s.positions[t].reshape(-1, 3) - c) ** 2, -1)))
     return {"anchor_scale": max(math.sqrt(float(np.mean(a))), 1e-5), "residual_scale": max(math.sqrt(float(np.mean(r))), 1e-5)}
@@ -390,7 +390,7 @@ def coarse_batch(data: Stage1Data, vm: VolumeMaker, cfg: CoarseConfig, rng: np.r
         gt.append(s.positions[t].reshape(-1, 3)[idx])
         pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
         if cfg.motion_history:
-            motion.append(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))
+            motion.append(motion_input(cfg, s, t))
     f = lambda xs: torch.from_numpy(np.stack(xs)).float()  # noqa: E731
     out = {"hair": f(hair), "body": f(body), "points": f(pts), "gt": f(gt), "pose": torch.stack(pose)}
     if cfg.motion_history:
@@ -410,26 +410,20 @@ def fine_step_all(model, coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: i
     if model.cfg.anchor == "rigid":
         anchor = data.rigid(i, t).reshape(-1, 3) - p1
     elif model.cfg.anchor == "coarse":
-        anchor = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), body, pose, motion=coarse_motion(coarse, s, t)) - p1
+        anchor = coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), body, pose, motion=motion_input(coarse.cfg, s, t)) - p1
     f = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32))[None]  # noqa: E731
     vflow, vpose = model.encode(f(vm.hair(p2)), f(vm.hair(p1)), f(body) if model.e_pose is not None else None)
     pv = pose_vector(s.rotvecs[t], s.translations[t])[None]
+    motion = motion_input(model.cfg, s, t)
     flow = model.decode_points(vflow, vpose, f(p1), pv, f(prev), None if anchor is None else f(anchor),
-                               _motion(model.cfg, s, t))
+                               None if motion is None else f(motion))
     return (p1 + flow[0].numpy()).astype(np.float32)
 
 
-def _motion(cfg: FineConfig, s: Sequence, t: int) -> torch.Tensor | None:
-    """The head motion D* sees at frame ``t`` of ``s`` ([1, 6K]), or None without ``motion_history``."""
-    if not cfg.motion_history:
-        return None
-    return torch.from_numpy(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))[None]
-
-
-def coarse_motion(coarse, s: Sequence, t: int) -> np.ndarray | None:
-    """The head motion a coarse model sees at frame ``t`` of ``s`` ([6K]), or None when its config
-    has no ``motion_history`` (or there is no coarse model)."""
-    K = getattr(getattr(coarse, "cfg", None), "motion_history", 0)
+def motion_input(cfg: CoarseConfig | FineConfig, s: Sequence, t: int) -> np.ndarray | None:
+    """The head motion a model with ``cfg.motion_history = K`` sees at frame ``t`` of ``s``
+    (:func:`~dgh_avatar.models.fine.head_motion`, ``[6K]``), or None for K = 0."""
+    K = cfg.motion_history
     return head_motion(s.rotvecs, s.translations, t, K) if K else None
 
 
@@ -476,7 +470,7 @@ class RolloutChains:
             return {"seq": i, "t": t0 + 1, "p2": p2, "p1": p1, "prev": p1 - p2, "age": 0, "t1": False}
         pose = s.pose(0)
         p1 = (coarse_predict(coarse, vm, data.rigid(i, 0).reshape(-1, 3), vm.body_sdf(pose), pose,
-                             motion=coarse_motion(coarse, s, 0)) if coarse is not None
+                             motion=motion_input(coarse.cfg, s, 0)) if coarse is not None
               else s.positions[0].reshape(-1, 3)).astype(np.float32)
         return {"seq": i, "t": 1, "p2": p1, "p1": p1, "prev": np.zeros_like(p1), "age": 0, "t1": True}
 
@@ -557,7 +551,7 @@ def _coarse_all(coarse, vm: VolumeMaker, data: Stage1Data, i: int, t: int) -> np
         raise ValueError("a fine model with history='coarse' is trained with a coarse model (coarse_checkpoint)")
     pose = data.sequences[i].pose(t)
     return coarse_predict(coarse, vm, data.rigid(i, t).reshape(-1, 3), vm.body_sdf(pose), pose,
-                          motion=coarse_motion(coarse, data.sequences[i], t)).astype(np.float32)
+                          motion=motion_input(coarse.cfg, data.sequences[i], t)).astype(np.float32)
 
 
 def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineConfig, rng: np.random.Generator, coarse,
@@ -574,14 +568,14 @@ def _append_fine_sample(out: dict, data: Stage1Data, vm: VolumeMaker, cfg: FineC
     out["target"].append(s.positions[t].reshape(-1, 3)[idx] - p1n[idx])
     out["pose"].append(pose_vector(s.rotvecs[t], s.translations[t]).numpy())
     if cfg.motion_history:
-        out["motion"].append(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))
+        out["motion"].append(motion_input(cfg, s, t))
     if cfg.anchor == "rigid":
         out["anchor"].append(data.rigid(i, t).reshape(-1, 3)[idx] - p1n[idx])
     elif cfg.anchor == "coarse":
         if coarse is None:
             raise ValueError("a fine model with the 'coarse' anchor is trained with a coarse model (coarse_checkpoint)")
         rigid = data.rigid(i, t).reshape(-1, 3)
-        c = coarse_predict(coarse, vm, rigid, out["body"][-1], s.pose(t), idx, motion=coarse_motion(coarse, s, t))
+        c = coarse_predict(coarse, vm, rigid, out["body"][-1], s.pose(t), idx, motion=motion_input(coarse.cfg, s, t))
         out["anchor"].append(c - p1n[idx])
 
 
@@ -647,7 +641,7 @@ def decoder_batch(data: Stage1Data, pool: FeaturePool, cfg: CoarseConfig, rng: n
         gt.append(s.positions[t].reshape(-1, 3)[idx])
         pose.append(pose_vector(s.rotvecs[t], s.translations[t]))
         if cfg.motion_history:
-            motion.append(head_motion(s.rotvecs, s.translations, t, cfg.motion_history))
+            motion.append(motion_input(cfg, s, t))
     idx = torch.from_numpy(take)
     f = lambda xs: torch.from_numpy(np.stack(xs)).float()  # noqa: E731
     points = f(pts)
@@ -664,7 +658,7 @@ def coarse_predict(coarse, vm: VolumeMaker, rigid: np.ndarray, body_volume: np.n
                    idx: np.ndarray | None = None, motion: np.ndarray | None = None) -> np.ndarray:
     """Coarse-model positions of the rigid points ``rigid [N, 3]`` (or of ``rigid[idx]``) -> [n, 3].
     ``motion [6K]``: the head motion at this frame, for a model with ``motion_history``
-    (:func:`coarse_motion`)."""
+    (:func:`motion_input`)."""
     hv = torch.from_numpy(vm.hair(rigid))[None]
     feats = coarse.encode(hv, torch.from_numpy(np.asarray(body_volume, np.float32))[None])
     p = torch.from_numpy(np.ascontiguousarray(rigid if idx is None else rigid[idx], np.float32))[None]
