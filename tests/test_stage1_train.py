@@ -703,3 +703,28 @@ def test_removing_a_fine_models_attention_keeps_everything_else_and_it_can_conti
     assert load_checkpoint(r.checkpoint)["step"] == ck["step"] + 5
     with pytest.raises(CheckpointError, match="no attention"):
         without_attention(dst, tmp_path / "again.pt")
+
+
+def test_a_fine_model_without_its_correction_returns_its_anchor_and_can_continue(tmp_path, trained):
+    from dgh_avatar.train.checkpoint import without_correction
+
+    train = trained["train"]
+    s = train.sequences[0]
+    src = trained["fine"].checkpoint
+    parent = load_checkpoint(src)
+    assert parent["config"]["flow_base"] == "anchor" and parent["config"]["anchor"] == "coarse"
+    dst = without_correction(src, tmp_path / "zero.pt")
+    ck = load_checkpoint(dst)
+    assert not ck["model"]["mlp.last.weight"].any() and ck["meta"]["correction_zeroed_from"]["step"] == parent["step"]
+    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, body=train.body,  # noqa: E731
+                                                  projection="none").run(s.motion())
+    out, full, expected = run(dst), run(src), run(None)  # every frame is the coarse model's prediction
+    np.testing.assert_allclose(out, expected, atol=1e-5)
+    assert np.abs(full - expected).max() > 1e-4  # the source did correct its anchor
+    cfg = preset("toy", "fine", steps=ck["step"] + 5, **FAST)  # it resumes, and the correction starts to learn
+    r = train_stage1("fine", train, cfg, dst, progress=False, coarse_checkpoint=trained["coarse"].checkpoint)
+    assert load_checkpoint(r.checkpoint)["model"]["mlp.last.weight"].abs().max() > 0
+    bad = {**parent, "config": {**parent["config"], "flow_base": "zero"}}
+    torch.save(bad, tmp_path / "zero_base.pt")
+    with pytest.raises(CheckpointError, match="flow_base"):
+        without_correction(tmp_path / "zero_base.pt", tmp_path / "again.pt")

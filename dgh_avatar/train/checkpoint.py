@@ -154,3 +154,28 @@ def without_attention(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     meta = {**ck["meta"], "attention_removed_from": {"path": str(src), "step": int(ck["step"])}}
     return save_checkpoint(dst, kind="fine", config=config, model=model, optimizer=None, step=ck["step"],
                            rng=ck.get("rng"), meta=meta, metrics=ck.get("metrics") or {}, train_state=ck.get("train_state"))
+
+
+def without_correction(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """A fine checkpoint whose D* predicts no correction: the last layer of D* set to zero, so with
+    ``flow_base="anchor"`` (``P^t = A^t + D*``) the model returns its anchor exactly: the coarse
+    model's prediction for ``anchor="coarse"`` (the default), the rigid groom for ``"rigid"``.
+
+    What for: a fine model trained around older anchors carries the correction those anchors
+    needed; continued on a better coarse model it starts by adding that stale correction. Zeroed,
+    it starts as the coarse-only model and training adds only what the flow loss finds (the layers
+    below keep their features, and only the last layer has a gradient at first). The optimiser
+    state is dropped; step, scales, meta and RNG state are kept, so the checkpoint resumes, or
+    seeds a new run through ``--init-from``."""
+    ck = load_checkpoint(src, "fine")
+    if ck["config"].get("flow_base") != "anchor":
+        raise CheckpointError(f"{src}: flow_base is {ck['config'].get('flow_base')!r}; a zero correction returns the "
+                              "anchor only when D* predicts the correction of the anchor (flow_base='anchor')")
+    model = dict(ck["model"])
+    for k in ("mlp.last.weight", "mlp.last.bias"):
+        if k not in model:
+            raise CheckpointError(f"{src}: no {k} in this fine checkpoint")
+        model[k] = torch.zeros_like(model[k])
+    meta = {**ck["meta"], "correction_zeroed_from": {"path": str(src), "step": int(ck["step"])}}
+    return save_checkpoint(dst, kind="fine", config=ck["config"], model=model, optimizer=None, step=ck["step"],
+                           rng=ck.get("rng"), meta=meta, metrics=ck.get("metrics") or {}, train_state=ck.get("train_state"))
