@@ -14,6 +14,8 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
 
     Readers never see a half-written file, and a crash leaves the previous version intact.
     The temporary keeps the target's suffix so that libraries choosing a format by extension work.
+    The result gets the permissions of a normally created file (``0666 & ~umask``), not the 0600 of
+    ``mkstemp``: frames, scenes and reports are meant to be read by other users and tools.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -22,6 +24,7 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        make_shareable(tmp_path)
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -31,7 +34,7 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
 
 def make_shareable(path: str | os.PathLike) -> None:
     """Give a file the permissions of a normally created one (``0666 & ~umask``): ``mkstemp``
-    makes 0600 files, and checkpoints or reports are data to share (and to ship in the package)."""
+    makes 0600 files (:func:`atomic_write` applies this to everything it writes)."""
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(path, 0o666 & ~umask)

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from ..host import record_host
-from ..io_utils import atomic_write, make_shareable
+from ..io_utils import atomic_write
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
 from .loop import exponential_lr, optimizer_step, saved_on_interrupt
@@ -57,7 +57,6 @@ def save_appearance_checkpoint(path, *, config: dict, model: dict, optimizer: di
            "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {}}
     with atomic_write(path) as tmp:
         torch.save(obj, tmp)
-        make_shareable(tmp)
     return path
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from ..io_utils import atomic_write, make_shareable
+from ..io_utils import atomic_write
 from ..models.config import ConfigError, check_same_architecture, config_from_dict
 from ..volume import Grid
 
@@ -46,7 +46,6 @@ def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: 
            "train_state": train_state}
     with atomic_write(path) as tmp:
         torch.save(obj, tmp)
-        make_shareable(tmp)
     return path
 
 
