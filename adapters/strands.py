@@ -15,7 +15,8 @@ extension  read    write  layout
                           ``strand`` nsegs (vertices per strand = nsegs + 1, in order), ``edge``
 ``.npz``   yes     yes    this project's own: ``points`` [P, 3] f32, ``counts`` [S], optional
                           ``colors`` [S, 3], ``thickness`` [S], ``name``, ``extra_<key>`` [S]
-``.usda``  no      yes    text USD ``BasisCurves`` (linear), per-curve widths and displayColor
+``.usda``  yes     yes    text USD ``BasisCurves`` (linear), per-curve widths and displayColor;
+                          ``.usdc`` / ``.usd`` (crate) are read too (usd-core), see :func:`_read_usd`
 =========  ======  =====  =========================================================================
 
 Convention:
@@ -61,10 +62,10 @@ __all__ = [
     "write_strands",
 ]
 
-#: Formats that :func:`read_strands` reads (and :func:`write_strands` writes).
-STRAND_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz")
-#: Formats that :func:`write_strands` writes (``.usda`` is write-only).
-STRAND_WRITE_EXTENSIONS: tuple[str, ...] = STRAND_EXTENSIONS + (".usda",)
+#: Formats that :func:`read_strands` reads.
+STRAND_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz", ".usda", ".usdc", ".usd")
+#: Formats that :func:`write_strands` writes (USD as text ``.usda`` only).
+STRAND_WRITE_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz", ".usda")
 
 UpAxis = Literal["+y", "-y", "+z", "-z", "+x", "-x"]
 
@@ -127,7 +128,7 @@ def _resolve_format(path: Path, format: str | None, allowed: tuple[str, ...]) ->
         ext = "." + ext
     if ext not in allowed:
         what = f"format {format!r}" if format is not None else f"extension {path.suffix!r}"
-        extra = " (.usda is write-only)" if ext == ".usda" else ""
+        extra = " (USD is written as text: .usda)" if ext in (".usdc", ".usd") else ""
         raise StrandFormatError(path, f"unknown strand {what}{extra}; expected one of {', '.join(allowed)}")
     return ext[1:]
 
@@ -506,7 +507,79 @@ def _read_npz(path: Path) -> _RawStrands:
     return raw
 
 
-_READERS = {"data": _read_data, "hair": _read_hair, "bin": _read_bin, "ply": _read_ply, "npz": _read_npz}
+def _read_usd(path: Path) -> _RawStrands:
+    """The first ``BasisCurves`` prim of a USD file (``.usda`` text, ``.usdc``/``.usd`` crate), at its
+    earliest time sample. Curves keep their own vertex counts; ``widths`` and
+    ``primvars:displayColor`` are read at any interpolation (constant, uniform = per curve, vertex
+    or varying = per point). Cubic curves are read as the polylines of their control points (a
+    ``UserWarning`` says so). ``metersPerUnit``, ``upAxis`` and the curve type go to the meta that
+    :func:`strands_info` shows; positions stay in the file's units (``scale`` converts, as for
+    every format)."""
+    try:
+        from pxr import Usd, UsdGeom
+    except ImportError as e:  # the optional `usd` extra
+        raise StrandFormatError(path, "reading USD needs the usd-core package (pip install usd-core)") from e
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Exception as e:  # pxr raises Tf.ErrorException for unparsable layers
+        raise StrandFormatError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
+    if stage is None:
+        raise StrandFormatError(path, "not a readable USD file")
+    prim = next((q for q in stage.Traverse() if q.IsA(UsdGeom.BasisCurves)), None)
+    if prim is None:
+        raise StrandFormatError(path, "no BasisCurves prim in the file (hair curves are exported as BasisCurves)")
+    curves = UsdGeom.BasisCurves(prim)
+    counts = np.asarray(curves.GetCurveVertexCountsAttr().Get() or [], np.int64)
+    if len(counts) == 0:
+        raise StrandFormatError(path, f"{prim.GetPath()}: the file holds 0 curves (empty groom)")
+    if (counts < 0).any():
+        i = int(np.argmax(counts < 0))
+        raise StrandFormatError(path, f"{prim.GetPath()}: curve {i} has a negative vertex count {int(counts[i])}")
+    pattr = curves.GetPointsAttr()
+    samples = pattr.GetTimeSamples()
+    tc = Usd.TimeCode(samples[0]) if samples else Usd.TimeCode.Default()
+    raw_pts = pattr.Get(tc)
+    pts = np.asarray(raw_pts if raw_pts is not None else [], np.float32).reshape(-1, 3)
+    if len(pts) != int(counts.sum()):
+        raise StrandFormatError(path, f"{prim.GetPath()}: curveVertexCounts sum to {int(counts.sum())} points, "
+                                      f"'points' has {len(pts)}")
+    S, P = len(counts), len(pts)
+    raw = _RawStrands("usd", counts, np.ascontiguousarray(pts))
+    kind = str(curves.GetTypeAttr().Get() or "cubic")  # USD's fallback type is cubic
+    raw.meta = {"prim": str(prim.GetPath()), "type": kind, "metersPerUnit": float(UsdGeom.GetStageMetersPerUnit(stage)),
+                "upAxis": str(UsdGeom.GetStageUpAxis(stage)), "time_samples": len(samples)}
+    if kind != "linear":
+        import warnings
+
+        basis = str(curves.GetBasisAttr().Get() or "bezier")
+        raw.meta["basis"] = basis
+        warnings.warn(f"{path}: {kind} {basis} curves; their control points are read as polyline vertices",
+                      UserWarning, stacklevel=4)
+
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    found = [("thickness", curves.GetWidthsAttr().Get(tc), str(curves.GetWidthsInterpolation()), "widths", 1)]
+    if pv and pv.HasValue():
+        found.append(("colors", pv.Get(tc), str(pv.GetInterpolation()), "displayColor", 3))
+    for attr, value, interp, what, width in found:
+        if value is None or not len(value):
+            continue
+        v = np.asarray(value, np.float32).reshape((-1, width) if width > 1 else (-1,))
+        if interp in ("vertex", "varying") and len(v) == P:
+            setattr(raw, f"point_{attr}", v)
+        elif interp == "constant" or len(v) == 1:
+            setattr(raw, attr, np.repeat(v[:1], S, axis=0))
+        elif interp == "uniform" and len(v) == S:
+            setattr(raw, attr, v)
+        else:
+            raise StrandFormatError(path, f"{prim.GetPath()}: {len(v)} {what} values with {interp!r} interpolation "
+                                          f"for {S} curves of {P} points")
+        setattr(raw, f"has_{attr}", True)
+    raw.name = prim.GetParent().GetName() if prim.GetParent() and prim.GetParent().GetName() else None
+    return raw
+
+
+_READERS = {"data": _read_data, "hair": _read_hair, "bin": _read_bin, "ply": _read_ply, "npz": _read_npz,
+            "usda": _read_usd, "usdc": _read_usd, "usd": _read_usd}
 
 
 # ------------------------------------------------------------------------------------- validation
@@ -613,7 +686,7 @@ def read_strands(path: str | os.PathLike, format: str | None = None, scale: floa
 
     Args:
         path: the file; its extension picks the format unless ``format`` is given.
-        format: one of ``data hair bin ply npz`` (with or without a dot).
+        format: one of ``data hair bin ply npz usda usdc usd`` (with or without a dot).
         scale: multiplies positions and file thickness (``0.001`` for millimetre files -> metres).
         transform: ``[3, 3]`` or affine ``[4, 4]`` matrix applied after scaling and the up-axis turn.
         up: the file's up axis (``'+y' '-y' '+z' '-z'``, also ``'+x' '-x'``), turned to +y by a proper

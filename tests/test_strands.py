@@ -66,7 +66,7 @@ def _expect_error(path: Path, match: str | None = None, **kw) -> StrandFormatErr
 
 # ---------------------------------------------------------------------------------------- round trips
 @pytest.mark.parametrize("ext,kw", [(".data", {}), (".hair", {}), (".bin", {}), (".ply", {}),
-                                    (".ply", {"binary": False}), (".npz", {})])
+                                    (".ply", {"binary": False}), (".npz", {}), (".usda", {})])
 def test_round_trip(tmp_path, ext, kw):
     g = _groom()
     p = tmp_path / f"g{ext}"
@@ -76,11 +76,13 @@ def test_round_trip(tmp_path, ext, kw):
     if ext == ".ply":
         assert np.abs(h.colors - g.colors).max() <= 1 / 255 + 1e-7
         np.testing.assert_array_equal(h.thickness, g.thickness)
-    elif ext in (".hair", ".npz"):
+    elif ext in (".hair", ".npz", ".usda"):
         np.testing.assert_array_equal(h.colors, g.colors)
         np.testing.assert_array_equal(h.thickness, g.thickness)
     if ext == ".npz":
         assert h.name == g.name
+    elif ext == ".usda":
+        assert h.name == "test_groom"  # the Xform prim above the curves (USD names: [A-Za-z0-9_])
     else:
         assert h.name == "g"
     # atomic write leaves no temporaries behind
@@ -123,8 +125,8 @@ def test_format_override_and_extension_case(tmp_path):
 
 
 def test_extension_tuples():
-    assert set(STRAND_EXTENSIONS) == {".data", ".hair", ".bin", ".ply", ".npz"}
-    assert set(STRAND_WRITE_EXTENSIONS) == set(STRAND_EXTENSIONS) | {".usda"}
+    assert set(STRAND_EXTENSIONS) == {".data", ".hair", ".bin", ".ply", ".npz", ".usda", ".usdc", ".usd"}
+    assert set(STRAND_WRITE_EXTENSIONS) == set(STRAND_EXTENSIONS) - {".usdc", ".usd"}
 
 
 def test_npz_dense_points(tmp_path):
@@ -189,7 +191,7 @@ def test_real_strands_info():
 
 def test_real_files_convert(tmp_path, real_grooms):
     g = real_grooms["ply_binary"]
-    for ext in STRAND_EXTENSIONS:
+    for ext in STRAND_WRITE_EXTENSIONS:  # every format written is read back (the real groom: 5-21 points per strand)
         _assert_same_geometry(g, read_strands(write_strands(tmp_path / f"c{ext}", g)))
 
 
@@ -286,7 +288,8 @@ def test_unknown_extension(tmp_path):
     _expect_error(p, "unknown strand extension")
     with pytest.raises(StrandFormatError, match=re.escape(str(p))):
         write_strands(p, _groom())
-    _expect_error(tmp_path / "g.usda", "write-only")
+    with pytest.raises(StrandFormatError, match=r"written as text: \.usda"):
+        write_strands(tmp_path / "g.usdc", _groom())
 
 
 @pytest.mark.parametrize("ext", STRAND_EXTENSIONS)
@@ -600,3 +603,86 @@ def test_error_type():
 
     assert str(pickle.loads(pickle.dumps(e))) == str(e)
     assert str(StrandFormatError("just a message")) == "just a message"
+
+
+# ------------------------------------------------------------------------------------------- USD in
+def _usda(body: str, header: str = 'metersPerUnit = 0.01\n    upAxis = "Z"') -> str:
+    return f"""#usda 1.0
+(
+    {header}
+)
+
+def Xform "hair"
+{{
+    def BasisCurves "curves"
+    {{
+{body}
+    }}
+}}
+"""
+
+
+def test_usd_curves_with_per_point_attributes_and_the_stage_metadata(tmp_path):
+    p = tmp_path / "cm.usda"
+    p.write_text(_usda("""        uniform token type = "linear"
+        int[] curveVertexCounts = [2, 3]
+        point3f[] points = [(0, 0, 0), (0, 1, 0), (1, 0, 0), (1, 1, 0), (1, 2, 0)]
+        float[] widths = [1, 3, 2, 2, 5] (
+            interpolation = "vertex"
+        )
+        color3f[] primvars:displayColor = [(1, 0, 0)] (
+            interpolation = "constant"
+        )"""))
+    g = read_strands(p)
+    np.testing.assert_array_equal(g.vertex_counts, [2, 3])
+    np.testing.assert_array_equal(g.strands[1], [[1, 0, 0], [1, 1, 0], [1, 2, 0]])
+    np.testing.assert_allclose(g.thickness, [2, 3])  # per-point widths averaged per curve
+    np.testing.assert_array_equal(g.colors, [[1, 0, 0], [1, 0, 0]])
+    info = strands_info(p)
+    assert info["format"] == "usd" and info["header"]["metersPerUnit"] == 0.01 and info["header"]["upAxis"] == "Z"
+    # positions stay in the file's units: scale and up convert, as for every format
+    m = read_strands(p, scale=0.01, up="+z")
+    np.testing.assert_allclose(m.strands[1][-1], [0.01, 0.0, -0.02], atol=1e-7)
+
+
+def test_usd_time_sampled_sequence_reads_its_first_frame(tmp_path):
+    from dgh_avatar.adapters.usd import write_usd_curves
+
+    seq = np.random.default_rng(3).normal(size=(4, 5, 6, 3)).astype(np.float32)
+    for ext in (".usda", ".usdc"):
+        g = read_strands(write_usd_curves(tmp_path / f"seq{ext}", seq, widths=1e-4, start_frame=10))
+        np.testing.assert_array_equal(g.points, seq[0])
+        np.testing.assert_allclose(g.thickness, 1e-4)
+        assert strands_info(tmp_path / f"seq{ext}")["header"]["time_samples"] == 4
+
+
+def test_usd_cubic_curves_warn_and_bad_usd_files_name_the_problem(tmp_path):
+    p = tmp_path / "cubic.usda"
+    p.write_text(_usda("""        uniform token type = "cubic"
+        uniform token basis = "bspline"
+        int[] curveVertexCounts = [4]
+        point3f[] points = [(0, 0, 0), (0, 1, 0), (0, 2, 0), (0, 3, 0)]"""))
+    with pytest.warns(UserWarning, match="cubic bspline curves; their control points"):
+        assert read_strands(p).vertex_counts.tolist() == [4]
+    bad = tmp_path / "counts.usda"
+    bad.write_text(_usda("""        int[] curveVertexCounts = [2, 3]
+        point3f[] points = [(0, 0, 0), (0, 1, 0), (1, 0, 0)]"""))
+    _expect_error(bad, "sum to 5 points, 'points' has 3")
+    widths = tmp_path / "widths.usda"
+    widths.write_text(_usda("""        uniform token type = "linear"
+        int[] curveVertexCounts = [2, 2]
+        point3f[] points = [(0, 0, 0), (0, 1, 0), (1, 0, 0), (1, 1, 0)]
+        float[] widths = [1, 2, 3] (
+            interpolation = "vertex"
+        )"""))
+    _expect_error(widths, "3 widths values with 'vertex' interpolation for 2 curves of 4 points")
+    mesh = tmp_path / "mesh.usda"
+    mesh.write_text('#usda 1.0\ndef Mesh "m"\n{\n}\n')
+    _expect_error(mesh, "no BasisCurves prim")
+    junk = tmp_path / "junk.usda"
+    junk.write_text("#usda 1.0\n(((( not usd\n")
+    _expect_error(junk, "not a readable USD file")
+    empty = tmp_path / "nocurves.usda"
+    empty.write_text(_usda("""        int[] curveVertexCounts = []
+        point3f[] points = []"""))
+    _expect_error(empty, "0 curves")
