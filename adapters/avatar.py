@@ -912,7 +912,7 @@ class PreparedAvatar(NamedTuple):
     report: dict  # what was given vs estimated, confidences, timings
 
 
-def _load(path_or_cloud: CloudOrPath) -> tuple[GaussianCloud, str]:
+def _load(path_or_cloud: CloudOrPath, drop_nonfinite: bool = False) -> tuple[GaussianCloud, str]:
     if isinstance(path_or_cloud, GaussianCloud):
         return path_or_cloud, "<GaussianCloud>"
     from .ply import read_ply
@@ -920,14 +920,15 @@ def _load(path_or_cloud: CloudOrPath) -> tuple[GaussianCloud, str]:
     p = Path(path_or_cloud)
     if not p.is_file():
         raise AvatarError(f"{p}: no such avatar file")
-    return read_ply(p), str(p)
+    return read_ply(p, drop_nonfinite=drop_nonfinite), str(p)
 
 
 def prepare_avatar(path_or_cloud: CloudOrPath, up: AxisSpec | None = None, front: AxisSpec | None = None,
                    scale: float | None = None, pivot: Sequence[float] | None = None,
                    translate: Sequence[float] | None = None, crop: bool = True, crop_below: float = 0.5,
                    voxel_size: float | None = 0.006, resolution: int | None = None, blend: float = 0.10,
-                   collider: bool = True, settings: VoxelizeSettings | None = None, seed: int = 0) -> PreparedAvatar:
+                   collider: bool = True, settings: VoxelizeSettings | None = None, seed: int = 0,
+                   drop_nonfinite: bool = False) -> PreparedAvatar:
     """Any 3DGS avatar (PLY path or cloud) -> canonical frame, pivot, head weights, SDF, collider.
 
     ``up``/``front``: the capture's directions (estimated with :func:`estimate_frame` when None);
@@ -938,10 +939,11 @@ def prepare_avatar(path_or_cloud: CloudOrPath, up: AxisSpec | None = None, front
     :func:`crop_upper_body` (``crop``), :func:`with_head_weights`, :func:`voxelize` at
     ``voxel_size`` metres (or ``resolution`` voxels along the longest side) and
     :func:`avatar_collider` (``collider``). ``seed``: the subsampling of very large clouds in the
-    estimates.
+    estimates. ``drop_nonfinite``: a PLY's Gaussians with NaN/Inf values are dropped (with a
+    warning) instead of refused.
     """
     t0 = time.perf_counter()
-    cloud, source = _load(path_or_cloud)
+    cloud, source = _load(path_or_cloud, drop_nonfinite)
     _check_cloud(cloud, source)
     report: dict = {"source": source, "gaussians_in": len(cloud), "given": {}, "estimated": {}}
     if up is None or front is None:

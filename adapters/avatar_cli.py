@@ -33,28 +33,39 @@ def _triple(text: str) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
+def prepare_avatar_cli(path, **kw):
+    """:func:`~.avatar.prepare_avatar` for a command line: its errors name the file and give the
+    command's flags (``--pivot=X,Y,Z``, ``--up/--front``, ``--drop-nonfinite``) instead of the
+    Python keywords."""
+    from .avatar import AvatarError, prepare_avatar
+    from .ply import PlyError
+
+    if not Path(path).is_file():
+        raise AvatarError(f"{path}: no such avatar file")
+    try:
+        return prepare_avatar(path, **kw)
+    except (AvatarError, PlyError) as e:
+        msg = str(e)
+        if not msg.startswith(str(path)):
+            msg = f"{path}: {msg}"
+        msg = (msg.replace("pass pivot=(x, y, z)", "pass --pivot=X,Y,Z").replace("check up/front", "check --up/--front")
+               .replace("pass drop_nonfinite=True", "pass --drop-nonfinite"))
+        raise type(e)(msg) from None
+
+
 def cmd_avatar_voxelize(a) -> int:
     import numpy as np
 
     from dgh_avatar.io_utils import atomic_write
 
-    from .avatar import AvatarError, prepare_avatar
+    from .avatar import AvatarError
 
     if a.voxel_size is not None and a.resolution is not None:
         raise AvatarError("give --voxel-size or --resolution, not both")
     voxel_size = a.voxel_size if a.voxel_size is not None or a.resolution is not None else 0.006
-    if not Path(a.input).is_file():
-        raise AvatarError(f"{a.input}: no such avatar file")
-    try:
-        pa = prepare_avatar(a.input, up=a.up, front=a.front, scale=a.scale, pivot=a.pivot, crop=not a.no_crop,
+    pa = prepare_avatar_cli(a.input, up=a.up, front=a.front, scale=a.scale, pivot=a.pivot, crop=not a.no_crop,
                             crop_below=a.crop_below, voxel_size=voxel_size, resolution=a.resolution,
-                            collider=True, seed=a.seed)
-    except AvatarError as e:
-        msg = str(e)
-        if not msg.startswith(str(a.input)):
-            msg = f"{a.input}: {msg}"
-        msg = msg.replace("pass pivot=(x, y, z)", "pass --pivot=X,Y,Z").replace("check up/front", "check --up/--front")
-        raise AvatarError(msg) from None
+                            collider=True, seed=a.seed, drop_nonfinite=a.drop_nonfinite)
     arrays = {"volume": pa.sdf_volume, "grid_min": pa.grid.min, "grid_max": pa.grid.max,
               "grid_resolution": np.asarray(pa.grid.shape, np.int64), "voxel_size": np.float64(pa.grid.size.min()),
               "pivot": pa.pivot, "transform": pa.transform.matrix(), "source": np.asarray(str(a.input))}
@@ -103,6 +114,8 @@ def register(avatar_subparsers) -> None:
     v.add_argument("--crop-below", type=float, default=0.5, help="keep this many metres below the pivot (default 0.5)")
     v.add_argument("--ply-out", default=None, metavar="FILE",
                    help="also write the canonical avatar (with its head_weight extra) as a PLY")
+    v.add_argument("--drop-nonfinite", action="store_true",
+                   help="drop Gaussians with NaN/Inf values (with a warning) instead of refusing the file")
     v.add_argument("--seed", type=int, default=0, help="random seed (subsampling in the estimates; default 0)")
     v.add_argument("--json", metavar="FILE", help="also write the report as JSON")
     v.set_defaults(func=cmd_avatar_voxelize)

@@ -23,17 +23,26 @@ def _common(p: argparse.ArgumentParser, json_out: bool = False) -> argparse.Argu
     return p
 
 
-def _load_motion(spec: str | None, frames: int, fps: float, seed: int, amplitude: float = 1.0):
-    from .motion import HeadMotion, random_motion
+def _load_motion(spec: str | None, frames: int | None, fps: float, seed: int, amplitude: float = 1.0):
+    """``--motion`` -> HeadMotion: a random one of ``frames`` (default 60) frames, or a motion file
+    (npz or BVH), of which ``frames``, when given, keeps the first frames."""
+    from .motion import HeadMotion, MotionError, random_motion
 
     if spec is None or spec == "random":
-        return random_motion(frames, fps=fps, seed=seed, amplitude=amplitude)
+        return random_motion(60 if frames is None else frames, fps=fps, seed=seed, amplitude=amplitude)
     p = Path(spec)
     if p.suffix.lower() == ".bvh":
         from .adapters.bvh import read_bvh_head_motion
 
-        return read_bvh_head_motion(p, fps=fps)
-    return HeadMotion.load(p)
+        motion = read_bvh_head_motion(p, fps=fps)
+    else:
+        motion = HeadMotion.load(p)
+    if frames is not None:
+        if not 1 <= frames <= len(motion):
+            raise MotionError(f"{p}: --frames {frames}, but the motion has {len(motion)} frames"
+                              + (f" at {motion.fps:g} fps" if p.suffix.lower() == ".bvh" else ""))
+        motion = motion.slice(0, frames)
+    return motion
 
 
 def _load_groom(spec: str | None, style: str, strands: int, vertices: int, seed: int, scale: float = 1.0):
@@ -61,9 +70,26 @@ def cmd_groom_make(a) -> int:
 def cmd_groom_convert(a) -> int:
     from .adapters.strands import read_strands, write_strands
 
+    import numpy as np
+
+    from .adapters.strands import strands_info
+    from .groom import DEFAULT_THICKNESS
+
     g = read_strands(a.input, scale=a.scale, up=a.up)
+    info = strands_info(a.input)
     if a.resample:
         g = g.resample(a.resample)
+    lo, hi = g.bounds()
+    size = float(np.linalg.norm(hi - lo))
+    if not 0.02 <= size <= 5.0:  # a head of hair spans about 0.2-1 m
+        print(f"dgh groom: warning: {a.input}: the groom spans {size:.4g} units after --scale {a.scale:g}; the project "
+              "works in metres (a millimetre file needs --scale 0.001, centimetres --scale 0.01)", file=sys.stderr)
+    missing = [what for what, has in (("colours", info["has_colors"]), ("thickness", info["has_thickness"])) if not has]
+    if missing:
+        print(f"dgh groom: note: {a.input} stores no {' or '.join(missing)}; {a.output} gets the defaults "
+              f"({'brown, ' if 'colours' in missing else ''}"
+              f"{'a diameter of %g m' % DEFAULT_THICKNESS if 'thickness' in missing else ''})".replace(", )", ")"),
+              file=sys.stderr)
     write_strands(a.output, g)
     print(f"wrote {a.output}: {g.num_strands} strands, {g.num_points} points")
     return 0
@@ -144,11 +170,12 @@ def _avatar_body(a):
 
     if not a.avatar:
         return toy_body_gaussians(count=a.body_gaussians, seed=a.seed), None, {"avatar": "toy"}
-    from .adapters.avatar import prepare_avatar
+    from .adapters.avatar_cli import prepare_avatar_cli
 
     # into the project frame with the head pivot moved onto the toy avatar's (the shipped models'
     # head-centric grid); the collider is voxelized from the Gaussians themselves
-    prep = prepare_avatar(a.avatar, up=a.up, front=a.front, scale=a.scale, pivot=_parse_vec(a.pivot))
+    prep = prepare_avatar_cli(a.avatar, up=a.up, front=a.front, scale=a.scale, pivot=_parse_vec(a.pivot),
+                              drop_nonfinite=a.drop_nonfinite)
     return prep.cloud, prep.collider, {"avatar": str(a.avatar), "prepare": prep.report}
 
 
@@ -389,9 +416,12 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--front", default=None, help="the avatar file's facing axis, e.g. +z (default: estimated)")
     an.add_argument("--scale", type=float, default=None, help="file units to metres (default: estimated)")
     an.add_argument("--pivot", default=None, help="head pivot x,y,z in the file's frame (default: estimated)")
+    an.add_argument("--drop-nonfinite", action="store_true",
+                    help="drop --avatar Gaussians with NaN/Inf values (with a warning) instead of refusing the file")
     an.add_argument("--body-gaussians", type=int, default=20000)
     an.add_argument("--motion", default=None, help="motion npz (dgh motion make) or BVH (default: random)")
-    an.add_argument("--frames", type=int, default=60)
+    an.add_argument("--frames", type=int, default=None,
+                    help="frames of the random motion (default 60), or the first N frames of --motion (default: all)")
     an.add_argument("--fps", type=float, default=30.0)
     an.add_argument("--usd", action="store_true", help="also write the strands as USD BasisCurves (hair.usda)")
     an.add_argument("--no-video", action="store_true")
@@ -419,11 +449,18 @@ def main(argv: list[str] | None = None) -> int:
         # a group without its subcommand: show that group's help
         parser.parse_args((argv or sys.argv[1:])[:1] + ["--help"]) if (argv or sys.argv[1:]) else parser.print_help()
         return 2
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, OSError) as e:  # our readers raise ValueError subclasses naming the file
-        print(f"dgh {args.command}: error: {e}", file=sys.stderr)
-        return 1
+    import warnings
+
+    def show(message, category, filename, lineno, file=None, line=None):  # one line, no source excerpt
+        print(f"dgh {args.command}: warning: {message}", file=sys.stderr)
+
+    with warnings.catch_warnings():  # restores the caller's warning display (main() runs inside tests too)
+        warnings.showwarning = show
+        try:
+            return int(args.func(args) or 0)
+        except (ValueError, OSError) as e:  # our readers raise ValueError subclasses naming the file
+            print(f"dgh {args.command}: error: {e}", file=sys.stderr)
+            return 1
 
 
 if __name__ == "__main__":

@@ -116,15 +116,22 @@ class HairLayer:
     @classmethod
     def from_checkpoints(cls, coarse: str | os.PathLike, fine: str | os.PathLike | None = None,
                          appearance: str | os.PathLike | None = None, groom: np.ndarray | Groom | None = None,
-                         body=None, projection: str = "none", device: str = "cpu", **kw) -> "HairLayer":
+                         body=None, projection: str = "output", resample: bool = False, device: str = "cpu",
+                         **kw) -> "HairLayer":
         """Stage I checkpoints (coarse, optionally fine) + optional Stage II checkpoint.
 
         ``groom`` is the canonical guide groom (default: the training groom stored in the coarse
-        checkpoint); ``body`` anything with ``sdf(points, pose)`` (default: the toy avatar's body,
-        which the shipped checkpoints were trained with). Other keywords go to ``HairLayer``."""
+        checkpoint); ``resample=True`` resamples its strands to the checkpoints' vertex count (a
+        groom read from a file usually has strands of different lengths); ``body`` anything with
+        ``sdf(points, pose)`` (default: the toy avatar's body, which the shipped checkpoints were
+        trained with). ``projection`` as in :class:`~dgh_avatar.dynamics.HairDynamics`; the default
+        ``"output"`` is the SDK's (:func:`~dgh_avatar.pretrained.load_hair_layer`): the returned
+        strands are pushed out of the body and keep their segment lengths, the recurrent state
+        stays the network's. Other keywords go to ``HairLayer``."""
         from .dynamics import HairDynamics
 
-        dyn = HairDynamics.from_checkpoints(coarse, fine, groom=groom, body=body, projection=projection, device=device)
+        dyn = HairDynamics.from_checkpoints(coarse, fine, groom=groom, body=body, projection=projection, device=device,
+                                            resample=resample)
         app = None
         if appearance is not None:
             from .appearance import HairAppearance

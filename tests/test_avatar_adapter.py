@@ -443,3 +443,23 @@ def test_cli_voxelize_end_to_end(tmp_path, toy, capsys):
     assert rc == 1 and "not an axis" in err and not (tmp_path / "x.npz").exists()
     rc = main(["avatar", "voxelize", str(tmp_path / "missing.ply"), "--out", str(out)])
     assert rc == 1 and "missing.ply" in capsys.readouterr().err
+
+
+def test_cli_voxelize_nonfinite_rows_refused_with_the_flag_to_drop_them(tmp_path, toy, capsys):
+    from dgh_avatar.cli import main
+
+    cloud = toy.select(np.arange(0, len(toy), 2))
+    cloud.means[5, 1] = float("nan")
+    ply = tmp_path / "nan.ply"
+    write_ply(ply, cloud)
+    out = tmp_path / "vol.npz"
+    rc = main(["avatar", "voxelize", str(ply), "--out", str(out), "--voxel-size", "0.01"])
+    err = capsys.readouterr().err
+    assert rc == 1 and str(ply) in err and "rows 5" in err and "--drop-nonfinite" in err and "drop_nonfinite" not in err
+    assert not out.exists()
+    rc = main(["avatar", "voxelize", str(ply), "--out", str(out), "--voxel-size", "0.01", "--drop-nonfinite"])
+    err = capsys.readouterr().err
+    assert rc == 0 and out.exists()
+    # the dropped rows are reported on one line of the command's own, not as a Python warning with source
+    assert err.strip().splitlines() == [f"dgh avatar: warning: {ply}: dropped 1 of {len(cloud)} Gaussians with NaN/Inf "
+                                        "values (rows 5)"]

@@ -51,6 +51,22 @@ def test_groom_convert_info_shared(tmp_path):
     assert abs(info["mean_length"] - 0.0817) < 5e-4  # metres after --scale 0.001
 
 
+def test_groom_convert_usd_round_trip_and_unit_warnings(tmp_path, capsys):
+    from dgh_avatar.adapters.strands import read_strands
+
+    src = needs_shared("hair_ct2hair_bangs_100.data")  # millimetres, 5-21 points per strand, no colours
+    assert main(["groom", "convert", str(src), str(tmp_path / "mm.usda")]) == 0
+    err = capsys.readouterr().err
+    assert "spans 366.1 units" in err and "--scale 0.001" in err  # millimetres read as metres: said so
+    assert "stores no colours or thickness" in err
+    assert main(["groom", "convert", str(tmp_path / "mm.usda"), str(tmp_path / "m.npz"), "--scale", "0.001"]) == 0
+    err = capsys.readouterr().err
+    assert "spans" not in err and "stores no" not in err  # metres now, and the USD file carries both
+    a, b = read_strands(src), read_strands(tmp_path / "m.npz")
+    np.testing.assert_array_equal(a.vertex_counts, b.vertex_counts)
+    np.testing.assert_allclose(b.flat_points(), a.flat_points() * 0.001, rtol=1e-6)
+
+
 def test_avatar_info_shared(tmp_path):
     src = needs_shared("gs_sh0_mipsplatting_donut_45624_nonormals.ply")
     assert main(["avatar", "info", str(src), "--json", str(tmp_path / "a.json")]) == 0
@@ -170,6 +186,22 @@ def test_example_convert_groom(tmp_path):
     g = read_strands(tmp_path / "b.hair")
     tips_minus_roots = np.stack([s[-1] - s[0] for s in g.strands]).mean(0)
     assert tips_minus_roots[1] < -0.05  # hangs down in the y-up frame
+
+
+def test_animate_frames_keeps_the_first_frames_of_a_motion_file(tmp_path, capsys):
+    from dgh_avatar import random_motion
+
+    random_motion(12, fps=30, seed=2).save(tmp_path / "m.npz")
+    base = ["animate", "--model", "rigid", "--motion", str(tmp_path / "m.npz"), "--strands", "40", "--no-video",
+            "--no-preview", "--body-gaussians", "500"]
+    assert main(base + ["--frames", "3", "--out", str(tmp_path / "a")]) == 0
+    assert len(list((tmp_path / "a").glob("frame_*.ply"))) == 3
+    assert main(base + ["--out", str(tmp_path / "b")]) == 0  # without --frames: the whole file
+    assert len(list((tmp_path / "b").glob("frame_*.ply"))) == 12
+    capsys.readouterr()
+    assert main(base + ["--frames", "20", "--out", str(tmp_path / "c")]) == 1
+    err = capsys.readouterr().err
+    assert "m.npz" in err and "--frames 20" in err and "12 frames" in err
 
 
 def test_animate_foreign_avatar_ply(tmp_path):

@@ -103,6 +103,20 @@ def test_hair_layer_streams_strands_and_gaussians(ckpts, data):
     np.testing.assert_allclose(coarse_only.step(motion[0]).strands, frames[0], atol=1e-6)
 
 
+def test_hair_layer_from_checkpoints_takes_a_groom_of_uneven_strands_with_resample(ckpts, data):
+    from dgh_avatar.dynamics import DynamicsError
+    from dgh_avatar.groom import Groom
+
+    canon = data.canonical
+    uneven = Groom([s if i % 2 else s[:-3] for i, s in enumerate(canon)])  # as read from a strand file
+    with pytest.raises(DynamicsError, match="resample=True"):
+        HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], groom=uneven, body=data.body)
+    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], groom=uneven, body=data.body, resample=True)
+    assert layer.dynamics.projection == "output"  # the SDK default, as load_hair_layer's
+    f = layer.step(data.sequences[0].motion()[0])
+    assert f.strands.shape == canon.shape and np.isfinite(f.strands).all()
+
+
 def test_hair_layer_render_groom_and_errors(ckpts, data):
     base = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], body=data.body)
     dense = densify_guides(base.dynamics.canonical, 150, seed=0)

@@ -511,5 +511,8 @@ def test_dgh_view_cli_screenshot_and_headless(xvfb, sequence, tmp_path):
     a = np.asarray(Image.open(first)).astype(np.float64)
     b = np.asarray(Image.open(out2)).astype(np.float64)
     assert psnr(a[40:] / 255, b[40:] / 255) > 40.0
-    assert main(["view", "--size", "nope", str(sequence)]) == 2
+    assert main(["view", "--size", "nope", str(sequence)]) == 2  # usage errors: 2, as argparse's
     assert main(["view"]) == 2
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat binary_little_endian 1.0\n")  # no end_header
+    assert main(["view", str(bad), "--headless", "--screenshot", str(tmp_path / "x.png")]) == 1  # unreadable input: 1

@@ -83,16 +83,16 @@ def cmd_view(a) -> int:
     try:
         size = parse_size(a.size)
     except ValueError as e:
-        print(f"dgh view: {e}", file=sys.stderr)
+        print(f"dgh view: error: {e}", file=sys.stderr)
         return 2
     if not a.live and not a.input:
-        print("dgh view: give a PLY or sequence folder, or --live", file=sys.stderr)
+        print("dgh view: error: give a PLY or sequence folder, or --live", file=sys.stderr)
         return 2
     if a.motion and not a.live:
-        print("dgh view: --motion drives a live avatar; add --live", file=sys.stderr)
+        print("dgh view: error: --motion drives a live avatar; add --live", file=sys.stderr)
         return 2
     if a.headless and a.frames is None and a.screenshot is None:
-        print("dgh view: --headless draws offscreen; give --frames N and/or --screenshot PNG", file=sys.stderr)
+        print("dgh view: error: --headless draws offscreen; give --frames N and/or --screenshot PNG", file=sys.stderr)
         return 2
     frames = a.frames if a.frames is not None else (1 if a.screenshot else None)
 
@@ -105,9 +105,9 @@ def cmd_view(a) -> int:
             source = open_source(avatar=live_avatar(a.style, a.strands, a.model, a.seed), motion=motion)
         else:
             source = open_source(a.input)
-    except (OSError, ValueError, RuntimeError) as e:
-        print(f"dgh view: {e}", file=sys.stderr)
-        return 2
+    except (OSError, ValueError, RuntimeError) as e:  # unreadable input: 1, as the other commands (2: usage)
+        print(f"dgh view: error: {e}", file=sys.stderr)
+        return 1
     load_s = time.perf_counter() - t0
     kw = dict(background=tuple(a.background), sh_degree=a.sh_degree, fov=a.fov, screenshot_dir=a.screenshot_dir)
 
@@ -120,7 +120,7 @@ def cmd_view(a) -> int:
         try:
             wnd = viewer_app.create_window(size, title=f"dgh view - {a.input or 'live'}")
         except Exception as e:  # no display, no GL 3.3 (pyglet raises its own exception types)
-            print(f"dgh view: could not open a window ({type(e).__name__}: {e}). Without a display use "
+            print(f"dgh view: error: could not open a window ({type(e).__name__}: {e}). Without a display use "
                   "`xvfb-run dgh view ...`, `dgh view --headless --screenshot out.png`, or "
                   "`dgh render --backend gl`.", file=sys.stderr)
             return 2
