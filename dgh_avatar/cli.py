@@ -45,15 +45,24 @@ def _load_motion(spec: str | None, frames: int | None, fps: float, seed: int, am
     return motion
 
 
-def _load_groom(spec: str | None, style: str, strands: int, vertices: int, seed: int, scale: float = 1.0):
-    if spec:
-        from .adapters.strands import read_strands
+def _user_groom(a, avatar_cloud=None):
+    """``--groom`` of ``dgh animate``: read (``--groom-scale``), placed on the avatar's head
+    (``--fit-groom``), resampled to ``--vertices`` per strand."""
+    import numpy as np
 
-        g = read_strands(spec, scale=scale)
-        return g.resample(vertices)
-    from .toy import make_groom
+    from .adapters.strands import read_strands
 
-    return make_groom(style, num_strands=strands, num_vertices=vertices, seed=seed)
+    g = read_strands(a.groom, scale=a.groom_scale)
+    if a.fit_groom:
+        from .adapters.avatar import fit_groom_to_head
+        from .motion import DEFAULT_PIVOT
+
+        fit = fit_groom_to_head(g, avatar_cloud, pivot=DEFAULT_PIVOT)  # both in the project frame
+        moved = float(np.linalg.norm(fit.groom.roots - g.roots, axis=1).mean())
+        print(f"fitted {a.groom} to the head: roots moved {moved:.3f} m on average, mean root |SDF| "
+              f"{fit.root_sdf_before * 1e3:.1f} -> {fit.root_sdf_after * 1e3:.1f} mm")
+        g = fit.groom
+    return g.resample(a.vertices)
 
 
 # ---------------------------------------------------------------------- groom
@@ -110,22 +119,31 @@ def cmd_motion_make(a) -> int:
 
     m = random_motion(a.frames, fps=a.fps, seed=a.seed, amplitude=a.amplitude)
     m.save(a.out)
-    import numpy as np
-
-    speed = np.degrees(m.angular_speed()) if len(m) > 1 else np.zeros(1)
-    info = {"frames": len(m), "fps": m.fps, "max_angle_deg": float(np.degrees(np.linalg.norm(m.rotvecs, axis=1)).max()),
-            "max_speed_deg_s": float(speed.max()), "mean_speed_deg_s": float(speed.mean())}
+    info = _motion_summary(m)
     print(f"wrote {a.out}: " + ", ".join(f"{k} {v:.4g}" for k, v in info.items()))
     _write_json(a.json, info)
     return 0
 
 
+def _motion_summary(m) -> dict:
+    import numpy as np
+
+    speed = np.degrees(m.angular_speed()) if len(m) > 1 else np.zeros(1)
+    return {"frames": len(m), "fps": m.fps, "max_angle_deg": float(np.degrees(np.linalg.norm(m.rotvecs, axis=1)).max()),
+            "max_speed_deg_s": float(speed.max()), "mean_speed_deg_s": float(speed.mean()),
+            "max_translation_m": float(np.linalg.norm(m.translations, axis=1).max())}
+
+
 def cmd_motion_from_bvh(a) -> int:
     from .adapters.bvh import read_bvh_head_motion
 
-    m = read_bvh_head_motion(a.input, joint=a.joint, fps=a.fps, include_neck=not a.head_only)
+    m = read_bvh_head_motion(a.input, joint=a.joint, fps=a.fps, include_neck=not a.head_only,
+                             root_motion=a.root_motion, unit_scale=a.unit_scale)
     m.save(a.out)
-    print(f"wrote {a.out}: {len(m)} frames at {m.fps:g} fps from {a.input}")
+    info = {**_motion_summary(m), "source": str(a.input), "root_motion": bool(a.root_motion)}
+    print(f"wrote {a.out}: {len(m)} frames at {m.fps:g} fps from {a.input}, max head angle "
+          f"{info['max_angle_deg']:.1f} deg" + (f", max translation {info['max_translation_m']:.3f} m" if a.root_motion else ""))
+    _write_json(a.json, info)
     return 0
 
 
@@ -140,22 +158,25 @@ def cmd_avatar_info(a) -> int:
 
 
 # ---------------------------------------------------------------------- animate / demo
-def _hair_layer_from_args(a, body=None):
-    """The hair layer of ``dgh animate`` / ``dgh demo`` from the command line."""
+def _hair_layer_from_args(a, body=None, avatar_cloud=None):
+    """The hair layer of ``dgh animate`` from the command line (``body``: the collider;
+    ``avatar_cloud``: the body Gaussians, which ``--fit-groom`` fits the groom to)."""
     from .layer import HairLayer, RigidHairLayer
     from .pretrained import load_hair_layer
 
+    if a.fit_groom and not a.groom:
+        raise ValueError("--fit-groom places a --groom strand file on the head; give --groom")
     if getattr(a, "coarse", None):
-        groom = _load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale).points if a.groom else None
+        groom = _user_groom(a, avatar_cloud).points if a.groom else None
         return HairLayer.from_checkpoints(a.coarse, a.fine, a.appearance, groom=groom, body=body,
                                           projection=a.projection), "learned (given checkpoints)"
     if a.groom and a.model == "rigid":
-        return RigidHairLayer(_load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale)), "rigid"
+        return RigidHairLayer(_user_groom(a, avatar_cloud)), "rigid"
     if a.groom:
         from .pretrained import checkpoint_paths
 
         paths = checkpoint_paths(a.style)
-        groom = _load_groom(a.groom, a.style, a.strands, a.vertices, a.seed, a.groom_scale).points
+        groom = _user_groom(a, avatar_cloud).points
         return HairLayer.from_checkpoints(paths.coarse, paths.fine if a.use_fine else None, paths.appearance, groom=groom, body=body,
                                           projection=a.projection), f"learned (shipped {a.style} checkpoints, your groom)"
     layer = load_hair_layer(a.style, model=a.model, render_strands=a.strands, body=body, projection=a.projection,
@@ -194,7 +215,7 @@ def cmd_animate(a) -> int:
 
     motion = _load_motion(a.motion, a.frames, a.fps, a.seed)
     body, collider, info = _avatar_body(a)
-    hair, kind = _hair_layer_from_args(a, body=collider)
+    hair, kind = _hair_layer_from_args(a, body=collider, avatar_cloud=body)
     avatar = LayeredAvatar(body, {"hair": hair})
     learned = hasattr(hair, "dynamics")
     body_sdf = collider if collider is not None else (None if learned else _toy_collider())
@@ -379,12 +400,17 @@ def build_parser() -> argparse.ArgumentParser:
     mm.add_argument("--amplitude", type=float, default=1.0, help="scale of the key rotation ranges")
     mm.add_argument("--out", required=True)
     mm.set_defaults(func=cmd_motion_make)
-    mb = _common(ms.add_parser("from-bvh", help="head/neck rotation of a BVH file -> npz"))
+    mb = _common(ms.add_parser("from-bvh", help="head/neck rotation of a BVH file -> npz"), json_out=True)
     mb.add_argument("input")
     mb.add_argument("--out", required=True)
     mb.add_argument("--joint", default=None, help="head joint name (default: found automatically)")
     mb.add_argument("--fps", type=float, default=None, help="resample to this frame rate")
     mb.add_argument("--head-only", action="store_true", help="ignore the neck joints' rotation")
+    mb.add_argument("--root-motion", action="store_true",
+                    help="also translate the head by the neck's world displacement since the first frame "
+                         "(default: rotation only, the avatar stays in place)")
+    mb.add_argument("--unit-scale", type=float, default=0.01,
+                    help="metres per BVH unit for --root-motion (default 0.01: centimetres, as Mixamo)")
     mb.set_defaults(func=cmd_motion_from_bvh)
 
     av = sub.add_parser("avatar", help="3DGS avatar PLY tools")
@@ -409,6 +435,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(output: the returned strands, default; state: also fed back; none: raw network)")
     an.add_argument("--groom", default=None, help="strand file (default: the checkpoint's training groom)")
     an.add_argument("--groom-scale", type=float, default=1.0, help="unit scale of the strand file (0.001 for mm)")
+    an.add_argument("--fit-groom", action="store_true",
+                    help="place the --groom strands on the avatar's head (roots onto the scalp: "
+                         "adapters.avatar.fit_groom_to_head) before animating")
     an.add_argument("--strands", type=int, default=None, help="rendered strands (default: the model's guides)")
     an.add_argument("--vertices", type=int, default=24)
     an.add_argument("--avatar", default=None, help="body 3DGS PLY: Inria, gsplat, SuperSplat compressed (default: the toy avatar)")

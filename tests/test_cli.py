@@ -81,6 +81,17 @@ def test_motion_from_bvh_shared(tmp_path):
 
     m = HeadMotion.load(tmp_path / "m.npz")
     assert m.fps == 60 and len(m) == 137  # 69 frames at 30 fps = 2.2667 s
+    assert not m.translations.any()  # rotation only by default
+    assert main(["motion", "from-bvh", str(src), "--root-motion", "--out", str(tmp_path / "r.npz"),
+                 "--json", str(tmp_path / "r.json")]) == 0
+    from dgh_avatar.adapters.bvh import read_bvh_head_motion
+
+    r, ref = HeadMotion.load(tmp_path / "r.npz"), read_bvh_head_motion(src, root_motion=True)
+    np.testing.assert_allclose(r.translations, ref.translations)
+    info = json.loads((tmp_path / "r.json").read_text())
+    assert info["root_motion"] and info["frames"] == 69
+    assert info["max_translation_m"] == pytest.approx(np.linalg.norm(ref.translations, axis=1).max())
+    assert info["max_translation_m"] > 0.5  # the Mixamo clip walks about 0.9 m
 
 
 def test_bad_file_gives_clear_error(tmp_path, capsys):
@@ -202,6 +213,29 @@ def test_animate_frames_keeps_the_first_frames_of_a_motion_file(tmp_path, capsys
     assert main(base + ["--frames", "20", "--out", str(tmp_path / "c")]) == 1
     err = capsys.readouterr().err
     assert "m.npz" in err and "--frames 20" in err and "12 frames" in err
+
+
+def test_animate_fit_groom_puts_a_displaced_groom_back_on_the_head(tmp_path, capsys):
+    from dgh_avatar import HeadMotion
+    from dgh_avatar.adapters.strands import write_strands
+    from dgh_avatar.groom import Groom
+    from dgh_avatar.toy import make_groom
+
+    g = make_groom("straight", num_strands=40, num_vertices=12, seed=1)
+    away = Groom([s + np.float32([0.4, 0.3, -0.2]) for s in g.strands], g.colors, g.thickness)
+    write_strands(tmp_path / "away.npz", away)
+    HeadMotion.still(1).save(tmp_path / "still.npz")
+    base = ["animate", "--model", "rigid", "--groom", str(tmp_path / "away.npz"), "--vertices", "12",
+            "--motion", str(tmp_path / "still.npz"), "--no-video", "--no-preview", "--body-gaussians", "3000"]
+    assert main(base + ["--fit-groom", "--out", str(tmp_path / "fit")]) == 0
+    assert "fitted" in capsys.readouterr().out
+    with np.load(tmp_path / "fit" / "strands_hair.npz") as z:
+        roots = z["points"][0, :, 0]
+    # the toy groom's roots lie on the toy head: the fit brings the displaced copy back near them
+    err = np.linalg.norm(roots - g.roots, axis=1).mean()
+    assert err < 0.02, err  # displaced by 0.54 m
+    assert main(["animate", "--model", "rigid", "--fit-groom", "--out", str(tmp_path / "x")]) == 1
+    assert "give --groom" in capsys.readouterr().err
 
 
 def test_animate_foreign_avatar_ply(tmp_path):
