@@ -30,6 +30,14 @@ def available() -> list[str]:
     return sorted(p.stem[len("bench_"):] for p in benchmarks_dir().glob("bench_*.py"))
 
 
+def describe(name: str) -> str:
+    """The first line of a benchmark group's module docstring (read without running the module)."""
+    import ast
+
+    doc = ast.get_docstring(ast.parse((benchmarks_dir() / f"bench_{name}.py").read_text(encoding="utf-8")))
+    return doc.strip().splitlines()[0] if doc else ""
+
+
 def _load(name: str):
     path = benchmarks_dir() / f"bench_{name}.py"
     if not path.exists():

@@ -225,6 +225,11 @@ def cmd_animate(a) -> int:
                                                                             "source": a.motion or "random"}})
     write_report(Path(a.out) / "report.json", rep)
     print(f"wrote {rep['frames']} PLY frames to {rep['directory']} (hair: {kind})")
+    pen = (rep.get("metrics") or {}).get("penetration")
+    if pen is not None and pen > 0.05:  # the shipped models leave about 0.1% inside with the default projection
+        print(f"dgh animate: warning: {pen:.0%} of the hair points are inside the body on average "
+              f"(report.json metrics); the hair is placed relative to the avatar's neck pivot: check --pivot, "
+              f"--up/--front and --scale, or place a strand file with --groom ... --fit-groom", file=sys.stderr)
     for k, v in rep["outputs"].items():
         print(f"  {k:8s} {v}")
     _write_json(a.json, rep)
@@ -307,7 +312,10 @@ def cmd_bench(a) -> int:
     from . import bench
 
     if a.list:
-        print("\n".join(bench.available()))
+        names = bench.available()
+        w = max(map(len, names))
+        print("\n".join(f"{n:<{w}}  {bench.describe(n)}" for n in names))
+        print("\nrun: dgh bench --only NAME[,NAME] [--quick] (a full run of every group takes minutes)")
         return 0
     torch_seed(a.seed)
     report = bench.run(a.only.split(",") if a.only else None, quick=a.quick)
@@ -458,7 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--out", required=True)
     an.set_defaults(func=cmd_animate)
 
-    b = _common(sub.add_parser("bench", help="the performance table (JSON + Markdown)"), json_out=True)
+    b = _common(sub.add_parser("bench", help="the performance table (JSON + Markdown)",
+                               description="Speed benchmarks from benchmarks/bench_*.py (see --list). Each row is "
+                                           "measured beside a baseline in the same run (the ratio column), so "
+                                           "tables from different machines compare by ratio."), json_out=True)
     b.add_argument("--only", default=None, help="comma-separated benchmark groups (see --list)")
     b.add_argument("--quick", action="store_true", help="smaller sizes, for a fast check")
     b.add_argument("--markdown", default=None, metavar="FILE", help="also write the Markdown table")

@@ -40,7 +40,7 @@ def _as_f32(x, name: str, shape_tail: tuple[int, ...]) -> Tensor:
     return t
 
 
-@dataclass
+@dataclass(repr=False)
 class GaussianCloud:
     means: Tensor  # [N, 3]
     quats: Tensor  # [N, 4] wxyz
@@ -85,6 +85,11 @@ class GaussianCloud:
     # ------------------------------------------------------------------ basic properties
     def __len__(self) -> int:
         return int(self.means.shape[0])
+
+    def __repr__(self) -> str:  # a summary: the dataclass repr printed every tensor
+        extras = f", extras={sorted(self.extras)}" if self.extras else ""
+        normals = ", normals" if self.normals is not None else ""
+        return f"GaussianCloud({len(self)} Gaussians, SH degree {self.sh_degree}, {self.device}{normals}{extras})"
 
     @property
     def sh_degree(self) -> int:

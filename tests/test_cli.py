@@ -228,7 +228,8 @@ def test_animate_fit_groom_puts_a_displaced_groom_back_on_the_head(tmp_path, cap
     base = ["animate", "--model", "rigid", "--groom", str(tmp_path / "away.npz"), "--vertices", "12",
             "--motion", str(tmp_path / "still.npz"), "--no-video", "--no-preview", "--body-gaussians", "3000"]
     assert main(base + ["--fit-groom", "--out", str(tmp_path / "fit")]) == 0
-    assert "fitted" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "fitted" in printed.out and "inside the body" not in printed.err
     with np.load(tmp_path / "fit" / "strands_hair.npz") as z:
         roots = z["points"][0, :, 0]
     # the toy groom's roots lie on the toy head: the fit brings the displaced copy back near them
@@ -236,6 +237,14 @@ def test_animate_fit_groom_puts_a_displaced_groom_back_on_the_head(tmp_path, cap
     assert err < 0.02, err  # displaced by 0.54 m
     assert main(["animate", "--model", "rigid", "--fit-groom", "--out", str(tmp_path / "x")]) == 1
     assert "give --groom" in capsys.readouterr().err
+    # a groom sunk into the body (without --fit-groom): the command says so instead of only the report
+    sunk = Groom([s + np.float32([0.0, -0.3, 0.0]) for s in g.strands], g.colors, g.thickness)
+    write_strands(tmp_path / "sunk.npz", sunk)
+    base[base.index(str(tmp_path / "away.npz"))] = str(tmp_path / "sunk.npz")
+    assert main(base + ["--out", str(tmp_path / "sunk")]) == 0
+    err = capsys.readouterr().err
+    pen = json.loads((tmp_path / "sunk" / "report.json").read_text())["metrics"]["penetration"]
+    assert pen > 0.3 and f"{pen:.0%} of the hair points are inside the body" in err
 
 
 def test_animate_foreign_avatar_ply(tmp_path):
@@ -311,3 +320,15 @@ def test_threads_option_narrows_torch_and_the_already_imported_numba_pool():
     finally:
         torch.set_num_threads(before[0])
         numba.set_num_threads(before[1])
+
+
+def test_bench_list_describes_every_group(capsys):
+    from dgh_avatar import bench
+
+    assert main(["bench", "--list"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    names = bench.available()
+    assert {"stage1", "appearance", "render"} <= set(names)
+    for n in names:  # one line per group: its name and the first line of its module docstring
+        line = next(x for x in out if x.split()[:1] == [n])
+        assert bench.describe(n) and line.endswith(bench.describe(n))

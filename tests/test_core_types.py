@@ -280,3 +280,11 @@ def test_axis_angle_to_matrix_matches_scipy_and_has_a_finite_gradient_at_zero():
     z = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     axis_angle_to_matrix(z).sum().backward()
     assert torch.isfinite(z.grad).all()
+
+
+def test_cloud_repr_is_a_one_line_summary():
+    from dgh_avatar.toy import toy_body_gaussians
+
+    c = toy_body_gaussians(count=300, sh_degree=1)
+    r = repr(c)
+    assert r.startswith("GaussianCloud(300 Gaussians, SH degree 1, cpu") and "\n" not in r and len(r) < 200

@@ -24,7 +24,8 @@ def register(subparsers) -> None:
         description="Render a 3DGS PLY (orbit views) or a folder of per-frame PLYs (one image per frame) "
                     "with the differentiable CPU rasterizer (or gsplat on CUDA).")
     p.add_argument("input", help="a .ply file or a folder of frame PLYs (with or without manifest.json)")
-    p.add_argument("--out", required=True, help="output .png (one image), .mp4/.gif (video) or a folder (PNGs)")
+    p.add_argument("--out", required=True, help="output .png (one image; several images go to a folder named after its stem, "
+                        "out.png -> out/frame_00000.png ...), .mp4/.gif (video) or a folder (PNGs)")
     p.add_argument("--backend", default="cpu", choices=("cpu", "gl", "gsplat"),
                    help="cpu: numba rasterizer (default); gsplat: CUDA; gl: the viewer's GL renderer")
     p.add_argument("--cameras", default=None, help="JSON file with cameras (Camera.to_dict list)")
