@@ -54,11 +54,12 @@ def _body_sdf(layer):
 def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path, *, video: bool = True,
                       preview: bool = True, usd: bool = False, video_camera: Camera | None = None,
                       video_size: int = 384, body_sdf=None, progress: bool = True,
-                      describe: dict | None = None) -> dict:
+                      describe: dict | None = None, sh_degree: int | None = None) -> dict:
     """Animate ``avatar`` over ``motion`` into ``out`` (see the module docstring) -> the report dict.
 
     ``body_sdf``: object with ``sdf(points, pose)`` for the penetration metric (default: the hair
-    layer's collision body when it has one, e.g. a learned :class:`~dgh_avatar.layer.HairLayer`)."""
+    layer's collision body when it has one, e.g. a learned :class:`~dgh_avatar.layer.HairLayer`).
+    ``sh_degree``: the PLY frames' SH degree (default: the merged scene's, the highest of its layers)."""
     from .render.preview import save_png
     from .render.rasterize import render_cloud, to_uint8
 
@@ -113,7 +114,7 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         timing["render_video"] += time.perf_counter() - t0
 
     t_all = time.perf_counter()
-    rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame)
+    rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
     total_export = time.perf_counter() - t_all
     result: dict = {"frames": len(rec.files), "directory": str(out), "manifest": str(rec.manifest)}
     written = {"ply": f"{out}/frame_*.ply"}

@@ -220,13 +220,13 @@ def cmd_animate(a) -> int:
     learned = hasattr(hair, "dynamics")
     body_sdf = collider if collider is not None else (None if learned else _toy_collider())
     rep = animate_to_folder(avatar, motion, a.out, video=not a.no_video, preview=not a.no_preview, usd=a.usd,
-                            body_sdf=body_sdf,
+                            body_sdf=body_sdf, sh_degree=a.sh_degree,
                             describe={"hair_model": kind, **info, "motion": {"frames": len(motion), "fps": motion.fps,
                                                                             "source": a.motion or "random"}})
     write_report(Path(a.out) / "report.json", rep)
     print(f"wrote {rep['frames']} PLY frames to {rep['directory']} (hair: {kind})")
     pen = (rep.get("metrics") or {}).get("penetration")
-    if pen is not None and pen > 0.05:  # the shipped models leave about 0.1% inside with the default projection
+    if pen is not None and pen > 0.25:  # learned hair + projection: ~0.1%; rigid hair on fast motion: ~10%
         print(f"dgh animate: warning: {pen:.0%} of the hair points are inside the body on average "
               f"(report.json metrics); the hair is placed relative to the avatar's neck pivot: check --pivot, "
               f"--up/--front and --scale, or place a strand file with --groom ... --fit-groom", file=sys.stderr)
@@ -460,6 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--frames", type=int, default=None,
                     help="frames of the random motion (default 60), or the first N frames of --motion (default: all)")
     an.add_argument("--fps", type=float, default=30.0)
+    an.add_argument("--sh-degree", type=int, default=None, choices=(0, 1, 2, 3),
+                    help="SH degree of the PLY frames (default: the scene's, 3 with the appearance model; "
+                         "0 makes files about 4x smaller and drops view-dependent colour)")
     an.add_argument("--usd", action="store_true", help="also write the strands as USD BasisCurves (hair.usda)")
     an.add_argument("--no-video", action="store_true")
     an.add_argument("--no-preview", action="store_true")

@@ -257,12 +257,14 @@ class LayeredAvatar:
                         writer: Callable[[Path, GaussianCloud], None] | None = None,
                         progress: bool = False, drop_extras: tuple[str, ...] = ("strand", "segment", HEAD_WEIGHT_KEY),
                         save_strands: bool = True,
-                        on_frame: Callable[[int, GaussianCloud, dict], None] | None = None) -> ExportRecord:
+                        on_frame: Callable[[int, GaussianCloud, dict], None] | None = None,
+                        sh_degree: int | None = None) -> ExportRecord:
         """Write one Inria-layout PLY per frame (``layer`` id as an extra property) and a
         ``manifest.json``. Extras used only internally are dropped so that files stay small
         and open in any 3DGS viewer. With ``save_strands`` every layer that has strands also gets
         ``strands_<layer>.npz`` (``points [T, S, V, 3]``, ``fps``), named in the manifest. ``on_frame(i,
-        merged, layer_frames)`` is called for every frame. ``writer`` defaults to :func:`dgh_avatar.adapters.write_ply`
+        merged, layer_frames)`` is called for every frame (with the full SH). ``sh_degree`` writes
+        the files at that SH degree (lower: smaller files; higher: zero-padded). ``writer`` defaults to :func:`dgh_avatar.adapters.write_ply`
         (imported lazily: the core never imports the adapters at module level)."""
         if writer is None:
             from .adapters.ply import write_ply as writer  # noqa: N813
@@ -285,6 +287,8 @@ class LayeredAvatar:
                 if save_strands and f.strands is not None:
                     strands.setdefault(name, []).append(np.asarray(f.strands, np.float32))
             cloud.extras = {k: v for k, v in cloud.extras.items() if k not in drop_extras}
+            if sh_degree is not None:
+                cloud = cloud.with_sh_degree(sh_degree)
             path = out / f"{prefix}_{i:05d}.ply"
             writer(path, cloud)
             files.append(path)

@@ -209,6 +209,14 @@ def test_animate_frames_keeps_the_first_frames_of_a_motion_file(tmp_path, capsys
     assert len(list((tmp_path / "a").glob("frame_*.ply"))) == 3
     assert main(base + ["--out", str(tmp_path / "b")]) == 0  # without --frames: the whole file
     assert len(list((tmp_path / "b").glob("frame_*.ply"))) == 12
+    from dgh_avatar.adapters import read_ply
+
+    assert main(base + ["--frames", "1", "--sh-degree", "2", "--out", str(tmp_path / "sh2")]) == 0
+    own, sh2 = read_ply(tmp_path / "a" / "frame_00000.ply"), read_ply(tmp_path / "sh2" / "frame_00000.ply")
+    assert own.sh_degree == 0 and sh2.sh_degree == 2  # rigid hair on the toy body: SH 0 unless asked
+    np.testing.assert_array_equal(sh2.sh[:, 0].numpy(), own.sh[:, 0].numpy())  # the DC colour kept
+    assert not sh2.sh[:, 1:].any()  # the higher bands padded with zeros
+    assert json.loads((tmp_path / "sh2" / "manifest.json").read_text())["sh_degree"] == 2
     capsys.readouterr()
     assert main(base + ["--frames", "20", "--out", str(tmp_path / "c")]) == 1
     err = capsys.readouterr().err
