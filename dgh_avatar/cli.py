@@ -12,6 +12,7 @@ from pathlib import Path
 
 
 # ---------------------------------------------------------------------- helpers
+from .cli_args import positive_int  # noqa: E402
 from .io_utils import json_default as _json_default  # noqa: E402
 from .io_utils import write_json as _write_json  # noqa: E402
 
@@ -369,9 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = _common(sub.add_parser("demo", help="end-to-end demo: toy avatar + shipped checkpoints + random head motion"))
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out/)")
-    d.add_argument("--frames", type=int, default=60)
+    d.add_argument("--frames", type=positive_int, default=60)
     d.add_argument("--style", default="straight", help="groom of the shipped checkpoints (straight, ponytail)")
-    d.add_argument("--strands", type=int, default=None, help="rendered strands (default: the model's guide strands)")
+    d.add_argument("--strands", type=positive_int, default=None, help="rendered strands (default: the model's guide strands)")
     d.add_argument("--body-gaussians", type=int, default=20000)
     d.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
                    help="hair model: learned (shipped checkpoints), rigid, auto = learned when shipped")
@@ -384,8 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     gs = g.add_subparsers(dest="sub", metavar="SUBCOMMAND")
     gm = _common(gs.add_parser("make", help="write a procedural toy groom"))
     gm.add_argument("--style", default="straight", help="straight, short, wavy, curly, ponytail")
-    gm.add_argument("--strands", type=int, default=300)
-    gm.add_argument("--vertices", type=int, default=24)
+    gm.add_argument("--strands", type=positive_int, default=300)
+    gm.add_argument("--vertices", type=positive_int, default=24)
     gm.add_argument("--length", type=float, default=None, help="strand length in metres")
     gm.add_argument("--out", required=True, help=".npz .hair .data .bin .ply or .usda")
     gm.set_defaults(func=cmd_groom_make)
@@ -403,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("motion", help="head motion: random spline motion, BVH import")
     ms = m.add_subparsers(dest="sub", metavar="SUBCOMMAND")
     mm = _common(ms.add_parser("make", help="random spline head motion -> npz"), json_out=True)
-    mm.add_argument("--frames", type=int, default=100)
+    mm.add_argument("--frames", type=positive_int, default=100)
     mm.add_argument("--fps", type=float, default=30.0)
     mm.add_argument("--amplitude", type=float, default=1.0, help="scale of the key rotation ranges")
     mm.add_argument("--out", required=True)
@@ -446,8 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--fit-groom", action="store_true",
                     help="place the --groom strands on the avatar's head (roots onto the scalp: "
                          "adapters.avatar.fit_groom_to_head) before animating")
-    an.add_argument("--strands", type=int, default=None, help="rendered strands (default: the model's guides)")
-    an.add_argument("--vertices", type=int, default=24)
+    an.add_argument("--strands", type=positive_int, default=None, help="rendered strands (default: the model's guides)")
+    an.add_argument("--vertices", type=positive_int, default=24)
     an.add_argument("--avatar", default=None, help="body 3DGS PLY: Inria, gsplat, SuperSplat compressed (default: the toy avatar)")
     an.add_argument("--up", default=None, help="the avatar file's up axis, e.g. --up=-y for a y-down capture (default: estimated)")
     an.add_argument("--front", default=None, help="the avatar file's facing axis, e.g. +z (default: estimated)")
@@ -457,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="drop --avatar Gaussians with NaN/Inf values (with a warning) instead of refusing the file")
     an.add_argument("--body-gaussians", type=int, default=20000)
     an.add_argument("--motion", default=None, help="motion npz (dgh motion make) or BVH (default: random)")
-    an.add_argument("--frames", type=int, default=None,
+    an.add_argument("--frames", type=positive_int, default=None,
                     help="frames of the random motion (default 60), or the first N frames of --motion (default: all)")
     an.add_argument("--fps", type=float, default=30.0)
     an.add_argument("--sh-degree", type=int, default=None, choices=(0, 1, 2, 3),
@@ -504,6 +505,10 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, OSError) as e:  # our readers raise ValueError subclasses naming the file
             print(f"dgh {args.command}: error: {e}", file=sys.stderr)
             return 1
+        except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM
+            from .train.loop import interrupt_exit
+
+            return interrupt_exit(" ".join(["dgh", args.command] + ([args.stage] if getattr(args, "stage", None) else [])), e)
 
 
 if __name__ == "__main__":

@@ -97,9 +97,12 @@ class HeadMotion:
             raise MotionError("HeadMotion has no frames")
         if self.translations.shape[0] != T:
             raise MotionError(f"HeadMotion: {T} rotations but {self.translations.shape[0]} translations")
-        if not (np.isfinite(self.rotvecs).all() and np.isfinite(self.translations).all() and np.isfinite(self.pivot).all()):
+        if not np.isfinite(self.pivot).all():
+            raise MotionError(f"HeadMotion: the pivot {self.pivot.tolist()} is not finite")
+        if not (np.isfinite(self.rotvecs).all() and np.isfinite(self.translations).all()):
             bad = np.nonzero(~(np.isfinite(self.rotvecs).all(1) & np.isfinite(self.translations).all(1)))[0]
-            raise MotionError(f"HeadMotion has non-finite poses at frames {bad[:10].tolist()}")
+            raise MotionError(f"HeadMotion has non-finite poses at frames {bad[:10].tolist()}"
+                              + (f" ({len(bad)} frames)" if len(bad) > 10 else ""))
         if not (np.isfinite(self.fps) and self.fps > 0):
             raise MotionError(f"HeadMotion.fps must be positive, got {self.fps}")
 

@@ -1,6 +1,7 @@
 """Stage II training, checkpoints, inference API and evaluation on a tiny appearance dataset."""
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -138,7 +139,8 @@ def test_eval_writes_tables_json_and_strip_via_cli(data, tmp_path):
         v = rep["methods"][m]
         assert set(v) == {"psnr", "ssim", "lpips", "psnr_mask"} and v["psnr"] > 5 and 0 < v["ssim"] <= 1
         assert v["lpips"] is None or v["lpips"] >= 0
-    assert rep["grooms"]["straight"]["images"] == 2
+    assert list(rep["grooms"]) == [Path(data).resolve().name]  # without --name: the dataset folder's name
+    assert rep["grooms"][Path(data).resolve().name]["images"] == 2
     md = (tmp_path / "res" / "appearance.md").read_text()
     assert "Table 1" in md and "Table 3" in md
     from PIL import Image

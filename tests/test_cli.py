@@ -340,3 +340,28 @@ def test_bench_list_describes_every_group(capsys):
     for n in names:  # one line per group: its name and the first line of its module docstring
         line = next(x for x in out if x.split()[:1] == [n])
         assert bench.describe(n) and line.endswith(bench.describe(n))
+
+
+@pytest.mark.parametrize("argv,option", [
+    (["train", "coarse", "--data", "synthetic", "--save-every", "0", "--out", "x.pt"], "--save-every"),
+    (["train", "fine", "--data", "synthetic", "--steps", "0", "--out", "x.pt"], "--steps"),
+    (["train", "coarse", "--data", "synthetic", "--points", "-5", "--out", "x.pt"], "--points"),
+    (["train", "coarse", "--data", "synthetic", "--lr", "nan", "--out", "x.pt"], "--lr"),
+    (["train", "appearance", "--data", "d", "--sample-every", "0", "--out", "x.pt"], "--sample-every"),
+    (["eval", "deformation", "--data", "synthetic", "--chamfer-every", "0"], "--chamfer-every"),
+    (["eval", "appearance", "--data", "d", "--full", "x.pt", "--max-images", "0"], "--max-images"),
+    (["dataset", "geometry", "--out", "d", "--strands", "-5"], "--strands"),
+])
+def test_out_of_range_options_are_usage_errors_naming_the_option(tmp_path, monkeypatch, capsys, argv, option):
+    monkeypatch.chdir(tmp_path)  # the relative outputs would land here: nothing may be written
+    with pytest.raises(SystemExit) as ei:
+        main(argv)
+    assert ei.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {option}: must be" in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_bad_simulation_settings_are_one_line_errors(tmp_path, capsys):
+    rc = main(["dataset", "geometry", "--preset", "toy", "--out", str(tmp_path / "d"), "--substeps", "0"])
+    assert rc == 1 and "substeps must be in [8, 64], got 0" in capsys.readouterr().err

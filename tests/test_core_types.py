@@ -194,6 +194,8 @@ def test_random_motion_ranges_speed_and_seed(tmp_path):
 def test_motion_bad_input(tmp_path):
     with pytest.raises(MotionError, match="non-finite poses at frames \\[1\\]"):
         HeadMotion(np.array([[0, 0, 0], [np.nan, 0, 0]]), None, np.zeros(3))
+    with pytest.raises(MotionError, match=r"the pivot \[0.0, nan, 0.0\] is not finite"):
+        HeadMotion(np.zeros((2, 3)), None, np.array([0, np.nan, 0]))
     p = tmp_path / "bad.npz"
     np.savez(p, foo=np.zeros(3))
     with pytest.raises(MotionError, match="bad.npz"):

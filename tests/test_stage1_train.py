@@ -157,7 +157,7 @@ def test_checkpoint_errors(tmp_path, trained, data):
         load_checkpoint(c, "fine")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="cannot read"):
+    with pytest.raises(CheckpointError, match="bad.pt: not a checkpoint"):
         load_checkpoint(bad)
     with pytest.raises(CheckpointError, match="no such"):
         load_checkpoint(tmp_path / "missing.pt")
@@ -728,3 +728,55 @@ def test_a_fine_model_without_its_correction_returns_its_anchor_and_can_continue
     torch.save(bad, tmp_path / "zero_base.pt")
     with pytest.raises(CheckpointError, match="flow_base"):
         without_correction(tmp_path / "zero_base.pt", tmp_path / "again.pt")
+
+
+def test_a_run_stopped_by_sigterm_saves_between_steps_and_resumes_bitwise(tmp_path):
+    """`kill` (SIGTERM) mid-run: the step in flight finishes, the checkpoint is saved, the command
+    exits 130 with one line; rerunning it ends with the weights of an uninterrupted run."""
+    import signal
+    import time
+
+    cmd = [sys.executable, "-m", "dgh_avatar.train.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy",
+           "--steps", "160", "--points", "256", "--seed", "3", "--threads", "1", "--quiet"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(cmd + ["--out", str(tmp_path / "ref.pt")], check=True, env=env, capture_output=True)
+    out = tmp_path / "run.pt"
+    proc = subprocess.Popen(cmd + ["--out", str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out.with_suffix(".metrics.jsonl")
+    t0 = time.time()
+    while not (log.exists() and log.read_text().strip()) and time.time() - t0 < 120:  # a few steps done
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    stopped = load_checkpoint(out)["step"]
+    assert 0 < stopped < 160 and f"dgh train coarse: stopped at step {stopped}; {out} saved" in err
+    assert "Traceback" not in err
+    subprocess.run(cmd + ["--out", str(out)], check=True, env=env, capture_output=True)
+    a, b = load_checkpoint(tmp_path / "ref.pt"), load_checkpoint(out)
+    assert b["step"] == 160
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+@pytest.mark.parametrize("case", ["empty", "text", "truncated", "object"])
+def test_unreadable_checkpoint_files_give_one_line_naming_the_file(tmp_path, trained, case):
+    from dgh_avatar.train.appearance import AppearanceCheckpointError, load_appearance_checkpoint
+
+    good = Path(trained["coarse"].checkpoint).read_bytes()
+    p = tmp_path / f"{case}.pt"
+    if case == "empty":
+        p.write_bytes(b"")
+    elif case == "text":
+        p.write_text("garbage\n")
+    elif case == "truncated":
+        p.write_bytes(good[: len(good) // 2])
+    else:  # a torch file holding a class instance: weights-only loading refuses it
+        torch.save({"model": Path("x")}, p)
+    expected = {"empty": "empty file", "text": "not a torch zip file", "truncated": "not a torch zip file",
+                "object": "holds a pathlib.PosixPath object"}[case]
+    for load, err in ((load_checkpoint, CheckpointError), (load_appearance_checkpoint, AppearanceCheckpointError)):
+        with pytest.raises(err) as ei:
+            load(p)
+        msg = str(ei.value)
+        assert msg.startswith(str(p)) and expected in msg and "\n" not in msg, msg

@@ -27,6 +27,7 @@ import json
 import math
 import os
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
@@ -430,12 +431,19 @@ class AppearanceDataset:
         self.num_frames = int(info["frames"])
         self.num_views = int(info["views"])
         d = self.root / split
-        with np.load(d / "sequence.npz", allow_pickle=False) as z:
-            self.points = z["points"]  # [T, S, V, 3]
-            self.colors = z["colors"]
-            self.source_frames = z["source_frames"]
-            self._motion_arrays = {k: z[k] for k in ("rotvecs", "translations", "pivot", "fps") if k in z}
-        cj = json.loads((d / "cameras.json").read_text())
+        try:
+            with np.load(d / "sequence.npz", allow_pickle=False) as z:
+                self.points = z["points"]  # [T, S, V, 3]
+                self.colors = z["colors"]
+                self.source_frames = z["source_frames"]
+                self._motion_arrays = {k: z[k] for k in ("rotvecs", "translations", "pivot", "fps") if k in z}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            raise AppearanceDatasetError(f"{d / 'sequence.npz'}: cannot read the split's strands "
+                                         f"({type(e).__name__}: {e})") from None
+        try:
+            cj = json.loads((d / "cameras.json").read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise AppearanceDatasetError(f"{d / 'cameras.json'}: cannot read the cameras ({e})") from None
         self.per_frame_cameras = bool(cj["per_frame"])
         if self.per_frame_cameras:
             self._cams = [[Camera.from_dict(c) for c in vs] for vs in cj["cameras"]]
@@ -486,9 +494,16 @@ class AppearanceDataset:
         from PIL import Image
 
         p = self.paths(frame, view)
-        img = np.asarray(Image.open(p["rgb"]).convert("RGB"), np.float32) / 255.0
-        mask = np.asarray(Image.open(p["mask"]).convert("L"), np.float32) / 255.0
-        body = np.asarray(Image.open(p["body"]).convert("L"), np.float32) / 255.0 if p["body"].exists() else None
+
+        def read(key: str, mode: str) -> np.ndarray:
+            try:
+                with Image.open(p[key]) as im:
+                    return np.asarray(im.convert(mode), np.float32) / 255.0
+            except OSError as e:  # missing, truncated or not an image
+                raise AppearanceDatasetError(f"{p[key]}: cannot read the {key} image ({e})") from None
+
+        img, mask = read("rgb", "RGB"), read("mask", "L")
+        body = read("body", "L") if p["body"].exists() else None
         return AppearanceSample(img, mask, self.camera(frame, view), frame, view, self.points[frame], body)
 
     def __iter__(self):
@@ -659,6 +674,8 @@ def cmd_dataset_appearance(a) -> int:
 
 def add_appearance_parser(dataset_subparsers) -> None:
     """Register ``dgh dataset appearance`` on the ``dataset`` command's subparsers."""
+    from ..cli_args import positive_int
+
     p = dataset_subparsers.add_parser(
         "appearance", help="multi-view strand renders of moving hair (24 views per frame + test orbit)",
         description="Render the appearance dataset: for each frame of a training motion, 24 views "
@@ -672,13 +689,13 @@ def add_appearance_parser(dataset_subparsers) -> None:
     p.add_argument("--test-sequence", default=None, help="test sequence npz (an unseen motion)")
     p.add_argument("--groom", default=None, help="strand file (colours; and the groom to simulate)")
     p.add_argument("--style", default="straight", help="toy groom style when no --groom is given")
-    p.add_argument("--strands", type=int, default=2000)
-    p.add_argument("--vertices", type=int, default=24)
+    p.add_argument("--strands", type=positive_int, default=2000)
+    p.add_argument("--vertices", type=positive_int, default=24)
     p.add_argument("--body", default=None, help="body npz (BodyModel.save); default: the toy body if available")
     p.add_argument("--body-mode", default="shaded", choices=("shaded", "holdout", "none"))
     p.add_argument("--source", default="sim", choices=("sim", "rigid"), help="how to make sequences when none are given")
     p.add_argument("--frame-stride", type=int, default=1, help="simulate this many frames per rendered frame")
-    p.add_argument("--frames", type=int, default=None, help="training frames to render (default: preset)")
+    p.add_argument("--frames", type=positive_int, default=None, help="training frames to render (default: preset)")
     p.add_argument("--test-frames", type=int, default=None, help="test frames (default: preset)")
     p.add_argument("--resolution", type=int, default=None, help="image size (default: preset)")
     p.add_argument("--supersample", type=int, default=None, help="samples per pixel per axis (default: preset)")

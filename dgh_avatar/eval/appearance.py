@@ -41,12 +41,15 @@ def evaluate_appearance(runs: dict, split: str = "test", max_images: int | None 
     strip images: ``{groom: {"gt": [H, W, 3], method: [H, W, 3], ...}}`` of one test image."""
     from ..data.appearance import AppearanceDataset
     from ..metrics import IMAGE_UNITS, lpips, lpips_available, psnr, ssim
-    from ..train.appearance import build_from_checkpoint, load_appearance_checkpoint, render_output, VolumeCache
+    from ..train.appearance import (VolumeCache, build_from_checkpoint, load_appearance_checkpoint, render_output,
+                                    strands_hash)
 
     report = {"split": split, "units": IMAGE_UNITS, "lpips_available": lpips_available(), "grooms": {}, "methods": {}}
     strips: dict = {}
     for groom, spec in runs.items():
         ds = AppearanceDataset(spec["data"], split)
+        # the models' groom is the train split's first frame (train_appearance hashes the same)
+        ghash = strands_hash(AppearanceDataset(spec["data"], "train").points[0])
         bg = torch.tensor(ds.config.background, dtype=torch.float32)
         n = len(ds) if max_images is None else min(len(ds), max_images)
         idx = np.unique(np.round(np.linspace(0, len(ds) - 1, n)).astype(int)) if n < len(ds) else np.arange(len(ds))
@@ -60,6 +63,9 @@ def evaluate_appearance(runs: dict, split: str = "test", max_images: int | None 
             model, cfg = build_from_checkpoint(ck)
             if cfg.method != method:
                 raise ValueError(f"{ck_path}: is a {cfg.method!r} checkpoint, given as {method!r}")
+            if ck["meta"].get("groom_hash") not in (None, ghash):
+                raise ValueError(f"{ck_path}: trained on strands {ck['meta'].get('groom_hash')}, but {spec['data']} "
+                                 f"holds strands {ghash}: a checkpoint of another groom or dataset")
             vols = VolumeCache(model)
             rows = []
             it = idx
@@ -195,7 +201,7 @@ def cmd_eval_appearance(a) -> int:
             print("dgh eval appearance: give --data and --full (and --gs3d ...), or --spec FILE", file=sys.stderr)
             return 2
         cks = {m: getattr(a, m) for m in METHODS if getattr(a, m)}
-        runs = {a.name: {"data": a.data, "checkpoints": cks}}
+        runs = {a.name or Path(a.data).resolve().name: {"data": a.data, "checkpoints": cks}}
     try:
         report, strips = evaluate_appearance(runs, a.split, a.max_images, progress=not a.quiet)
     except ValueError as e:
@@ -215,19 +221,21 @@ def add_eval_parser(sub) -> None:
     """Register ``dgh eval appearance``."""
     import argparse
 
+    from ..cli_args import positive_int
+
     p = sub.add_parser("appearance", help="Stage II: PSNR / SSIM / LPIPS on unseen motion and views (Tables 1 and 3)",
                        description="Evaluate appearance checkpoints on an appearance dataset's test split.")
     p.add_argument("--data", metavar="DIR", help="appearance dataset (dgh dataset appearance)")
-    p.add_argument("--name", default="straight", help="groom name in the report (default straight)")
+    p.add_argument("--name", default=None, help="groom name in the report (default: the dataset folder's name)")
     for m in METHODS:
         p.add_argument(f"--{m.replace('_', '-')}", dest=m, metavar="CKPT", help=f"{m} checkpoint")
     p.add_argument("--spec", metavar="JSON", help='several grooms: {"grooms": {NAME: {"data": DIR, "checkpoints": {METHOD: CKPT}}}}')
     p.add_argument("--split", default="test", choices=["test", "train"])
-    p.add_argument("--max-images", type=int, default=None, help="evaluate only N evenly spaced images")
+    p.add_argument("--max-images", type=positive_int, default=None, help="evaluate only N evenly spaced images")
     p.add_argument("--out", default="results", metavar="DIR", help="appearance.md / .json / _strip.png (default results)")
     p.add_argument("--json", metavar="FILE", help="JSON path (default OUT/appearance.json)")
     p.add_argument("--seed", type=int, default=0, help="random seed (unused: evaluation is deterministic)")
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--threads", type=positive_int, default=None)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_eval_appearance)

@@ -128,10 +128,13 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
                     bar.update(len(seqs))
                 continue
             c, f, proj = specs[m]
+            from ..train.checkpoint import load_checkpoint
+
+            trained_on = load_checkpoint(c, "coarse")["meta"].get("groom_hash")  # before the groom is fitted to it
+            if trained_on not in (None, test.groom_hash):
+                raise ValueError(f"{c}: trained on groom {trained_on}, the test data ({test.name}) come from groom "
+                                 f"{test.groom_hash}: evaluate a checkpoint on the dataset of its own groom")
             dyn = HairDynamics.from_checkpoints(c, f, groom=test.canonical, body=test.body, projection=proj)
-            if dyn.meta.get("groom_hash") not in (None, test.groom_hash):
-                raise ValueError(f"{c} was trained on groom {dyn.meta.get('groom_hash')}, the test data come from "
-                                 f"groom {test.groom_hash}")
         per = []
         frames = 0
         for s in seqs:

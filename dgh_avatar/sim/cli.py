@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 
+from ..cli_args import positive_int
 from ..io_utils import write_json as _write_json
 
 
@@ -209,8 +210,8 @@ def _groom_args(p: argparse.ArgumentParser, strands: int, vertices: int) -> None
     p.add_argument("--groom", default=None, help="strand file (.npz .hair .data .bin .ply); default: a toy groom")
     p.add_argument("--groom-scale", type=float, default=1.0, help="unit scale of the strand file (0.001: mm -> m)")
     p.add_argument("--style", default="straight", help="toy groom style: straight, short, wavy, curly, ponytail")
-    p.add_argument("--strands", type=int, default=strands, help=f"strands (toy groom; a file is subsampled to at most this; default {strands})")
-    p.add_argument("--vertices", type=int, default=vertices, help=f"vertices per strand (resampled; default {vertices})")
+    p.add_argument("--strands", type=positive_int, default=strands, help=f"strands (toy groom; a file is subsampled to at most this; default {strands})")
+    p.add_argument("--vertices", type=positive_int, default=vertices, help=f"vertices per strand (resampled; default {vertices})")
     p.add_argument("--body", default=None, help="body npz (BodyModel.save); default: the toy body")
 
 
@@ -221,7 +222,7 @@ def register(subparsers) -> None:
                                           "with the body. Writes positions [T,S,V,3], head poses and matrices.")
     _groom_args(s, 1000, 24)
     s.add_argument("--motion", default=None, help="head motion npz (dgh motion make) or BVH; default: random")
-    s.add_argument("--frames", type=int, default=100, help="frames of the random motion (default 100)")
+    s.add_argument("--frames", type=positive_int, default=100, help="frames of the random motion (default 100)")
     s.add_argument("--fps", type=float, default=30.0)
     s.add_argument("--amplitude", type=float, default=1.0, help="scale of the random motion's rotation ranges")
     s.add_argument("--voxel-size", type=float, default=0.004, help="collider SDF voxel size in metres (default 0.004)")
@@ -245,8 +246,8 @@ def register(subparsers) -> None:
     g.add_argument("--preset", default="toy", choices=("toy", "cpu", "paper"),
                    help="toy: 300x16, 4x30 frames (seconds); cpu: 2000x24, 100x100; paper: 150k strands")
     _groom_args(g, None, None)
-    g.add_argument("--sequences", type=int, default=None, help="number of sequences (default: preset)")
-    g.add_argument("--frames", type=int, default=None, help="frames per sequence (default: preset)")
+    g.add_argument("--sequences", type=positive_int, default=None, help="number of sequences (default: preset)")
+    g.add_argument("--frames", type=positive_int, default=None, help="frames per sequence (default: preset)")
     g.add_argument("--fps", type=float, default=None, help="frame rate (default 30)")
     g.add_argument("--test-fraction", type=float, default=None, help="share of test sequences (default 0.1)")
     g.add_argument("--first-sequence", type=int, default=None,

@@ -7,8 +7,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-class SimulationError(RuntimeError):
-    """The simulation cannot run (bad settings or input) or produced non-finite values."""
+class SimulationError(ValueError, RuntimeError):
+    """The simulation cannot run (bad settings or input) or produced non-finite values.
+
+    A ``ValueError`` (bad settings are bad values: the command lines report those as one line) and,
+    as before, a ``RuntimeError``."""
 
 
 def open_npz(path, error=None, what: str = "npz"):

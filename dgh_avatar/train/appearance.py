@@ -39,7 +39,8 @@ from ..host import record_host
 from ..io_utils import atomic_write
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
                                  build_appearance_model, check_same_architecture)
-from .loop import exponential_lr, optimizer_step, saved_on_interrupt
+from .checkpoint import read_torch_file
+from .loop import exponential_lr, optimizer_step, stop_between_steps
 
 FORMAT = "dgh-appearance"
 VERSION = 1
@@ -64,10 +65,7 @@ def load_appearance_checkpoint(path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise AppearanceCheckpointError(f"{path}: no such appearance checkpoint file")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise AppearanceCheckpointError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from e
+    ck = read_torch_file(path, AppearanceCheckpointError)
     fmt = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
     if fmt != FORMAT:
         hint = " (a Stage I deformation checkpoint: load it with HairDynamics)" if fmt == "dgh-stage1" else ""
@@ -342,8 +340,14 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
     last: dict = dict(ck["metrics"]) if ck is not None and ck.get("metrics") else {}
     step = step0
     t_loop = time.perf_counter()
-    with saved_on_interrupt(lambda: save(step, last), bar):  # Ctrl-C / kill: save, then stop
-        while step < end:
+
+    def save_finished() -> int:
+        save(step, last)
+        return step
+
+    # Ctrl-C / kill: finish the step, save, stop (TrainingStopped)
+    with stop_between_steps(save_finished, str(out), bar) as stop:
+        while step < end and not stop():
             t0 = time.perf_counter()
             if cfg.neural:
                 i = int(rng.integers(len(ds)))
@@ -445,6 +449,7 @@ def cmd_train_appearance(a) -> int:
 
 def add_train_parser(sub) -> None:
     """Register ``dgh train appearance``."""
+    from ..cli_args import nonnegative_int, positive_float, positive_int
     from ..models.appearance import METHODS, PRESETS
 
     p = sub.add_parser("appearance", help="Stage II appearance model D (curvature blending) and baselines",
@@ -454,13 +459,13 @@ def add_train_parser(sub) -> None:
     p.add_argument("--method", default="full", choices=list(METHODS), help="model or baseline (default full)")
     p.add_argument("--preset", default="cpu", choices=list(PRESETS), help="model/training preset (default cpu)")
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
-    p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate of D (default: the preset's)")
-    p.add_argument("--lr-per-gaussian", type=float, default=None,
+    p.add_argument("--steps", type=positive_int, default=None, help="total training steps (default: the preset's)")
+    p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate of D (default: the preset's)")
+    p.add_argument("--lr-per-gaussian", type=positive_float, default=None,
                    help="Adam learning rate of the per-Gaussian baselines' parameters (default: the preset's, 5e-3)")
-    p.add_argument("--lr-final-ratio", type=float, default=None, metavar="R",
+    p.add_argument("--lr-final-ratio", type=positive_float, default=None, metavar="R",
                    help="the rate decays exponentially to R x its start at the last step (default: the preset's, 0.1)")
-    p.add_argument("--lr-decay-start", type=int, default=None, metavar="STEP",
+    p.add_argument("--lr-decay-start", type=nonnegative_int, default=None, metavar="STEP",
                    help="step where the decay starts, at the full rate (default 0; a continued run with more --steps "
                         "and STEP = its old end runs a second cycle of the schedule over its new steps)")
     p.add_argument("--blend-scale", type=float, default=None, metavar="S",
@@ -468,8 +473,8 @@ def add_train_parser(sub) -> None:
                         "paper; 0.5 caps the mix at an even average with the previous segment)")
     p.add_argument("--pe-root", type=int, default=None, metavar="L",
                    help="frequencies of D's canonical strand-root input (0: none, as in the paper; default: the preset's)")
-    p.add_argument("--save-every", type=int, default=None)
-    p.add_argument("--sample-every", type=int, default=None, help="sample render PNG interval in steps")
+    p.add_argument("--save-every", type=positive_int, default=None)
+    p.add_argument("--sample-every", type=positive_int, default=None, help="sample render PNG interval in steps")
     p.add_argument("--samples", metavar="DIR", default=None, help="sample PNG folder (default: next to --out)")
     p.add_argument("--no-lpips", action="store_true", help="train without the LPIPS term even if available")
     p.add_argument("--fresh", action="store_true", help="start over even if --out exists")

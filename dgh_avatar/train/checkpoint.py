@@ -20,6 +20,7 @@ Convention:
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -49,15 +50,36 @@ def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: 
     return path
 
 
+def read_torch_file(path: Path, error: type[Exception]) -> Any:
+    """``torch.load(path, weights_only=True)`` on CPU, its failures as one line of ``error`` naming
+    the file: empty, not a torch file (or truncated), or holding more than tensors and plain
+    containers (which weights-only loading refuses; such a file is not one of ours)."""
+    import zipfile
+
+    if path.stat().st_size == 0:
+        raise error(f"{path}: empty file, not a checkpoint")
+    if not zipfile.is_zipfile(path):
+        raise error(f"{path}: not a checkpoint (not a torch zip file: truncated, corrupt or another format)")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:  # weights_only refused an object
+        import re
+
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        what = f"a {found.group(1)} object" if found else "objects other than tensors and plain containers"
+        raise error(f"{path}: not a dgh checkpoint: it holds {what}, which weights-only loading refuses "
+                    "(dgh checkpoints never do)") from None
+    except Exception as e:  # a damaged archive member, a torch version problem
+        raise error(f"{path}: cannot read checkpoint ({type(e).__name__}: {str(e).strip().splitlines()[0][:200] if str(e).strip() else ''}); "
+                    "the file is truncated or corrupt") from None
+
+
 def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[str, Any]:
     """Read and validate a checkpoint (``weights_only=True``); ``kind`` checks the stage."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # corrupt, truncated, or not a torch file
-        raise CheckpointError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from e
+    ck = read_torch_file(path, CheckpointError)
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a dgh Stage I checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
     if int(ck.get("version", 0)) > VERSION:

@@ -17,6 +17,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from ..cli_args import nonnegative_int, positive_float, positive_int
+
 _TRAIN_SUB: argparse._SubParsersAction | None = None
 _EVAL_SUB: argparse._SubParsersAction | None = None
 
@@ -183,17 +185,17 @@ def cmd_eval_deformation(a) -> int:
 
 
 def _common(p: argparse.ArgumentParser, json_out: bool = True) -> None:
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
     if json_out:
         p.add_argument("--json", metavar="FILE", help="also write the reported numbers as JSON")
-    p.add_argument("--threads", type=int, default=None, help="torch / numba threads (default: all cores; torchrun sets 1)")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch / numba threads (default: all cores; torchrun sets 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", metavar="DIR", help="geometry dataset (`dgh dataset geometry`), or 'synthetic[:spring|xpbd]'")
-    p.add_argument("--test-sequences", type=int, default=2, help="held-out sequences of synthetic data (default 2)")
-    p.add_argument("--limit-sequences", type=int, default=None, help="use only the first N sequences of the split")
+    p.add_argument("--test-sequences", type=positive_int, default=2, help="held-out sequences of synthetic data (default 2)")
+    p.add_argument("--limit-sequences", type=positive_int, default=None, help="use only the first N sequences of the split")
     p.add_argument("--style", default="straight", help="groom style of synthetic data (default straight)")
 
 
@@ -205,15 +207,15 @@ def _train_parser(sub, stage: str, help_: str) -> argparse.ArgumentParser:
                         "e.g. a `dgh dataset geometry --first-sequence N` folder that extends --data)")
     p.add_argument("--preset", default="cpu", choices=["toy", "cpu", "paper"], help="model/training preset (default cpu)")
     p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
-    p.add_argument("--steps", type=int, default=None, help="total training steps (default: the preset's)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's; paper 1e-4)")
-    p.add_argument("--lr-final-ratio", type=float, default=None, metavar="R",
+    p.add_argument("--steps", type=positive_int, default=None, help="total training steps (default: the preset's)")
+    p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default: the preset's; paper 1e-4)")
+    p.add_argument("--lr-final-ratio", type=positive_float, default=None, metavar="R",
                    help="decay the learning rate exponentially to R x lr at the last step (default 1: constant, the paper's)")
-    p.add_argument("--lr-decay-start", type=int, default=None, metavar="STEP",
+    p.add_argument("--lr-decay-start", type=nonnegative_int, default=None, metavar="STEP",
                    help="step where the decay starts (default 0; a continued run can decay over its new steps only)")
-    p.add_argument("--points", type=int, default=None, help="hair points per step (paper 200k)")
-    p.add_argument("--frames", type=int, default=None, help="frames per step")
-    p.add_argument("--save-every", type=int, default=None, help="checkpoint interval in steps")
+    p.add_argument("--points", type=positive_int, default=None, help="hair points per step (paper 200k)")
+    p.add_argument("--frames", type=positive_int, default=None, help="frames per step")
+    p.add_argument("--save-every", type=positive_int, default=None, help="checkpoint interval in steps")
     p.add_argument("--fresh", action="store_true", help="start over even if --out exists")
     p.add_argument("--init-from", metavar="CKPT", default=None,
                    help="start a new run from this checkpoint's weights (same groom and layer shapes; fine-tuning)")
@@ -247,7 +249,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f = _train_parser(_TRAIN_SUB, "fine", "Stage I fine model: flow with latent cross-attention (MLP D*)")
     f.add_argument("--no-attention", action="store_true", help="without cross-attention (ablation)")
     f.add_argument("--anchor", choices=["none", "rigid", "coarse"], default=None,
-                   help="per-point anchor input of D* (default: the preset's, 'rigid'; 'none' is the paper's input set)")
+                   help="per-point anchor input of D* (default: the preset's, 'coarse', which needs --coarse; 'none' is the paper's input set)")
     f.add_argument("--coarse", metavar="CKPT", help="coarse checkpoint (needed with --anchor coarse)")
     f.add_argument("--flow-base", choices=["zero", "previous", "anchor"], default=None,
                    help="what D* predicts on top of (default: the preset's, 'anchor'; 'previous' = an acceleration)")
@@ -259,7 +261,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "model's outputs at the previous poses (no recurrence)")
     f.add_argument("--rollout-probability", type=float, default=None, metavar="P",
                    help="share of samples whose previous states are the model's own recurrent outputs (default 0)")
-    f.add_argument("--rollout-length", type=int, default=None, metavar="L",
+    f.add_argument("--rollout-length", type=positive_int, default=None, metavar="L",
                    help="1: one model step from ground truth; L > 1: persistent self-rollout chains of up to L frames")
     f.add_argument("--input-noise", type=float, default=None, metavar="X",
                    help="noise on the t-1 state, RMS in units of the data's per-frame change of flow (default 1.5)")
@@ -283,9 +285,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--fine-no-sdf", metavar="CKPT")
     d.add_argument("--spec", metavar="JSON", help='several grooms: {"grooms": {NAME: {"data": DIR, "coarse": ..., "fine": ...}}}')
     d.add_argument("--out", default="results", metavar="DIR", help="where deformation.md / .json / _flow.png go (default results)")
-    d.add_argument("--chamfer-every", type=int, default=5, help="Chamfer on every N-th frame (default 5)")
-    d.add_argument("--max-sequences", type=int, default=None, help="evaluate only the first N test sequences")
-    d.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames of each sequence")
+    d.add_argument("--chamfer-every", type=positive_int, default=5, help="Chamfer on every N-th frame (default 5)")
+    d.add_argument("--max-sequences", type=positive_int, default=None, help="evaluate only the first N test sequences")
+    d.add_argument("--max-frames", type=positive_int, default=None, help="evaluate only the first N frames of each sequence")
     d.add_argument("--linear-baseline", action="store_true",
                    help="also fit and evaluate the pose-space linear references on the training split (and a spec "
                         "groom's extra_data folders): on the current pose, and on it plus the head's recent motion; "
@@ -308,7 +310,12 @@ def main(argv: list[str] | None = None) -> int:
     if not hasattr(a, "func"):
         p.print_help()
         return 2
-    return int(a.func(a) or 0)
+    try:
+        return int(a.func(a) or 0)
+    except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM: the training loops saved their checkpoint
+        from .loop import interrupt_exit
+
+        return interrupt_exit(" ".join(["dgh", a.command] + ([a.stage] if getattr(a, "stage", None) else [])), e)
 
 
 if __name__ == "__main__":

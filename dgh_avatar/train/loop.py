@@ -31,35 +31,80 @@ def optimizer_step(opt: torch.optim.Optimizer, model: torch.nn.Module, loss: tor
     opt.step()
 
 
+class TrainingStopped(KeyboardInterrupt):
+    """A run stopped by Ctrl-C / SIGTERM at a step boundary, after saving its checkpoint."""
+
+    def __init__(self, step: int, checkpoint: str, signum: int) -> None:
+        super().__init__(f"stopped at step {step} by signal {signum}; checkpoint {checkpoint} saved")
+        self.step, self.checkpoint, self.signum = step, checkpoint, signum
+
+
+class _StopRequest:
+    """Set by the first SIGINT/SIGTERM; ``__call__`` asks whether to stop before the next step."""
+
+    def __init__(self, world: int) -> None:
+        self.signum: int | None = None
+        self.world = world
+
+    def __call__(self) -> bool:
+        flag = self.signum is not None
+        if self.world > 1:  # every rank stops at the same step, or the others would wait in all-reduce
+            import torch.distributed as dist
+
+            t = torch.tensor([1.0 if flag else 0.0])
+            dist.all_reduce(t, op=dist.ReduceOp.MAX)
+            flag = bool(t.item() > 0)
+            if flag and self.signum is None:
+                self.signum = int(signal.SIGTERM)  # another rank was signalled
+        return flag
+
+
 @contextlib.contextmanager
-def sigterm_as_interrupt():
-    """Within the block, SIGTERM raises KeyboardInterrupt, so that the training loops' Ctrl-C path
-    (save a checkpoint, then stop) also serves ``kill`` and job schedulers; background jobs started
-    from a script ignore SIGINT, so SIGTERM is their way to stop a run without losing steps.
-    Outside the main thread it does nothing."""
+def stop_between_steps(save: Callable[[], int], checkpoint: str, bar=None, world: int = 1):
+    """The training loop's body: the first Ctrl-C or SIGTERM asks the loop to stop before its next
+    step (``while ... and not stop():``); then ``save()`` writes the checkpoint of the finished
+    steps (and returns their count) and :class:`TrainingStopped` is raised. Stopping between steps keeps weights, optimiser,
+    RNG and rollout state consistent, so the resumed run continues exactly as an uninterrupted
+    one. A second signal stops at once, without saving (the last periodic checkpoint stays).
+    Background jobs started from a script ignore SIGINT, so SIGTERM (``kill``, job schedulers)
+    is their way to stop. Outside the main thread no handler is installed."""
+    import sys
+
+    stop = _StopRequest(world)
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield stop
         return
 
     def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
+        if stop.signum is not None:
+            raise KeyboardInterrupt(f"signal {signum} (second): stopped without saving")
+        stop.signum = signum
+        msg = f"signal {signum}: stopping after this step and saving {checkpoint} (again: stop now, without saving)"
+        if bar is not None:
+            bar.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr)
 
-    old = signal.signal(signal.SIGTERM, handler)
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield stop
     finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-@contextlib.contextmanager
-def saved_on_interrupt(save: Callable[[], None], bar=None):
-    """The training loop's body: on Ctrl-C or SIGTERM call ``save()`` (a checkpoint of the current
-    step), close the progress ``bar`` and stop with KeyboardInterrupt, so that no step is lost."""
-    try:
-        with sigterm_as_interrupt():
-            yield
-    except KeyboardInterrupt:
-        save()
+        for s, h in old.items():
+            signal.signal(s, h)
+    if stop.signum is not None:
+        step = save()
         if bar is not None:
             bar.close()
-        raise
+        raise TrainingStopped(step, checkpoint, stop.signum)
+
+
+def interrupt_exit(command: str, e: KeyboardInterrupt) -> int:
+    """A command line's answer to Ctrl-C / SIGTERM: one line on stderr, exit status 130."""
+    import sys
+
+    if isinstance(e, TrainingStopped):
+        print(f"\n{command}: stopped at step {e.step}; {e.checkpoint} saved: rerun the same command to continue",
+              file=sys.stderr)
+    else:
+        print(f"\n{command}: interrupted ({e or 'Ctrl-C'})", file=sys.stderr)
+    return 130

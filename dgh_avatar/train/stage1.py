@@ -69,7 +69,7 @@ from ..models.volumes import BodyLike, body_sdf_volume, describe_body, hair_dist
 from ..volume import Grid, gather_features, sample_features
 from .checkpoint import (CheckpointError, build_model, check_compatible, load_checkpoint, restore_rng, rng_state,
                          save_checkpoint)
-from .loop import exponential_lr, optimizer_step, saved_on_interrupt
+from .loop import exponential_lr, optimizer_step, stop_between_steps
 
 Kind = Literal["coarse", "fine"]
 
@@ -857,7 +857,8 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     coarse_meta = None
     if kind == "fine" and cfg.anchor == "coarse":
         if coarse_checkpoint is None:
-            raise ValueError("a fine model with anchor='coarse' needs coarse_checkpoint")
+            raise ValueError("a fine model with anchor='coarse' needs the coarse model whose predictions are its anchors "
+                             "(coarse_checkpoint; on the command line --coarse CKPT)")
         cck = load_checkpoint(coarse_checkpoint, "coarse")
         if cck["meta"].get("groom_hash") != data.groom_hash:
             raise CheckpointError(f"{coarse_checkpoint}: coarse checkpoint was trained on another groom "
@@ -981,8 +982,14 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     step = step0
     t_loop = time.perf_counter()
     noise_scale = float(scales.get("acceleration_scale") or scales["flow_scale"])
-    with saved_on_interrupt(lambda: save(step, last), bar):  # Ctrl-C / kill: save, then stop
-        while step < end:
+
+    def save_finished() -> int:
+        save(step, last)
+        return step
+
+    # Ctrl-C / kill: finish the step, save, stop (TrainingStopped)
+    with stop_between_steps(save_finished, str(out), bar, world) as stop:
+        while step < end and not stop():
             t0 = time.perf_counter()
             lr = exponential_lr(cfg.lr, cfg.lr_final_ratio, step, cfg.steps, cfg.lr_decay_start)
             for g in opt.param_groups:  # the config's schedule, also over a resumed optimiser's saved rate
