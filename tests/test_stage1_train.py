@@ -780,3 +780,14 @@ def test_unreadable_checkpoint_files_give_one_line_naming_the_file(tmp_path, tra
             load(p)
         msg = str(ei.value)
         assert msg.startswith(str(p)) and expected in msg and "\n" not in msg, msg
+
+
+def test_eval_of_one_frame_reports_flow_as_not_measured(trained):
+    from dgh_avatar.eval.deformation import Checkpoints, evaluate_deformation, markdown_report
+
+    ck = Checkpoints(coarse=trained["coarse"].checkpoint, fine=trained["fine"].checkpoint)
+    rep = evaluate_deformation({"g": (trained["test"], ck)}, max_sequences=1, max_frames=1, progress=False)
+    for m in ("rigid", "coarse", "full"):
+        assert rep["methods"][m]["flow"] is None and rep["methods"][m]["l2"] is not None  # flow needs 2 frames
+    assert "full_flow_over_rigid" not in rep["ratios"]  # (frame 0 is the settled groom: rigid l2 is 0 too)
+    assert "n/a" in markdown_report(rep)

@@ -151,7 +151,8 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
             if bar is not None:
                 bar.update(1)
         seconds = time.perf_counter() - t0
-        out[m] = {k: float(np.mean([p[k].mean() for p in per if p[k].size])) if any(p[k].size for p in per) else 0.0
+        # None where nothing was measured (flow needs 2 frames; Chamfer a frame on its stride)
+        out[m] = {k: float(np.mean([p[k].mean() for p in per if p[k].size])) if any(p[k].size for p in per) else None
                   for k in ("l2", "chamfer", "flow", "penetration")}
         out[m]["seconds_per_frame"] = seconds / max(frames, 1) if m not in ("xpbd",) else None
         if m == "linear_motion":
@@ -161,13 +162,21 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
                      "l2": np.mean([p["l2"][:T] for p in per], 0).tolist()}
     if bar is not None:
         bar.close()
-    ratios = {}
-    if "rigid" in out and "full" in out:
-        for k in ("l2", "chamfer", "flow"):
-            if out["rigid"][k] > 0:
-                ratios[f"full_{k}_over_rigid"] = out["full"][k] / out["rigid"][k]
+    ratios = _ratios(out)
     return {"data": test.summary(), "bbox_diagonal_m": diag, "sequences": len(seqs), "frames": sum(len(s) for s in seqs),
             "checkpoints": checkpoints.__dict__, "methods": out, "per_step": curves, "ratios": ratios, "skipped": skipped}
+
+
+def _mean_or_none(values: list) -> float | None:
+    return None if any(v is None for v in values) else float(np.mean(values))
+
+
+def _ratios(methods: dict) -> dict:
+    """full / rigid per metric, where both were measured and rigid is not zero."""
+    if "rigid" not in methods or "full" not in methods:
+        return {}
+    r, f = methods["rigid"], methods["full"]
+    return {f"full_{k}_over_rigid": f[k] / r[k] for k in ("l2", "chamfer", "flow") if r[k] and f[k] is not None}
 
 
 def evaluate_deformation(runs: Mapping[str, tuple], **kw) -> dict:
@@ -175,13 +184,9 @@ def evaluate_deformation(runs: Mapping[str, tuple], **kw) -> dict:
     data)`` (the last for the ``linear`` / ``linear_motion`` references); ``methods`` holds the average over grooms."""
     grooms = {name: evaluate_groom(r[0], r[1], train=r[2] if len(r) > 2 else None, **kw) for name, r in runs.items()}
     names = [m for m in METHODS if all(m in g["methods"] for g in grooms.values())]
-    avg = {m: {k: float(np.mean([g["methods"][m][k] for g in grooms.values()])) for k in ("l2", "chamfer", "flow", "penetration")}
+    avg = {m: {k: _mean_or_none([g["methods"][m][k] for g in grooms.values()]) for k in ("l2", "chamfer", "flow", "penetration")}
            for m in names}
-    ratios = {}
-    if "rigid" in avg and "full" in avg:
-        for k in ("l2", "chamfer", "flow"):
-            if avg["rigid"][k] > 0:
-                ratios[f"full_{k}_over_rigid"] = avg["full"][k] / avg["rigid"][k]
+    ratios = _ratios(avg)
     return {"units": {**UNITS, "bbox_diagonal": "per groom, of its canonical (settled) groom, in metres under grooms.*"},
             "methods": avg, "ratios": ratios, "grooms": grooms, "method_labels": {m: LABELS[m] for m in METHODS}}
 

@@ -175,9 +175,12 @@ def cmd_eval_deformation(a) -> int:
                                   linear_motion_history=a.linear_motion_history)
     command = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("dgh") else None
     paths = write_reports(report, a.out, command=command or a.command_note, json_path=a.json)
-    a_ = report["methods"]
-    for m, v in a_.items():
-        print(f"{m:15s} l2 {v['l2']:.4f}  chamfer {v['chamfer']:.4f}  flow {v['flow']:.5f}  penetration {v['penetration']:.2%}")
+    def f(x, fmt):  # n/a: not measured (flow needs 2 frames)
+        return "n/a" if x is None else format(x, fmt)
+
+    for m, v in report["methods"].items():
+        print(f"{m:15s} l2 {f(v['l2'], '.4f')}  chamfer {f(v['chamfer'], '.4f')}  flow {f(v['flow'], '.5f')}  "
+              f"penetration {f(v['penetration'], '.2%')}")
     if report["ratios"]:
         print("full / rigid: " + ", ".join(f"{k.split('_')[1]} {v:.2f}" for k, v in report["ratios"].items()))
     print("wrote " + ", ".join(paths.values()))
