@@ -12,7 +12,8 @@ Convention:
 
     The ``.npz`` sequence holds ``positions [T, S, V, 3]`` float32 and ``fps`` (the same keys as a
     simulator result, :class:`dgh_avatar.sim.simulator.SimResult`, so either reads the other's
-    positions), plus ``times [T]`` seconds and optional ``colors [S, 3]``, ``thickness [S]``.
+    positions), plus ``times [T]`` seconds and optional ``colors [S, 3]``, ``thickness [S]``. The
+    reader also takes the key ``points`` of the exported sequences' ``strands_<layer>.npz``.
 
 Problems raise :class:`UsdCurvesError` (a ``ValueError``) naming the file.
 """
@@ -229,13 +230,17 @@ def write_strands_npz_sequence(path: str | os.PathLike, strands: np.ndarray, fps
 
 
 def read_strands_npz_sequence(path: str | os.PathLike) -> StrandSequence:
-    """Read :func:`write_strands_npz_sequence` output (or a simulator result npz)."""
+    """Read :func:`write_strands_npz_sequence` output, a simulator result npz, or the
+    ``strands_<layer>.npz`` that ``dgh animate`` / ``LayeredAvatar.export_sequence`` write (the same
+    ``[T, S, V, 3]`` array under the key ``points``)."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
-            if "positions" not in z or "fps" not in z:
-                raise UsdCurvesError(f"{path}: not a strand sequence npz (needs 'positions' and 'fps')")
-            pos = _check_strands(z["positions"], str(path))
+            key = "positions" if "positions" in z else "points"
+            if key not in z or "fps" not in z:
+                raise UsdCurvesError(f"{path}: not a strand sequence npz (needs 'positions' or 'points', and 'fps'; "
+                                     f"has {sorted(z.files)})")
+            pos = _check_strands(z[key], str(path))
             fps = _check_fps(float(z["fps"]), str(path))
             times = np.asarray(z["times"], np.float64) if "times" in z else np.arange(len(pos)) / fps
             colors = np.asarray(z["colors"], np.float32) if "colors" in z else None

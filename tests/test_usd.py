@@ -94,3 +94,16 @@ def test_npz_sequence_round_trip(tmp_path, seq):
     np.savez(tmp_path / "other.npz", a=np.zeros(3))
     with pytest.raises(UsdCurvesError, match="positions"):
         read_strands_npz_sequence(tmp_path / "other.npz")
+
+
+def test_npz_sequence_reader_takes_the_exported_strands_file(tmp_path):
+    """`dgh animate` / export_sequence write strands_<layer>.npz with the key 'points'."""
+    from dgh_avatar.cli import main
+
+    out = tmp_path / "a"
+    assert main(["animate", "--model", "rigid", "--frames", "3", "--strands", "30", "--no-video", "--no-preview",
+                 "--body-gaussians", "500", "--out", str(out)]) == 0
+    s = read_strands_npz_sequence(out / "strands_hair.npz")
+    with np.load(out / "strands_hair.npz") as z:
+        np.testing.assert_array_equal(s.positions, z["points"])
+    assert s.positions.shape[:2] == (3, 30) and s.fps == 30.0
