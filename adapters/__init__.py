@@ -10,7 +10,7 @@
 """
 from .bvh import BvhError, read_bvh_head_motion, write_bvh_head_motion
 from .ply import PlyError, ply_info, read_compressed_ply, read_ply, write_ply
-from .strands import StrandFormatError, read_strands, strands_info, write_strands
+from .strands import StrandFormatError, read_strands, read_strands_with_info, strands_info, write_strands
 from .avatar import (AvatarError, FrameTransform, PreparedAvatar, avatar_collider, canonicalize, crop_upper_body,
                      estimate_frame, find_head_pivot, fit_groom_to_head, head_weights, prepare_avatar,
                      remove_baked_hair, voxelize, with_head_weights)
@@ -49,6 +49,7 @@ __all__ = [
     "read_compressed_ply",
     "read_ply",
     "read_strands",
+    "read_strands_with_info",
     "strands_info",
     "write_bvh_head_motion",
     "write_ply",

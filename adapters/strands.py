@@ -58,6 +58,7 @@ __all__ = [
     "STRAND_WRITE_EXTENSIONS",
     "StrandFormatError",
     "read_strands",
+    "read_strands_with_info",
     "strands_info",
     "write_strands",
 ]
@@ -704,7 +705,19 @@ def read_strands(path: str | os.PathLike, format: str | None = None, scale: floa
 def strands_info(path: str | os.PathLike, format: str | None = None) -> dict:
     """JSON-serialisable summary of a strand file, in the file's own units."""
     path, raw = _load_raw(path, format)
-    g = _to_groom(path, raw, None)
+    return _info(path, raw, _to_groom(path, raw, None))
+
+
+def read_strands_with_info(path: str | os.PathLike, format: str | None = None, scale: float = 1.0,
+                           transform: np.ndarray | None = None, up: UpAxis | None = None) -> tuple[Groom, dict]:
+    """:func:`read_strands` and :func:`strands_info` of one file, which is read once."""
+    unit_map = _unit_map(scale, transform, up)
+    path, raw = _load_raw(path, format)
+    native = _to_groom(path, raw, None)
+    return (native if unit_map is None else _to_groom(path, raw, unit_map)), _info(path, raw, native)
+
+
+def _info(path: Path, raw: _RawStrands, g: Groom) -> dict:
     counts = g.vertex_counts
     lengths = g.strand_lengths()
     lo, hi = g.bounds()

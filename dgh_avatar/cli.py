@@ -78,15 +78,12 @@ def cmd_groom_make(a) -> int:
 
 
 def cmd_groom_convert(a) -> int:
-    from .adapters.strands import read_strands, write_strands
-
     import numpy as np
 
-    from .adapters.strands import strands_info
+    from .adapters.strands import read_strands_with_info, write_strands
     from .groom import DEFAULT_THICKNESS
 
-    g = read_strands(a.input, scale=a.scale, up=a.up)
-    info = strands_info(a.input)
+    g, info = read_strands_with_info(a.input, scale=a.scale, up=a.up)
     if a.resample:
         g = g.resample(a.resample)
     lo, hi = g.bounds()
@@ -94,12 +91,11 @@ def cmd_groom_convert(a) -> int:
     if not 0.02 <= size <= 5.0:  # a head of hair spans about 0.2-1 m
         print(f"dgh groom: warning: {a.input}: the groom spans {size:.4g} units after --scale {a.scale:g}; the project "
               "works in metres (a millimetre file needs --scale 0.001, centimetres --scale 0.01)", file=sys.stderr)
-    missing = [what for what, has in (("colours", info["has_colors"]), ("thickness", info["has_thickness"])) if not has]
+    defaults = {"colours": "brown", "thickness": f"a diameter of {DEFAULT_THICKNESS:g} m"}
+    missing = [k for k, has in (("colours", info["has_colors"]), ("thickness", info["has_thickness"])) if not has]
     if missing:
         print(f"dgh groom: note: {a.input} stores no {' or '.join(missing)}; {a.output} gets the defaults "
-              f"({'brown, ' if 'colours' in missing else ''}"
-              f"{'a diameter of %g m' % DEFAULT_THICKNESS if 'thickness' in missing else ''})".replace(", )", ")"),
-              file=sys.stderr)
+              f"({', '.join(defaults[k] for k in missing)})", file=sys.stderr)
     write_strands(a.output, g)
     print(f"wrote {a.output}: {g.num_strands} strands, {g.num_points} points")
     return 0
@@ -463,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--fps", type=float, default=30.0)
     an.add_argument("--sh-degree", type=int, default=None, choices=(0, 1, 2, 3),
                     help="SH degree of the PLY frames (default: the scene's, 3 with the appearance model; "
-                         "0 makes files about 4x smaller and drops view-dependent colour)")
+                         "0 makes files about 3.5x smaller and drops view-dependent colour)")
     an.add_argument("--usd", action="store_true", help="also write the strands as USD BasisCurves (hair.usda)")
     an.add_argument("--no-video", action="store_true")
     an.add_argument("--no-preview", action="store_true")
@@ -508,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM
             from .train.loop import interrupt_exit
 
-            return interrupt_exit(" ".join(["dgh", args.command] + ([args.stage] if getattr(args, "stage", None) else [])), e)
+            return interrupt_exit(args, e)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ def _int_at_least(lo: int):
             raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {text!r}")
         return v
 
-    parse.__name__ = f"int>={lo}"
     return parse
 
 

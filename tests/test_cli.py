@@ -242,7 +242,7 @@ def test_animate_fit_groom_puts_a_displaced_groom_back_on_the_head(tmp_path, cap
         roots = z["points"][0, :, 0]
     # the toy groom's roots lie on the toy head: the fit brings the displaced copy back near them
     err = np.linalg.norm(roots - g.roots, axis=1).mean()
-    assert err < 0.02, err  # displaced by 0.54 m
+    assert err < 0.005, err  # displaced by 0.54 m; 0.9 mm measured
     assert main(["animate", "--model", "rigid", "--fit-groom", "--out", str(tmp_path / "x")]) == 1
     assert "give --groom" in capsys.readouterr().err
     # a groom sunk into the body (without --fit-groom): the command says so instead of only the report

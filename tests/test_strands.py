@@ -686,3 +686,16 @@ def test_usd_cubic_curves_warn_and_bad_usd_files_name_the_problem(tmp_path):
     empty.write_text(_usda("""        int[] curveVertexCounts = []
         point3f[] points = []"""))
     _expect_error(empty, "0 curves")
+
+
+def test_read_strands_with_info_is_read_strands_and_strands_info(tmp_path):
+    from dgh_avatar.adapters.strands import read_strands_with_info
+
+    p = write_strands(tmp_path / "g.hair", _groom())
+    g, info = read_strands_with_info(p, scale=0.001, up="+z")
+    ref = read_strands(p, scale=0.001, up="+z")
+    np.testing.assert_array_equal(g.vertex_counts, ref.vertex_counts)
+    for a, b in zip(g.strands, ref.strands):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(g.thickness, ref.thickness)
+    assert info == strands_info(p)  # in the file's units, whatever scale the groom was read at

@@ -87,6 +87,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
     import dataclasses
 
     from ..dynamics import HairDynamics
+    from ..train.checkpoint import load_checkpoint
 
     methods = [m for m in methods if m in METHODS]
     seqs = test.sequences[:max_sequences] if max_sequences else test.sequences
@@ -128,8 +129,6 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
                     bar.update(len(seqs))
                 continue
             c, f, proj = specs[m]
-            from ..train.checkpoint import load_checkpoint
-
             trained_on = load_checkpoint(c, "coarse")["meta"].get("groom_hash")  # before the groom is fitted to it
             if trained_on not in (None, test.groom_hash):
                 raise ValueError(f"{c}: trained on groom {trained_on}, the test data ({test.name}) come from groom "

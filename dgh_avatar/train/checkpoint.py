@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -54,8 +56,6 @@ def read_torch_file(path: Path, error: type[Exception]) -> Any:
     """``torch.load(path, weights_only=True)`` on CPU, its failures as one line of ``error`` naming
     the file: empty, not a torch file (or truncated), or holding more than tensors and plain
     containers (which weights-only loading refuses; such a file is not one of ours)."""
-    import zipfile
-
     if path.stat().st_size == 0:
         raise error(f"{path}: empty file, not a checkpoint")
     if not zipfile.is_zipfile(path):
@@ -63,15 +63,13 @@ def read_torch_file(path: Path, error: type[Exception]) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:  # weights_only refused an object
-        import re
-
         found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
         what = f"a {found.group(1)} object" if found else "objects other than tensors and plain containers"
         raise error(f"{path}: not a dgh checkpoint: it holds {what}, which weights-only loading refuses "
                     "(dgh checkpoints never do)") from None
     except Exception as e:  # a damaged archive member, a torch version problem
-        raise error(f"{path}: cannot read checkpoint ({type(e).__name__}: {str(e).strip().splitlines()[0][:200] if str(e).strip() else ''}); "
-                    "the file is truncated or corrupt") from None
+        first = (str(e).strip().splitlines() or [""])[0][:200]
+        raise error(f"{path}: cannot read checkpoint ({type(e).__name__}: {first}); the file is truncated or corrupt") from None
 
 
 def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[str, Any]:

@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM: the training loops saved their checkpoint
         from .loop import interrupt_exit
 
-        return interrupt_exit(" ".join(["dgh", a.command] + ([a.stage] if getattr(a, "stage", None) else [])), e)
+        return interrupt_exit(a, e)
 
 
 if __name__ == "__main__":

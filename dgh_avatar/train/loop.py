@@ -98,9 +98,12 @@ def stop_between_steps(save: Callable[[], int], checkpoint: str, bar=None, world
         raise TrainingStopped(step, checkpoint, stop.signum)
 
 
-def interrupt_exit(command: str, e: KeyboardInterrupt) -> int:
-    """A command line's answer to Ctrl-C / SIGTERM: one line on stderr, exit status 130."""
+def interrupt_exit(args, e: KeyboardInterrupt) -> int:
+    """A command line's answer to Ctrl-C / SIGTERM: one line on stderr, exit status 130. ``args``:
+    the parsed command line (its ``command`` and, for ``dgh train``, ``stage`` name the command)."""
     import sys
+
+    command = " ".join(["dgh", args.command] + ([args.stage] if getattr(args, "stage", None) else []))
 
     if isinstance(e, TrainingStopped):
         print(f"\n{command}: stopped at step {e.step}; {e.checkpoint} saved: rerun the same command to continue",
