@@ -17,6 +17,10 @@ extension  read    write  layout
                           ``colors`` [S, 3], ``thickness`` [S], ``name``, ``extra_<key>`` [S]
 ``.usda``  yes     yes    text USD ``BasisCurves`` (linear), per-curve widths and displayColor;
                           ``.usdc`` / ``.usd`` (crate) are read too (usd-core), see :func:`_read_usd`
+``.abc``   yes     yes    Alembic curves with Unreal's groom attributes (needs alembic3d): read in
+                          metres, y up (file units from its ``dgh_*`` tags, else Unreal's cm);
+                          written unconverted, tagged as metres (for Unreal's centimetres use
+                          ``alembic.write_groom_abc(units="cm")``; :mod:`.alembic`)
 =========  ======  =====  =========================================================================
 
 Convention:
@@ -64,9 +68,9 @@ __all__ = [
 ]
 
 #: Formats that :func:`read_strands` reads.
-STRAND_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz", ".usda", ".usdc", ".usd")
+STRAND_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz", ".usda", ".usdc", ".usd", ".abc")
 #: Formats that :func:`write_strands` writes (USD as text ``.usda`` only).
-STRAND_WRITE_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz", ".usda")
+STRAND_WRITE_EXTENSIONS: tuple[str, ...] = (".data", ".hair", ".bin", ".ply", ".npz", ".usda", ".abc")
 
 UpAxis = Literal["+y", "-y", "+z", "-z", "+x", "-x"]
 
@@ -579,8 +583,21 @@ def _read_usd(path: Path) -> _RawStrands:
     return raw
 
 
+def _read_abc(path: Path) -> _RawStrands:
+    """Alembic curves (alembic3d): :func:`dgh_avatar.adapters.alembic.read_alembic_frame`, frame 0 of the
+    render strands, already in metres and y up (Alembic has no unit field; see that module)."""
+    from .alembic import AlembicError, read_alembic_frame
+
+    try:
+        f = read_alembic_frame(path)
+    except AlembicError as e:
+        raise StrandFormatError(path, str(e).removeprefix(f"{path}: ")) from None
+    return _RawStrands("abc", f.counts, f.points, colors=f.colors, thickness=f.widths, extras=f.extras,
+                       name=f.name, has_colors=f.colors is not None, has_thickness=True, meta=f.meta)
+
+
 _READERS = {"data": _read_data, "hair": _read_hair, "bin": _read_bin, "ply": _read_ply, "npz": _read_npz,
-            "usda": _read_usd, "usdc": _read_usd, "usd": _read_usd}
+            "usda": _read_usd, "usdc": _read_usd, "usd": _read_usd, "abc": _read_abc}
 
 
 # ------------------------------------------------------------------------------------- validation
@@ -687,7 +704,7 @@ def read_strands(path: str | os.PathLike, format: str | None = None, scale: floa
 
     Args:
         path: the file; its extension picks the format unless ``format`` is given.
-        format: one of ``data hair bin ply npz usda usdc usd`` (with or without a dot).
+        format: one of ``data hair bin ply npz usda usdc usd abc`` (with or without a dot).
         scale: multiplies positions and file thickness (``0.001`` for millimetre files -> metres).
         transform: ``[3, 3]`` or affine ``[4, 4]`` matrix applied after scaling and the up-axis turn.
         up: the file's up axis (``'+y' '-y' '+z' '-z'``, also ``'+x' '-x'``), turned to +y by a proper
@@ -751,13 +768,24 @@ def write_strands(path: str | os.PathLike, groom: Groom, format: str | None = No
     path = Path(path)
     fmt = _resolve_format(path, format, STRAND_WRITE_EXTENSIONS)
     writer = {"data": _write_data, "hair": _write_hair, "bin": _write_bin, "ply": _write_ply,
-              "npz": _write_npz, "usda": _write_usda}[fmt]
+              "npz": _write_npz, "usda": _write_usda, "abc": _write_abc}[fmt]
     with atomic_write(path) as tmp:
         writer(path, tmp, groom, binary)
     return path
 
 
 # ----------------------------------------------------------------------------------------- writers
+def _write_abc(path: Path, tmp: Path, groom: Groom, binary: bool) -> None:
+    """:func:`dgh_avatar.adapters.alembic.write_groom_abc` without unit conversion (like every format here):
+    metres, tagged ``dgh_meters_per_unit = 1`` so that :func:`read_strands` gets the same bits back."""
+    from .alembic import AlembicError, write_groom_abc
+
+    try:
+        write_groom_abc(tmp, groom, units="m")
+    except AlembicError as e:
+        raise StrandFormatError(path, str(e).removeprefix(f"{tmp}: ")) from None
+
+
 def _counted_bytes(path: Path, groom: Groom, floats_per_point: int) -> bytes:
     counts = groom.vertex_counts
     if counts.max() > np.iinfo(np.int32).max or groom.num_strands > np.iinfo(np.int32).max:

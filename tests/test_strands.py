@@ -125,7 +125,7 @@ def test_format_override_and_extension_case(tmp_path):
 
 
 def test_extension_tuples():
-    assert set(STRAND_EXTENSIONS) == {".data", ".hair", ".bin", ".ply", ".npz", ".usda", ".usdc", ".usd"}
+    assert set(STRAND_EXTENSIONS) == {".data", ".hair", ".bin", ".ply", ".npz", ".usda", ".usdc", ".usd", ".abc"}
     assert set(STRAND_WRITE_EXTENSIONS) == set(STRAND_EXTENSIONS) - {".usdc", ".usd"}
 
 
