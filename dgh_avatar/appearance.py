@@ -38,10 +38,10 @@ class HairAppearance:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device="cpu") -> "HairAppearance":
         """Load a ``dgh train appearance`` checkpoint (full training or exported copy)."""
-        from .train.appearance import build_from_checkpoint, load_appearance_checkpoint
+        from .models.checkpoint import build_appearance_from_checkpoint, load_appearance_checkpoint
 
         ck = load_appearance_checkpoint(Path(path))
-        model, cfg = build_from_checkpoint(ck)
+        model, cfg = build_appearance_from_checkpoint(ck)
         meta = {k: v for k, v in ck["meta"].items()}
         meta["step"] = int(ck["step"])
         meta["checkpoint"] = str(path)

@@ -89,7 +89,7 @@ class HairDynamics:
     def from_checkpoints(cls, coarse_ckpt: str | os.PathLike, fine_ckpt: str | os.PathLike | None = None,
                          groom: np.ndarray | Groom | None = None, body: BodyLike | None = None, **kw) -> "HairDynamics":
         """Load the coarse (and fine) checkpoints; ``groom`` defaults to the training groom stored in the coarse checkpoint."""
-        from .train.checkpoint import build_model, load_checkpoint
+        from .models.checkpoint import build_model, load_checkpoint
 
         ck = load_checkpoint(coarse_ckpt, "coarse")
         coarse = build_model(ck)

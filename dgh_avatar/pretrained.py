@@ -97,7 +97,7 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
             layer = HairLayer(layer.dynamics, layer.appearance, render_groom=dense)
         return layer
     if style in found:  # rigid on the same (settled) training groom, for a fair side-by-side
-        from .train.checkpoint import load_checkpoint
+        from .models.checkpoint import load_checkpoint
 
         canonical = np.asarray(load_checkpoint(found[style].coarse, "coarse")["meta"]["canonical"], np.float32)
     else:

@@ -5,7 +5,8 @@
     sources.py   what is shown: a PLY, a sequence folder, or a live LayeredAvatar
     overlay.py   status line, help and timeline drawn over the scene (text rendered with PIL)
     app.py       ViewerApp (one frame into a framebuffer), the moderngl-window window and its loop
-    cli.py       ``dgh view``
+
+``dgh view`` is :mod:`dgh_avatar.commands.view`.
 
 Nothing is imported here: moderngl and moderngl-window load only when these modules are used.
 """

@@ -608,98 +608,10 @@ def _toy_body():
     return None
 
 
-def cmd_dataset_appearance(a) -> int:
-    import sys
+def __getattr__(name: str):
+    # ``dgh dataset appearance`` moved to dgh_avatar.commands.dataset; the old names stay importable
+    if name in ("add_appearance_parser", "cmd_dataset_appearance"):
+        from ..commands import dataset
 
-    cfg = preset_config(a.preset, resolution=a.resolution, train_frames=a.frames, test_frames=a.test_frames,
-                        supersample=a.supersample, seed=a.seed, body_mode=a.body_mode)
-    body = None
-    if a.body:
-        from ..body import BodyModel
-
-        body = BodyModel.load(a.body)
-    elif a.body_mode != "none" and not a.geometry:
-        body = _toy_body()
-    colors = None
-    info = {"seed": a.seed}
-    if a.geometry:
-        tr, te, m_tr, m_te, colors, gbody, ginfo = _from_geometry(a.geometry, cfg.train_frames, cfg.test_frames)
-        if body is None and a.body_mode != "none":
-            body = gbody  # the body the hair was simulated against
-        info.update(ginfo)
-    elif a.sequence:
-        tr, m_tr = _load_sequence(a.sequence)
-        if not a.test_sequence:
-            print("dgh dataset appearance: --sequence needs --test-sequence (an unseen motion)", file=sys.stderr)
-            return 2
-        te, m_te = _load_sequence(a.test_sequence)
-        info.update(train_sequence=str(a.sequence), test_sequence=str(a.test_sequence))
-        if a.groom:
-            from ..adapters.strands import read_strands
-
-            colors = read_strands(a.groom).colors
-    else:
-        if a.groom:
-            from ..adapters.strands import read_strands
-
-            groom = read_strands(a.groom).resample(a.vertices)
-        else:
-            from ..toy import make_groom
-
-            groom = make_groom(a.style, num_strands=a.strands, num_vertices=a.vertices, seed=a.seed)
-        colors = groom.colors
-        n_train = max(cfg.train_frames, 1) * max(1, a.frame_stride)
-        n_test = max(cfg.test_frames, 1) * max(1, a.frame_stride)
-        tr, te, m_tr, m_te = _generate_sequences(groom, body, n_train, n_test, a.seed, a.source, progress=True)
-        info.update(groom=a.groom or f"toy:{a.style}", source=a.source, frame_stride=a.frame_stride)
-    t0 = time.perf_counter()
-    mpath = write_appearance_dataset(a.out, tr, te, colors=colors, body=body, train_motion=m_tr, test_motion=m_te,
-                                     config=cfg, progress=True, overwrite=a.overwrite, info=info)
-    man = json.loads(Path(mpath).read_text())
-    res = {"manifest": str(mpath), "preset": cfg.preset, "resolution": cfg.resolution,
-           "train_images": man["splits"]["train"]["images"], "test_images": man["splits"]["test"]["images"],
-           "rendered_this_run": man.get("rendered_this_run", 0), "seconds": time.perf_counter() - t0,
-           "body": man["body"]}
-    n = max(res["rendered_this_run"], 1)
-    res["seconds_per_image"] = res["seconds"] / n
-    print(f"wrote {a.out}: {res['train_images']} train + {res['test_images']} test images "
-          f"({cfg.resolution}^2, {res['rendered_this_run']} rendered now, {res['seconds']:.1f} s)")
-    if a.json:
-        from ..io_utils import atomic_write
-
-        with atomic_write(a.json) as tmp:
-            tmp.write_text(json.dumps(res, indent=2))
-    return 0
-
-
-def add_appearance_parser(dataset_subparsers) -> None:
-    """Register ``dgh dataset appearance`` on the ``dataset`` command's subparsers."""
-    from ..cli_args import positive_int
-
-    p = dataset_subparsers.add_parser(
-        "appearance", help="multi-view strand renders of moving hair (24 views per frame + test orbit)",
-        description="Render the appearance dataset: for each frame of a training motion, 24 views "
-                    "(12 ring + 12 random upper-hemisphere cameras) with the strand ground-truth renderer; "
-                    "an unseen test motion from a rising orbit (0-45 degrees elevation).")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="resolution and frame counts")
-    p.add_argument("--geometry", default=None, help="geometry dataset folder (dgh dataset geometry): render its "
-                                                     "train sequences and its first test sequence")
-    p.add_argument("--sequence", default=None, help="training sequence npz (from dgh simulate); default: simulate")
-    p.add_argument("--test-sequence", default=None, help="test sequence npz (an unseen motion)")
-    p.add_argument("--groom", default=None, help="strand file (colours; and the groom to simulate)")
-    p.add_argument("--style", default="straight", help="toy groom style when no --groom is given")
-    p.add_argument("--strands", type=positive_int, default=2000)
-    p.add_argument("--vertices", type=positive_int, default=24)
-    p.add_argument("--body", default=None, help="body npz (BodyModel.save); default: the toy body if available")
-    p.add_argument("--body-mode", default="shaded", choices=("shaded", "holdout", "none"))
-    p.add_argument("--source", default="sim", choices=("sim", "rigid"), help="how to make sequences when none are given")
-    p.add_argument("--frame-stride", type=int, default=1, help="simulate this many frames per rendered frame")
-    p.add_argument("--frames", type=positive_int, default=None, help="training frames to render (default: preset)")
-    p.add_argument("--test-frames", type=int, default=None, help="test frames (default: preset)")
-    p.add_argument("--resolution", type=int, default=None, help="image size (default: preset)")
-    p.add_argument("--supersample", type=int, default=None, help="samples per pixel per axis (default: preset)")
-    p.add_argument("--overwrite", action="store_true", help="replace a dataset made from other inputs")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--json", metavar="FILE", help="also write the reported numbers as JSON")
-    p.set_defaults(func=cmd_dataset_appearance)
+        return dataset.add_appearance_parser if name == "add_appearance_parser" else dataset.run_appearance
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

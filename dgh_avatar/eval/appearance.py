@@ -13,7 +13,6 @@ Convention:
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +40,8 @@ def evaluate_appearance(runs: dict, split: str = "test", max_images: int | None 
     strip images: ``{groom: {"gt": [H, W, 3], method: [H, W, 3], ...}}`` of one test image."""
     from ..data.appearance import AppearanceDataset
     from ..metrics import IMAGE_UNITS, lpips, lpips_available, psnr, ssim
-    from ..train.appearance import (VolumeCache, build_from_checkpoint, load_appearance_checkpoint, render_output,
-                                    strands_hash)
+    from ..models.checkpoint import build_appearance_from_checkpoint, load_appearance_checkpoint, strands_hash
+    from ..render.appearance import VolumeCache, render_output
 
     report = {"split": split, "units": IMAGE_UNITS, "lpips_available": lpips_available(), "grooms": {}, "methods": {}}
     strips: dict = {}
@@ -60,7 +59,7 @@ def evaluate_appearance(runs: dict, split: str = "test", max_images: int | None 
             if not ck_path:
                 continue
             ck = load_appearance_checkpoint(ck_path)
-            model, cfg = build_from_checkpoint(ck)
+            model, cfg = build_appearance_from_checkpoint(ck)
             if cfg.method != method:
                 raise ValueError(f"{ck_path}: is a {cfg.method!r} checkpoint, given as {method!r}")
             if ck["meta"].get("groom_hash") not in (None, ghash):
@@ -145,7 +144,7 @@ def to_markdown(report: dict, command: str | None = None) -> str:
 def write_reports(report: dict, strips: dict, out_dir, command: str | None = None, json_path=None) -> dict:
     from PIL import Image
 
-    from ..train.appearance import image_strip
+    from ..render.appearance import image_strip
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -185,57 +184,3 @@ def _label_row(labels, width: int, height: int = 14) -> np.ndarray:
     for i, text in enumerate(labels):
         d.text((i * (width + 2) + 3, 1), text, fill=(0, 0, 0))
     return np.asarray(im)
-
-
-def cmd_eval_appearance(a) -> int:
-    import shlex
-
-    from ..threads import set_threads
-
-    set_threads(a.threads)
-    if a.spec:
-        spec = json.loads(Path(a.spec).read_text())
-        runs = spec["grooms"]
-    else:
-        if not a.data or not a.full:
-            print("dgh eval appearance: give --data and --full (and --gs3d ...), or --spec FILE", file=sys.stderr)
-            return 2
-        cks = {m: getattr(a, m) for m in METHODS if getattr(a, m)}
-        runs = {a.name or Path(a.data).resolve().name: {"data": a.data, "checkpoints": cks}}
-    try:
-        report, strips = evaluate_appearance(runs, a.split, a.max_images, progress=not a.quiet)
-    except ValueError as e:
-        print(f"dgh eval appearance: {e}", file=sys.stderr)
-        return 2
-    command = a.command_note or ("dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]))
-    paths = write_reports(report, strips, a.out, command=command, json_path=a.json)
-    for k, v in report["methods"].items():
-        print(f"{k:17s} PSNR {_fmt(v['psnr'])}  SSIM {_fmt(v['ssim'], 4)}  LPIPS {_fmt(v['lpips'], 4)}  PSNR(mask) {_fmt(v['psnr_mask'])}")
-    if not report["lpips_available"]:
-        print("LPIPS unavailable (no AlexNet / LPIPS weights in the torch hub cache)")
-    print("wrote " + ", ".join(paths.values()))
-    return 0
-
-
-def add_eval_parser(sub) -> None:
-    """Register ``dgh eval appearance``."""
-    import argparse
-
-    from ..cli_args import positive_int
-
-    p = sub.add_parser("appearance", help="Stage II: PSNR / SSIM / LPIPS on unseen motion and views (Tables 1 and 3)",
-                       description="Evaluate appearance checkpoints on an appearance dataset's test split.")
-    p.add_argument("--data", metavar="DIR", help="appearance dataset (dgh dataset appearance)")
-    p.add_argument("--name", default=None, help="groom name in the report (default: the dataset folder's name)")
-    for m in METHODS:
-        p.add_argument(f"--{m.replace('_', '-')}", dest=m, metavar="CKPT", help=f"{m} checkpoint")
-    p.add_argument("--spec", metavar="JSON", help='several grooms: {"grooms": {NAME: {"data": DIR, "checkpoints": {METHOD: CKPT}}}}')
-    p.add_argument("--split", default="test", choices=["test", "train"])
-    p.add_argument("--max-images", type=positive_int, default=None, help="evaluate only N evenly spaced images")
-    p.add_argument("--out", default="results", metavar="DIR", help="appearance.md / .json / _strip.png (default results)")
-    p.add_argument("--json", metavar="FILE", help="JSON path (default OUT/appearance.json)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (unused: evaluation is deterministic)")
-    p.add_argument("--threads", type=positive_int, default=None)
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
-    p.set_defaults(func=cmd_eval_appearance)

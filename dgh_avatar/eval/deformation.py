@@ -87,7 +87,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
     import dataclasses
 
     from ..dynamics import HairDynamics
-    from ..train.checkpoint import load_checkpoint
+    from ..models.checkpoint import load_checkpoint
 
     methods = [m for m in methods if m in METHODS]
     seqs = test.sequences[:max_sequences] if max_sequences else test.sequences
@@ -265,7 +265,7 @@ def markdown_report(report: dict, command: str | None = None) -> str:
 
 def flow_plot(report: dict, path: str | os.PathLike) -> None:
     """Flow error (x 1e-3 bbox diagonals) per time step, averaged over grooms (paper Fig. 6)."""
-    from ..train.plotting import line_plot
+    from ..plotting import line_plot
 
     series = {}
     for m in ("rigid", "coarse", "no_attention", "full", "no_sdf"):

@@ -1,7 +1,7 @@
 """Stage I networks (hair dynamics): 3D U-Net encoders, the coarse model (E_hair, E_pose, M) and the
 fine model (shared E_hair over time, latent cross-attention, D*), with their configs and presets.
 
-Models never read files: checkpoints are handled by :mod:`dgh_avatar.train.checkpoint`, the
+The networks never read files (checkpoint files are :mod:`dgh_avatar.models.checkpoint`); the
 streaming inference API is :class:`dgh_avatar.dynamics.HairDynamics`."""
 from .coarse import CoarseModel
 from .config import CoarseConfig, ConfigError, FineConfig, VolumeConfig, preset

@@ -22,7 +22,6 @@ Convention:
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -37,71 +36,20 @@ import torch
 
 from ..host import record_host
 from ..io_utils import atomic_write
-from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, appearance_preset,
-                                 build_appearance_model, check_same_architecture)
-from .checkpoint import read_torch_file
+from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, build_appearance_model,
+                                 check_same_architecture)
+# the checkpoint format lives beside the models (inference reads it without the trainer); these
+# names stay importable from here
+from ..models.checkpoint import APPEARANCE_FORMAT as FORMAT  # noqa: F401
+from ..models.checkpoint import APPEARANCE_VERSION as VERSION  # noqa: F401
+from ..models.checkpoint import AppearanceCheckpointError, load_appearance_checkpoint, save_appearance_checkpoint
+from ..models.checkpoint import build_appearance_from_checkpoint as build_from_checkpoint  # noqa: F401
+from ..models.checkpoint import strands_hash
+from ..render.appearance import VolumeCache, image_strip, render_output  # noqa: F401
 from .loop import exponential_lr, optimizer_step, stop_between_steps
-
-FORMAT = "dgh-appearance"
-VERSION = 1
-
-
-class AppearanceCheckpointError(ValueError):
-    """Missing, corrupt or incompatible appearance checkpoint."""
 
 
 # ---------------------------------------------------------------------- checkpoints
-def save_appearance_checkpoint(path, *, config: dict, model: dict, optimizer: dict | None = None, step: int = 0,
-                               rng: dict | None = None, meta: dict | None = None, metrics: dict | None = None) -> Path:
-    path = Path(path)
-    obj = {"format": FORMAT, "version": VERSION, "config": config, "model": model, "optimizer": optimizer,
-           "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {}}
-    with atomic_write(path) as tmp:
-        torch.save(obj, tmp)
-    return path
-
-
-def load_appearance_checkpoint(path) -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise AppearanceCheckpointError(f"{path}: no such appearance checkpoint file")
-    ck = read_torch_file(path, AppearanceCheckpointError)
-    fmt = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
-    if fmt != FORMAT:
-        hint = " (a Stage I deformation checkpoint: load it with HairDynamics)" if fmt == "dgh-stage1" else ""
-        raise AppearanceCheckpointError(f"{path}: not a dgh appearance checkpoint (format {fmt!r}){hint}")
-    if int(ck.get("version", 0)) > VERSION:
-        raise AppearanceCheckpointError(f"{path}: checkpoint version {ck['version']} is newer than this dgh-avatar ({VERSION})")
-    for key in ("config", "model", "meta"):
-        if key not in ck:
-            raise AppearanceCheckpointError(f"{path}: checkpoint lacks {key!r}")
-    try:
-        AppearanceModelConfig.from_dict(ck["config"])
-    except (AppearanceConfigError, TypeError) as e:
-        raise AppearanceCheckpointError(f"{path}: checkpoint config is invalid: {e}") from e
-    ck["path"] = str(path)
-    return ck
-
-
-def build_from_checkpoint(ck: dict):
-    """(model in eval mode, config) of a loaded appearance checkpoint."""
-    from ..volume import Grid
-
-    cfg = AppearanceModelConfig.from_dict(ck["config"])
-    meta = ck["meta"]
-    if "grid" not in meta:
-        raise AppearanceCheckpointError(f"{ck.get('path', 'checkpoint')}: meta has no grid")
-    canonical = ck["model"].get("canonical")
-    model = build_appearance_model(cfg, Grid.from_dict(meta["grid"]), canonical=canonical,
-                                   init_color=meta.get("init_color", (0.4, 0.3, 0.2)))
-    try:
-        model.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        raise AppearanceCheckpointError(f"{ck.get('path', 'checkpoint')}: weights do not fit the config: {e}") from e
-    model.eval()
-    return model, cfg
-
-
 def export_appearance(src, dst, record: dict | None = None) -> Path:
     """Weights, config, step, meta and metrics without optimiser and RNG state (for shipping)."""
     ck = load_appearance_checkpoint(src)
@@ -115,11 +63,6 @@ def export_appearance(src, dst, record: dict | None = None) -> Path:
 
 
 # ---------------------------------------------------------------------- data
-def strands_hash(points: np.ndarray) -> str:
-    c = np.ascontiguousarray(np.asarray(points, np.float32))
-    return hashlib.sha256(np.asarray(c.shape, np.int64).tobytes() + c.tobytes()).hexdigest()[:16]
-
-
 def mean_hair_color(ds, n: int = 24, seed: int = 0) -> list[float]:
     """Mean ground-truth colour of hair pixels (coverage > 0.5) over ``n`` images: the colour the
     models start from (the same for every method)."""
@@ -132,14 +75,6 @@ def mean_hair_color(ds, n: int = 24, seed: int = 0) -> list[float]:
         acc += s.image[m].sum(0)
         cnt += m.sum()
     return (acc / max(cnt, 1.0)).clip(0.02, 0.98).tolist() if cnt else [0.4, 0.3, 0.2]
-
-
-def render_output(out, camera, background, backend: str = "auto"):
-    """Rasterize an :class:`~dgh_avatar.models.appearance.AppearanceOutput` -> RenderOutput."""
-    from ..render.rasterize import rasterize
-
-    return rasterize(out.means, out.quats, out.log_scales.exp(), out.opacities, sh=out.sh, camera=camera,
-                     background=background, backend=backend, return_depth=False)
 
 
 def loss_window(mask: np.ndarray, alpha: torch.Tensor, margin: int = 8) -> tuple[int, int, int, int]:
@@ -159,20 +94,6 @@ def loss_window(mask: np.ndarray, alpha: torch.Tensor, margin: int = 8) -> tuple
     if y1 - y0 < 16 or x1 - x0 < 16:  # SSIM needs room for its 11x11 window
         return 0, H, 0, W
     return y0, y1, x0, x1
-
-
-class VolumeCache:
-    """Hair distance volumes per (split, frame), computed once (they do not depend on the weights)."""
-
-    def __init__(self, model):
-        self.model, self.cache = model, {}
-
-    def get(self, key, points):
-        if not hasattr(self.model, "hair_volume"):
-            return None
-        if key not in self.cache:
-            self.cache[key] = self.model.hair_volume(points)
-        return self.cache[key]
 
 
 @dataclass
@@ -220,17 +141,6 @@ def _save_png(path: Path, arr: np.ndarray) -> None:
 
     with atomic_write(path) as tmp:
         Image.fromarray(arr).save(tmp, format="PNG")
-
-
-def image_strip(images) -> np.ndarray:
-    """[H, W, 3] float images -> one uint8 row with 2-pixel grey gaps."""
-    rows = []
-    for i, im in enumerate(images):
-        a = (np.clip(np.asarray(im, np.float32), 0, 1) * 255 + 0.5).astype(np.uint8)
-        if i:
-            rows.append(np.full((a.shape[0], 2, 3), 128, np.uint8))
-        rows.append(a)
-    return np.concatenate(rows, 1)
 
 
 def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 0, resume: bool = True,
@@ -414,74 +324,3 @@ def _plot(log_path: Path, png: Path, title: str) -> None:
         steps = [r["step"] for r in rows]
         line_plot({"loss": (steps, [r["loss"] for r in rows]), "l1": (steps, [r["l1"] for r in rows])}, png,
                   title=title, xlabel="step", ylabel="loss", log_y=True)
-
-
-# ---------------------------------------------------------------------- CLI
-def cmd_train_appearance(a) -> int:
-    from ..threads import set_threads
-
-    set_threads(a.threads)
-    try:
-        cfg = appearance_preset(a.preset, a.method, steps=a.steps, lr=a.lr, save_every=a.save_every,
-                                sample_every=a.sample_every, pe_root=a.pe_root, blend_scale=a.blend_scale,
-                                lr_final_ratio=a.lr_final_ratio,
-                                lr_decay_start=a.lr_decay_start, lr_per_gaussian=a.lr_per_gaussian)
-        if a.no_lpips:
-            cfg = cfg.replace(lambda_lpips=0.0)
-        res = train_appearance(a.data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet, log=a.log,
-                               samples=a.samples)
-    except (AppearanceCheckpointError, AppearanceConfigError, ValueError) as e:
-        print(f"dgh train appearance: {e}", file=sys.stderr)
-        return 2
-    print(f"appearance {res.method}: step {res.steps} ({res.steps - res.start_step} this run, {res.seconds_per_step:.3f} s/step), "
-          f"loss {res.last.get('loss', float('nan')):.4g}, train PSNR in the loss box {res.last.get('psnr_box', float('nan')):.2f} dB; "
-          f"checkpoint {res.checkpoint}")
-    if a.export:
-        export_appearance(res.checkpoint, a.export)
-        print(f"exported {a.export}")
-    if a.json:
-        info = res.to_dict()
-        info["config"] = cfg.to_dict()
-        with atomic_write(a.json) as tmp:
-            tmp.write_text(json.dumps(info, indent=2, default=str))
-    return 0
-
-
-def add_train_parser(sub) -> None:
-    """Register ``dgh train appearance``."""
-    from ..cli_args import nonnegative_int, positive_float, positive_int
-    from ..models.appearance import METHODS, PRESETS
-
-    p = sub.add_parser("appearance", help="Stage II appearance model D (curvature blending) and baselines",
-                       description="Train the dynamic hair appearance model on a `dgh dataset appearance` folder "
-                                   "(L1 + 0.1 SSIM + 0.1 LPIPS when available; Adam; resumable).")
-    p.add_argument("--data", required=True, metavar="DIR", help="appearance dataset (dgh dataset appearance)")
-    p.add_argument("--method", default="full", choices=list(METHODS), help="model or baseline (default full)")
-    p.add_argument("--preset", default="cpu", choices=list(PRESETS), help="model/training preset (default cpu)")
-    p.add_argument("--out", required=True, metavar="CKPT", help="checkpoint path (resumed when it exists)")
-    p.add_argument("--steps", type=positive_int, default=None, help="total training steps (default: the preset's)")
-    p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate of D (default: the preset's)")
-    p.add_argument("--lr-per-gaussian", type=positive_float, default=None,
-                   help="Adam learning rate of the per-Gaussian baselines' parameters (default: the preset's, 5e-3)")
-    p.add_argument("--lr-final-ratio", type=positive_float, default=None, metavar="R",
-                   help="the rate decays exponentially to R x its start at the last step (default: the preset's, 0.1)")
-    p.add_argument("--lr-decay-start", type=nonnegative_int, default=None, metavar="STEP",
-                   help="step where the decay starts, at the full rate (default 0; a continued run with more --steps "
-                        "and STEP = its old end runs a second cycle of the schedule over its new steps)")
-    p.add_argument("--blend-scale", type=float, default=None, metavar="S",
-                   help="full method: multiply the paper's curvature-blending weights by S in (0, 1] (default 1, the "
-                        "paper; 0.5 caps the mix at an even average with the previous segment)")
-    p.add_argument("--pe-root", type=int, default=None, metavar="L",
-                   help="frequencies of D's canonical strand-root input (0: none, as in the paper; default: the preset's)")
-    p.add_argument("--save-every", type=positive_int, default=None)
-    p.add_argument("--sample-every", type=positive_int, default=None, help="sample render PNG interval in steps")
-    p.add_argument("--samples", metavar="DIR", default=None, help="sample PNG folder (default: next to --out)")
-    p.add_argument("--no-lpips", action="store_true", help="train without the LPIPS term even if available")
-    p.add_argument("--fresh", action="store_true", help="start over even if --out exists")
-    p.add_argument("--log", metavar="JSONL", help="metrics log (default: next to --out)")
-    p.add_argument("--export", metavar="CKPT", help="also write a small inference copy (no optimiser state)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--json", metavar="FILE", help="also write the reported numbers as JSON")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_train_appearance)

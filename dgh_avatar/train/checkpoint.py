@@ -1,98 +1,20 @@
-"""Stage I checkpoints: model weights, config, optimiser, step and RNG state in one file.
+"""Stage I checkpoints, the training side: resume checks, RNG state, exports for shipping, and the
+edits of a trained checkpoint the experiments use (attention removed, correction zeroed).
 
-Convention:
-    A checkpoint is a ``torch.save`` dict of tensors and plain Python values only, so it loads
-    with ``torch.load(..., weights_only=True)`` (no pickled code is ever executed)::
-
-        {"format": "dgh-stage1", "version": 1, "kind": "coarse" | "fine",
-         "config": CoarseConfig/FineConfig.to_dict(), "model": state_dict, "optimizer": state_dict | None,
-         "step": int, "rng": [per-rank RNG state] | None, "meta": {...}, "metrics": {...},
-         "train_state": {...} | None}
-
-    ``train_state`` holds what else a resumed run needs to continue exactly (the fine stage's
-    per-rank self-rollout chains).
-
-    ``meta`` holds what inference needs besides the weights: the head-centric grid, the training
-    groom's hash, strand and vertex counts and bounding-box diagonal, the settled canonical groom
-    (``canonical``, a float32 tensor), and a record of the data and run. Writes are atomic (a
-    temporary file renamed over the target), so a kill during a save leaves the previous file.
+The file format itself (:func:`save_checkpoint`, :func:`load_checkpoint`, :func:`build_model`,
+``FORMAT`` / ``VERSION``, :class:`CheckpointError`) lives in :mod:`dgh_avatar.models.checkpoint`,
+so that inference reads checkpoints without importing the trainers; it is re-exported here.
 """
 from __future__ import annotations
 
 import os
-import pickle
-import re
-import zipfile
 from pathlib import Path
-from typing import Any
 
 import torch
 
-from ..io_utils import atomic_write
+from ..models.checkpoint import (FORMAT, VERSION, CheckpointError, build_model, load_checkpoint,  # noqa: F401
+                                 read_torch_file, save_checkpoint)
 from ..models.config import ConfigError, check_same_architecture, config_from_dict
-from ..volume import Grid
-
-FORMAT = "dgh-stage1"
-VERSION = 1
-
-
-class CheckpointError(ValueError):
-    """Missing, corrupt or incompatible checkpoint."""
-
-
-def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: dict, optimizer: dict | None = None,
-                    step: int = 0, rng: list | None = None, meta: dict | None = None, metrics: dict | None = None,
-                    train_state: dict | None = None) -> Path:
-    path = Path(path)
-    obj = {"format": FORMAT, "version": VERSION, "kind": kind, "config": config, "model": model,
-           "optimizer": optimizer, "step": int(step), "rng": rng, "meta": meta or {}, "metrics": metrics or {},
-           "train_state": train_state}
-    with atomic_write(path) as tmp:
-        torch.save(obj, tmp)
-    return path
-
-
-def read_torch_file(path: Path, error: type[Exception]) -> Any:
-    """``torch.load(path, weights_only=True)`` on CPU, its failures as one line of ``error`` naming
-    the file: empty, not a torch file (or truncated), or holding more than tensors and plain
-    containers (which weights-only loading refuses; such a file is not one of ours)."""
-    if path.stat().st_size == 0:
-        raise error(f"{path}: empty file, not a checkpoint")
-    if not zipfile.is_zipfile(path):
-        raise error(f"{path}: not a checkpoint (not a torch zip file: truncated, corrupt or another format)")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:  # weights_only refused an object
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
-        what = f"a {found.group(1)} object" if found else "objects other than tensors and plain containers"
-        raise error(f"{path}: not a dgh checkpoint: it holds {what}, which weights-only loading refuses "
-                    "(dgh checkpoints never do)") from None
-    except Exception as e:  # a damaged archive member, a torch version problem
-        first = (str(e).strip().splitlines() or [""])[0][:200]
-        raise error(f"{path}: cannot read checkpoint ({type(e).__name__}: {first}); the file is truncated or corrupt") from None
-
-
-def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[str, Any]:
-    """Read and validate a checkpoint (``weights_only=True``); ``kind`` checks the stage."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    ck = read_torch_file(path, CheckpointError)
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a dgh Stage I checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
-    if int(ck.get("version", 0)) > VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {ck['version']} is newer than this dgh-avatar ({VERSION})")
-    for key in ("kind", "config", "model", "meta"):
-        if key not in ck:
-            raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
-    if kind is not None and ck["kind"] != kind:
-        raise CheckpointError(f"{path}: this is a {ck['kind']!r} checkpoint, expected a {kind!r} one")
-    try:
-        config_from_dict(ck["config"])
-    except (ConfigError, TypeError) as e:
-        raise CheckpointError(f"{path}: checkpoint config is invalid: {e}") from e
-    ck["path"] = str(path)
-    return ck
 
 
 def check_compatible(ck: dict, cfg) -> None:
@@ -102,31 +24,6 @@ def check_compatible(ck: dict, cfg) -> None:
     except ConfigError as e:
         raise CheckpointError(f"{ck.get('path', 'checkpoint')}: {e}\n(start a new run with another --out, or use the "
                               f"checkpoint's preset {ck['config'].get('preset')!r})") from e
-
-
-def build_model(ck: dict):
-    """The model of a loaded checkpoint (eval mode, weights loaded)."""
-    from ..models.coarse import CoarseModel
-    from ..models.fine import FineModel
-
-    cfg = config_from_dict(ck["config"])
-    meta = ck["meta"]
-    if "grid" not in meta:
-        raise CheckpointError(f"{ck.get('path', 'checkpoint')}: meta has no grid")
-    grid = Grid.from_dict(meta["grid"])
-    if cfg.kind == "coarse":
-        if getattr(cfg, "pe_head_frame", False) and "pivot" not in meta:
-            raise CheckpointError(f"{ck.get('path', 'checkpoint')}: a model with the head-frame input needs the "
-                                  "training data's head pivot (meta 'pivot'), which this checkpoint lacks")
-        model = CoarseModel(cfg, grid, head_pivot=tuple(meta.get("pivot", (0.0, 0.0, 0.0))))
-    else:
-        model = FineModel(cfg, grid)
-    try:
-        model.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"{ck.get('path', 'checkpoint')}: weights do not fit the config: {e}") from e
-    model.eval()
-    return model
 
 
 # ---------------------------------------------------------------------- RNG state

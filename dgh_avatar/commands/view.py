@@ -1,7 +1,7 @@
 """``dgh view``: the interactive viewer (a PLY, a sequence folder, or a live avatar).
 
-Registered by :func:`register` on the ``dgh`` command's subparsers; moderngl-window, the avatar
-models and the GL code are imported in the handler only.
+moderngl-window, the avatar models and the GL code (:mod:`dgh_avatar.viewer`) are imported in the
+handler only.
 """
 from __future__ import annotations
 
@@ -21,23 +21,24 @@ def register(subparsers) -> None:
     p.add_argument("--live", action="store_true", help="a live avatar with a hair layer instead of a file")
     p.add_argument("--motion", default=None, help="live: play this head motion (.npz from dgh motion, or .bvh)")
     p.add_argument("--style", default="straight", help="live: groom style of the demo avatar (default straight)")
-    p.add_argument("--strands", type=int, default=1000, help="live: hair strands of the demo avatar")
+    p.add_argument("--strands", type=int, default=1000, help="live: hair strands of the demo avatar (default 1000)")
     p.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
-                   help="live: hair model (auto: the shipped learned model when present, else rigid)")
+                   help="live: hair model (auto: the shipped learned model when present, else rigid; default auto)")
     p.add_argument("--size", default="1280x720", help="window size WxH (default 1280x720)")
-    p.add_argument("--fov", type=float, default=40.0, help="vertical field of view in degrees")
-    p.add_argument("--background", type=float, nargs=3, default=[0.08, 0.08, 0.1], metavar=("R", "G", "B"))
-    p.add_argument("--sh-degree", type=int, default=None, help="use SH bands up to this degree")
-    p.add_argument("--mode", default="color", choices=("color", "depth", "hair", "strands"), help="start render mode")
+    p.add_argument("--fov", type=float, default=40.0, help="vertical field of view in degrees (default 40)")
+    p.add_argument("--background", type=float, nargs=3, default=[0.08, 0.08, 0.1], metavar=("R", "G", "B"),
+                   help="background colour, 0-1 per channel (default 0.08 0.08 0.1)")
+    p.add_argument("--sh-degree", type=int, default=None, help="use SH bands up to this degree (default: all the scene has)")
+    p.add_argument("--mode", default="color", choices=("color", "depth", "hair", "strands"), help="render mode at start (default color)")
     p.add_argument("--screenshot", default=None, metavar="PNG",
                    help="write the last frame here and exit (with --frames; default 1 frame)")
-    p.add_argument("--frames", type=int, default=None, help="draw this many frames, then exit (automation)")
+    p.add_argument("--frames", type=int, default=None, help="draw this many frames, then exit (automation; default: run until closed)")
     p.add_argument("--headless", action="store_true",
                    help="no window: draw offscreen through EGL (with --frames/--screenshot)")
     p.add_argument("--screenshot-dir", default=".", help="folder for P screenshots (default: current folder)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (toy avatar)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (toy avatar; default 0)")
     p.add_argument("--json", metavar="FILE", help="write frame count, timings and the GL renderer as JSON")
-    p.set_defaults(func=cmd_view)
+    p.set_defaults(func=run_view)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -48,17 +49,6 @@ def parse_size(text: str) -> tuple[int, int]:
     if w < 16 or h < 16:
         raise ValueError(f"--size must be at least 16x16, got {text!r}")
     return w, h
-
-
-def load_motion(path: str):
-    p = Path(path)
-    if p.suffix.lower() == ".bvh":
-        from ..adapters.bvh import read_bvh_head_motion
-
-        return read_bvh_head_motion(p)
-    from ..motion import HeadMotion
-
-    return HeadMotion.load(p)
 
 
 def live_avatar(style: str, strands: int, model: str, seed: int = 0):
@@ -72,14 +62,14 @@ def live_avatar(style: str, strands: int, model: str, seed: int = 0):
         return load_demo_avatar(style=style, strands=strands, model=model)
     if model == "learned":
         raise RuntimeError("--model learned needs dgh_avatar.pretrained (shipped checkpoints), not available here")
-    from .sources import toy_live_avatar
+    from ..viewer.sources import toy_live_avatar
 
     print("dgh view: no pretrained demo avatar in this install; using the toy avatar with the rigid hair layer",
           file=sys.stderr)
     return toy_live_avatar(strands=strands, style=style, seed=seed)
 
 
-def cmd_view(a) -> int:
+def run_view(a) -> int:
     try:
         size = parse_size(a.size)
     except ValueError as e:
@@ -96,12 +86,13 @@ def cmd_view(a) -> int:
         return 2
     frames = a.frames if a.frames is not None else (1 if a.screenshot else None)
 
-    from .sources import open_source
+    from ..viewer.sources import open_source
+    from ._inputs import read_motion_file
 
     t0 = time.perf_counter()
     try:
         if a.live:
-            motion = load_motion(a.motion) if a.motion else None
+            motion = read_motion_file(a.motion) if a.motion else None
             source = open_source(avatar=live_avatar(a.style, a.strands, a.model, a.seed), motion=motion)
         else:
             source = open_source(a.input)
@@ -111,7 +102,7 @@ def cmd_view(a) -> int:
     load_s = time.perf_counter() - t0
     kw = dict(background=tuple(a.background), sh_degree=a.sh_degree, fov=a.fov, screenshot_dir=a.screenshot_dir)
 
-    from . import app as viewer_app
+    from ..viewer import app as viewer_app
 
     wnd = None
     if a.headless:

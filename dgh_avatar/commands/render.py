@@ -1,0 +1,221 @@
+"""``dgh render``: a 3DGS PLY or a PLY sequence folder -> PNG(s) or a video, with the software rasterizer.
+
+Cameras: ``--cameras FILE`` (a JSON list of ``Camera.to_dict()``, or ``{"cameras": [...]}`` as in
+an appearance dataset) or an orbit around the scene (``--orbit N`` views of a single PLY; for a
+sequence the camera turns by ``--turn`` degrees over the whole sequence, default 0 = fixed).
+The orbit target and distance come from the robust bounds of the first cloud unless given.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+VIDEO_SUFFIXES = (".mp4", ".gif", ".webm", ".mov", ".mkv")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "render", help="PLY or sequence folder -> PNG/MP4 (software rasterizer)",
+        description="Render a 3DGS PLY (orbit views) or a folder of per-frame PLYs (one image per frame) "
+                    "with the differentiable CPU rasterizer (or gsplat on CUDA).")
+    p.add_argument("input", help="a .ply file or a folder of frame PLYs (with or without manifest.json)")
+    p.add_argument("--out", required=True, help="output .png (one image; several images go to a folder named after its stem, "
+                        "out.png -> out/frame_00000.png ...), .mp4/.gif (video) or a folder (PNGs)")
+    p.add_argument("--backend", default="cpu", choices=("cpu", "gl", "gsplat"),
+                   help="cpu: numba rasterizer (default); gsplat: CUDA; gl: the viewer's GL renderer")
+    p.add_argument("--cameras", default=None, help="JSON file with cameras (Camera.to_dict list; default: an orbit)")
+    p.add_argument("--orbit", type=int, default=1, help="views around a single PLY (default 1)")
+    p.add_argument("--turn", type=float, default=0.0, help="degrees the camera turns over a sequence (default 0: fixed)")
+    p.add_argument("--elevation", type=float, default=10.0, help="orbit elevation in degrees (default 10)")
+    p.add_argument("--azimuth", type=float, default=0.0, help="start azimuth in degrees (0 = front, +z; default 0)")
+    p.add_argument("--distance", type=float, default=None, help="orbit radius in metres (default: framed)")
+    p.add_argument("--target", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="orbit centre in metres (default: the centre of the first cloud's bounds)")
+    p.add_argument("--resolution", type=int, nargs="+", default=[512], metavar="N",
+                   help="image size in pixels: N (square) or W H (default 512)")
+    p.add_argument("--fov", type=float, default=40.0, help="vertical field of view in degrees (default 40)")
+    p.add_argument("--background", type=float, nargs=3, default=[1.0, 1.0, 1.0], metavar=("R", "G", "B"),
+                   help="background colour, 0-1 per channel (default 1 1 1: white)")
+    p.add_argument("--sh-degree", type=int, default=None, help="use SH bands up to this degree (default: all the file has)")
+    p.add_argument("--fps", type=float, default=None, help="video frame rate (default: sequence fps or 30)")
+    p.add_argument("--max-frames", type=int, default=None, help="render at most this many sequence frames (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0; rendering is deterministic)")
+    p.add_argument("--json", metavar="FILE", help="also write timings and outputs as JSON")
+    p.set_defaults(func=run_render)
+
+
+def _frames_of(path: Path) -> tuple[list[Path], float | None]:
+    if path.is_file():
+        return [path], None
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    fps = None
+    man = path / "manifest.json"
+    if man.exists():
+        try:
+            info = json.loads(man.read_text())
+            names = info.get("frames")
+            fps = info.get("fps")
+            if names:
+                return [path / n for n in names], fps
+        except (OSError, json.JSONDecodeError):
+            pass
+    files = sorted(path.glob("*.ply"))
+    if not files:
+        raise ValueError(f"{path}: no .ply files")
+    return files, fps
+
+
+def _load_cameras(path: str):
+    from ..camera import Camera
+
+    data = json.loads(Path(path).read_text())
+    if isinstance(data, dict):
+        data = data.get("cameras", data.get("views"))
+    if not isinstance(data, list) or not data:
+        raise ValueError(f"{path}: expected a list of cameras or {{'cameras': [...]}}")
+    flat = []
+    for c in data:
+        flat.extend(c if isinstance(c, list) else [c])
+    return [Camera.from_dict(c) for c in flat]
+
+
+def _framing(cloud, fov_deg: float):
+    import math
+
+    import numpy as np
+
+    m = cloud.means.detach().cpu().numpy()
+    m = m[np.isfinite(m).all(1)]
+    if len(m) == 0:
+        return np.zeros(3), 1.0
+    lo, hi = np.percentile(m, 1, axis=0), np.percentile(m, 99, axis=0)
+    centre = 0.5 * (lo + hi)
+    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
+    return centre, 1.1 * radius / math.sin(math.radians(fov_deg) / 2)
+
+
+def run_render(a) -> int:
+    import numpy as np
+    import torch
+
+    from ..camera import Camera
+    from ..render.rasterize import render_cloud, to_uint8
+
+    gl = None
+    if a.backend == "gl":
+        # The viewer's headless (EGL) splat renderer; loaded lazily, the core never imports the viewer at module level.
+        from ..viewer.gl import GLSplatRenderer
+
+        gl = GLSplatRenderer()
+    backend = "fast" if a.backend in ("cpu", "gl") else "gsplat"
+    if backend == "gsplat":
+        from ..render.gsplat_backend import gsplat_available
+
+        if not gsplat_available():
+            print("dgh render: --backend gsplat needs CUDA and the gsplat package; use --backend cpu", file=sys.stderr)
+            return 2
+    from ..adapters.ply import read_ply
+
+    torch.manual_seed(a.seed)
+    inp = Path(a.input)
+    files, seq_fps = _frames_of(inp)
+    if a.max_frames:
+        files = files[: a.max_frames]
+    if len(a.resolution) == 1:
+        W = H = int(a.resolution[0])
+    elif len(a.resolution) == 2:
+        W, H = int(a.resolution[0]), int(a.resolution[1])
+    else:
+        print("dgh render: --resolution takes N or W H", file=sys.stderr)
+        return 2
+    first = read_ply(files[0], drop_nonfinite=True)
+    target, dist = _framing(first, a.fov)
+    if a.target is not None:
+        target = np.asarray(a.target, np.float64)
+    if a.distance is not None:
+        dist = a.distance
+    fixed = _load_cameras(a.cameras) if a.cameras else None
+
+    def orbit(az):
+        return Camera.orbit(target, dist, az, a.elevation, width=W, height=H, fov_y_deg=a.fov)
+
+    jobs = []  # (ply path, camera)
+    if len(files) == 1:
+        cams = fixed or [orbit(a.azimuth + 360.0 * i / max(a.orbit, 1)) for i in range(max(a.orbit, 1))]
+        jobs = [(files[0], c) for c in cams]
+    else:
+        for i, f in enumerate(files):
+            if fixed:
+                cam = fixed[min(i, len(fixed) - 1)]
+            else:
+                cam = orbit(a.azimuth + a.turn * i / max(len(files) - 1, 1))
+            jobs.append((f, cam))
+
+    out = Path(a.out)
+    video = out.suffix.lower() in VIDEO_SUFFIXES
+    single = out.suffix.lower() == ".png" and len(jobs) == 1
+    if out.suffix.lower() == ".png" and len(jobs) > 1:
+        out = out.with_suffix("")  # a folder of PNGs named after the stem
+    images = []
+    t0 = time.perf_counter()
+    render_s = 0.0
+    cache = {files[0]: first}
+    it = jobs
+    if len(jobs) > 1:
+        from tqdm import tqdm
+
+        it = tqdm(jobs, desc="render", unit="img")
+    for path, cam in it:
+        cloud = cache.get(path)
+        if cloud is None:
+            cache.clear()
+            cloud = read_ply(path, drop_nonfinite=True)
+            cache[path] = cloud
+        t1 = time.perf_counter()
+        if gl is not None:
+            images.append(gl.render(cloud, cam, background=tuple(a.background), sh_degree=a.sh_degree))
+        else:
+            with torch.no_grad():
+                o = render_cloud(cloud, cam, background=a.background, sh_degree=a.sh_degree, backend=backend,
+                                 return_depth=False)
+            images.append(to_uint8(o.rgb))
+        render_s += time.perf_counter() - t1
+    outputs = []
+    from ..io_utils import atomic_write
+
+    if video:
+        import imageio.v2 as imageio
+
+        fps = a.fps or seq_fps or 30.0
+        with atomic_write(out) as tmp:
+            if out.suffix.lower() == ".gif":
+                imageio.mimsave(tmp, images, duration=1.0 / fps)
+            else:
+                imageio.mimsave(tmp, images, fps=fps, macro_block_size=1)
+        outputs.append(str(out))
+    else:
+        from PIL import Image
+
+        if single:
+            with atomic_write(out) as tmp:
+                Image.fromarray(images[0]).save(tmp, format="PNG")
+            outputs.append(str(out))
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            for i, img in enumerate(images):
+                p = out / f"frame_{i:05d}.png"
+                with atomic_write(p) as tmp:
+                    Image.fromarray(img).save(tmp, format="PNG")
+                outputs.append(str(p))
+    res = {"input": str(inp), "frames": len(images), "resolution": [W, H], "backend": "gl" if gl is not None else backend,
+           "gaussians": len(first), "render_seconds": render_s, "seconds_per_frame": render_s / max(len(images), 1),
+           "total_seconds": time.perf_counter() - t0, "outputs": outputs if len(outputs) <= 10 else [str(out)]}
+    print(f"rendered {len(images)} image(s) at {W}x{H} ({res['seconds_per_frame'] * 1000:.0f} ms each) -> "
+          f"{outputs[0] if len(outputs) == 1 else out}")
+    if a.json:
+        with atomic_write(a.json) as tmp:
+            tmp.write_text(json.dumps(res, indent=2))
+    return 0
