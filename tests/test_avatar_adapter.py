@@ -227,7 +227,7 @@ def test_find_head_pivot_fails_clearly_upside_down(toy):
 
 
 def test_head_weights_monotone_smooth_and_match_toy(toy):
-    w = head_weights(toy, TOY_PIVOT)
+    w = head_weights(toy, TOY_PIVOT, mode="height")
     y = toy.means[:, 1].numpy().astype(np.float64)
     order = np.argsort(y, kind="stable")
     assert np.all(np.diff(w[order]) >= -1e-7)  # monotone in height
@@ -236,7 +236,7 @@ def test_head_weights_monotone_smooth_and_match_toy(toy):
     yy = np.linspace(1.3, 1.7, 4001)
     probe = GaussianCloud(np.stack([np.zeros_like(yy), yy, np.zeros_like(yy)], 1), torch.tensor([[1.0, 0, 0, 0]]).repeat(len(yy), 1),
                           torch.zeros(len(yy), 3), torch.zeros(len(yy)), torch.zeros(len(yy), 1, 3))
-    wp = head_weights(probe, TOY_PIVOT).astype(np.float64)
+    wp = head_weights(probe, TOY_PIVOT, mode="height").astype(np.float64)
     slope = np.diff(wp) / np.diff(yy)
     assert slope.max() <= 1.5 / 0.10 * 1.01 and slope.min() >= 0  # float32 rounding
     assert np.abs(np.diff(slope)).max() < 0.5  # no kinks (continuous derivative)
@@ -252,18 +252,21 @@ def test_head_weights_turn_the_head_in_layered_avatar(toy):
     moved = LayeredAvatar(body).frame(pose)
     y = toy.means[:, 1].numpy()
     d = np.linalg.norm(moved.means.numpy() - toy.means.numpy(), axis=1)
-    assert d[y < NECK_BAND[0]].max() == 0.0
-    head = y > NECK_BAND[1]
+    # geometry weights: the torso part is exactly still; the neck's base voxel (within one 6 mm
+    # voxel under the band) carries a harmonic weight of ~1e-4 (0.1 mm at 40 degrees)
+    assert d[y < NECK_BAND[0] - 0.006].max() == 0.0 and d[y < NECK_BAND[0]].max() < 1e-3
+    head = y > NECK_BAND[1] + 0.006  # and the head rigid from one voxel over the band
     np.testing.assert_allclose(moved.means.numpy()[head], pose.apply(toy.means.numpy()[head]), atol=1e-5)
 
 
 def test_estimate_scale_units(toy):
     for s, how in ((1.0, "metres"), (100.0, "centimetres"), (1000.0, "millimetres")):
         c = toy.transform(np.eye(3), scale=s)
-        got, text = estimate_scale(c, TOY_PIVOT * s)
-        assert got == pytest.approx(1 / s) and text == how
-    got, text = estimate_scale(toy.transform(np.eye(3), scale=3.0), TOY_PIVOT * 3)  # arbitrary units
+        got, text, conf = estimate_scale(c, TOY_PIVOT * s)
+        assert got == pytest.approx(1 / s) and text == how and conf == 1.0
+    got, text, conf = estimate_scale(toy.transform(np.eye(3), scale=3.0), TOY_PIVOT * 3)  # arbitrary units
     assert got * 3 * 0.22 == pytest.approx(0.22, rel=0.05) and "normalised" in text
+    assert conf == 0.0  # no unit makes a 0.66 m head: a guess, and prepare_avatar refuses it
 
 
 # ====================================================================== prepare_avatar + collider
