@@ -34,7 +34,7 @@ def line_plot(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], pat
     """Write a PNG with one line per named series ``name -> (x, y)``."""
     from PIL import Image, ImageDraw
 
-    from ..io_utils import atomic_write
+    from .io_utils import atomic_write
 
     W, H = size
     L, R, T, B = 80, 170, 40, 55
