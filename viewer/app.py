@@ -13,9 +13,21 @@ normalised camera depth, hair indicator) or draws strands as lines over the body
 blended into the renderer's float framebuffer, composited over the background into the target, and
 the overlay (status line with FPS, help, timeline) goes on top. When nothing changed (a still view
 of a file) the splat pass is skipped and only the composite and overlay are redrawn.
+
+Clip planes follow the scene: each camera's near / far come from the bounding box of the current
+frame's means (:func:`dgh_avatar.camera.clip_planes`), so scenes in any units show, and the strand
+lines' depth buffer gets a range that fits them. A view in which no Gaussian survives projection
+says why on the overlay (:attr:`ViewerApp.notice`, :func:`dgh_avatar.render.diagnose.explain_empty_render`).
+
+Timings (``timings``, seconds of the last frame): ``step`` (the source), ``prepare`` / ``sort`` /
+``upload`` (CPU), ``draw`` (the splat pass), ``composite`` (the display pass), ``overlay`` (text and
+timeline), ``composite_overlay`` (their sum), ``frame`` (all). GL runs asynchronously, so with
+``sync_timings`` (the default) the app waits for the GPU after each pass and each number is that
+pass's own time; without it the GPU work of a pass is billed to whichever later call waits for it.
 """
 from __future__ import annotations
 
+import textwrap
 import time
 from pathlib import Path
 
@@ -29,6 +41,7 @@ from .sources import gaussian_segments, layer_ids
 
 DEFAULT_BACKGROUND = (0.08, 0.08, 0.1)
 HAIR_LINE_COLOR = (0.85, 0.6, 0.3)
+RATE_REFRESH_S = 0.5  # the overlay's fps / step numbers change at most this often (no text re-raster per frame)
 
 
 class FpsMeter:
@@ -79,15 +92,18 @@ class ViewerApp:
         self.meter = FpsMeter()
         self.frames_drawn = 0
         self.timings: dict[str, float] = {}
+        self._bounds: tuple | None = None  # (frame key, [8, 3] corners of the frame's bounding box)
         self._last_key = None
         self._frame = None  # the ViewFrame drawn last
         self._segments_cache: tuple | None = None
         first = self._get_frame()
-        t, d = framing(first.cloud.means.detach().cpu().numpy(), fov)
+        t, d = framing(first.cloud.means.detach().cpu().numpy(), fov, W / H)
         self.controls.set_home(t, d)
         self.closing = False
-        self.sync_timings = False  # wait for the GPU after drawing, so timings["draw"] is the draw time
+        self.sync_timings = True  # wait for the GPU after each pass, so each timing is its pass's (module docstring)
         self.overlay_enabled = True  # status line, help, timeline (off: the bare scene, e.g. for comparisons)
+        self.notice: str | None = None  # why the current view shows nothing, when it does not
+        self._rates: tuple[float, float | None, float] | None = None  # (time, fps, step s) shown on the overlay
 
     # ------------------------------------------------------------------ frame assembly
     def _pose(self):
@@ -168,10 +184,28 @@ class ViewerApp:
         self._segments_cache = (f.key, segs, cols)
         return segs, cols
 
+    def scene_corners(self) -> np.ndarray | None:
+        """``[8, 3]`` corners of the bounding box of the current frame's finite means (cached per
+        frame), or None for an empty frame."""
+        f = self._frame
+        if f is None:
+            return None
+        if self._bounds is None or self._bounds[0] != f.key:
+            with torch.no_grad():
+                m = f.cloud.means.detach().float()
+                m = m[torch.isfinite(m).all(1)]
+            corners = None
+            if len(m):
+                lo, hi = m.min(0).values.double().numpy(), m.max(0).values.double().numpy()
+                corners = np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+                                    for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+            self._bounds = (f.key, corners)
+        return self._bounds[1]
+
     def current_camera(self):
-        """The camera of the next frame (near / far follow the zoom)."""
-        c = self.controls
-        return c.camera(near=max(0.01, 1e-3 * c.view.distance), far=max(100.0, 100.0 * c.view.distance))
+        """The camera of the next frame: near / far bracket the frame's bounding box
+        (:func:`dgh_avatar.camera.clip_planes`), wherever the user flies or zooms."""
+        return self.controls.camera(bounds=self.scene_corners())
 
     def _scene_key(self, frame_key):
         v = self.controls.view
@@ -199,11 +233,12 @@ class ViewerApp:
         cam = self.current_camera()
         key = self._scene_key(frame.key)
         W, H = c.width, c.height
+        sync = self.sync_timings
         with self.ctx:
             if key != self._last_key:
                 sub, colors, comp, lines = self._mode_inputs(frame.cloud, cam, c.mode)
                 data = self.renderer.prepare(sub, cam, self.sh_degree, colors)
-                self.renderer.splat(data, W, H, sync=self.sync_timings)
+                self.renderer.splat(data, W, H, sync=sync)
                 if lines is not None and lines[0] is not None:
                     segs, cols = lines
                     if len(sub) and len(segs):
@@ -211,6 +246,7 @@ class ViewerApp:
                         segs, cols = segs[keep], np.asarray(cols)[keep]
                         self.renderer.splat(data, W, H)  # the depth pass replaced the colour image
                     self.renderer.draw_lines(segs, cols, cam)
+                self.notice = self._empty_notice(sub, cam, data, lines)
                 self._comp_mode = comp
                 self._last_key = key
                 self.timings.update(self.renderer.timings)
@@ -219,11 +255,15 @@ class ViewerApp:
             bg = (0.0, 0.0, 0.0) if self._comp_mode == "mask" else self.background
             t_comp = time.perf_counter()
             self.renderer.composite(self.target, (0, 0, W, H), bg, self._comp_mode)
+            if sync:
+                self.ctx.finish()
+            t_over = time.perf_counter()
             if self.overlay_enabled:
                 self._draw_overlay()
-            if self.sync_timings:
+            if sync:
                 self.ctx.finish()
-            self.timings["composite_overlay"] = time.perf_counter() - t_comp
+            t_end = time.perf_counter()
+            self.timings.update(composite=t_over - t_comp, overlay=t_end - t_over, composite_overlay=t_end - t_comp)
         self.timings["step"] = t_step
         self.timings["frame"] = time.perf_counter() - t_start
         self.frames_drawn += 1
@@ -231,18 +271,40 @@ class ViewerApp:
         if c.take("screenshot"):
             print(f"dgh view: screenshot -> {self.screenshot()}")
 
+    def _empty_notice(self, sub, cam, data: np.ndarray, lines) -> str | None:
+        """Why nothing is drawn, when Gaussians were given but none survived projection."""
+        if data.shape[0] or not len(sub) or (lines is not None and lines[0] is not None and len(lines[0])):
+            return None
+        from dgh_avatar.render.diagnose import explain_empty_render
+
+        with torch.no_grad():
+            return "nothing visible: " + explain_empty_render(sub.means, cam, sub.opacities())
+
+    def _shown_rates(self) -> tuple[float | None, float]:
+        """(fps, step seconds) for the overlay, refreshed every RATE_REFRESH_S: a number that
+        changes every frame would re-rasterise the status text every frame."""
+        now = time.perf_counter()
+        if self._rates is None or now - self._rates[0] >= RATE_REFRESH_S or self._rates[1] is None:
+            self._rates = (now, self.meter.fps, self.timings.get("step", 0.0))
+        return self._rates[1], self._rates[2]
+
     def _draw_overlay(self) -> None:
         c = self.controls
         size = (c.width, c.height)
         self.target.use()
         self.target.viewport = (0, 0, c.width, c.height)
-        fps = self.meter.fps
-        status = c.status_line(round(fps, 1) if fps is not None else None)
+        fps, step = self._shown_rates()
+        status = c.status_line(fps)
         if self.source.live:
-            status += f"  |  step {1000 * self.timings.get('step', 0.0):.0f} ms"
+            status += f"  |  step {1000 * step:.0f} ms"
         _, h = self.overlay.text("status", size, [status], 6, 6)
+        y = 12 + h
+        if self.notice:
+            wrap = max(40, (c.width - 24) // 7)  # ~7 px per character of the overlay font
+            _, hn = self.overlay.text("notice", size, textwrap.wrap(self.notice, wrap), 6, y)
+            y += hn + 6
         if c.show_help:
-            self.overlay.text("help", size, ["Keys"] + c.help_lines(), 6, 12 + h)
+            self.overlay.text("help", size, ["Keys"] + c.help_lines(), 6, y)
         if c.has_timeline:
             x0, y0, x1, y1 = c.slider_rect()
             xf = x0 + c.slider_fraction() * (x1 - x0)

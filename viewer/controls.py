@@ -35,6 +35,7 @@ ORBIT_DEG_PER_PIXEL = 0.3
 ZOOM_PER_STEP = 0.85
 SPEEDS = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 YAW_LIMIT, PITCH_LIMIT = 60.0, 40.0
+ZOOM_RANGE = (1e-4, 1e4)  # the wheel zooms between these multiples of the framed distance
 
 KEY_HELP: tuple[tuple[str, str], ...] = (
     ("left drag", "orbit"),
@@ -82,15 +83,22 @@ class OrbitView:
         return self.target - self.distance * self.axes()[2]
 
 
-def framing(means: np.ndarray, fov_y: float) -> tuple[np.ndarray, float]:
-    """(target, distance) that fit the robust (1st-99th percentile) bounds of ``means`` [N, 3]."""
-    m = np.asarray(means, np.float64).reshape(-1, 3)
-    m = m[np.isfinite(m).all(1)]
-    if len(m) == 0:
-        return np.zeros(3), 1.0
-    lo, hi = np.percentile(m, 1, axis=0), np.percentile(m, 99, axis=0)
-    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
-    return 0.5 * (lo + hi), 1.1 * radius / math.sin(math.radians(fov_y) / 2)
+def framing(means: np.ndarray, fov_y: float, aspect: float = 1.0) -> tuple[np.ndarray, float]:
+    """(target, distance) that fit the robust (1st-99th percentile) bounds of ``means`` [N, 3]
+    (:func:`dgh_avatar.camera.frame_points`; scale-covariant, so scenes in any units frame alike)."""
+    from dgh_avatar.camera import frame_points
+
+    return frame_points(means, fov_y, aspect)
+
+
+def format_rate(fps: float) -> str:
+    """Frame rate for the status line: ``"12.3 fps"``; below 1 fps also the seconds per frame
+    (``"0.079 fps (12.7 s/frame)"``), never a rounded-away ``"0.0 fps"``."""
+    if not math.isfinite(fps) or fps <= 0:
+        return "-- fps"
+    if fps >= 1.0:
+        return f"{fps:.1f} fps"
+    return f"{fps:.2g} fps ({1.0 / fps:.1f} s/frame)"
 
 
 class ViewerControls:
@@ -123,12 +131,14 @@ class ViewerControls:
         self.fly_speed = 0.5  # in units of the view distance per second
 
     # ------------------------------------------------------------------ derived state
-    def camera(self, near: float = 0.01, far: float = 100.0):
+    def camera(self, near: float | None = None, far: float | None = None, bounds=None):
+        """The orbit camera; clip planes as :meth:`Camera.look_at` (from ``bounds`` [M, 3] when
+        given, else ``near = 1e-3 x distance`` and no far culling) unless ``near`` / ``far`` given."""
         from dgh_avatar.camera import Camera
 
         v = self.view
         return Camera.orbit(v.target, v.distance, v.azimuth, v.elevation, width=self.width, height=self.height,
-                            fov_y_deg=v.fov_y, near=near, far=far)
+                            fov_y_deg=v.fov_y, near=near, far=far, bounds=bounds)
 
     def visible_layers(self) -> list[int]:
         return [i for i, on in self.visible.items() if on]
@@ -164,7 +174,7 @@ class ViewerControls:
             parts.append(f"head yaw {self.head_yaw:+.0f} pitch {self.head_pitch:+.0f}"
                          + (" [mouse]" if self.drive_head else ""))
         if fps is not None:
-            parts.append(f"{fps:.1f} fps")
+            parts.append(format_rate(fps))
         parts.append("H: help")
         return "  |  ".join(parts)
 
@@ -179,7 +189,7 @@ class ViewerControls:
 
     def frame_points(self, means: np.ndarray) -> None:
         """F: keep the direction, move the target and distance to fit ``means`` [N, 3]."""
-        t, d = framing(means, self.view.fov_y)
+        t, d = framing(means, self.view.fov_y, self.width / self.height)
         self.view.target, self.view.distance = t, d
 
     def reset(self) -> None:
@@ -195,7 +205,10 @@ class ViewerControls:
         self.view.target = self.view.target - per_pixel * (dx * right + dy * down)
 
     def zoom(self, steps: float) -> None:
-        self.view.distance = float(np.clip(self.view.distance * ZOOM_PER_STEP ** steps, 1e-3, 1e4))
+        # the limits follow the framed (home) distance: scenes come in any units
+        h = self.home.distance
+        self.view.distance = float(np.clip(self.view.distance * ZOOM_PER_STEP ** steps, ZOOM_RANGE[0] * h,
+                                           ZOOM_RANGE[1] * h))
 
     def fly(self, forward: float, right: float, up: float) -> None:
         """Move the camera and its target together (distances in world units)."""

@@ -157,18 +157,38 @@ void main() {
 COMPOSITE_MODES = {"color": 0, "depth": 1, "mask": 2}
 
 
-def gl_projection(camera: Camera) -> np.ndarray:
+def gl_projection(camera: Camera, depth_range: tuple[float, float] | None = None) -> np.ndarray:
     """The 4x4 clip-space matrix ``P @ viewmat`` of an OpenCV camera (pixel centres at +0.5,
-    image y down -> GL y up), so lines land on the same pixels as the splats."""
+    image y down -> GL y up), so lines land on the same pixels as the splats.
+
+    ``depth_range`` ``(near, far)`` maps to the depth buffer's [0, 1] (default the camera's clip
+    planes). Its resolution at depth ``z`` is about ``z^2 / (near 2^24)``: a near plane far below
+    the content wastes it, so :meth:`GLSplatRenderer.draw_lines` passes the range of its lines."""
     W, H = camera.width, camera.height
     K = camera.K.double().numpy()
-    n, f = float(camera.near), float(camera.far)
+    n, f = (float(camera.near), float(camera.far)) if depth_range is None else map(float, depth_range)
     P = np.zeros((4, 4))
     P[0, 0], P[0, 2] = 2.0 * K[0, 0] / W, 2.0 * K[0, 2] / W - 1.0
     P[1, 1], P[1, 2] = -2.0 * K[1, 1] / H, 1.0 - 2.0 * K[1, 2] / H
     P[2, 2], P[2, 3] = (f + n) / (f - n), -2.0 * f * n / (f - n)
     P[3, 2] = 1.0
     return P @ camera.viewmat.double().numpy()
+
+
+def line_depth_range(segments: np.ndarray, camera: Camera) -> tuple[float, float]:
+    """``(near, far)`` for the depth buffer of ``segments`` [M, 2, 3]: the camera-depth range of
+    the parts of them between the camera's clip planes (widened by 1 %), so GL clips lines where
+    the splats are culled and the 24-bit depth buffer spans the lines, not ``near .. 1e10``."""
+    V = camera.viewmat.double().numpy()
+    z = np.asarray(segments, np.float64).reshape(-1, 2, 3) @ V[2, :3] + V[2, 3]  # [M, 2]
+    near, far = float(camera.near), float(camera.far)
+    seen = np.isfinite(z).all(1) & (z.max(1) > near) & (z.min(1) < far)
+    if not seen.any():
+        return near, far
+    zc = np.clip(z[seen], near, far)
+    n = max(near, 0.99 * float(zc.min()))
+    f = min(far, 1.01 * float(zc.max()))
+    return n, max(f, n * (1.0 + 1e-6), n + 1e-30)
 
 
 def create_headless_context():
@@ -385,7 +405,8 @@ class GLSplatRenderer:
             self._line_vao = self.ctx.vertex_array(self._line_prog, [(self._line_buf, "3f 3f", "in_pos", "in_color")])
             self._line_capacity = cap
         self._line_buf.write(np.ascontiguousarray(verts, np.float32).tobytes())
-        self._line_prog["u_mvp"].write(gl_projection(camera).T.astype(np.float32).tobytes())  # column-major
+        mvp = gl_projection(camera, line_depth_range(seg, camera))
+        self._line_prog["u_mvp"].write(mvp.T.astype(np.float32).tobytes())  # column-major
         fbo = self._framebuffer(camera.width, camera.height)
         fbo.use()
         self.ctx.enable(mgl.DEPTH_TEST)

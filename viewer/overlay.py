@@ -1,7 +1,9 @@
 """2D overlay in window pixels (top-left origin): filled rectangles and text rendered with PIL.
 
-Text is rasterised by PIL into an RGBA texture that is re-uploaded only when the text changes, so a
-status line that updates a few times per second costs little.
+Text is rasterised by PIL into an RGBA texture only when the text changes, and blended on the GPU;
+each text slot keeps its texture (allocated in steps of 64 x 16 pixels) and rewrites the used
+corner of it, so a status line that changes costs one PIL raster and one sub-image upload. The
+viewer refreshes the numbers on it (fps, step time) twice a second, not every frame.
 """
 from __future__ import annotations
 
@@ -28,10 +30,11 @@ _TEX_VS = """
 #version 330
 uniform vec2 u_size;
 uniform vec4 u_rect;          // x, y, w, h in pixels, y down
+uniform vec2 u_uv_scale;      // the used part of the slot's texture
 in vec2 in_corner;            // [0, 1]^2
 out vec2 v_uv;
 void main() {
-    v_uv = in_corner;
+    v_uv = in_corner * u_uv_scale;
     vec2 p = u_rect.xy + in_corner * u_rect.zw;
     gl_Position = vec4(2.0 * p.x / u_size.x - 1.0, 1.0 - 2.0 * p.y / u_size.y, 0.0, 1.0);
 }
@@ -91,7 +94,8 @@ class Overlay:
         self._quad = ctx.buffer(np.array([[0, 0], [1, 0], [0, 1], [1, 1]], np.float32).tobytes())
         self._tex_vao = ctx.vertex_array(self._tex_prog, [(self._quad, "2f", "in_corner")])
         self._font = _font()
-        self._texts: dict[str, tuple[tuple, object]] = {}  # slot -> (lines, texture)
+        self._texts: dict[str, list] = {}  # slot -> [lines, texture, (w, h) used]
+        self.rasterised = 0  # text images drawn by PIL so far (each a changed text)
 
     def _blend(self):
         import moderngl
@@ -123,27 +127,33 @@ class Overlay:
         key = tuple(lines)
         cached = self._texts.get(slot)
         if cached is None or cached[0] != key:
-            if cached is not None:
-                cached[1].release()
-            img = text_image(list(lines), self._font)
-            # texture row 0 = image row 0 = the quad's top (its v = 0 is drawn at the top)
-            tex = self.ctx.texture((img.shape[1], img.shape[0]), 4, np.ascontiguousarray(img).tobytes())
-            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            cached = (key, tex)
-            self._texts[slot] = cached
-        tex = cached[1]
-        w, h = tex.size
+            img = np.ascontiguousarray(text_image(list(lines), self._font))
+            self.rasterised += 1
+            h, w = img.shape[:2]
+            if cached is None or cached[1].size[0] < w or cached[1].size[1] < h:
+                if cached is not None:
+                    cached[1].release()
+                tw, th = -(-w // 64) * 64, -(-h // 16) * 16
+                # texture row 0 = image row 0 = the quad's top (its v = 0 is drawn at the top)
+                tex = self.ctx.texture((tw, th), 4)
+                tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+                cached = [key, tex, (w, h)]
+                self._texts[slot] = cached
+            cached[1].write(img.tobytes(), viewport=(0, 0, w, h))
+            cached[0], cached[2] = key, (w, h)
+        tex, (w, h) = cached[1], cached[2]
         tex.use(0)
         self._tex_prog["u_tex"].value = 0
         self._tex_prog["u_size"].value = (float(size[0]), float(size[1]))
         self._tex_prog["u_rect"].value = (float(x), float(y), float(w), float(h))
+        self._tex_prog["u_uv_scale"].value = (w / tex.size[0], h / tex.size[1])
         self._blend()
         self._tex_vao.render(moderngl.TRIANGLE_STRIP, vertices=4)
         self.ctx.disable(moderngl.BLEND)
         return w, h
 
     def release(self) -> None:
-        for _, tex in self._texts.values():
+        for _, tex, _ in self._texts.values():
             tex.release()
         for obj in (self._rect_vao, self._tex_vao, self._rect_buf, self._quad, self._rect_prog, self._tex_prog):
             obj.release()

@@ -1,6 +1,7 @@
 """Rendering: the differentiable Gaussian rasterizer (:mod:`.rasterize`, with a plain torch
 reference in :mod:`.reference` and numba kernels in :mod:`.fast`), the strand ground-truth
-renderer (:mod:`.strands`) and a quick preview (:mod:`.preview`).
+renderer (:mod:`.strands`), a quick preview (:mod:`.preview`) and the empty-render diagnosis
+(:mod:`.diagnose`).
 
 ``rasterize`` itself is imported from its module (``from dgh_avatar.render.rasterize import
 rasterize``): the package attribute of that name is the submodule. Names are loaded lazily so that ``import dgh_avatar.render.preview`` does not compile kernels.
@@ -14,6 +15,9 @@ _EXPORTS = {
     "RenderOutput": ".rasterize",
     "render_strands": ".strands",
     "render_preview": ".preview",
+    "explain_empty_render": ".diagnose",
+    "empty_render_message": ".diagnose",
+    "EmptyRenderWarning": ".diagnose",
 }
 
 __all__ = list(_EXPORTS)

@@ -126,7 +126,7 @@ def rasterize(
     if isinstance(means, GaussianCloud):
         return render_cloud(means, camera, background=background, sh_degree=sh_degree, backend=backend,
                             return_depth=return_depth, labels=labels, depth_mode=depth_mode, eps2d=eps2d,
-                            tile_size=tile_size)
+                            tile_size=tile_size, warn_empty=False)
     if not isinstance(camera, Camera):
         cams = list(camera)
         if not cams:
@@ -221,15 +221,29 @@ def render_cloud(
     depth_mode: DepthMode = "expected",
     eps2d: float = EPS2D,
     tile_size: int = TILE_SIZE,
+    warn_empty: bool = True,
 ) -> RenderOutput:
-    """Render a :class:`~dgh_avatar.gaussians.GaussianCloud` (activations applied here, differentiably)."""
+    """Render a :class:`~dgh_avatar.gaussians.GaussianCloud` (activations applied here, differentiably).
+
+    ``warn_empty``: when the cloud is not empty but a camera's image is (alpha below 1 % at every
+    pixel), issue an :class:`~dgh_avatar.render.diagnose.EmptyRenderWarning` with the likely reason
+    (clip planes, camera behind or inside the scene, field of view, transparency)."""
     if isinstance(labels, str):
         if labels not in cloud.extras:
             raise ValueError(f"render_cloud: the cloud has no extra {labels!r} (has {sorted(cloud.extras)})")
         labels = torch.as_tensor(cloud.extras[labels]).long()
-    return rasterize(cloud.means, cloud.quats, cloud.scales(), cloud.opacities(), sh=cloud.sh, camera=camera,
-                     background=background, sh_degree=sh_degree, backend=backend, return_depth=return_depth,
-                     labels=labels, depth_mode=depth_mode, eps2d=eps2d, tile_size=tile_size)
+    opacities = cloud.opacities()
+    out = rasterize(cloud.means, cloud.quats, cloud.scales(), opacities, sh=cloud.sh, camera=camera,
+                    background=background, sh_degree=sh_degree, backend=backend, return_depth=return_depth,
+                    labels=labels, depth_mode=depth_mode, eps2d=eps2d, tile_size=tile_size)
+    if warn_empty and len(cloud):
+        from .diagnose import warn_if_empty
+
+        cams = [camera] if isinstance(camera, Camera) else list(camera)
+        alphas = [out.alpha] if isinstance(camera, Camera) else list(out.alpha)
+        for a, c in zip(alphas, cams):
+            warn_if_empty(a, cloud.means, c, opacities, stacklevel=3)
+    return out
 
 
 def to_uint8(rgb: Tensor):
