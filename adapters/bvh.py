@@ -37,6 +37,8 @@ from scipy.spatial.transform import Rotation
 
 from dgh_avatar.motion import DEFAULT_PIVOT, HeadMotion, MotionError
 
+from .bvh_units import BvhUnits, estimate_bvh_units
+
 __all__ = [
     "BvhError",
     "BvhWarning",
@@ -45,6 +47,8 @@ __all__ = [
     "parse_bvh",
     "find_head_joint",
     "read_bvh_head_motion",
+    "bvh_units",
+    "BvhUnits",
     "write_bvh_head_motion",
 ]
 
@@ -463,7 +467,7 @@ def _head_chain(skel: BvhSkeleton, head: int, include_neck: bool) -> list[int]:
 
 def read_bvh_head_motion(path: str | os.PathLike, joint: str | None = None, fps: float | None = None,
                          pivot=DEFAULT_PIVOT, include_neck: bool = True, root_motion: bool = False,
-                         unit_scale: float = 0.01, bvh_to_avatar=None) -> HeadMotion:
+                         unit_scale: float | None = None, bvh_to_avatar=None) -> HeadMotion:
     """Head rotation relative to the upper body, as a :class:`HeadMotion` about ``pivot``.
 
     Args:
@@ -476,7 +480,9 @@ def read_bvh_head_motion(path: str | os.PathLike, joint: str | None = None, fps:
         root_motion: when True, translations are the world displacement of the chain's pivot joint
             (the topmost neck joint, or the head) since the first frame, times ``unit_scale``, in
             avatar axes; the rotation stays relative to the chest. When False translations are zero.
-        unit_scale: metres per file unit for ``root_motion`` (0.01: centimetres, as Mixamo).
+        unit_scale: metres per file unit for ``root_motion`` (0.01: centimetres, as Mixamo); None
+            (default): estimated from the skeleton's root-to-crown length (:func:`bvh_units`), with a
+            :class:`BvhWarning` when no common unit makes it a person's.
         bvh_to_avatar: 3x3 rotation from file axes to avatar axes (default identity: y up, faces +z).
 
     Convention: see the module docstring; the result is ``M @ (R_chest^-1 R_head) @ M^T`` per frame.
@@ -495,6 +501,14 @@ def read_bvh_head_motion(path: str | os.PathLike, joint: str | None = None, fps:
         R = R @ skel.local_rotations(j)
     R = M @ R @ M.T
     if root_motion:
+        if unit_scale is None:
+            units = estimate_bvh_units(skel, head)
+            if not units.plausible:
+                warnings.warn(f"{path}: root motion units {units.how}; pass unit_scale (--unit-scale)", BvhWarning,
+                              stacklevel=2)
+            unit_scale = units.metres_per_unit
+        if not (np.isfinite(unit_scale) and unit_scale > 0):
+            raise BvhError(f"{path}: unit_scale must be a positive number of metres per unit, got {unit_scale!r}")
         _, p = skel.global_transform(chain[0])
         trans = (p - p[:1]) @ M.T * float(unit_scale)
     else:
@@ -506,6 +520,13 @@ def read_bvh_head_motion(path: str | os.PathLike, joint: str | None = None, fps:
     except MotionError as e:
         raise BvhError(f"{path}: {e}") from e
     return motion
+
+
+def bvh_units(path: str | os.PathLike, joint: str | None = None) -> BvhUnits:
+    """Metres per unit of a BVH file, estimated from its skeleton (see :mod:`.bvh_units`)."""
+    skel = parse_bvh(path)
+    head = skel.index(joint) if joint is not None else find_head_joint(skel)
+    return estimate_bvh_units(skel, head)
 
 
 # --------------------------------------------------------------------------------------- writing

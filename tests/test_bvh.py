@@ -390,3 +390,64 @@ def test_zero_frames(tmp_path):
     assert s.frames == 0 and s.motion.shape == (0, 15) and s.fps == 25.0
     with pytest.raises(BvhError, match=r"t\.bvh: 'Frames: 0'"):
         read_bvh_head_motion(p)
+
+
+# ----------------------------------------------------------------------------------------- units
+def scaled_rig(metres_per_unit: float, frames) -> str:
+    """The test rig (built in centimetres) rewritten in another unit: offsets and root positions
+    divided by ``metres_per_unit / 0.01``."""
+    k = 0.01 / metres_per_unit
+    text = rig(frames=[[v * k if i < 3 else v for i, v in enumerate(row)] for row in frames])
+    out = []
+    for line in text.split("\n"):
+        if line.strip().startswith("OFFSET"):
+            nums = [float(v) * k for v in line.split()[1:]]
+            line = line[:line.index("OFFSET")] + "OFFSET " + " ".join(f"{v:.9g}" for v in nums)
+        out.append(line)
+    return "\n".join(out)
+
+
+@pytest.mark.parametrize("unit,name", [(0.01, "centimetres"), (1.0, "metres"), (0.001, "millimetres"),
+                                       (0.0254, "inches"), (0.0254 / 0.45, "CMU units (1/0.45 inch)")])
+def test_root_motion_units_from_the_skeleton(tmp_path, unit, name):
+    """The rig is 70 cm from hips to crown; written in each unit, the estimate finds the unit and
+    the root travel comes out the same in metres (the hips move 10 cm in x, 5 cm back in z)."""
+    from dgh_avatar.adapters.bvh import bvh_units
+
+    rows = [frame(hips_pos=(0, 100, 0)), frame(hips_pos=(10, 100, -5))]
+    p = write(tmp_path, scaled_rig(unit, rows))
+    u = bvh_units(p)
+    assert u.plausible and u.how == name and u.metres_per_unit == pytest.approx(unit)
+    assert u.torso_metres == pytest.approx(np.hypot(0.70, 0.03), abs=1e-6)  # offsets sum to (0, 70, 3) cm
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a plausible unit warns about nothing
+        m = read_bvh_head_motion(p, root_motion=True)
+    np.testing.assert_allclose(m.translations[1], [0.10, 0.0, -0.05], atol=1e-6)
+
+
+def test_root_motion_units_implausible_warns(tmp_path):
+    """A skeleton 3 units from hips to crown fits no unit (3 cm, 3 m, 7.6 cm in inches, 17 cm in CMU
+    units, 30 cm in decimetres): a warning naming the file and the flag, and the travel scaled to a
+    0.72 m torso; an explicit unit_scale is taken as given."""
+    rows = [frame(hips_pos=(0, 100, 0)), frame(hips_pos=(10, 100, 0))]
+    p = write(tmp_path, scaled_rig(0.7 / 3, rows))  # 70 cm -> 3 units
+    from dgh_avatar.adapters.bvh import BvhWarning, bvh_units
+
+    u = bvh_units(p)
+    assert not u.plausible and "implausible" in u.how
+    with pytest.warns(BvhWarning, match=r"t\.bvh.*unit_scale"):
+        m = read_bvh_head_motion(p, root_motion=True)
+    assert np.linalg.norm(m.translations[1]) == pytest.approx(0.10 * 0.72 / np.hypot(0.70, 0.03), rel=1e-5)
+    m2 = read_bvh_head_motion(p, root_motion=True, unit_scale=0.5)
+    assert m2.translations[1][0] == pytest.approx(0.5 * 0.10 / (0.7 / 3), rel=1e-5)
+    with pytest.raises(BvhError, match="unit_scale"):
+        read_bvh_head_motion(p, root_motion=True, unit_scale=-1.0)
+
+
+def test_mixamo_units_are_centimetres():
+    if not MIXAMO.is_file():
+        pytest.skip(f"shared test data not found: {MIXAMO} (../shared/data)")
+    from dgh_avatar.adapters.bvh import bvh_units
+
+    u = bvh_units(MIXAMO)
+    assert u.plausible and u.how == "centimetres" and 0.6 < u.torso_metres < 0.9
