@@ -9,6 +9,7 @@ from .camera import Camera
 from .gaussians import GaussianCloud, merge_layers
 from .groom import Groom, GroomError
 from .motion import HeadMotion, HeadPose, MotionError, random_motion
+from .physics_layer import PhysicsHairLayer
 
 __version__ = "0.1.0"
 
@@ -20,6 +21,7 @@ __all__ = [
     "HeadMotion",
     "HeadPose",
     "MotionError",
+    "PhysicsHairLayer",
     "merge_layers",
     "random_motion",
     "__version__",

@@ -59,6 +59,16 @@ def _sdf_many(pts, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, 
         out_part[q] = part
 
 
+def _part_of(volume: np.ndarray, grid: Grid, own: np.ndarray, other: np.ndarray) -> SDFPart:
+    """One part of a split SDF grid (see :meth:`BodyCollider.from_grid`): the body SDF, except
+    inside the other part's solid, where it is the distance to this part's voxels."""
+    from scipy.ndimage import distance_transform_edt
+
+    dist_own = distance_transform_edt(~own, sampling=grid.size.astype(np.float64))  # 0 on own voxels
+    d = np.where(other, dist_own, volume)
+    return SDFPart(d.astype(np.float32), grid)
+
+
 def _closed_mesh_sdf(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Signed distance to a closed mesh: the body module's exact kernel when available, else open3d."""
     try:
@@ -97,14 +107,45 @@ class BodyCollider:
         return cls(parts[0], parts[1], pivot)
 
     @classmethod
-    def from_grid(cls, volume: np.ndarray, grid: Grid, part: str = "torso", pivot=DEFAULT_PIVOT) -> "BodyCollider":
-        """One SDF grid, either static (``part="torso"``) or rigid with the head (``part="head"``)."""
+    def from_grid(cls, volume: np.ndarray, grid: Grid, part: str | None = None, pivot=DEFAULT_PIVOT,
+                  head_weights: np.ndarray | None = None) -> "BodyCollider":
+        """A voxelized body: one SDF grid (negative inside, metres).
+
+        Without ``head_weights`` the whole grid is one part, static (``part="torso"``, the default)
+        or rigid with the head (``part="head"``). With ``head_weights`` (per voxel ``[Rx, Ry, Rz]``
+        in [0, 1], e.g. the avatar's skinning weights sampled at the voxel centres) the solid is
+        split into a head part (inside voxels with weight > 0.5, moving with the pose about
+        ``pivot``) and a torso part (the rest, static), so that a voxelized avatar turns its head
+        in the simulator as a mesh body does.
+
+        Split rule (why: keep the grid's sub-voxel surface on the outside): each part keeps the
+        body SDF where it owns the solid and outside the body; inside the *other* part's solid it
+        takes the distance to its own voxels (positive), so a posed head never drags torso voxels
+        along. At the rest pose ``min(head, torso)`` equals ``volume`` exactly.
+        """
         sp = SDFPart(volume, grid)
-        if part == "head":
-            return cls(sp, None, pivot)
-        if part == "torso":
-            return cls(None, sp, pivot)
-        raise SimulationError(f"from_grid: part must be 'head' or 'torso', got {part!r}")
+        if head_weights is None:
+            part = part or "torso"
+            if part == "head":
+                return cls(sp, None, pivot)
+            if part == "torso":
+                return cls(None, sp, pivot)
+            raise SimulationError(f"from_grid: part must be 'head' or 'torso', got {part!r}")
+        if part is not None:
+            raise SimulationError("from_grid: give either part= (one rigid part) or head_weights= (split), not both")
+        w = np.asarray(head_weights, np.float64)
+        if w.shape != sp.volume.shape:
+            raise SimulationError(f"from_grid: head_weights must be one per voxel {list(sp.volume.shape)}, "
+                                  f"got {list(w.shape)}")
+        if not np.isfinite(w).all():
+            raise SimulationError("from_grid: head_weights have non-finite values")
+        solid = sp.volume < 0
+        head_solid = solid & (w > 0.5)
+        torso_solid = solid & ~head_solid
+        if not head_solid.any() or not torso_solid.any():
+            return cls.from_grid(sp.volume, grid, "head" if head_solid.any() else "torso", pivot)
+        return cls(_part_of(sp.volume, grid, head_solid, torso_solid),
+                   _part_of(sp.volume, grid, torso_solid, head_solid), pivot)
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, head_weights: np.ndarray | None = None,
