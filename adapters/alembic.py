@@ -40,26 +40,19 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
 from dgh_avatar.io_utils import atomic_write
 
+from .curve_sets import UNITS, CurveSet, Units, UpAxis, normalise_up, up_rotation
+
 __all__ = ["AlembicError", "AlembicUnavailable", "AbcCurveSet", "AbcGroom", "UNITS", "alembic_available",
-           "read_alembic_groom", "write_alembic_groom"]
-
-Units = Literal["cm", "m", "mm"]
-UpAxis = Literal["Y", "Z"]
-
-UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-"""Metres per file unit of each ``units`` choice."""
+           "read_alembic_frame", "read_alembic_groom", "write_alembic_groom", "write_groom_abc"]
 
 GROOM_VERSION = (1, 5)
 """(major, minor) of Unreal's Alembic groom specification written to ``groom_version_major/minor``."""
-
-# Proper rotation from the project frame (y up) to a z-up file frame: +90 degrees about x.
-_Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 _INSTALL = "pip install alembic3d"
 
@@ -93,24 +86,7 @@ def alembic_available() -> bool:
     return True
 
 
-class AbcCurveSet(NamedTuple):
-    """One ``ICurves`` object: strands or guides, in the project frame (metres, y up)."""
-
-    name: str
-    points: np.ndarray  # [T, P, 3] float32, P = counts.sum()
-    counts: np.ndarray  # [C] int32 vertices per curve
-    guide: bool
-    group_ids: np.ndarray  # [C] int32
-    ids: np.ndarray  # [C] int32
-    widths: np.ndarray  # [C] float32 diameters in metres
-    colors: np.ndarray | None  # [C, 3] float32 (stored per vertex; the root vertex's value)
-    root_uv: np.ndarray | None  # [C, 2] float32
-
-    def frames(self) -> np.ndarray:
-        """``[T, C, V, 3]`` when every curve has the same vertex count."""
-        if len(self.counts) == 0 or (self.counts != self.counts[0]).any():
-            raise AlembicError(f"{self.name}: curves have different vertex counts; use points/counts")
-        return self.points.reshape(len(self.points), len(self.counts), int(self.counts[0]), 3)
+AbcCurveSet = CurveSet  # one ICurves object (see :class:`.curve_sets.CurveSet`)
 
 
 class AbcGroom(NamedTuple):
@@ -182,10 +158,10 @@ def _file_map(units: str, up: str, where: str) -> tuple[np.ndarray, float]:
     """(3x3 rotation project -> file, file units per metre)."""
     if units not in UNITS:
         raise AlembicError(f"{where}: units must be one of {sorted(UNITS)}, got {units!r}")
-    u = str(up).upper().lstrip("+")
-    if u not in ("Y", "Z"):
-        raise AlembicError(f"{where}: up must be 'Y' or 'Z', got {up!r}")
-    return (np.eye(3) if u == "Y" else _Y_TO_Z), 1.0 / UNITS[units]
+    try:
+        return up_rotation(up), 1.0 / UNITS[units]
+    except ValueError as e:
+        raise AlembicError(f"{where}: {e}") from None
 
 
 def write_alembic_groom(path: str | os.PathLike, strands, *, guides=None, fps: float = 30.0, start_frame: int = 0,
@@ -259,7 +235,7 @@ def _write(tmp: str, sets: list[_Set], T: int, fps: float, start_frame: int, R: 
     Abc.OInt16Property(props, "groom_version_minor").setValue(GROOM_VERSION[1])
     Abc.OStringProperty(props, "groom_tool").setValue(tool)
     Abc.ODoubleProperty(props, "dgh_meters_per_unit").setValue(UNITS[units])
-    Abc.OStringProperty(props, "dgh_up_axis").setValue(str(up).upper().lstrip("+"))
+    Abc.OStringProperty(props, "dgh_up_axis").setValue(normalise_up(up))
 
     def f32(a: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(a, np.float32)

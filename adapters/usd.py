@@ -4,11 +4,22 @@ Convention:
     One ``UsdGeom.BasisCurves`` prim (``/<name>/strands`` under an Xform default prim), linear,
     nonperiodic, one curve per strand, ``points`` **time-sampled: one sample per frame** at time
     codes ``start_frame + t``; ``timeCodesPerSecond = framesPerSecond = fps``; start/end time codes
-    set; ``metersPerUnit = 1``, ``upAxis = "Y"`` (the project frame: metres, y up). ``widths`` are
-    strand diameters in metres (constant, per strand "uniform" or per vertex "vertex");
+    set; ``metersPerUnit = 1``, ``upAxis = "Y"`` by default (the project frame: metres, y up;
+    ``units``/``up`` switch to cm/mm and z-up, converting positions and widths). ``widths`` are
+    strand diameters (constant, per strand "uniform" or per vertex "vertex"), authored both as the
+    schema attribute (Blender, Unreal) and as ``primvars:widths`` (Hydra reads that first);
     ``primvars:displayColor`` linear RGB (constant or per strand "uniform"). ``extent`` is
     time-sampled with the points. The format follows the extension: ``.usda`` text, ``.usdc``
     crate, ``.usd`` crate (USD's default). Files are written atomically (temp file, then rename).
+
+    Groom schemas: usd-core has no hair schema. The root Xform gets ``kind = component``
+    (``Usd.ModelAPI``) and Unreal's ``GroomAPI`` applied by name (Unreal's own schema, registered by
+    its USD plugin, not by usd-core: usd-core keeps the name in ``apiSchemas`` without knowing it),
+    which marks the prim as one groom asset for Unreal's USD importer. Not applied: Unreal's
+    ``GroomBindingAPI`` (it needs a skeletal mesh target, which this file has none of) and
+    ``UsdSkelBindingAPI`` (no skeleton). Groom attributes ride as primvars named like Unreal's
+    Alembic ones: ``groom_guide`` (int, constant: 1 on the ``guides`` prim, 0 on ``strands``),
+    ``groom_group_id`` and ``groom_id`` (int, uniform), ``groom_root_uv`` (texCoord2f, uniform).
 
     The ``.npz`` sequence holds ``positions [T, S, V, 3]`` float32 and ``fps`` (the same keys as a
     simulator result, :class:`dgh_avatar.sim.simulator.SimResult`, so either reads the other's
@@ -26,10 +37,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dgh_avatar.io_utils import atomic_write
+from dgh_avatar.io_utils import atomic_write, read_npz
 
-__all__ = ["StrandSequence", "UsdCurves", "UsdCurvesError", "read_strands_npz_sequence", "read_usd_curves",
-           "write_strands_npz_sequence", "write_usd_curves"]
+__all__ = ["GROOM_API", "StrandSequence", "UsdCurves", "UsdCurvesError", "UsdGroom", "read_strands_npz_sequence",
+           "read_usd_curves", "read_usd_groom", "write_strands_npz_sequence", "write_usd_curves"]
 
 _USD_SUFFIXES = (".usd", ".usda", ".usdc")
 
@@ -82,13 +93,62 @@ def _usd_name(name: str) -> str:
     return "_" + n if n[0].isdigit() else n
 
 
+GROOM_API = "GroomAPI"
+"""Unreal's USD groom schema (its own plugin; not in usd-core): an Xform with it applied is one groom asset."""
+
+
+def _curve_widths(where: str, widths, S: int, V: int, what: str = "widths"):
+    from pxr import UsdGeom
+
+    w = np.asarray(widths, np.float32)
+    if w.ndim == 0:
+        w, interp = w.reshape(1), UsdGeom.Tokens.constant
+    elif w.shape == (S,):
+        interp = UsdGeom.Tokens.uniform
+    elif w.shape == (S, V):
+        w, interp = w.reshape(-1), UsdGeom.Tokens.vertex
+    else:
+        raise UsdCurvesError(f"{where}: {what} must be a number, [S={S}] or [S, V={V}], got {list(w.shape)}")
+    if not (np.isfinite(w).all() and (w >= 0).all()):
+        raise UsdCurvesError(f"{where}: {what} must be finite and >= 0")
+    return w, interp
+
+
+def _per_curve(where: str, what: str, value, S: int, width: int, dtype) -> np.ndarray | None:
+    if value is None:
+        return None
+    a = np.asarray(value, dtype)
+    if a.ndim == 0 and width == 1:
+        a = np.full(S, a, dtype)
+    if a.shape != ((S,) if width == 1 else (S, width)):
+        raise UsdCurvesError(f"{where}: {what} must be {'one value or ' if width == 1 else ''}"
+                             f"[S={S}{'' if width == 1 else f', {width}'}], got {list(a.shape)}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise UsdCurvesError(f"{where}: {what} has non-finite values")
+    return a
+
+
 def write_usd_curves(path: str | os.PathLike, strands: np.ndarray, fps: float = 30.0,
                      widths: float | np.ndarray = 7e-5, colors: np.ndarray | None = None,
-                     name: str = "hair", start_frame: int = 0) -> Path:
+                     name: str = "hair", start_frame: int = 0, *, guides: np.ndarray | None = None,
+                     guide_widths: float | np.ndarray | None = None, root_uv: np.ndarray | None = None,
+                     group_ids: int | np.ndarray | None = None, strand_ids: np.ndarray | None = None,
+                     units: str = "m", up: str = "Y", groom_api: bool = True) -> Path:
     """Write ``strands [T, S, V, 3]`` (or one frame ``[S, V, 3]``, written without time samples) as
     a time-sampled BasisCurves (see the module docstring). ``widths``: a diameter in metres, ``[S]``
-    or ``[S, V]``; ``colors``: ``[3]`` or ``[S, 3]`` linear RGB. Returns the path."""
-    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+    or ``[S, V]``; ``colors``: ``[3]`` or ``[S, 3]`` linear RGB. Returns the path.
+
+    Groom extras: ``guides [T, G, V', 3]`` (or ``[G, V', 3]``) become a second BasisCurves ``guides`` with
+    ``primvars:groom_guide = 1`` (``guide_widths`` default: the mean strand width); ``root_uv [S, 2]``,
+    ``group_ids`` (one or ``[S]``) and ``strand_ids [S]`` become the uniform primvars ``groom_root_uv``
+    (texCoord2f), ``groom_group_id`` and ``groom_id`` (int), as in Unreal's groom attributes. ``units``
+    (``"m"``, ``"cm"``, ``"mm"``) and ``up`` (``"Y"``, ``"Z"``) choose the stage's ``metersPerUnit`` /
+    ``upAxis``; positions and widths are converted to them. ``groom_api`` applies Unreal's ``GroomAPI``
+    schema (by name) to the root Xform.
+    """
+    from pxr import Sdf, Usd, UsdGeom
+
+    from .curve_sets import UNITS, normalise_up, up_rotation
 
     path = Path(path)
     where = str(path)
@@ -97,19 +157,15 @@ def write_usd_curves(path: str | os.PathLike, strands: np.ndarray, fps: float = 
     single = np.ndim(strands) == 3
     pts = _check_strands(strands, where)
     fps = _check_fps(fps, where)
+    if units not in UNITS:
+        raise UsdCurvesError(f"{where}: units must be one of {sorted(UNITS)}, got {units!r}")
+    try:
+        R, up_token = up_rotation(up), normalise_up(up)
+    except ValueError as e:
+        raise UsdCurvesError(f"{where}: {e}") from None
+    k = 1.0 / UNITS[units]
     T, S, V, _ = pts.shape
-
-    w = np.asarray(widths, np.float32)
-    if w.ndim == 0:
-        w, w_interp = w.reshape(1), UsdGeom.Tokens.constant
-    elif w.shape == (S,):
-        w_interp = UsdGeom.Tokens.uniform
-    elif w.shape == (S, V):
-        w, w_interp = w.reshape(-1), UsdGeom.Tokens.vertex
-    else:
-        raise UsdCurvesError(f"{where}: widths must be a number, [S={S}] or [S, V={V}], got {list(w.shape)}")
-    if not (np.isfinite(w).all() and (w >= 0).all()):
-        raise UsdCurvesError(f"{where}: widths must be finite and >= 0")
+    w, w_interp = _curve_widths(where, widths, S, V)
     c = None
     if colors is not None:
         c = np.asarray(colors, np.float32)
@@ -119,39 +175,41 @@ def write_usd_curves(path: str | os.PathLike, strands: np.ndarray, fps: float = 
             c_interp = UsdGeom.Tokens.uniform
         else:
             raise UsdCurvesError(f"{where}: colors must be [3] or [S={S}, 3], got {list(c.shape)}")
+    sets = [("strands", pts, w, w_interp, c, c_interp if c is not None else None, 0,
+             _per_curve(where, "root_uv", root_uv, S, 2, np.float32),
+             _per_curve(where, "group_ids", group_ids, S, 1, np.int32),
+             _per_curve(where, "strand_ids", strand_ids, S, 1, np.int32))]
+    if guides is not None:
+        gp = _check_strands(guides, where + " (guides)")
+        if gp.shape[0] != T:
+            raise UsdCurvesError(f"{where}: guides have {gp.shape[0]} frames, strands {T}")
+        G, GV = gp.shape[1:3]
+        gw, gw_interp = _curve_widths(where, float(w.mean()) if guide_widths is None else guide_widths, G, GV,
+                                      "guide_widths")
+        sets.append(("guides", gp, gw, gw_interp, None, None, 1, None,
+                     None if group_ids is None else np.zeros(G, np.int32), np.arange(G, dtype=np.int32)))
+    for bad in (x for x in (group_ids, strand_ids) if x is not None):
+        if (np.asarray(bad) < 0).any():
+            raise UsdCurvesError(f"{where}: group and strand ids must be >= 0 (Unreal's range)")
 
     stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, UNITS[units])
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_token == "Y" else UsdGeom.Tokens.z)
     root = UsdGeom.Xform.Define(stage, Sdf.Path("/" + _usd_name(name)))
     stage.SetDefaultPrim(root.GetPrim())
-    curves = UsdGeom.BasisCurves.Define(stage, root.GetPath().AppendChild("strands"))
-    curves.CreateTypeAttr(UsdGeom.Tokens.linear)
-    curves.CreateWrapAttr(UsdGeom.Tokens.nonperiodic)
-    curves.CreateCurveVertexCountsAttr(Vt.IntArray([V] * S))
-    curves.CreateWidthsAttr(Vt.FloatArray.FromNumpy(w))
-    curves.SetWidthsInterpolation(w_interp)
-    if c is not None:
-        pv = curves.CreateDisplayColorPrimvar(c_interp)
-        pv.Set(Vt.Vec3fArray.FromNumpy(c))
-    pattr = curves.CreatePointsAttr()
-    eattr = curves.CreateExtentAttr()
-    rmax = 0.5 * float(w.max())
-    flat = pts.reshape(T, S * V, 3)
-    if single:
-        pattr.Set(Vt.Vec3fArray.FromNumpy(flat[0]))
-        lo, hi = flat[0].min(0) - rmax, flat[0].max(0) + rmax
-        eattr.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
-    else:
+    Usd.ModelAPI(root.GetPrim()).SetKind("component")  # an asset engines reference as one unit
+    if groom_api:
+        root.GetPrim().AddAppliedSchema(GROOM_API)
+    if not single:
         stage.SetTimeCodesPerSecond(fps)
         stage.SetFramesPerSecond(fps)
         stage.SetStartTimeCode(float(start_frame))
         stage.SetEndTimeCode(float(start_frame + T - 1))
-        for t in range(T):
-            tc = Usd.TimeCode(float(start_frame + t))
-            pattr.Set(Vt.Vec3fArray.FromNumpy(flat[t]), tc)
-            lo, hi = flat[t].min(0) - rmax, flat[t].max(0) + rmax
-            eattr.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), tc)
+    convert = not (k == 1.0 and up_token == "Y")  # keep the float32 bits when nothing changes
+    for cname, cp, cw, cw_interp, cc, cc_interp, guide, uv, gid, sid in sets:
+        file_pts = (cp.astype(np.float64) @ R.T * k).astype(np.float32) if convert else cp
+        _define_curves(stage, root.GetPath().AppendChild(cname), file_pts, single, start_frame,
+                       (cw * k).astype(np.float32) if convert else cw, cw_interp, cc, cc_interp, guide, uv, gid, sid)
     stage.GetRootLayer().documentation = "Hair strands written by dgh-avatar"
     with atomic_write(path) as tmp:
         if not stage.GetRootLayer().Export(str(tmp)):
@@ -159,13 +217,71 @@ def write_usd_curves(path: str | os.PathLike, strands: np.ndarray, fps: float = 
     return path
 
 
+def _define_curves(stage, prim_path, pts: np.ndarray, single: bool, start_frame: int, w: np.ndarray, w_interp,
+                   c, c_interp, guide: int, uv, gid, sid) -> None:
+    """One linear BasisCurves: ``pts [T, C, V, 3]`` in file units, widths, colour and groom primvars."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+    T, C, V, _ = pts.shape
+    curves = UsdGeom.BasisCurves.Define(stage, prim_path)
+    curves.CreateTypeAttr(UsdGeom.Tokens.linear)
+    curves.CreateWrapAttr(UsdGeom.Tokens.nonperiodic)
+    curves.CreateCurveVertexCountsAttr(Vt.IntArray([V] * C))
+    curves.CreateWidthsAttr(Vt.FloatArray.FromNumpy(w))
+    curves.SetWidthsInterpolation(w_interp)
+    pv_api = UsdGeom.PrimvarsAPI(curves.GetPrim())
+    # the same widths as a primvar too: Hydra and primvar-driven importers read primvars:widths first
+    pv_api.CreatePrimvar("widths", Sdf.ValueTypeNames.FloatArray, w_interp).Set(Vt.FloatArray.FromNumpy(w))
+    if c is not None:
+        curves.CreateDisplayColorPrimvar(c_interp).Set(Vt.Vec3fArray.FromNumpy(c))
+    pv_api.CreatePrimvar("groom_guide", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.constant).Set(Vt.IntArray([guide]))
+    if gid is not None:
+        pv_api.CreatePrimvar("groom_group_id", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
+            Vt.IntArray.FromNumpy(np.ascontiguousarray(gid, np.int32)))
+    if sid is not None:
+        pv_api.CreatePrimvar("groom_id", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
+            Vt.IntArray.FromNumpy(np.ascontiguousarray(sid, np.int32)))
+    if uv is not None:
+        pv_api.CreatePrimvar("groom_root_uv", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.uniform).Set(
+            Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(uv, np.float32)))
+    pattr = curves.CreatePointsAttr()
+    eattr = curves.CreateExtentAttr()
+    rmax = 0.5 * float(w.max())
+    flat = pts.reshape(T, C * V, 3)
+    for t in range(T):
+        tc = Usd.TimeCode.Default() if single else Usd.TimeCode(float(start_frame + t))
+        pattr.Set(Vt.Vec3fArray.FromNumpy(flat[t]), tc)
+        lo, hi = flat[t].min(0) - rmax, flat[t].max(0) + rmax
+        eattr.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), tc)
+
+
 def read_usd_curves(path: str | os.PathLike, prim_path: str | None = None) -> UsdCurves:
-    """Read the first BasisCurves prim (or ``prim_path``) back: points per time sample."""
-    from pxr import Usd, UsdGeom
+    """Read the first BasisCurves prim (or ``prim_path``) back: points per time sample.
+
+    Raises :class:`UsdCurvesError` naming the file for anything USD cannot parse (also a corrupt value
+    of a crate file, which USD reports only when it is read), non-finite points, or curves that are not
+    one strand sequence (different vertex counts, a sample of another size)."""
+    from pxr import Tf
 
     path = Path(path)
     if not path.is_file():
         raise UsdCurvesError(f"{path}: no such file")
+    try:
+        curves = _read_usd_curves(path, prim_path)
+    except (Tf.ErrorException, ValueError, TypeError, RuntimeError, OverflowError) as e:
+        if isinstance(e, UsdCurvesError):
+            raise
+        from .strands import _exception_text
+
+        raise UsdCurvesError(f"{path}: not a readable USD file ({_exception_text(e)})") from None
+    if not np.isfinite(curves.points).all():
+        raise UsdCurvesError(f"{path}: the curve points hold NaN or Inf")
+    return curves
+
+
+def _read_usd_curves(path: Path, prim_path: str | None) -> UsdCurves:
+    from pxr import Usd, UsdGeom
+
     stage = Usd.Stage.Open(str(path))
     if stage is None:
         raise UsdCurvesError(f"{path}: not a USD file")
@@ -179,8 +295,8 @@ def read_usd_curves(path: str | os.PathLike, prim_path: str | None = None) -> Us
         if prim is None:
             raise UsdCurvesError(f"{path}: no BasisCurves prim in the file")
     curves = UsdGeom.BasisCurves(prim)
-    counts = np.asarray(curves.GetCurveVertexCountsAttr().Get(), np.int64)
-    if len(counts) == 0 or (counts != counts[0]).any():
+    counts = np.asarray(curves.GetCurveVertexCountsAttr().Get() or [], np.int64).reshape(-1)
+    if len(counts) == 0 or (counts != counts[0]).any() or counts[0] < 1:
         raise UsdCurvesError(f"{path}: curves with different vertex counts are not a strand sequence")
     S, V = len(counts), int(counts[0])
     pattr = curves.GetPointsAttr()
@@ -200,6 +316,91 @@ def read_usd_curves(path: str | os.PathLike, prim_path: str | None = None) -> Us
                      None if w is None else np.asarray(w, np.float32),
                      None if col is None else np.asarray(col, np.float32).reshape(-1, 3),
                      float(UsdGeom.GetStageMetersPerUnit(stage)), str(UsdGeom.GetStageUpAxis(stage)))
+
+
+class UsdGroom(NamedTuple):
+    curves: dict  # prim name -> CurveSet (project frame: metres, y up), "strands" / "guides" for this SDK's files
+    time_codes: np.ndarray  # [T] (empty for a file without time samples)
+    fps: float
+    meters_per_unit: float
+    up_axis: str
+    applied_schemas: list[str]  # API schemas on the root prim (e.g. "GroomAPI")
+
+
+def read_usd_groom(path: str | os.PathLike) -> UsdGroom:
+    """Every linear BasisCurves under the default prim (or the whole stage) as a
+    :class:`~dgh_avatar.adapters.curve_sets.CurveSet` in the project frame (``metersPerUnit`` and
+    ``upAxis`` undone), with the groom primvars :func:`write_usd_curves` writes (absent ones default:
+    ids 0..C-1, group 0, no colour / root UV; widths per curve, the root vertex's for vertex widths)."""
+    from pxr import Usd, UsdGeom
+
+    from .curve_sets import CurveSet, up_rotation
+
+    path = Path(path)
+    if not path.is_file():
+        raise UsdCurvesError(f"{path}: no such file")
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Exception as e:  # pxr raises Tf.ErrorException for unparsable layers
+        raise UsdCurvesError(f"{path}: not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
+    root = stage.GetDefaultPrim()
+    prims = [p for p in (Usd.PrimRange(root) if root else stage.Traverse()) if p.IsA(UsdGeom.BasisCurves)]
+    if not prims:
+        raise UsdCurvesError(f"{path}: no BasisCurves prim in the file")
+    mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
+    up = str(UsdGeom.GetStageUpAxis(stage))
+    R = up_rotation(up)
+    out, times = {}, np.zeros(0)
+    for prim in prims:
+        curves = UsdGeom.BasisCurves(prim)
+        counts = np.asarray(curves.GetCurveVertexCountsAttr().Get() or [], np.int32)
+        C, P = len(counts), int(counts.sum())
+        pattr = curves.GetPointsAttr()
+        ts = np.asarray(pattr.GetTimeSamples(), np.float64)
+        raw = [pattr.Get(Usd.TimeCode(t)) for t in ts] if len(ts) else [pattr.Get()]
+        frames = [np.asarray(f if f is not None else [], np.float64).reshape(-1, 3) for f in raw]
+        if any(len(f) != P for f in frames):
+            raise UsdCurvesError(f"{path}: {prim.GetPath()}: a points sample does not match curveVertexCounts ({P})")
+        pts = (np.stack(frames) * mpu) @ R  # file units -> metres, file axes -> y up
+        roots = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        pv = UsdGeom.PrimvarsAPI(prim)
+
+        def per_curve(name: str, width: int):
+            p = pv.GetPrimvar(name)
+            if not p or not p.HasValue():
+                return None
+            v = np.asarray(p.Get(), np.float64 if width > 1 or name == "widths" else np.int64)
+            v = v.reshape(-1, width) if width > 1 else v.reshape(-1)
+            interp = str(p.GetInterpolation())
+            if interp == "constant" or len(v) == 1:
+                return np.repeat(v[:1], C, axis=0)
+            if interp == "uniform" and len(v) == C:
+                return v
+            if interp in ("vertex", "varying") and len(v) == P:
+                return v[roots]
+            raise UsdCurvesError(f"{path}: {prim.GetPath()}: primvar {name} has {len(v)} values ({interp}) "
+                                 f"for {C} curves of {P} points")
+
+        w = per_curve("widths", 1)
+        if w is None:
+            wa = curves.GetWidthsAttr().Get()
+            if wa is not None and len(wa):
+                wa = np.asarray(wa, np.float64)
+                w = np.repeat(wa[:1], C) if len(wa) == 1 else wa if len(wa) == C else wa[roots]
+        guide = per_curve("groom_guide", 1)
+        gid, sid = per_curve("groom_group_id", 1), per_curve("groom_id", 1)
+        col, uv = per_curve("displayColor", 3), per_curve("groom_root_uv", 2)
+        out[prim.GetName()] = CurveSet(
+            prim.GetName(), pts.astype(np.float32), counts, bool(guide is not None and (guide > 0).all()),
+            (np.zeros(C) if gid is None else gid).astype(np.int32), (np.arange(C) if sid is None else sid).astype(np.int32),
+            ((np.zeros(C) if w is None else w) * mpu).astype(np.float32),
+            None if col is None else col.astype(np.float32), None if uv is None else uv.astype(np.float32))
+        if len(ts) > len(times):
+            times = ts
+    # the authored list, not GetAppliedSchemas(): that one drops schemas usd-core has no definition of
+    listop = root.GetMetadata("apiSchemas") if root else None
+    applied = [str(x) for x in listop.ApplyOperations([])] if listop else []
+    return UsdGroom(out, times, float(stage.GetTimeCodesPerSecond()), mpu, up, applied)
 
 
 def write_strands_npz_sequence(path: str | os.PathLike, strands: np.ndarray, fps: float = 30.0,
@@ -234,19 +435,25 @@ def read_strands_npz_sequence(path: str | os.PathLike) -> StrandSequence:
     ``strands_<layer>.npz`` that ``dgh animate`` / ``LayeredAvatar.export_sequence`` write (the same
     ``[T, S, V, 3]`` array under the key ``points``)."""
     path = Path(path)
+    z = read_npz(path, UsdCurvesError, "strand sequence npz")  # bounded memory; damaged archives named
+    key = "positions" if "positions" in z else "points"
+    if key not in z or "fps" not in z:
+        raise UsdCurvesError(f"{path}: not a strand sequence npz (needs 'positions' or 'points', and 'fps'; "
+                             f"has {sorted(z.files)})")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            key = "positions" if "positions" in z else "points"
-            if key not in z or "fps" not in z:
-                raise UsdCurvesError(f"{path}: not a strand sequence npz (needs 'positions' or 'points', and 'fps'; "
-                                     f"has {sorted(z.files)})")
-            pos = _check_strands(z[key], str(path))
-            fps = _check_fps(float(z["fps"]), str(path))
-            times = np.asarray(z["times"], np.float64) if "times" in z else np.arange(len(pos)) / fps
-            colors = np.asarray(z["colors"], np.float32) if "colors" in z else None
-            thick = np.asarray(z["thickness"], np.float32) if "thickness" in z else None
-    except UsdCurvesError:
-        raise
-    except (OSError, ValueError, EOFError) as e:
-        raise UsdCurvesError(f"{path}: cannot read strand sequence: {e}") from e
+        pos = _check_strands(z[key], str(path))
+        fps = _check_fps(float(z["fps"]), str(path))
+        T, S = pos.shape[:2]
+        times = np.asarray(z["times"], np.float64).reshape(-1) if "times" in z else np.arange(T) / fps
+        colors = np.asarray(z["colors"], np.float32).reshape(-1, 3) if "colors" in z else None
+        thick = np.asarray(z["thickness"], np.float32).reshape(-1) if "thickness" in z else None
+    except (TypeError, ValueError) as e:  # a non-scalar fps, text where numbers belong, colours not [S, 3]
+        if isinstance(e, UsdCurvesError):
+            raise
+        raise UsdCurvesError(f"{path}: malformed strand sequence: {e}") from None
+    if len(times) != T:
+        raise UsdCurvesError(f"{path}: {len(times)} times for {T} frames")
+    for what, a in (("colors", colors), ("thickness", thick)):
+        if a is not None and len(a) != S:
+            raise UsdCurvesError(f"{path}: {len(a)} {what} rows for {S} strands")
     return StrandSequence(pos, fps, times, colors, thick)
