@@ -34,7 +34,8 @@ def prepare_avatar_cli(path, **kw):
             msg = f"{path}: {msg}"
         msg = (msg.replace("pass pivot=(x, y, z)", "pass --pivot=X,Y,Z").replace("check up/front", "check --up/--front")
                .replace("pass drop_nonfinite=True", "pass --drop-nonfinite"))
-        raise type(e)(msg) from None
+        e.args = (msg,)  # the same error (type and attributes, e.g. UnsureEstimateError.flags), reworded
+        raise e from None
 
 
 def toy_collider():
