@@ -104,6 +104,7 @@ class ViewerApp:
         self.overlay_enabled = True  # status line, help, timeline (off: the bare scene, e.g. for comparisons)
         self.notice: str | None = None  # why the current view shows nothing, when it does not
         self._rates: tuple[float, float | None, float] | None = None  # (time, fps, step s) shown on the overlay
+        self.rate_refresh_s = RATE_REFRESH_S
 
     # ------------------------------------------------------------------ frame assembly
     def _pose(self):
@@ -281,10 +282,10 @@ class ViewerApp:
             return "nothing visible: " + explain_empty_render(sub.means, cam, sub.opacities())
 
     def _shown_rates(self) -> tuple[float | None, float]:
-        """(fps, step seconds) for the overlay, refreshed every RATE_REFRESH_S: a number that
+        """(fps, step seconds) for the overlay, refreshed every ``rate_refresh_s``: a number that
         changes every frame would re-rasterise the status text every frame."""
         now = time.perf_counter()
-        if self._rates is None or now - self._rates[0] >= RATE_REFRESH_S or self._rates[1] is None:
+        if self._rates is None or now - self._rates[0] >= self.rate_refresh_s or self._rates[1] is None:
             self._rates = (now, self.meter.fps, self.timings.get("step", 0.0))
         return self._rates[1], self._rates[2]
 
