@@ -47,7 +47,6 @@ import math
 import os
 import re
 import struct
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -55,7 +54,7 @@ from typing import Literal
 import numpy as np
 
 from dgh_avatar.groom import Groom, GroomError
-from dgh_avatar.io_utils import atomic_write
+from dgh_avatar.io_utils import atomic_write, read_npz
 
 __all__ = [
     "STRAND_EXTENSIONS",
@@ -304,12 +303,17 @@ def _parse_ply_header(path: Path, head: bytes) -> _PlyHeader:
                     raise StrandFormatError(path, f"PLY element {tok[1]!r} has a negative count {count}")
                 elements.append(_PlyElementHeader(tok[1], count))
             elif tok[0] == "property" and elements:
+                if tok[-1] in [name for name, _, _ in elements[-1].props]:
+                    raise StrandFormatError(path, f"PLY property {tok[-1]!r} declared twice in element "
+                                                  f"{elements[-1].name!r}")
                 if tok[1] == "list":
                     elements[-1].props.append((tok[4], _PLY_TYPES[tok[3]], _PLY_TYPES[tok[2]]))
                 else:
                     elements[-1].props.append((tok[2], _PLY_TYPES[tok[1]], None))
             else:
                 raise ValueError(ln)
+        except StrandFormatError:
+            raise
         except (IndexError, ValueError, KeyError) as e:
             raise StrandFormatError(path, f"malformed PLY header line {ln!r}") from e
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
@@ -459,11 +463,8 @@ def _read_ply(path: Path) -> _RawStrands:
 
 # ------------------------------------------------------------------------------------------ NPZ
 def _read_npz(path: Path) -> _RawStrands:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrs = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
-        raise StrandFormatError(path, f"cannot read npz: {e}") from e
+    # bounded memory, every failure named; StrandFormatError keeps the path apart from the problem
+    arrs = read_npz(path, lambda msg: StrandFormatError(path, msg.removeprefix(f"{path}: ")), "npz groom")
     if "points" not in arrs:
         raise StrandFormatError(path, f"npz lacks 'points' (has {sorted(arrs)})")
     pts = arrs["points"]
@@ -512,7 +513,33 @@ def _read_npz(path: Path) -> _RawStrands:
     return raw
 
 
+def _exception_text(e: BaseException) -> str:
+    """The last line of an exception's message, never failing (pxr's ``Tf.ErrorException`` raises in
+    ``str()`` when the message quotes invalid UTF-8 from the file)."""
+    try:
+        text = str(e)
+    except Exception:
+        text = f"{type(e).__name__} whose message is not valid UTF-8 (the file has bytes that are not text)"
+    lines = text.strip().splitlines()
+    return (lines[-1] if lines else type(e).__name__)[:200]
+
+
 def _read_usd(path: Path) -> _RawStrands:
+    """:func:`_read_usd_stage`, with USD's own failures (``Tf.ErrorException`` of a corrupt crate value,
+    which comes only when the value is read, or a text layer's bad UTF-8) as :class:`StrandFormatError`."""
+    try:
+        from pxr import Tf
+    except ImportError as e:  # the optional `usd` extra
+        raise StrandFormatError(path, "reading USD needs the usd-core package (pip install usd-core)") from e
+    try:
+        return _read_usd_stage(path)
+    except (Tf.ErrorException, ValueError, TypeError, RuntimeError, OverflowError) as e:
+        if isinstance(e, StrandFormatError):
+            raise
+        raise StrandFormatError(path, f"not a readable USD file ({_exception_text(e)})") from None
+
+
+def _read_usd_stage(path: Path) -> _RawStrands:
     """The first ``BasisCurves`` prim of a USD file (``.usda`` text, ``.usdc``/``.usd`` crate), at its
     earliest time sample. Curves keep their own vertex counts; ``widths`` and
     ``primvars:displayColor`` are read at any interpolation (constant, uniform = per curve, vertex
@@ -527,7 +554,7 @@ def _read_usd(path: Path) -> _RawStrands:
     try:
         stage = Usd.Stage.Open(str(path))
     except Exception as e:  # pxr raises Tf.ErrorException for unparsable layers
-        raise StrandFormatError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
+        raise StrandFormatError(path, f"not a readable USD file ({_exception_text(e)})") from None
     if stage is None:
         raise StrandFormatError(path, "not a readable USD file")
     prim = next((q for q in stage.Traverse() if q.IsA(UsdGeom.BasisCurves)), None)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -63,3 +64,94 @@ def write_json(path: str | os.PathLike | None, data, indent: int = 2) -> None:
 
     with atomic_write(path) as tmp:
         tmp.write_text(json.dumps(data, indent=indent, default=json_default))
+
+
+NPZ_MAX_RATIO = 1100
+"""Deflate cannot expand data more than ~1032x: an array that would need more is a lie of its header."""
+
+
+class NpzArrays(dict):
+    """The arrays of an npz file (``{name: array}``), with ``files`` and a context manager, so that it
+    stands in for ``np.load``'s ``NpzFile`` (the archive is already closed)."""
+
+    @property
+    def files(self) -> list[str]:
+        return list(self)
+
+    def __enter__(self) -> "NpzArrays":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+
+def read_npz(path: str | os.PathLike, error=ValueError, what: str = "npz") -> NpzArrays:
+    """Every array of an npz archive, with memory bounded by the file and every failure as
+    ``error(message)`` (an exception class or factory), the message starting with the path.
+
+    ``np.load`` allocates what an array's ``.npy`` header declares before reading the data, so one
+    edited header (``'shape': (10**12,)``) asks for terabytes; and it raises half a dozen exception types
+    (``BadZipFile``, ``NotImplementedError``, ``tokenize.TokenError``, ``EOFError`` ...) for damaged
+    archives. Here each member is decompressed first (``zipfile`` checks its CRC; the size is bounded by
+    the compressed size), its header parsed, and the data must fill exactly what the header declares.
+    Object arrays (pickles) are refused. A plain ``.npy`` file is not an npz and is refused too.
+    """
+    import io
+    import zipfile
+
+    import numpy as np
+
+    path = Path(path)
+
+    def fail(msg: str) -> Exception:
+        return error(f"{path}: {msg}")
+
+    try:
+        size = path.stat().st_size
+        zf = zipfile.ZipFile(path)
+    except FileNotFoundError:
+        raise fail(f"no such {what} file") from None
+    except IsADirectoryError:
+        raise fail(f"is a directory, not a {what} file") from None
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise fail(f"not a readable {what} (not a zip archive: truncated, corrupt or another format; {e})") from None
+    out = NpzArrays()
+    with zf:
+        for info in zf.infolist():
+            name = info.filename
+            if not name.endswith(".npy"):
+                continue
+            key = name[:-4]
+            bound = info.compress_size * (1 if info.compress_type == zipfile.ZIP_STORED else NPZ_MAX_RATIO)
+            if info.compress_size > size or info.file_size > bound:
+                raise fail(f"damaged {what}: member {name!r} declares {info.file_size} bytes in {info.compress_size} "
+                           f"compressed bytes of a {size}-byte file")
+            try:
+                raw = zf.read(info)
+            except Exception as e:  # BadZipFile (CRC), NotImplementedError (compression), zlib.error, EOFError
+                raise fail(f"damaged {what}: cannot read member {name!r} ({type(e).__name__}: {e})") from None
+            f = io.BytesIO(raw)
+            try:
+                version = np.lib.format.read_magic(f)
+                if version not in ((1, 0), (2, 0)):
+                    raise ValueError(f".npy format version {version} (1.0 and 2.0 are read)")
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, fortran, dtype = read_header(f, max_header_size=10000)
+            except Exception as e:  # ValueError, SyntaxError, tokenize.TokenError ... of a damaged header
+                raise fail(f"damaged {what}: array {key!r} has an unreadable .npy header "
+                           f"({type(e).__name__}: {e})") from None
+            if dtype.hasobject:
+                raise fail(f"array {key!r} holds Python objects (pickled data), which are never loaded")
+            count = math.prod(shape)
+            data = memoryview(raw)[f.tell():]
+            if count * dtype.itemsize != len(data):
+                raise fail(f"damaged {what}: array {key!r} declares shape {list(shape)} of {dtype} "
+                           f"({count * dtype.itemsize} bytes) but holds {len(data)} bytes")
+            try:
+                a = np.frombuffer(data, dtype=dtype, count=count) if count else np.empty(0, dtype)
+                a = a.reshape(shape[::-1]).transpose() if fortran else a.reshape(shape)
+            except (ValueError, TypeError) as e:
+                raise fail(f"damaged {what}: array {key!r}: {e}") from None
+            out[key] = a.copy()  # writable, and independent of the archive's bytes
+    return out

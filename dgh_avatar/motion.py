@@ -178,22 +178,19 @@ class HeadMotion:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "HeadMotion":
+        from .io_utils import read_npz
+
         path = Path(path)
+        z = read_npz(path, MotionError, "head-motion npz")  # bounded memory; damaged archives named
+        if "rotvecs" not in z:
+            raise MotionError(f"{path}: not a head-motion npz (no 'rotvecs' array; has {sorted(z.files)})")
+        rv = z["rotvecs"]
+        tr = z["translations"] if "translations" in z else np.zeros_like(rv)
+        pivot = z["pivot"] if "pivot" in z else np.asarray(DEFAULT_PIVOT)
         try:
-            with np.load(path, allow_pickle=False) as z:
-                if "rotvecs" not in z:
-                    raise MotionError(f"{path}: not a head-motion npz (no 'rotvecs' array; has {sorted(z.files)})")
-                rv = z["rotvecs"]
-                tr = z["translations"] if "translations" in z else np.zeros_like(rv)
-                pivot = z["pivot"] if "pivot" in z else np.asarray(DEFAULT_PIVOT)
-                fps = float(z["fps"]) if "fps" in z else 30.0
-        except (OSError, ValueError) as e:
-            if isinstance(e, MotionError):
-                raise
-            raise MotionError(f"{path}: cannot read head motion: {e}") from e
-        try:
+            fps = float(z["fps"]) if "fps" in z else 30.0
             return cls(rv, tr, pivot, fps)
-        except MotionError as e:
+        except (MotionError, TypeError, ValueError) as e:  # TypeError: a non-scalar fps
             raise MotionError(f"{path}: {e}") from e
 
 
