@@ -231,3 +231,18 @@ def test_layered_sequence_bad_folders(tmp_path):
                                                         "frames": [{"hair": "hair_00000.ply"}]}))
     with pytest.raises(CompressedPlyError, match=r"hair_00000\.ply: missing \(frame 0"):
         read_layered_sequence(tmp_path)
+
+
+def test_viewer_opens_layered_folders(tmp_path):
+    """dgh view's sequence source (viewer/sources.py) plays a layered folder frame by frame."""
+    from dgh_avatar.motion import random_motion
+    from dgh_avatar.viewer.sources import open_source
+
+    avatar = _toy_avatar(strands=40, body=500, sh=0)
+    export_layered_sequence(avatar, random_motion(2, seed=1), tmp_path, compress=True)
+    src = open_source(tmp_path)
+    assert src.num_frames == 2 and src.layers == {0: "body", 1: "hair"}
+    want = read_layered_sequence(tmp_path).frame(1)
+    got = src.frame(1).cloud
+    np.testing.assert_array_equal(got.means.numpy(), want.means.numpy())
+    assert (got.extras["layer"] == 1).sum() == 40 * 11

@@ -75,7 +75,8 @@ class PlySource:
 
 class SequenceSource:
     """A folder of per-frame PLYs (``manifest.json`` from :meth:`LayeredAvatar.export_sequence` or
-    ``dgh animate`` gives the order, fps and layer names; otherwise the sorted ``*.ply``)."""
+    ``dgh animate`` gives the order, fps and layer names; otherwise the sorted ``*.ply``), or a layered
+    folder (``"layout": "layered"``: the body once, the hair per frame; ``adapters/compressed_ply.py``)."""
 
     live = False
 
@@ -86,8 +87,14 @@ class SequenceSource:
         names = None
         ids = None
         man = folder / "manifest.json"
+        self._layered = None
         if man.exists():
             info = json.loads(man.read_text())
+            if isinstance(info, dict) and info.get("layout") == "layered":  # body once + layers per frame
+                from dgh_avatar.adapters.compressed_ply import read_layered_sequence
+
+                self._layered = read_layered_sequence(folder)
+                info = {**info, "frames": [f"frame {i}" for i in range(self._layered.num_frames)]}
             names = info.get("frames")
             self.fps = float(info.get("fps") or 30.0)
             ids = info.get("layers")
@@ -105,7 +112,7 @@ class SequenceSource:
         if index in self._cache:
             self._cache.move_to_end(index)
             return self._cache[index]
-        c = read_ply(self.files[index], drop_nonfinite=True)
+        c = self._layered.frame(index) if self._layered is not None else read_ply(self.files[index], drop_nonfinite=True)
         self._cache[index] = c
         while len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
