@@ -201,3 +201,26 @@ def test_missing_package_is_one_clear_line(monkeypatch):
         abcmod.write_alembic_groom("x.abc", np.zeros((2, 3, 3)))
     assert "pip install alembic3d" in str(e.value) and "\n" not in str(e.value)
     assert isinstance(e.value, ImportError)
+
+
+def test_groom_convert_to_and_from_abc(tmp_path, capsys):
+    """dgh groom convert writes Unreal's centimetres (or --abc-units/--abc-up) and reads .abc back to metres."""
+    from alembic3d import Abc, AbcGeom
+
+    from dgh_avatar.adapters.strands import read_strands, write_strands
+    from dgh_avatar.cli import main
+    from dgh_avatar.toy import make_groom
+
+    g = make_groom("wavy", 30, 10, seed=1)
+    src = write_strands(tmp_path / "g.npz", g)
+    assert main(["groom", "convert", str(src), str(tmp_path / "g.abc")]) == 0
+    assert "cm, Y up" in capsys.readouterr().out
+    (xobj,) = Abc.IArchive(str(tmp_path / "g.abc")).getTop().children
+    pos = np.array(memoryview(AbcGeom.ICurves(xobj.children[0], Abc.WrapExistingFlag.kWrapExisting)
+                              .getSchema().getValue().getPositions()))
+    np.testing.assert_allclose(pos, g.points.reshape(-1, 3) * 100.0, rtol=1e-6, atol=1e-4)
+    assert main(["groom", "convert", str(tmp_path / "g.abc"), str(tmp_path / "back.npz")]) == 0
+    np.testing.assert_allclose(read_strands(tmp_path / "back.npz").points, g.points, atol=1e-6)
+    assert main(["groom", "convert", str(src), str(tmp_path / "z.abc"), "--abc-units", "mm", "--abc-up", "Z"]) == 0
+    np.testing.assert_allclose(read_strands(tmp_path / "z.abc").points, g.points, atol=1e-6)
+    assert abcmod.read_alembic_groom(tmp_path / "z.abc").meters_per_unit == 0.001

@@ -22,6 +22,11 @@ def register(sub) -> None:
     gc.add_argument("--scale", type=float, default=1.0, help="multiply positions (0.001: mm -> m; default 1)")
     gc.add_argument("--up", default=None, help="the input's up axis (+y -y +z -z), mapped to +y (default +y: unchanged)")
     gc.add_argument("--resample", type=int, default=None, help="resample to N vertices per strand (default: keep the file's)")
+    gc.add_argument("--abc-units", default="cm", choices=("cm", "m", "mm"),
+                    help="units of an .abc output (default cm: Unreal's groom import, 1 unit = 1 cm; the file "
+                         "records them, and an .abc input is always read back to metres)")
+    gc.add_argument("--abc-up", default="Y", choices=("Y", "Z"),
+                    help="up axis of an .abc output (default Y: Unreal's default groom import; Z: Blender's)")
     gc.set_defaults(func=run_convert)
     gi = add_common(gs.add_parser("info", help="statistics of a strand file"), json_out=True)
     gi.add_argument("input", help="strand file (.hair .data .bin .ply .npz ...)")
@@ -57,6 +62,17 @@ def run_convert(a) -> int:
     if missing:
         print(f"dgh groom: note: {a.input} stores no {' or '.join(missing)}; {a.output} gets the defaults "
               f"({', '.join(defaults[k] for k in missing)})", file=sys.stderr)
+    if str(a.output).lower().endswith(".abc"):  # Unreal's groom Alembic: units and axes by the options above
+        from ..adapters.alembic import AlembicUnavailable, write_groom_abc
+
+        try:
+            write_groom_abc(a.output, g, units=a.abc_units, up=a.abc_up)
+        except AlembicUnavailable as e:
+            print(f"dgh groom: error: {e}", file=sys.stderr)
+            return 1
+        print(f"wrote {a.output}: {g.num_strands} strands, {g.num_points} points (Alembic groom, {a.abc_units}, "
+              f"{a.abc_up} up)")
+        return 0
     write_strands(a.output, g)
     print(f"wrote {a.output}: {g.num_strands} strands, {g.num_points} points")
     return 0
