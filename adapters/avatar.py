@@ -256,7 +256,7 @@ def _unsure(source, unsure, conf, thresholds, up, front, scale, pivot_capture, p
            + (f"; see the preview {preview}" if preview is not None else "")
            + ". If these are right (or after correcting them), pass them: "
            + " ".join(f"{k}={v}" for k, v in flags.items())
-           + " (Python: " + ", ".join(f"{k[2:]}={v!r}" for k, v in found.items() if v is not None) + ")")
+           + " (Python: " + ", ".join(f"{k}={v!r}" for k, v in found.items() if v is not None) + ")")
     report["unsure"] = {"estimates": unsure, "flags": flags, "found": found}
     if on_unsure == "raise":
         raise UnsureEstimateError(msg, found, dict(conf), list(unsure), flags, None if preview is None else str(preview))

@@ -2,7 +2,8 @@
 
 Convention:
     Everything here works on the **width profile**: the avatar is cut into horizontal slices and
-    each slice's left-right width (2..98 % quantiles of x) is measured. A head is a bump at the top
+    each slice's left-right width (2..98 % quantiles of x, then a running median over 5 slices)
+    is measured. A head is a bump at the top
     of that profile, the neck the narrowest slices under it, the shoulders a much wider part under
     the neck. The profile is read **from the crown down**, so whatever is below the shoulders (a
     plinth, a full body, legs, a scene floor) cannot move the neck.
@@ -75,7 +76,19 @@ def width_profile(p: np.ndarray, bins: int = PROFILE_BINS) -> WidthProfile:
             xl, xh = np.quantile(q[:, 0], [0.02, 0.98])
             zl, zh = np.quantile(q[:, 2], [0.02, 0.98])
             width[b], depth[b] = xh - xl, zh - zl
-    return WidthProfile(edges, width, depth, np.where(inside, idx, -1))
+    return WidthProfile(edges, _running_median(width), _running_median(depth), np.where(inside, idx, -1))
+
+
+def _running_median(v: np.ndarray, k: int = 5) -> np.ndarray:
+    """Median over ``k`` neighbouring slices (NaN-aware): the quantiles of a sparse slice are noisy,
+    and one spuriously narrow slice would otherwise be taken for the neck."""
+    pad = np.pad(v, k // 2, constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(pad, k)
+    out = np.full_like(v, np.nan)
+    ok = np.isfinite(v) & (np.isfinite(win).sum(1) > 0)
+    with np.errstate(all="ignore"):
+        out[ok] = np.nanmedian(win[ok], axis=1)
+    return out
 
 
 def _ramp(x: float, zero: float, one: float) -> float:

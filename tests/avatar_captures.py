@@ -74,13 +74,15 @@ def with_full_body(cloud: GaussianCloud, seed: int = 0, count: int = 12000) -> G
     return GaussianCloud.concat([cloud, splats(pts, 0.008, (0.3, 0.3, 0.35), 0.0)])
 
 
-def with_face(cloud: GaussianCloud, seed: int = 0, count: int = 3000) -> GaussianCloud:
+def with_face(cloud: GaussianCloud, seed: int = 0, count: int | None = None) -> GaussianCloud:
     """A nose and a jaw/chin in front of the toy's face; the chin reaches 1.5 cm below the neck
     joint (as on a real head, whose rotation centre is level with the mouth, not the chin), where
     a height-only weight leaves it half behind. Points inside the toy body are dropped; the head
-    weight extra is 1 (they belong to the skull)."""
+    weight extra is 1 (they belong to the skull). ``count`` defaults to the toy's splat density
+    (the jaw and nose are ~5 % of the toy's surface before the points inside are dropped)."""
     from dgh_avatar.toy import toy_sdf
 
+    count = int(0.05 * len(cloud)) if count is None else count
     rng = np.random.default_rng(seed)
     nose = _ellipsoid_surface([0.0, 1.61, 0.095], [0.015, 0.025, 0.02], count // 5, rng)
     jaw = _ellipsoid_surface([0.0, 1.535, 0.05], [0.05, 0.05, 0.045], count - count // 5, rng)
