@@ -22,17 +22,19 @@ manifest's ``complete`` becomes true at the end.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import time
-import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import NamedTuple
+from typing import Iterator, NamedTuple
 
 import numpy as np
+
+from ..io_utils import read_npz
 
 FORMAT = "dgh-appearance/1"
 SPLITS = ("train", "test")
@@ -404,6 +406,24 @@ class AppearanceSample(NamedTuple):
     body_mask: np.ndarray | None  # [H, W] float32 or None
 
 
+_MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, OverflowError)
+"""What a damaged manifest, camera list or array raises while it is interpreted (``null`` where a dict
+belongs, text where a number belongs, a wrong shape); every project error is a ``ValueError`` too."""
+
+
+@contextlib.contextmanager
+def _reading(path: Path, what: str) -> Iterator[None]:
+    """Turn a failure while interpreting ``path`` into one :class:`AppearanceDatasetError` naming it."""
+    try:
+        yield
+    except AppearanceDatasetError as e:
+        if str(path) in str(e):
+            raise
+        raise AppearanceDatasetError(f"{path}: {e}") from None
+    except _MALFORMED as e:
+        raise AppearanceDatasetError(f"{path}: malformed {what} ({type(e).__name__}: {e})") from None
+
+
 class AppearanceDataset:
     """Reader of one split. ``ds[i]`` is frame ``i // views``, view ``i % views``."""
 
@@ -416,41 +436,60 @@ class AppearanceDataset:
         mpath = self.root / "manifest.json"
         if not mpath.exists():
             raise AppearanceDatasetError(f"{self.root}: no manifest.json (not an appearance dataset)")
-        try:
-            self.manifest = json.loads(mpath.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise AppearanceDatasetError(f"{mpath}: unreadable manifest ({e})") from e
-        if self.manifest.get("format") != FORMAT:
-            raise AppearanceDatasetError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
-        if require_complete and not self.manifest.get("complete"):
-            raise AppearanceDatasetError(f"{self.root}: dataset is incomplete (rendering was interrupted); "
-                                         "run the writer again to finish it")
-        self.split = split
-        self.config = AppearanceConfig.from_dict(self.manifest["config"])
-        info = self.manifest["splits"][split]
-        self.num_frames = int(info["frames"])
-        self.num_views = int(info["views"])
+        with _reading(mpath, "manifest"):
+            try:
+                self.manifest = json.loads(mpath.read_text())
+            except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise AppearanceDatasetError(f"{mpath}: unreadable manifest ({e})") from None
+            if not isinstance(self.manifest, dict):
+                raise AppearanceDatasetError(f"{mpath}: the manifest is a JSON {type(self.manifest).__name__}, "
+                                             "not an object")
+            if self.manifest.get("format") != FORMAT:
+                raise AppearanceDatasetError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
+            if require_complete and not self.manifest.get("complete"):
+                raise AppearanceDatasetError(f"{self.root}: dataset is incomplete (rendering was interrupted); "
+                                             "run the writer again to finish it")
+            self.split = split
+            self.config = AppearanceConfig.from_dict(self.manifest["config"])
+            info = self.manifest["splits"][split]
+            self.num_frames = int(info["frames"])
+            self.num_views = int(info["views"])
+            if self.num_frames < 1 or self.num_views < 1:
+                raise AppearanceDatasetError(f"{mpath}: split {split!r} has {self.num_frames} frames of "
+                                             f"{self.num_views} views")
         d = self.root / split
-        try:
-            with np.load(d / "sequence.npz", allow_pickle=False) as z:
-                self.points = z["points"]  # [T, S, V, 3]
-                self.colors = z["colors"]
-                self.source_frames = z["source_frames"]
-                self._motion_arrays = {k: z[k] for k in ("rotvecs", "translations", "pivot", "fps") if k in z}
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-            raise AppearanceDatasetError(f"{d / 'sequence.npz'}: cannot read the split's strands "
-                                         f"({type(e).__name__}: {e})") from None
-        try:
-            cj = json.loads((d / "cameras.json").read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise AppearanceDatasetError(f"{d / 'cameras.json'}: cannot read the cameras ({e})") from None
-        self.per_frame_cameras = bool(cj["per_frame"])
-        if self.per_frame_cameras:
-            self._cams = [[Camera.from_dict(c) for c in vs] for vs in cj["cameras"]]
-        else:
-            self._cams = [Camera.from_dict(c) for c in cj["cameras"]]
-        self.kinds = cj.get("kinds")
-        self.roots = self._canonical_roots()
+        spath = d / "sequence.npz"
+        z = read_npz(spath, AppearanceDatasetError, "split strands npz")
+        with _reading(spath, "split strands npz"):
+            self.points = z["points"]  # [T, S, V, 3]
+            self.colors = z["colors"]
+            self.source_frames = z["source_frames"]
+            self._motion_arrays = {k: z[k] for k in ("rotvecs", "translations", "pivot", "fps") if k in z}
+            T = self.points.shape[0] if self.points.ndim == 4 else -1
+            if T < self.num_frames or self.points.shape[1:2] == (0,) or self.points.shape[-1] != 3:
+                raise AppearanceDatasetError(f"{spath}: points {list(self.points.shape)}, expected "
+                                             f"[T >= {self.num_frames}, S, V, 3]")
+            if not np.isfinite(self.points).all():
+                raise AppearanceDatasetError(f"{spath}: points hold NaN or Inf")
+            self.roots = self._canonical_roots()
+        cpath = d / "cameras.json"
+        with _reading(cpath, "camera list"):
+            try:
+                cj = json.loads(cpath.read_text())
+            except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise AppearanceDatasetError(f"{cpath}: cannot read the cameras ({e})") from None
+            self.per_frame_cameras = bool(cj["per_frame"])
+            if self.per_frame_cameras:
+                self._cams = [[Camera.from_dict(c) for c in vs] for vs in cj["cameras"]]
+                counts = {len(vs) for vs in self._cams}
+                if len(self._cams) < self.num_frames or min(counts, default=0) < self.num_views:
+                    raise AppearanceDatasetError(f"{cpath}: {len(self._cams)} frames of {sorted(counts)} cameras "
+                                                 f"for {self.num_frames} frames of {self.num_views} views")
+            else:
+                self._cams = [Camera.from_dict(c) for c in cj["cameras"]]
+                if len(self._cams) < self.num_views:
+                    raise AppearanceDatasetError(f"{cpath}: {len(self._cams)} cameras for {self.num_views} views")
+            self.kinds = cj.get("kinds")
 
     def _canonical_roots(self) -> np.ndarray:
         """Canonical strand roots [S, 3]: frame 0's roots moved back by its head pose (the roots are
@@ -499,7 +538,8 @@ class AppearanceDataset:
             try:
                 with Image.open(p[key]) as im:
                     return np.asarray(im.convert(mode), np.float32) / 255.0
-            except OSError as e:  # missing, truncated or not an image
+            except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:  # missing, truncated,
+                # not an image, or a header declaring a huge size (SyntaxError: some PIL decoders' broken files)
                 raise AppearanceDatasetError(f"{p[key]}: cannot read the {key} image ({e})") from None
 
         img, mask = read("rgb", "RGB"), read("mask", "L")
@@ -518,19 +558,15 @@ def _load_sequence(path: str):
     from ..motion import HeadMotion
 
     p = Path(path)
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            key = "positions" if "positions" in z else "points" if "points" in z else None
-            if key is None:
-                raise AppearanceDatasetError(f"{p}: no 'positions' or 'points' array (has {sorted(z.files)})")
-            pts = z[key]
-            motion = None
-            if all(k in z for k in ("rotvecs", "translations", "pivot")):
-                motion = HeadMotion(z["rotvecs"], z["translations"], z["pivot"], float(z["fps"]) if "fps" in z else 30.0)
-    except (OSError, ValueError) as e:
-        if isinstance(e, AppearanceDatasetError):
-            raise
-        raise AppearanceDatasetError(f"{p}: cannot read sequence: {e}") from e
+    z = read_npz(p, AppearanceDatasetError, "sequence npz")
+    key = "positions" if "positions" in z else "points" if "points" in z else None
+    if key is None:
+        raise AppearanceDatasetError(f"{p}: no 'positions' or 'points' array (has {sorted(z.files)})")
+    pts = z[key]
+    motion = None
+    with _reading(p, "sequence npz"):
+        if all(k in z for k in ("rotvecs", "translations", "pivot")):
+            motion = HeadMotion(z["rotvecs"], z["translations"], z["pivot"], float(z["fps"]) if "fps" in z else 30.0)
     return pts, motion
 
 

@@ -22,6 +22,7 @@ Sequences can be simulated by several processes (``workers``; spawn-safe).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -37,7 +38,8 @@ import numpy as np
 
 from ..groom import Groom
 from ..motion import HeadMotion, random_motion
-from ..sim.config import SimConfig, open_npz
+from ..io_utils import read_npz
+from ..sim.config import SimConfig
 
 FORMAT = "dgh-geometry-dataset/1"
 Split = Literal["train", "test", "all"]
@@ -459,6 +461,24 @@ class GeometrySequence(NamedTuple):
         return HeadMotion(self.rotvecs, self.translations, self.pivot, self.fps)
 
 
+_MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, OverflowError)
+"""What a damaged manifest or array raises while it is interpreted (a JSON ``null`` where a dict belongs, text
+where a number belongs, a wrong shape); every project error is a ``ValueError`` too."""
+
+
+@contextlib.contextmanager
+def _reading(path: Path, what: str) -> Iterator[None]:
+    """Turn a failure while interpreting ``path`` into one :class:`GeometryDatasetError` naming it."""
+    try:
+        yield
+    except GeometryDatasetError as e:
+        if str(path) in str(e):
+            raise
+        raise GeometryDatasetError(f"{path}: {e}") from None
+    except _MALFORMED as e:
+        raise GeometryDatasetError(f"{path}: malformed {what} ({type(e).__name__}: {e})") from None
+
+
 class GeometryDataset:
     """Reader of a geometry dataset folder (see the module docstring); validates as it goes and
     names the offending file in every error.
@@ -472,35 +492,42 @@ class GeometryDataset:
         mpath = self.root / "manifest.json"
         if not mpath.exists():
             raise GeometryDatasetError(f"{mpath}: no manifest; not a geometry dataset folder")
-        try:
-            self.manifest = json.loads(mpath.read_text())
-        except json.JSONDecodeError as e:
-            raise GeometryDatasetError(f"{mpath}: unreadable manifest: {e}") from e
-        if self.manifest.get("format") != FORMAT:
-            raise GeometryDatasetError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
-        for key in ("config", "split", "sequences", "shapes"):
-            if key not in self.manifest:
-                raise GeometryDatasetError(f"{mpath}: manifest lacks {key!r}")
-        self.config = GeometryDatasetConfig.from_dict(self.manifest["config"])
-        self.shape = tuple(self.manifest["shapes"]["positions"])
+        with _reading(mpath, "manifest"):
+            try:
+                self.manifest = json.loads(mpath.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
+                raise GeometryDatasetError(f"{mpath}: unreadable manifest: {e}") from None
+            if not isinstance(self.manifest, dict):
+                raise GeometryDatasetError(f"{mpath}: the manifest is a JSON {type(self.manifest).__name__}, not an object")
+            if self.manifest.get("format") != FORMAT:
+                raise GeometryDatasetError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
+            for key in ("config", "split", "sequences", "shapes"):
+                if key not in self.manifest:
+                    raise GeometryDatasetError(f"{mpath}: manifest lacks {key!r}")
+            self.config = GeometryDatasetConfig.from_dict(self.manifest["config"])
+            self.shape = tuple(int(n) for n in self.manifest["shapes"]["positions"])
+            if len(self.shape) != 4 or min(self.shape) < 1 or self.shape[3] != 3:
+                raise GeometryDatasetError(f"{mpath}: positions shape {list(self.shape)} is not [T, S, V, 3]")
+            self._entries = {int(e["id"]): e for e in self.manifest["sequences"]}
+            files = [str(e["file"]) for e in self._entries.values()]
+            for split in ("train", "test"):
+                [int(i) for i in self.manifest["split"][split]]
         cpath = self.root / "canonical.npz"
         if not cpath.exists():
             raise GeometryDatasetError(f"{cpath}: missing (the dataset was never settled; rerun the writer)")
-        try:
-            with open_npz(cpath, GeometryDatasetError, "canonical npz") as z:
-                self.canonical = z["canonical"]
-                self.settled = z["settled"]
-                self._canonical_arrays = {k: z[k] for k in z.files if k not in ("canonical", "settled")}
-        except GeometryDatasetError:
-            raise
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
-            raise GeometryDatasetError(f"{cpath}: cannot read: {e}") from e
-        if self.canonical.shape != self.shape[1:] or self.settled.shape != self.shape[1:]:
-            raise GeometryDatasetError(f"{cpath}: groom {list(self.canonical.shape)} / settled "
-                                       f"{list(self.settled.shape)} do not match the manifest {list(self.shape[1:])}")
-        self._entries = {int(e["id"]): e for e in self.manifest["sequences"]}
+        z = read_npz(cpath, GeometryDatasetError, "canonical npz")
+        with _reading(cpath, "canonical npz"):
+            self.canonical = z["canonical"]
+            self.settled = z["settled"]
+            self._canonical_arrays = {k: z[k] for k in z.files if k not in ("canonical", "settled")}
+            if self.canonical.shape != self.shape[1:] or self.settled.shape != self.shape[1:]:
+                raise GeometryDatasetError(f"{cpath}: groom {list(self.canonical.shape)} / settled "
+                                           f"{list(self.settled.shape)} do not match the manifest {list(self.shape[1:])}")
+            for name in ("canonical", "settled"):
+                if not np.isfinite(getattr(self, name)).all():
+                    raise GeometryDatasetError(f"{cpath}: the {name} groom holds NaN or Inf")
         if check_shards:
-            missing = [e["file"] for e in self._entries.values() if not (self.root / e["file"]).exists()]
+            missing = [f for f in files if not (self.root / f).exists()]
             if missing:
                 raise GeometryDatasetError(
                     f"{self.root / missing[0]}: missing shard ({len(missing)} of {len(self._entries)} missing; "
@@ -533,17 +560,16 @@ class GeometryDataset:
         path = self.path(seq_id)
         if not path.exists():
             raise GeometryDatasetError(f"{path}: missing shard (rerun the writer with the same --out to resume)")
-        try:
-            with open_npz(path, GeometryDatasetError, "geometry shard") as z:
-                need = ("positions", "rotvecs", "translations", "pivot", "fps", "head_matrices")
-                missing = [k for k in need if k not in z]
-                if missing:
-                    raise GeometryDatasetError(f"{path}: shard lacks {missing}")
-                arr = {k: z[k] for k in z.files if k != "sim_config"}
-        except GeometryDatasetError:
-            raise
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as e:
-            raise GeometryDatasetError(f"{path}: damaged shard ({e}); delete it and rerun the writer to redo it") from e
+        z = read_npz(path, lambda m: GeometryDatasetError(f"{m}; delete the shard and rerun the writer to redo it"),
+                     "geometry shard")
+        need = ("positions", "rotvecs", "translations", "pivot", "fps", "head_matrices")
+        missing = [k for k in need if k not in z]
+        if missing:
+            raise GeometryDatasetError(f"{path}: shard lacks {missing}")
+        with _reading(path, "geometry shard"):
+            return self._sequence(path, int(seq_id), {k: z[k] for k in z.files if k != "sim_config"})
+
+    def _sequence(self, path: Path, seq_id: int, arr: dict) -> GeometrySequence:
         pos = arr["positions"]
         if pos.shape != self.shape or pos.dtype != np.float32:
             raise GeometryDatasetError(f"{path}: positions {list(pos.shape)} {pos.dtype}, manifest says "
@@ -555,10 +581,17 @@ class GeometryDataset:
         if "seq_id" in arr and int(arr["seq_id"]) != int(seq_id):
             raise GeometryDatasetError(f"{path}: holds sequence {int(arr['seq_id'])}, expected {seq_id}")
         torso = arr.get("torso_matrices", np.tile(np.eye(4, dtype=np.float32), (T, 1, 1)))
+        if torso.shape != (T, 4, 4):
+            raise GeometryDatasetError(f"{path}: torso_matrices has shape {list(torso.shape)}, expected {[T, 4, 4]}")
+        for k in ("positions", "head_matrices"):
+            if not np.isfinite(arr[k]).all():
+                raise GeometryDatasetError(f"{path}: {k} hold NaN or Inf")
         e = self._entries[int(seq_id)]
-        return GeometrySequence(int(seq_id), str(e.get("split", "train")), int(e.get("seed", -1)), pos,
-                                arr["rotvecs"], arr["translations"], arr["pivot"], float(arr["fps"]),
-                                arr["head_matrices"], torso)
+        seq = GeometrySequence(int(seq_id), str(e.get("split", "train")), int(e.get("seed", -1)), pos,
+                               arr["rotvecs"], arr["translations"], arr["pivot"], float(arr["fps"]),
+                               arr["head_matrices"], torso)
+        seq.motion()  # validates the poses (finite, fps > 0): a MotionError names the shard
+        return seq
 
     def motion(self, seq_id: int) -> HeadMotion:
         return self.load(seq_id).motion()
@@ -574,8 +607,9 @@ class GeometryDataset:
     def groom(self, settled: bool = False) -> Groom:
         pts = self.settled if settled else self.canonical
         a = self._canonical_arrays
-        return Groom.from_points(pts, colors=a.get("colors"), thickness=a.get("thickness"),
-                                 name=self.manifest.get("groom", {}).get("name", "groom"))
+        with _reading(self.root / "canonical.npz", "groom colours/thickness"):
+            return Groom.from_points(pts, colors=a.get("colors"), thickness=a.get("thickness"),
+                                     name=str((self.manifest.get("groom") or {}).get("name", "groom")))
 
     def body(self):
         """The body as a :class:`~dgh_avatar.body.BodyModel`."""

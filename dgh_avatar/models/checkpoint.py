@@ -79,6 +79,35 @@ def read_torch_file(path: Path, error: type[Exception]) -> Any:
         raise error(f"{path}: cannot read checkpoint ({type(e).__name__}: {first}); the file is truncated or corrupt") from None
 
 
+def check_fields(path: Path, ck: dict, error: type[Exception], keys: tuple[str, ...], version: int) -> None:
+    """The top level of a loaded checkpoint: an integer version this package knows, ``keys`` present,
+    ``config``/``meta`` dicts and ``model`` a dict of tensors (a damaged file fails here, naming it,
+    not deep inside model building)."""
+    v = ck.get("version", 0)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise error(f"{path}: checkpoint version {v!r} is not an integer")
+    if v > version:
+        raise error(f"{path}: checkpoint version {v} is newer than this dgh-avatar ({version})")
+    for key in keys:
+        if key not in ck:
+            raise error(f"{path}: checkpoint lacks {key!r}")
+    if not isinstance(ck["meta"], dict) or not isinstance(ck["config"], dict):
+        raise error(f"{path}: checkpoint 'meta' and 'config' must be dicts")
+    if not isinstance(ck["model"], dict) or not all(isinstance(t, torch.Tensor) for t in ck["model"].values()):
+        raise error(f"{path}: checkpoint 'model' must be a dict of tensors")
+
+
+def check_weights(where, model: torch.nn.Module, error: type[Exception]) -> None:
+    """Refuse NaN/Inf weights: a damaged checkpoint would otherwise animate NaN hair."""
+    bad = [n for n, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise error(f"{where}: checkpoint weights hold NaN or Inf ({len(bad)} tensors, first {bad[0]!r})")
+
+
+_BUILD_ERRORS = (ValueError, TypeError, KeyError, AttributeError, IndexError, RuntimeError, OverflowError)
+"""What a damaged grid/pivot/colour/canonical value raises while a model is built from a checkpoint."""
+
+
 # ---------------------------------------------------------------------- Stage I
 def save_checkpoint(path: str | os.PathLike, *, kind: str, config: dict, model: dict, optimizer: dict | None = None,
                     step: int = 0, rng: list | None = None, meta: dict | None = None, metrics: dict | None = None,
@@ -100,16 +129,12 @@ def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[st
     ck = read_torch_file(path, CheckpointError)
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a dgh Stage I checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
-    if int(ck.get("version", 0)) > VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {ck['version']} is newer than this dgh-avatar ({VERSION})")
-    for key in ("kind", "config", "model", "meta"):
-        if key not in ck:
-            raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
+    check_fields(path, ck, CheckpointError, ("kind", "config", "model", "meta"), VERSION)
     if kind is not None and ck["kind"] != kind:
         raise CheckpointError(f"{path}: this is a {ck['kind']!r} checkpoint, expected a {kind!r} one")
     try:
         config_from_dict(ck["config"])
-    except (ConfigError, TypeError) as e:
+    except (ConfigError, TypeError, ValueError, AttributeError, OverflowError) as e:  # damaged values
         raise CheckpointError(f"{path}: checkpoint config is invalid: {e}") from e
     ck["path"] = str(path)
     return ck
@@ -120,22 +145,29 @@ def build_model(ck: dict):
     from .coarse import CoarseModel
     from .fine import FineModel
 
+    where = ck.get("path", "checkpoint")
     cfg = config_from_dict(ck["config"])
     meta = ck["meta"]
     if "grid" not in meta:
-        raise CheckpointError(f"{ck.get('path', 'checkpoint')}: meta has no grid")
-    grid = Grid.from_dict(meta["grid"])
-    if cfg.kind == "coarse":
-        if getattr(cfg, "pe_head_frame", False) and "pivot" not in meta:
-            raise CheckpointError(f"{ck.get('path', 'checkpoint')}: a model with the head-frame input needs the "
-                                  "training data's head pivot (meta 'pivot'), which this checkpoint lacks")
-        model = CoarseModel(cfg, grid, head_pivot=tuple(meta.get("pivot", (0.0, 0.0, 0.0))))
-    else:
-        model = FineModel(cfg, grid)
+        raise CheckpointError(f"{where}: meta has no grid")
+    try:
+        grid = Grid.from_dict(meta["grid"])
+        if cfg.kind == "coarse":
+            if getattr(cfg, "pe_head_frame", False) and "pivot" not in meta:
+                raise CheckpointError(f"{where}: a model with the head-frame input needs the "
+                                      "training data's head pivot (meta 'pivot'), which this checkpoint lacks")
+            model = CoarseModel(cfg, grid, head_pivot=tuple(float(v) for v in meta.get("pivot", (0.0, 0.0, 0.0))))
+        else:
+            model = FineModel(cfg, grid)
+    except _BUILD_ERRORS as e:
+        if isinstance(e, CheckpointError):
+            raise
+        raise CheckpointError(f"{where}: checkpoint meta does not fit its config ({type(e).__name__}: {e})") from None
     try:
         model.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"{ck.get('path', 'checkpoint')}: weights do not fit the config: {e}") from e
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"{where}: weights do not fit the config: {e}") from e
+    check_weights(where, model, CheckpointError)
     model.eval()
     return model
 
@@ -163,15 +195,10 @@ def load_appearance_checkpoint(path) -> dict[str, Any]:
     if fmt != APPEARANCE_FORMAT:
         hint = " (a Stage I deformation checkpoint: load it with HairDynamics)" if fmt == FORMAT else ""
         raise AppearanceCheckpointError(f"{path}: not a dgh appearance checkpoint (format {fmt!r}){hint}")
-    if int(ck.get("version", 0)) > APPEARANCE_VERSION:
-        raise AppearanceCheckpointError(f"{path}: checkpoint version {ck['version']} is newer than this dgh-avatar "
-                                        f"({APPEARANCE_VERSION})")
-    for key in ("config", "model", "meta"):
-        if key not in ck:
-            raise AppearanceCheckpointError(f"{path}: checkpoint lacks {key!r}")
+    check_fields(path, ck, AppearanceCheckpointError, ("config", "model", "meta"), APPEARANCE_VERSION)
     try:
         AppearanceModelConfig.from_dict(ck["config"])
-    except (AppearanceConfigError, TypeError) as e:
+    except (AppearanceConfigError, TypeError, ValueError, AttributeError, RuntimeError, OverflowError) as e:
         raise AppearanceCheckpointError(f"{path}: checkpoint config is invalid: {e}") from e
     ck["path"] = str(path)
     return ck
@@ -181,17 +208,23 @@ def build_appearance_from_checkpoint(ck: dict):
     """(model in eval mode, config) of a loaded appearance checkpoint."""
     from .appearance import AppearanceModelConfig, build_appearance_model
 
+    where = ck.get("path", "checkpoint")
     cfg = AppearanceModelConfig.from_dict(ck["config"])
     meta = ck["meta"]
     if "grid" not in meta:
-        raise AppearanceCheckpointError(f"{ck.get('path', 'checkpoint')}: meta has no grid")
+        raise AppearanceCheckpointError(f"{where}: meta has no grid")
     canonical = ck["model"].get("canonical")
-    model = build_appearance_model(cfg, Grid.from_dict(meta["grid"]), canonical=canonical,
-                                   init_color=meta.get("init_color", (0.4, 0.3, 0.2)))
+    try:
+        model = build_appearance_model(cfg, Grid.from_dict(meta["grid"]), canonical=canonical,
+                                       init_color=meta.get("init_color", (0.4, 0.3, 0.2)))
+    except _BUILD_ERRORS as e:
+        raise AppearanceCheckpointError(f"{where}: checkpoint meta does not fit its config "
+                                        f"({type(e).__name__}: {e})") from None
     try:
         model.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        raise AppearanceCheckpointError(f"{ck.get('path', 'checkpoint')}: weights do not fit the config: {e}") from e
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise AppearanceCheckpointError(f"{where}: weights do not fit the config: {e}") from e
+    check_weights(where, model, AppearanceCheckpointError)
     model.eval()
     return model, cfg
 

@@ -67,8 +67,7 @@ def _checkpoints(d: Path) -> dict[str, list[Path]]:
     from dgh_avatar.models.coarse import CoarseModel
     from dgh_avatar.models.config import preset
     from dgh_avatar.models.fine import FineModel
-    from dgh_avatar.train.appearance import save_appearance_checkpoint
-    from dgh_avatar.train.checkpoint import save_checkpoint
+    from dgh_avatar.models.checkpoint import save_appearance_checkpoint, save_checkpoint
     from dgh_avatar.volume import Grid
 
     torch.manual_seed(0)

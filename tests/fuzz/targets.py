@@ -119,7 +119,7 @@ def _check_weights(model) -> None:
 
 
 def read_stage1(p):
-    from dgh_avatar.train.checkpoint import build_model, load_checkpoint
+    from dgh_avatar.models.checkpoint import build_model, load_checkpoint
 
     model = build_model(load_checkpoint(p))
     _check_weights(model)
@@ -127,9 +127,9 @@ def read_stage1(p):
 
 
 def read_appearance(p):
-    from dgh_avatar.train.appearance import build_from_checkpoint, load_appearance_checkpoint
+    from dgh_avatar.models.checkpoint import build_appearance_from_checkpoint, load_appearance_checkpoint
 
-    model, _ = build_from_checkpoint(load_appearance_checkpoint(p))
+    model, _ = build_appearance_from_checkpoint(load_appearance_checkpoint(p))
     _check_weights(model)
     return model
 
@@ -189,10 +189,10 @@ _add(Target("strand_sequence", ["bytes", "npz"], ".npz", "dgh_avatar.adapters.us
 _add(Target("motion_npz", ["bytes", "npz"], ".npz", "dgh_avatar.motion.MotionError"), read_motion)
 _add(Target("bvh", ["bytes", "text"], ".bvh", "dgh_avatar.adapters.bvh.BvhError",
             ["bvh_mixamo_rig_test_freebvh.bvh"]), read_bvh)
-_add(Target("checkpoint_stage1", ["bytes", "ckpt", "ckpt"], ".pt", "dgh_avatar.train.checkpoint.CheckpointError"),
+_add(Target("checkpoint_stage1", ["bytes", "ckpt", "ckpt"], ".pt", "dgh_avatar.models.checkpoint.CheckpointError"),
      read_stage1)
 _add(Target("checkpoint_appearance", ["bytes", "ckpt", "ckpt"], ".pt",
-            "dgh_avatar.train.appearance.AppearanceCheckpointError"), read_appearance)
+            "dgh_avatar.models.checkpoint.AppearanceCheckpointError"), read_appearance)
 _add(Target("geometry_dataset", [], "", "dgh_avatar.data.geometry.GeometryDatasetError", folder=True),
      read_geometry_dataset)
 _add(Target("appearance_dataset", [], "", "dgh_avatar.data.appearance.AppearanceDatasetError", folder=True),
