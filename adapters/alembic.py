@@ -49,7 +49,7 @@ from dgh_avatar.io_utils import atomic_write
 from .curve_sets import UNITS, CurveSet, Units, UpAxis, normalise_up, up_rotation
 
 __all__ = ["AlembicError", "AlembicUnavailable", "AbcCurveSet", "AbcGroom", "UNITS", "alembic_available",
-           "read_alembic_frame", "read_alembic_groom", "write_alembic_groom", "write_groom_abc"]
+           "read_alembic_frame", "read_alembic_groom", "require_alembic", "write_alembic_groom", "write_groom_abc"]
 
 GROOM_VERSION = (1, 5)
 """(major, minor) of Unreal's Alembic groom specification written to ``groom_version_major/minor``."""
@@ -75,6 +75,11 @@ def _abc():
         raise AlembicUnavailable(f"Alembic grooms need the alembic3d package ({_INSTALL}); "
                                  f"it could not be imported here ({e})") from None
     return Abc, AbcGeom, AbcCoreAbstract, imath
+
+
+def require_alembic() -> None:
+    """Raise :class:`AlembicUnavailable` (one line: how to install it) unless ``alembic3d`` imports."""
+    _abc()
 
 
 def alembic_available() -> bool:

@@ -11,6 +11,10 @@ Convention:
         manifest.json              frames, fps, layer ids, strand files
         strands_hair.npz           hair strands ``points [T, S, V, 3]`` (world, metres), ``fps``
         hair.usda (optional)       the strands as USD BasisCurves with one time sample per frame
+        hair.abc (optional)        the strands as an Unreal groom Alembic file, one sample per frame (cm, y up)
+
+    With ``compress=True`` the PLY frames are replaced by the layered compact layout (body.ply once, the
+    head motion, hair_00000.ply ... per frame, SuperSplat compressed PLY; adapters/compressed_ply.py).
         video.mp4                  the merged scene from a fixed camera (software rasterizer)
         preview.png                the middle frame from three views
         report.json                what ran, timings, metrics
@@ -54,12 +58,16 @@ def _body_sdf(layer):
 def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path, *, video: bool = True,
                       preview: bool = True, usd: bool = False, video_camera: Camera | None = None,
                       video_size: int = 384, body_sdf=None, progress: bool = True,
-                      describe: dict | None = None, sh_degree: int | None = None) -> dict:
+                      describe: dict | None = None, sh_degree: int | None = None, compress: bool = False,
+                      abc: bool = False) -> dict:
     """Animate ``avatar`` over ``motion`` into ``out`` (see the module docstring) -> the report dict.
 
     ``body_sdf``: object with ``sdf(points, pose)`` for the penetration metric (default: the hair
     layer's collision body when it has one, e.g. a learned :class:`~dgh_avatar.layer.HairLayer`).
-    ``sh_degree``: the PLY frames' SH degree (default: the merged scene's, the highest of its layers)."""
+    ``sh_degree``: the PLY frames' SH degree (default: the merged scene's, the highest of its layers).
+    ``compress``: write the layered compact sequence instead of frame_*.ply (body.ply once, hair_*.ply per
+    frame, SuperSplat compressed PLY; :func:`dgh_avatar.adapters.compressed_ply.export_layered_sequence`).
+    ``abc``: also write the hair strands as an Unreal groom Alembic file (hair.abc, centimetres, y up)."""
     from .render.preview import save_png
     from .render.rasterize import render_cloud, to_uint8
 
@@ -114,10 +122,15 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         timing["render_video"] += time.perf_counter() - t0
 
     t_all = time.perf_counter()
-    rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
+    if compress:
+        from .adapters.compressed_ply import export_layered_sequence
+
+        rec = export_layered_sequence(avatar, motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
+    else:
+        rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
     total_export = time.perf_counter() - t_all
-    result: dict = {"frames": len(rec.files), "directory": str(out), "manifest": str(rec.manifest)}
-    written = {"ply": f"{out}/frame_*.ply"}
+    result: dict = {"frames": len(motion), "directory": str(out), "manifest": str(rec.manifest)}
+    written = {"ply": f"{out}/body.ply + hair_*.ply (compressed, layered)" if compress else f"{out}/frame_*.ply"}
     if video and frames_rgb:
         import imageio.v2 as imageio
 
@@ -147,12 +160,20 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         write_usd_curves(usd_path, pts, fps=float(motion.fps))
         timing["usd"] = time.perf_counter() - t0
         written["usd"] = str(usd_path)
+    if abc and "hair" in manifest.get("strands", {}):
+        from .adapters.alembic import write_alembic_groom
+
+        t0 = time.perf_counter()
+        with np.load(out / manifest["strands"]["hair"]) as z:
+            pts = z["points"]
+        written["abc"] = str(write_alembic_groom(out / "hair.abc", pts, fps=float(motion.fps)))
+        timing["abc"] = time.perf_counter() - t0
     if "hair" in manifest.get("strands", {}):
         written["strands"] = str(out / manifest["strands"]["hair"])
     # export_sequence's time covers stepping the layers, metrics, video frames and PLY writing
     stepped = sum(v for k, v in timing.items() if k.startswith("step_"))
     timing["write_ply"] = total_export - stepped - timing["render_video"] - timing["metrics"]
-    n = max(len(rec.files), 1)
+    n = max(len(motion), 1)
     metrics = {k: (float(np.mean(v)) if v else None) for k, v in per_frame.items()}
     metrics["penetration_max"] = float(np.max(per_frame["penetration"])) if per_frame["penetration"] else None
     metrics["units"] = {"penetration": "fraction of hair points with body SDF < 0",

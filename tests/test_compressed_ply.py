@@ -246,3 +246,31 @@ def test_viewer_opens_layered_folders(tmp_path):
     got = src.frame(1).cloud
     np.testing.assert_array_equal(got.means.numpy(), want.means.numpy())
     assert (got.extras["layer"] == 1).sum() == 40 * 11
+
+
+def test_dgh_animate_compress_and_abc(tmp_path):
+    """dgh animate --compress writes the layered compressed layout (no frame_*.ply) that reads back;
+    --abc adds hair.abc with the strands of every frame."""
+    from dgh_avatar.cli import main
+
+    out = tmp_path / "anim"
+    args = ["animate", "--model", "rigid", "--frames", "2", "--body-gaussians", "600", "--no-video", "--no-preview",
+            "--compress", "--out", str(out)]
+    from dgh_avatar.adapters.alembic import alembic_available
+
+    if alembic_available():
+        args.append("--abc")
+    assert main(args) == 0
+    assert not list(out.glob("frame_*.ply")) and (out / "body.ply").is_file()
+    seq = read_layered_sequence(out)
+    assert seq.num_frames == 2 and len(seq.frame(1)) == json.loads((out / "manifest.json").read_text())["gaussians_per_frame"]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 2
+    if alembic_available():
+        from dgh_avatar.adapters.alembic import read_alembic_groom
+
+        with np.load(out / "strands_hair.npz") as z:
+            pts = z["points"]
+        g = read_alembic_groom(out / "hair.abc")
+        np.testing.assert_allclose(g.curves["strands"].frames(), pts, atol=1e-6)
+        assert rep["outputs"]["abc"] == str(out / "hair.abc")

@@ -47,6 +47,13 @@ def register(sub) -> None:
                     help="SH degree of the PLY frames (default: the scene's, 3 with the appearance model; "
                          "0 makes files about 3.5x smaller and drops view-dependent colour)")
     an.add_argument("--usd", action="store_true", help="also write the strands as USD BasisCurves (hair.usda)")
+    an.add_argument("--abc", action="store_true",
+                    help="also write the strands as an Unreal groom Alembic file (hair.abc: centimetres, y up, one "
+                         "sample per frame; needs alembic3d; default: off)")
+    an.add_argument("--compress", action="store_true",
+                    help="write the compact layered sequence instead of frame_*.ply: body.ply once + hair_*.ply per "
+                         "frame as SuperSplat compressed PLY (~5.8x smaller on the demo; dgh view/render read it; "
+                         "default: off)")
     an.add_argument("--no-video", action="store_true", help="do not write video.mp4 (default: write it)")
     an.add_argument("--no-preview", action="store_true", help="do not write preview.png (default: write it)")
     an.add_argument("--out", required=True, metavar="DIR", help="output folder: frame_*.ply, manifest.json, report.json, video ...")
@@ -148,6 +155,14 @@ def run_animate(a) -> int:
     from ..layer import LayeredAvatar
     from ._inputs import toy_collider
 
+    if a.abc:  # say it before the frames are computed, not after
+        from ..adapters.alembic import AlembicUnavailable, require_alembic
+
+        try:
+            require_alembic()
+        except AlembicUnavailable as e:
+            print(f"dgh animate: error: --abc: {e}", file=sys.stderr)
+            return 1
     motion = load_motion(a.motion, a.frames, a.fps, a.seed)
     body, collider, info = _avatar_body(a)
     hair, kind = _hair_layer_from_args(a, body=collider, avatar_cloud=body)
@@ -155,7 +170,7 @@ def run_animate(a) -> int:
     learned = hasattr(hair, "dynamics")
     body_sdf = collider if collider is not None else (None if learned else toy_collider())
     rep = animate_to_folder(avatar, motion, a.out, video=not a.no_video, preview=not a.no_preview, usd=a.usd,
-                            body_sdf=body_sdf, sh_degree=a.sh_degree,
+                            body_sdf=body_sdf, sh_degree=a.sh_degree, compress=a.compress, abc=a.abc,
                             describe={"hair_model": kind, **info, "motion": {"frames": len(motion), "fps": motion.fps,
                                                                             "source": a.motion or "random"}})
     write_report(Path(a.out) / "report.json", rep)
