@@ -124,7 +124,8 @@ def prepare_avatar(path_or_cloud: CloudOrPath, up: AxisSpec | None = None, front
                    collider: bool = True, settings: VoxelizeSettings | None = None, seed: int = 0,
                    drop_nonfinite: bool = False, weights: WeightMode = "geometry",
                    min_confidence: float | Mapping[str, float] | None = None, on_unsure: UnsureMode = "raise",
-                   preview: str | os.PathLike | None = None) -> PreparedAvatar:
+                   preview: str | os.PathLike | None = None,
+                   preview_when: Literal["always", "unsure"] = "always") -> PreparedAvatar:
     """Any 3DGS avatar (PLY path or cloud) -> canonical frame, pivot, head weights, SDF, collider.
 
     ``up``/``front``: the capture's directions (estimated with :func:`estimate_frame` when None);
@@ -143,7 +144,8 @@ def prepare_avatar(path_or_cloud: CloudOrPath, up: AxisSpec | None = None, front
     Below it, ``on_unsure="raise"`` stops with :class:`UnsureEstimateError` (what was found, the
     options to pass, with a suggested pivot from the measured profile), ``"warn"`` goes on with a
     warning, ``"ignore"`` goes on. ``preview``: a PNG of the estimate (front and side views, pivot,
-    neck band, width profile) written before the check, so it exists when the call refuses.
+    neck band, width profile) written before the check, so it exists when the call refuses
+    (``preview_when="unsure"``: only when an estimate is under its threshold).
     ``report["confidence"]`` holds every confidence (1.0 for given values).
     """
     t0 = time.perf_counter()
@@ -199,7 +201,9 @@ def prepare_avatar(path_or_cloud: CloudOrPath, up: AxisSpec | None = None, front
     report["confidence"] = {**{k: 1.0 for k in ("up", "up_sign", "front", "front_sign", "scale", "pivot")}, **conf}
     report["thresholds"] = thresholds
     unsure = [k for k, v in conf.items() if v < thresholds[k]]
-    if preview is not None:
+    if preview_when not in ("always", "unsure"):
+        raise AvatarError(f"preview_when must be 'always' or 'unsure', got {preview_when!r}")
+    if preview is not None and (preview_when == "always" or unsure):
         band = None if pv_r is None else [pv_r[1] + (-0.01 - 0.05) / (scale or 1.0), pv_r[1] + (-0.01 + 0.05) / (scale or 1.0)]
         estimate_preview(preview, rotated, pv_r, pinfo.get("profile"), band,
                          title=f"{source}: up {_axis_text(up)} front {_axis_text(front)}"
@@ -207,7 +211,7 @@ def prepare_avatar(path_or_cloud: CloudOrPath, up: AxisSpec | None = None, front
         report["preview"] = str(preview)
     if unsure:
         _unsure(source, unsure, conf, thresholds, up, front, scale, None if pv_r is None else rot.inverse().apply(pv_r),
-                preview, on_unsure, report)
+                report.get("preview"), on_unsure, report)
     if pv_r is None:
         raise AvatarError(f"{source}: find_head_pivot: no neck candidate in the width profile; pass pivot=(x, y, z)")
     if translate is None:

@@ -33,7 +33,13 @@ _AXIS_RE = re.compile(r"^\s*([+-]?)\s*([xyz])\s*$", re.IGNORECASE)
 
 
 def parse_axis(spec: AxisSpec, name: str = "axis") -> np.ndarray:
-    """``"+y"``, ``"-z"``, ``"x"`` (= ``"+x"``) or a 3-vector -> unit float64 ``[3]``."""
+    """``"+y"``, ``"-z"``, ``"x"`` (= ``"+x"``), a 3-vector or its text ``"0.1,0.99,0"`` -> unit
+    float64 ``[3]``."""
+    if isinstance(spec, str) and spec.count(",") == 2:
+        try:
+            spec = [float(v) for v in spec.split(",")]
+        except ValueError:
+            raise AvatarError(f"{name}: {spec!r} is not an axis; use one of +x -x +y -y +z -z (or x,y,z numbers)") from None
     if isinstance(spec, str):
         m = _AXIS_RE.match(spec)
         if not m:

@@ -466,3 +466,31 @@ def test_cli_voxelize_nonfinite_rows_refused_with_the_flag_to_drop_them(tmp_path
     # the dropped rows are reported on one line of the command's own, not as a Python warning with source
     assert err.strip().splitlines() == [f"dgh avatar: warning: {ply}: dropped 1 of {len(cloud)} Gaussians with NaN/Inf "
                                         "values (rows 5)"]
+
+
+def test_cli_voxelize_refuses_a_guess_with_preview_and_flags(tmp_path, toy, capsys):
+    """Arbitrary units (3 per metre): `dgh avatar voxelize` stops (exit 1) with what it found, the
+    flags to pass and a preview PNG beside --out, and writes no volume; passing the printed flags
+    (here --scale) goes through, and --force goes on with a warning."""
+    from dgh_avatar.cli import main
+
+    ply = tmp_path / "bust.ply"
+    write_ply(ply, toy.select(np.arange(0, len(toy), 2)).transform(np.eye(3), scale=3.0))
+    out = tmp_path / "vol.npz"
+    rc = main(["avatar", "voxelize", str(ply), "--out", str(out), "--voxel-size", "0.01"])
+    err = capsys.readouterr().err
+    assert rc == 1 and not out.exists() and str(ply) in err
+    assert "not sure of the avatar's scale" in err and "--scale=" in err and "--pivot=" in err
+    png = tmp_path / "vol.estimate.png"
+    assert png.is_file() and str(png) in err
+    scale = [t for t in err.split() if t.startswith("--scale=")][0]
+    assert main(["avatar", "voxelize", str(ply), "--out", str(out), "--voxel-size", "0.01", scale]) == 0
+    assert out.exists() and "confidence" in capsys.readouterr().out
+    out.unlink()
+    assert main(["avatar", "voxelize", str(ply), "--out", str(out), "--voxel-size", "0.01", "--force",
+                 "--weights", "height", "--preview", str(tmp_path / "p.png")]) == 0
+    assert out.exists() and (tmp_path / "p.png").is_file()
+    # vector axes on the command line: the y-down toy given as numbers
+    rc = main(["avatar", "voxelize", str(ply), "--out", str(out), "--voxel-size", "0.01", "--up=0,1,0",
+               "--front=0,0,1", scale])
+    assert rc == 0

@@ -451,3 +451,21 @@ def test_mixamo_units_are_centimetres():
 
     u = bvh_units(MIXAMO)
     assert u.plausible and u.how == "centimetres" and 0.6 < u.torso_metres < 0.9
+
+
+def test_cli_from_bvh_reports_estimated_units(tmp_path, capsys):
+    import json
+
+    from dgh_avatar.cli import main
+
+    rows = [frame(hips_pos=(0, 100, 0)), frame(hips_pos=(10, 100, -5))]
+    p = write(tmp_path, scaled_rig(0.0254 / 0.45, rows))  # CMU units
+    js = tmp_path / "m.json"
+    assert main(["motion", "from-bvh", str(p), "--out", str(tmp_path / "m.npz"), "--root-motion", "--json", str(js)]) == 0
+    assert "CMU units" in capsys.readouterr().out
+    info = json.loads(js.read_text())
+    assert info["units"]["how"] == "CMU units (1/0.45 inch)" and info["units"]["estimated"] is True
+    assert info["max_translation_m"] == pytest.approx(np.hypot(0.10, 0.05), rel=1e-5)
+    assert main(["motion", "from-bvh", str(p), "--out", str(tmp_path / "m.npz"), "--root-motion", "--unit-scale", "0.01",
+                 "--json", str(js)]) == 0
+    assert json.loads(js.read_text())["units"] == {"metres_per_unit": 0.01, "estimated": False}

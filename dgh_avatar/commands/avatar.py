@@ -27,9 +27,9 @@ def register(sub) -> None:
                     "Up, front, scale and pivot are estimated unless given.")
     v.add_argument("input", help="3DGS PLY")
     v.add_argument("--out", required=True, metavar="VOL.npz", help="SDF volume npz to write")
-    v.add_argument("--up", default=None, help="the capture's up axis: +x -x +y -y +z -z (y-down captures: --up=-y; a bare -y reads as an option; "
+    v.add_argument("--up", default=None, help="the capture's up axis: +x -x +y -y +z -z or x,y,z numbers (y-down captures: --up=-y; a bare -y reads as an option; "
                         "default: estimated)")
-    v.add_argument("--front", default=None, help="the direction the capture faces: +x -x +y -y +z -z (default: estimated)")
+    v.add_argument("--front", default=None, help="the direction the capture faces: +x -x +y -y +z -z or x,y,z numbers (default: estimated)")
     v.add_argument("--scale", type=float, default=None, help="capture units -> metres (0.01 for cm; default: estimated)")
     v.add_argument("--pivot", type=triple, default=None, metavar="X,Y,Z",
                    help="neck joint in the capture's coordinates (default: estimated)")
@@ -41,6 +41,19 @@ def register(sub) -> None:
                    help="also write the canonical avatar (with its head_weight extra) as a PLY")
     v.add_argument("--drop-nonfinite", action="store_true",
                    help="drop Gaussians with NaN/Inf values (with a warning) instead of refusing the file")
+    v.add_argument("--weights", default="geometry", choices=("geometry", "height"),
+                   help="head skinning weights: geometry (the neck cut from the voxelized body: face, jaw and chin turn "
+                        "rigidly, shoulders and anything below stay) or height (a blend over 6 cm under to 4 cm over "
+                        "the pivot, the old rule) (default geometry)")
+    v.add_argument("--preview", default=None, metavar="PNG",
+                   help="write a picture of the estimate (front and side views, pivot, neck band, width profile) "
+                        "(default: OUT with .estimate.png, written only when an estimate is refused)")
+    v.add_argument("--min-confidence", type=float, default=None, metavar="C",
+                   help="refuse estimates under this confidence, 0..1 (default: per estimate, up 0.3, up_sign 0.3, "
+                        "front 0.1, front_sign 0.3, scale 0.5, pivot 0.5; 0 accepts any guess)")
+    v.add_argument("--force", action="store_true",
+                   help="go on with estimates under the threshold, with a warning (default: stop and print what was "
+                        "found and the flags to pass)")
     v.add_argument("--seed", type=int, default=0, help="random seed (subsampling in the estimates; default 0)")
     v.add_argument("--json", metavar="FILE", help="also write the report as JSON")
     v.set_defaults(func=run_voxelize)
@@ -70,9 +83,14 @@ def run_voxelize(a) -> int:
     if a.voxel_size is not None and a.resolution is not None:
         raise AvatarError("give --voxel-size or --resolution, not both")
     voxel_size = a.voxel_size if a.voxel_size is not None or a.resolution is not None else 0.006
+    from pathlib import Path
+
+    preview = a.preview or str(Path(a.out).with_suffix(".estimate.png"))
     pa = prepare_avatar_cli(a.input, up=a.up, front=a.front, scale=a.scale, pivot=a.pivot, crop=not a.no_crop,
                             crop_below=a.crop_below, voxel_size=voxel_size, resolution=a.resolution,
-                            collider=True, seed=a.seed, drop_nonfinite=a.drop_nonfinite)
+                            collider=True, seed=a.seed, drop_nonfinite=a.drop_nonfinite, weights=a.weights,
+                            min_confidence=a.min_confidence, on_unsure="warn" if a.force else "raise",
+                            preview=preview, preview_when="always" if a.preview else "unsure")
     arrays = {"volume": pa.sdf_volume, "grid_min": pa.grid.min, "grid_max": pa.grid.max,
               "grid_resolution": np.asarray(pa.grid.shape, np.int64), "voxel_size": np.float64(pa.grid.size.min()),
               "pivot": pa.pivot, "transform": pa.transform.matrix(), "source": np.asarray(str(a.input))}
@@ -92,9 +110,9 @@ def run_voxelize(a) -> int:
     print(f"wrote {a.out}: SDF {list(pa.grid.shape)} at {report['voxel_size'] * 1e3:.2f} mm, "
           f"{inside} voxels inside, pivot {np.round(pa.pivot, 4).tolist()}, "
           f"{report['gaussians_out']} of {report['gaussians_in']} Gaussians, {report['seconds']:.2f} s")
-    shown = {k: v for k, v in report.get("estimated", {}).items()
-             if k in ("up", "front", "scale", "units", "frame_confidence")}
+    shown = {k: v for k, v in report.get("estimated", {}).items() if k in ("up", "front", "scale", "units")}
     if shown:
-        print("estimated (override with --up/--front/--scale/--pivot): " + json.dumps(shown, default=json_default))
+        print("estimated (override with --up/--front/--scale/--pivot): " + json.dumps(shown, default=json_default)
+              + "; confidence " + ", ".join(f"{k} {v:.2f}" for k, v in report["confidence"].items()))
     write_json(a.json, report)
     return 0

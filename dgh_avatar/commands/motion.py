@@ -22,8 +22,10 @@ def register(sub) -> None:
     mb.add_argument("--root-motion", action="store_true",
                     help="also translate the head by the neck's world displacement since the first frame "
                          "(default: rotation only, the avatar stays in place)")
-    mb.add_argument("--unit-scale", type=float, default=0.01,
-                    help="metres per BVH unit for --root-motion (default 0.01: centimetres, as Mixamo)")
+    mb.add_argument("--unit-scale", type=float, default=None,
+                    help="metres per BVH unit for --root-motion (default: estimated from the skeleton's hips-to-crown "
+                         "length, about 0.7 m on an adult: centimetres for Mixamo, 1/0.45 inch for CMU; a warning "
+                         "when no common unit fits)")
     mb.set_defaults(func=run_from_bvh)
 
 
@@ -49,14 +51,24 @@ def run_make(a) -> int:
 
 
 def run_from_bvh(a) -> int:
-    from ..adapters.bvh import read_bvh_head_motion
+    from ..adapters.bvh import bvh_units, read_bvh_head_motion
     from ..io_utils import write_json
 
     m = read_bvh_head_motion(a.input, joint=a.joint, fps=a.fps, include_neck=not a.head_only,
                              root_motion=a.root_motion, unit_scale=a.unit_scale)
     m.save(a.out)
     info = {**motion_summary(m), "source": str(a.input), "root_motion": bool(a.root_motion)}
+    units = ""
+    if a.root_motion:
+        if a.unit_scale is None:
+            u = bvh_units(a.input, a.joint)
+            info["units"] = {"metres_per_unit": u.metres_per_unit, "how": u.how, "plausible": u.plausible,
+                             "hips_to_crown_units": u.torso_units, "estimated": True}
+            units = f" ({u.how}: {u.metres_per_unit:.4g} m per unit, estimated; --unit-scale overrides)"
+        else:
+            info["units"] = {"metres_per_unit": a.unit_scale, "estimated": False}
     print(f"wrote {a.out}: {len(m)} frames at {m.fps:g} fps from {a.input}, max head angle "
-          f"{info['max_angle_deg']:.1f} deg" + (f", max translation {info['max_translation_m']:.3f} m" if a.root_motion else ""))
+          f"{info['max_angle_deg']:.1f} deg" + (f", max translation {info['max_translation_m']:.3f} m{units}"
+                                                if a.root_motion else ""))
     write_json(a.json, info)
     return 0
