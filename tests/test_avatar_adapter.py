@@ -494,3 +494,27 @@ def test_cli_voxelize_refuses_a_guess_with_preview_and_flags(tmp_path, toy, caps
     rc = main(["avatar", "voxelize", str(ply), "--out", str(out), "--voxel-size", "0.01", "--up=0,1,0",
                "--front=0,0,1", scale])
     assert rc == 0
+
+
+def test_cli_animate_groom_up_front_turn_a_groom_file(tmp_path, body):
+    """A groom stored with its up along +x and its face along +y (strands hanging along -x):
+    `dgh animate --groom-up=+x --groom-front=+y` animates exactly what the canonical file gives."""
+    from dgh_avatar.adapters.strands import write_strands
+    from dgh_avatar.cli import main
+
+    g = make_groom("straight", 60, 12, seed=0, body=body)
+    R = frame_rotation("+x", "+y")  # file -> project; the file holds R^T p
+    turned = Groom([s @ R for s in g.strands], g.colors, g.thickness)
+    write_strands(tmp_path / "canon.npz", g)
+    write_strands(tmp_path / "turned.npz", turned)
+    runs = {}
+    for name, extra in (("canon", []), ("turned", ["--groom-up=+x", "--groom-front=+y"])):
+        out = tmp_path / name
+        assert main(["animate", "--model", "rigid", "--groom", str(tmp_path / f"{name}.npz"), "--vertices", "12",
+                     "--frames", "2", "--no-video", "--no-preview", "--out", str(out), *extra]) == 0
+        with np.load(out / "strands_hair.npz") as z:
+            runs[name] = z["points"]
+    np.testing.assert_allclose(runs["turned"], runs["canon"], atol=1e-5)
+    assert main(["animate", "--model", "rigid", "--groom", str(tmp_path / "turned.npz"), "--frames", "1",
+                 "--no-video", "--no-preview", "--out", str(tmp_path / "bad"), "--groom-up=+x",
+                 "--groom-front=-x"]) == 1  # parallel axes: an error, not a guess

@@ -25,14 +25,19 @@ def register(sub) -> None:
                          "(output: the returned strands, default; state: also fed back; none: raw network)")
     an.add_argument("--groom", default=None, help="strand file (default: the checkpoint's training groom)")
     an.add_argument("--groom-scale", type=float, default=1.0, help="unit scale of the strand file (0.001 for mm; default 1: metres)")
+    an.add_argument("--groom-up", default=None,
+                    help="the --groom file's up axis: +x -x +y -y +z -z, turned to +y (default +y: unchanged)")
+    an.add_argument("--groom-front", default=None,
+                    help="the direction the --groom file's head faces: +x -x +y -y +z -z, turned to +z "
+                         "(default: +z, or what --groom-up's turn makes of it)")
     an.add_argument("--fit-groom", action="store_true",
                     help="place the --groom strands on the avatar's head (roots onto the scalp: "
                          "adapters.avatar.fit_groom_to_head) before animating")
     an.add_argument("--strands", type=positive_int, default=None, help="rendered strands (default: the model's guides)")
     an.add_argument("--vertices", type=positive_int, default=24, help="vertices per strand the --groom file is resampled to (default 24)")
     an.add_argument("--avatar", default=None, help="body 3DGS PLY: Inria, gsplat, SuperSplat compressed (default: the toy avatar)")
-    an.add_argument("--up", default=None, help="the avatar file's up axis, e.g. --up=-y for a y-down capture (default: estimated)")
-    an.add_argument("--front", default=None, help="the avatar file's facing axis, e.g. +z (default: estimated)")
+    an.add_argument("--up", default=None, help="the avatar file's up axis: +x -x +y -y +z -z, e.g. --up=-y for a y-down capture (default: estimated)")
+    an.add_argument("--front", default=None, help="the avatar file's facing axis: +x -x +y -y +z -z (default: estimated)")
     an.add_argument("--scale", type=float, default=None, help="file units to metres (default: estimated)")
     an.add_argument("--pivot", default=None, help="head pivot x,y,z in the file's frame (default: estimated)")
     an.add_argument("--drop-nonfinite", action="store_true",
@@ -51,9 +56,9 @@ def register(sub) -> None:
                     help="also write the strands as an Unreal groom Alembic file (hair.abc: centimetres, y up, one "
                          "sample per frame; needs alembic3d; default: off)")
     an.add_argument("--compress", action="store_true",
-                    help="write the compact layered sequence instead of frame_*.ply: body.ply once + hair_*.ply per "
-                         "frame as SuperSplat compressed PLY (~5.8x smaller on the demo; dgh view/render read it; "
-                         "default: off)")
+                    help="write the compact layered sequence instead of frame_*.ply: the body once and the hair per "
+                         "frame as SuperSplat compressed PLY (*.compressed.ply; ~5.8x smaller on the demo; dgh view "
+                         "reads it; default: off)")
     an.add_argument("--no-video", action="store_true", help="do not write video.mp4 (default: write it)")
     an.add_argument("--no-preview", action="store_true", help="do not write preview.png (default: write it)")
     an.add_argument("--out", required=True, metavar="DIR", help="output folder: frame_*.ply, manifest.json, report.json, video ...")
@@ -85,7 +90,12 @@ def _user_groom(a, avatar_cloud=None):
 
     from ..adapters.strands import read_strands
 
-    g = read_strands(a.groom, scale=a.groom_scale)
+    turn = None
+    if a.groom_front is not None:  # both axes: the rotation that takes them to +y and +z
+        from ..adapters.avatar_frames import frame_rotation
+
+        turn = frame_rotation(a.groom_up or "+y", a.groom_front)
+    g = read_strands(a.groom, scale=a.groom_scale, up=None if turn is not None else a.groom_up, transform=turn)
     if a.fit_groom:
         from ..adapters.avatar import fit_groom_to_head
         from ..motion import DEFAULT_PIVOT

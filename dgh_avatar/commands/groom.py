@@ -20,7 +20,7 @@ def register(sub) -> None:
     gc.add_argument("input", help="strand file to read: .hair .data .bin .ply (strand PLY) .npz .usd(a/c) .abc")
     gc.add_argument("output", help="strand file to write, format by extension: .hair .data .bin .ply .npz .usda .abc")
     gc.add_argument("--scale", type=float, default=1.0, help="multiply positions (0.001: mm -> m; default 1)")
-    gc.add_argument("--up", default=None, help="the input's up axis (+y -y +z -z), mapped to +y (default +y: unchanged)")
+    gc.add_argument("--up", default=None, help="the input's up axis: +x -x +y -y +z -z, turned to +y (default +y: unchanged)")
     gc.add_argument("--resample", type=int, default=None, help="resample to N vertices per strand (default: keep the file's)")
     gc.add_argument("--abc-units", default="cm", choices=("cm", "m", "mm"),
                     help="units of an .abc output (default cm: Unreal's groom import, 1 unit = 1 cm; the file "
