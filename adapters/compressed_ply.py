@@ -31,10 +31,12 @@ Convention (compressed PLY, the layout :func:`dgh_avatar.adapters.ply.read_compr
 Convention (layered sequence folder, ``manifest.json`` key ``"layout": "layered"``)::
 
     manifest.json        layout, format, fps, layer ids, frame files, SH degree, Gaussian counts
-    body.ply             the body once, in its canonical pose (compressed or Inria PLY)
-    body_skin.npz        ``head_weight [N]`` of body.ply's rows (only when the body has head skinning)
-    motion.npz           the head motion (``HeadMotion.save``): frame t's body is body.ply skinned by pose t
-    hair_00000.ply ...   every non-body layer, one file per frame and layer (``<layer>_<t:05d>.ply``)
+    body.compressed.ply  the body once, in its canonical pose (``body.ply`` when written uncompressed)
+    body_skin.npz        ``head_weight [N]`` of the body file's rows (only when the body has head skinning)
+    motion.npz           the head motion (``HeadMotion.save``): frame t's body is the body skinned by pose t
+    hair_00000.compressed.ply ...  every non-body layer, one file per frame and layer
+                         (``<layer>_<t:05d>.compressed.ply``, PlayCanvas' conventional suffix; ``.ply``
+                         when uncompressed)
     strands_hair.npz     the hair strands ``points [T, S, V, 3]`` and ``fps`` (as ``export_sequence``)
 
     ``manifest["frames"]`` is a list with one ``{layer name: file name}`` dict per frame. Frame t is
@@ -294,7 +296,7 @@ def export_layered_sequence(avatar, motion, directory: str | os.PathLike, *, com
     ``compress`` picks compressed PLY files (default) or Inria PLYs; ``sh_degree`` the stored SH degree
     (default: each cloud's own). ``on_frame(i, merged, layer_frames)`` sees every frame as
     :meth:`LayeredAvatar.export_sequence` gives it. Returns a :class:`dgh_avatar.layer.ExportRecord`
-    whose ``files`` are body.ply then the per-frame files in order.
+    whose ``files`` are the body file then the per-frame files in order.
     """
     from dgh_avatar.layer import HEAD_WEIGHT_KEY, ExportRecord
 
@@ -302,7 +304,8 @@ def export_layered_sequence(avatar, motion, directory: str | os.PathLike, *, com
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     body = avatar.body
-    body_path = out / "body.ply"
+    suffix = ".compressed.ply" if compress else ".ply"  # PlayCanvas' name for the format
+    body_path = out / f"body{suffix}"
     order = _write_cloud(body_path, body, compress, sh_degree)
     files = [body_path]
     skin = None
@@ -327,7 +330,7 @@ def export_layered_sequence(avatar, motion, directory: str | os.PathLike, *, com
             on_frame(i, merged, layer_frames)
         names = {}
         for name, f in layer_frames.items():
-            p = out / f"{name}_{i:05d}.ply"
+            p = out / f"{name}_{i:05d}{suffix}"
             _write_cloud(p, f.gaussians, compress, sh_degree)
             files.append(p)
             names[name] = p.name
@@ -345,7 +348,7 @@ def export_layered_sequence(avatar, motion, directory: str | os.PathLike, *, com
     info = {
         "layout": LAYERED_LAYOUT,
         "format": ("SuperSplat compressed PLY" if compress else "3DGS PLY (Inria layout)")
-                  + ": the body once (body.ply, skinned per frame by motion.npz), every other layer per frame",
+                  + ": the body once (skinned per frame by motion.npz), every other layer per frame",
         "fps": motion.fps, "layers": avatar.layer_ids, "layer_property": LAYER_KEY,
         "body": body_path.name, "body_skinning": skin.name if skin else None, "motion": "motion.npz",
         "frames": frames, "gaussians": counts, "gaussians_per_frame": sum(counts.values()),
@@ -429,7 +432,7 @@ class LayeredSequence:
         return self.num_frames
 
     def body_at(self, index: int) -> GaussianCloud:
-        """The body of frame ``index``: body.ply skinned by that frame's head pose (or as stored)."""
+        """The body of frame ``index``: the body file skinned by that frame's head pose (or as stored)."""
         if self.head_weight is None:
             return self.body
         from dgh_avatar.layer import skin_head

@@ -13,8 +13,8 @@ Convention:
         hair.usda (optional)       the strands as USD BasisCurves with one time sample per frame
         hair.abc (optional)        the strands as an Unreal groom Alembic file, one sample per frame (cm, y up)
 
-    With ``compress=True`` the PLY frames are replaced by the layered compact layout (body.ply once, the
-    head motion, hair_00000.ply ... per frame, SuperSplat compressed PLY; adapters/compressed_ply.py).
+    With ``compress=True`` the PLY frames are replaced by the layered compact layout (body.compressed.ply
+    once, the head motion, hair_00000.compressed.ply ... per frame; adapters/compressed_ply.py).
         video.mp4                  the merged scene from a fixed camera (software rasterizer)
         preview.png                the middle frame from three views
         report.json                what ran, timings, metrics
@@ -65,7 +65,7 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
     ``body_sdf``: object with ``sdf(points, pose)`` for the penetration metric (default: the hair
     layer's collision body when it has one, e.g. a learned :class:`~dgh_avatar.layer.HairLayer`).
     ``sh_degree``: the PLY frames' SH degree (default: the merged scene's, the highest of its layers).
-    ``compress``: write the layered compact sequence instead of frame_*.ply (body.ply once, hair_*.ply per
+    ``compress``: write the layered compact sequence instead of frame_*.ply (the body once, the hair per
     frame, SuperSplat compressed PLY; :func:`dgh_avatar.adapters.compressed_ply.export_layered_sequence`).
     ``abc``: also write the hair strands as an Unreal groom Alembic file (hair.abc, centimetres, y up)."""
     from .render.preview import save_png
@@ -130,7 +130,7 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
     total_export = time.perf_counter() - t_all
     result: dict = {"frames": len(motion), "directory": str(out), "manifest": str(rec.manifest)}
-    written = {"ply": f"{out}/body.ply + hair_*.ply (compressed, layered)" if compress else f"{out}/frame_*.ply"}
+    written = {"ply": f"{out}/body.compressed.ply + hair_*.compressed.ply (layered)" if compress else f"{out}/frame_*.ply"}
     if video and frames_rgb:
         import imageio.v2 as imageio
 

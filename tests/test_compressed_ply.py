@@ -203,7 +203,7 @@ def test_layered_sequence_round_trip(tmp_path):
     rec = export_layered_sequence(avatar, motion, tmp_path / "raw", compress=False,
                                   on_frame=lambda i, c, f: seen.append(c))
     man = json.loads((tmp_path / "raw" / "manifest.json").read_text())
-    assert man["layout"] == LAYERED_LAYOUT and man["frames"][2] == {"hair": "hair_00002.ply"}
+    assert man["layout"] == LAYERED_LAYOUT and man["frames"][2] == {"hair": "hair_00002.ply"}  # uncompressed
     assert man["body_skinning"] == "body_skin.npz" and man["layers"] == {"body": 0, "hair": 1}
     assert rec.files[0].name == "body.ply" and len(rec.files) == 4
     seq = read_layered_sequence(tmp_path / "raw")
@@ -215,7 +215,8 @@ def test_layered_sequence_round_trip(tmp_path):
         np.testing.assert_allclose(got.quats.numpy(), want.quats.numpy(), atol=1e-6)
         np.testing.assert_allclose(got.sh.numpy(), want.sh.numpy(), atol=1e-5)
         np.testing.assert_array_equal(got.log_scales.numpy(), want.log_scales.numpy())
-    export_layered_sequence(avatar, motion, tmp_path / "comp", compress=True)
+    crec = export_layered_sequence(avatar, motion, tmp_path / "comp", compress=True)
+    assert [f.name for f in crec.files] == ["body.compressed.ply"] + [f"hair_{i:05d}.compressed.ply" for i in range(3)]
     cseq = read_layered_sequence(tmp_path / "comp")
     for i in (0, 2):
         assert psnr(_render(cseq.frame(i)), _render(seen[i])) >= 45.0
@@ -261,7 +262,7 @@ def test_dgh_animate_compress_and_abc(tmp_path):
     if alembic_available():
         args.append("--abc")
     assert main(args) == 0
-    assert not list(out.glob("frame_*.ply")) and (out / "body.ply").is_file()
+    assert not list(out.glob("frame_*.ply")) and (out / "body.compressed.ply").is_file()
     seq = read_layered_sequence(out)
     assert seq.num_frames == 2 and len(seq.frame(1)) == json.loads((out / "manifest.json").read_text())["gaussians_per_frame"]
     rep = json.loads((out / "report.json").read_text())
