@@ -5,11 +5,17 @@ head pivots about the neck joint. Cameras follow OpenCV / gsplat (see :mod:`dgh_
 quaternions are wxyz, Gaussians are stored pre-activation as in Inria's 3DGS PLY
 (see :mod:`dgh_avatar.gaussians`).
 """
-from .camera import Camera
-from .gaussians import GaussianCloud, merge_layers
-from .groom import Groom, GroomError
-from .motion import HeadMotion, HeadPose, MotionError, random_motion
-from .physics_layer import PhysicsHairLayer
+from . import threads as _threads
+
+_threads.configure_environment()  # before torch, numpy and numba load (see dgh_avatar.threads)
+
+from .camera import Camera  # noqa: E402
+from .gaussians import GaussianCloud, merge_layers  # noqa: E402
+from .groom import Groom, GroomError  # noqa: E402
+from .motion import HeadMotion, HeadPose, MotionError, random_motion  # noqa: E402
+from .physics_layer import PhysicsHairLayer  # noqa: E402
+
+_threads.configure()
 
 __version__ = "0.1.0"
 

@@ -64,7 +64,8 @@ class HairAppearance:
         """Hair Gaussians of one frame (see the module docstring)."""
         from .models.appearance import _check_points, canonical_roots
 
-        p = strands.detach().cpu().float() if isinstance(strands, torch.Tensor) else torch.as_tensor(np.asarray(strands, np.float32))
+        # tensors stay on their device (a GPU hair layer never copies its strands to the host)
+        p = (strands.detach().float() if isinstance(strands, torch.Tensor) else torch.as_tensor(np.asarray(strands, np.float32))).to(self.device)
         p = _check_points(p)
         if p.shape[1] != self.num_vertices:
             raise ValueError(f"strands have {p.shape[1]} vertices but the appearance checkpoint was trained with "
@@ -76,6 +77,6 @@ class HairAppearance:
                                  "HeadPose) or roots= ([S, 3] roots at the identity pose)")
             roots = canonical_roots(p, pose)
         with torch.no_grad():
-            out = self.model(p.to(self.device), torch.as_tensor(np.asarray(origin, np.float32)).to(self.device),
+            out = self.model(p, torch.as_tensor(np.asarray(origin, np.float32)).to(self.device),
                              roots=roots)
         return out.to_cloud(p.shape[0], p.shape[1] - 1)

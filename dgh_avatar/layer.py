@@ -14,7 +14,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, NamedTuple, Protocol
+from typing import Callable, Literal, Mapping, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -90,16 +90,23 @@ class HairLayer:
                  colors: np.ndarray | None = None, view_origin: np.ndarray | None = None,
                  interpolation_k: int = 4, radius: float = 2.5e-4, length_rule: LengthRule = "half",
                  opacity: float = 0.9):
+        from .fast import FastHairDynamics
         from .guides import GuideInterpolation
 
         self.dynamics = dynamics
         self.appearance = appearance
         self.interp = None
+        self.device = torch.device(getattr(dynamics, "device", "cpu"))
         if render_groom is not None:
             dense = render_groom.points if isinstance(render_groom, Groom) else np.asarray(render_groom, np.float32)
             if colors is None and isinstance(render_groom, Groom):
                 colors = render_groom.colors
-            self.interp = GuideInterpolation(dynamics.canonical, dense, k=interpolation_k)
+            if isinstance(dynamics, FastHairDynamics):  # it interpolates from its guides itself, in one fused pass
+                dynamics.set_groom(dense)
+            else:
+                self.interp = GuideInterpolation(dynamics.canonical, dense, k=interpolation_k)
+        if isinstance(dynamics, FastHairDynamics) and self.device.type != "cpu":
+            dynamics.return_tensor = True  # strands stay on the GPU through the appearance model
         S = self.num_strands
         if colors is None:
             from .groom import DEFAULT_COLOR
@@ -108,7 +115,8 @@ class HairLayer:
         colors = np.asarray(colors, np.float32)
         if colors.shape != (S, 3):
             raise ValueError(f"HairLayer: colors must be [{S}, 3] (one per rendered strand), got {list(colors.shape)}")
-        self._colors = torch.from_numpy(np.ascontiguousarray(colors))
+        self._colors = torch.from_numpy(np.ascontiguousarray(colors)).to(self.device)
+        self._roots = torch.as_tensor(self.canonical[:, 0], dtype=torch.float32, device=self.device)
         self._kw = dict(radius=radius, length_rule=length_rule, opacity=opacity, sh_degree=0)
         self.view_origin = None if view_origin is None else np.asarray(view_origin, np.float32)
         self.timings: dict[str, float] = {}
@@ -117,7 +125,7 @@ class HairLayer:
     def from_checkpoints(cls, coarse: str | os.PathLike, fine: str | os.PathLike | None = None,
                          appearance: str | os.PathLike | None = None, groom: np.ndarray | Groom | None = None,
                          body=None, projection: str = "output", resample: bool = False, device: str = "cpu",
-                         **kw) -> "HairLayer":
+                         fast: bool | Literal["auto"] = "auto", **kw) -> "HairLayer":
         """Stage I checkpoints (coarse, optionally fine) + optional Stage II checkpoint.
 
         ``groom`` is the canonical guide groom (default: the training groom stored in the coarse
@@ -127,11 +135,35 @@ class HairLayer:
         trained with). ``projection`` as in :class:`~dgh_avatar.dynamics.HairDynamics`; the default
         ``"output"`` is the SDK's (:func:`~dgh_avatar.pretrained.load_hair_layer`): the returned
         strands are pushed out of the body and keep their segment lengths, the recurrent state
-        stays the network's. Other keywords go to ``HairLayer``."""
-        from .dynamics import HairDynamics
+        stays the network's. Other keywords go to ``HairLayer``.
 
-        dyn = HairDynamics.from_checkpoints(coarse, fine, groom=groom, body=body, projection=projection, device=device,
-                                            resample=resample)
+        ``fast``: Stage I on the distilled model (:class:`~dgh_avatar.fast.FastHairDynamics`,
+        ``stage1_<groom>_fast.pt`` beside the coarse checkpoint: the coarse model distilled into a
+        per-groom displacement basis, 10-100x faster than the networks, held-out L2 in
+        results/stage1_fast.json) instead of the networks (:class:`~dgh_avatar.dynamics.HairDynamics`,
+        the reference: coarse, and the fine stage when ``fine`` is given). ``"auto"`` (default): the
+        distilled model when its file is there and ``body`` is None (it was distilled with the default
+        body; the networks see another body through their pose volume), else the networks; ``True``:
+        the distilled model (error if missing); ``False``: the networks."""
+        from .dynamics import DynamicsError, HairDynamics
+        from .fast import FastHairDynamics, fast_checkpoint_for, load_fast_checkpoint
+
+        if fast not in (True, False, "auto"):
+            raise ValueError(f"fast must be True, False or 'auto', got {fast!r}")
+        fpath = fast_checkpoint_for(coarse)
+        use_fast = fast is True or (fast == "auto" and body is None and fpath.exists())
+        if use_fast:
+            import hashlib
+
+            teacher = load_fast_checkpoint(fpath).get("meta", {}).get("teacher_sha256")
+            if teacher is not None and teacher != hashlib.sha256(Path(coarse).read_bytes()).hexdigest():
+                raise DynamicsError(f"{fpath} was distilled from another coarse model than {coarse}: distil it again "
+                                    "(scripts/distill_stage1.py) or pass fast=False")
+            dyn = FastHairDynamics.from_checkpoint(fpath, groom=groom, body=body, projection=projection, device=device,
+                                                   resample=resample)
+        else:
+            dyn = HairDynamics.from_checkpoints(coarse, fine, groom=groom, body=body, projection=projection, device=device,
+                                                resample=resample)
         app = None
         if appearance is not None:
             from .appearance import HairAppearance
@@ -157,6 +189,8 @@ class HairLayer:
         self.dynamics.reset()
 
     def step(self, pose: HeadPose) -> LayerFrame:
+        """The frame's strands (numpy ``[S, V, 3]``; a tensor on the layer's device for a GPU layer) and
+        hair cloud (on the layer's device)."""
         guides = self.dynamics.step(pose)
         tm = {k: float(v) for k, v in getattr(self.dynamics, "timings", {}).items()}
         t0 = time.perf_counter()
@@ -165,9 +199,10 @@ class HairLayer:
         t0 = time.perf_counter()
         if self.appearance is not None:
             cloud = self.appearance.gaussians(pts, view_origin=self.view_origin, pose=pose,
-                                              roots=self.canonical[:, 0])  # strand identity for D (pe_root models)
+                                              roots=self._roots)  # strand identity for D (pe_root models)
         else:
-            cloud = strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw)
+            cloud = strands_to_gaussians(pts if isinstance(pts, torch.Tensor) else torch.from_numpy(pts), self._colors,
+                                         **self._kw)
         tm["appearance"] = time.perf_counter() - t0
         self.timings = tm
         return LayerFrame(pts, cloud)
@@ -226,6 +261,7 @@ class LayeredAvatar:
         self.layers: dict[str, Layer] = dict(layers or {})
         self.layer_ids = {"body": 0, **{name: i + 1 for i, name in enumerate(self.layers)}}
         self.timings: dict[str, float] = {}
+        self._body_on: tuple[GaussianCloud, GaussianCloud] | None = None  # (CPU body, its copy on a GPU layer's device)
 
     def reset(self) -> None:
         for layer in self.layers.values():
@@ -243,7 +279,12 @@ class LayeredAvatar:
             frames[name] = layer.step(pose)
             tm[name] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        parts = [("body", body)] + [(name, f.gaussians) for name, f in frames.items()]
+        dev = next((f.gaussians.means.device for f in frames.values() if f.gaussians.means.device.type != "cpu"), None)
+        if dev is not None and body.means.device != dev:  # a GPU hair layer: merge on its device
+            if self._body_on is None or self._body_on[0] is not body:
+                self._body_on = (body, body.to(dev))
+            body = self._body_on[1]
+        parts = [("body", body)] + [(name, f.gaussians.to(dev) if dev is not None else f.gaussians) for name, f in frames.items()]
         merged, _ = merge_layers(parts, self.layer_ids)
         tm["merge"] = time.perf_counter() - t0
         self.timings = tm
