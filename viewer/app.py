@@ -66,13 +66,16 @@ class FpsMeter:
 class ViewerApp:
     """Draws a source into ``target`` (a moderngl framebuffer; default ``ctx.screen``).
 
-    ``size`` is the drawable size in pixels; ``background`` the RGB behind the splats.
+    ``size`` is the drawable size in pixels; ``background`` the RGB behind the splats; ``near`` /
+    ``far`` fix the clip planes (scene units; default: from each frame's bounds).
     """
 
     def __init__(self, source, ctx, size: tuple[int, int], target=None, background=DEFAULT_BACKGROUND,
                  sh_degree: int | None = None, fov: float = 40.0, screenshot_dir: str | Path = ".",
-                 elevation: float = 10.0, azimuth: float = 0.0):
+                 elevation: float = 10.0, azimuth: float = 0.0, near: float | None = None,
+                 far: float | None = None):
         self.source = source
+        self.near, self.far = near, far  # fixed clip planes (scene units); None: from the frame's bounds
         self.ctx = ctx
         self.target = target if target is not None else ctx.screen
         self.background = tuple(float(b) for b in background)
@@ -205,8 +208,18 @@ class ViewerApp:
 
     def current_camera(self):
         """The camera of the next frame: near / far bracket the frame's bounding box
-        (:func:`dgh_avatar.camera.clip_planes`), wherever the user flies or zooms."""
-        return self.controls.camera(bounds=self.scene_corners())
+        (:func:`dgh_avatar.camera.clip_planes`), wherever the user flies or zooms, unless the app
+        was given fixed ``near`` / ``far``."""
+        cam = self.controls.camera(bounds=self.scene_corners())
+        if self.near is None and self.far is None:
+            return cam
+        near = cam.near if self.near is None else self.near
+        far = cam.far if self.far is None else self.far
+        if self.far is None:
+            far = max(far, 2.0 * near)
+        elif self.near is None and near >= far:
+            near = 1e-3 * far
+        return cam.with_clip(near, far)
 
     def _scene_key(self, frame_key):
         v = self.controls.view

@@ -4,6 +4,12 @@ Cameras: ``--cameras FILE`` (a JSON list of ``Camera.to_dict()``, or ``{"cameras
 an appearance dataset) or an orbit around the scene (``--orbit N`` views of a single PLY; for a
 sequence the camera turns by ``--turn`` degrees over the whole sequence, default 0 = fixed).
 The orbit target and distance come from the robust bounds of the first cloud unless given.
+
+Clip planes follow the scene (its units need not be metres): unless ``--near`` / ``--far`` are
+given, each image's planes bracket all the means of the cloud it shows
+(:func:`dgh_avatar.camera.clip_planes`); cameras from ``--cameras`` keep the planes stored with
+them. An image that comes out empty (alpha below 1 % everywhere) is reported in one line with the
+likely cause (:mod:`dgh_avatar.render.diagnose`).
 """
 from __future__ import annotations
 
@@ -11,6 +17,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+from ._args import positive_float
 
 VIDEO_SUFFIXES = (".mp4", ".gif", ".webm", ".mov", ".mkv")
 
@@ -30,9 +38,16 @@ def register(subparsers) -> None:
     p.add_argument("--turn", type=float, default=0.0, help="degrees the camera turns over a sequence (default 0: fixed)")
     p.add_argument("--elevation", type=float, default=10.0, help="orbit elevation in degrees (default 10)")
     p.add_argument("--azimuth", type=float, default=0.0, help="start azimuth in degrees (0 = front, +z; default 0)")
-    p.add_argument("--distance", type=float, default=None, help="orbit radius in metres (default: framed)")
+    p.add_argument("--distance", type=float, default=None,
+                   help="orbit radius in scene units (default: framed to fit the first cloud's bounds)")
     p.add_argument("--target", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="orbit centre in metres (default: the centre of the first cloud's bounds)")
+                   help="orbit centre in scene units (default: the centre of the first cloud's bounds)")
+    p.add_argument("--near", type=positive_float, default=None,
+                   help="near clip plane in scene units: Gaussians at camera depth <= near are culled "
+                        "(default: from each cloud's bounds; --cameras: the stored plane)")
+    p.add_argument("--far", type=positive_float, default=None,
+                   help="far clip plane in scene units: Gaussians at camera depth >= far are culled "
+                        "(default: from each cloud's bounds, beyond all of it; --cameras: the stored plane)")
     p.add_argument("--resolution", type=int, nargs="+", default=[512], metavar="N",
                    help="image size in pixels: N (square) or W H (default 512)")
     p.add_argument("--fov", type=float, default=40.0, help="vertical field of view in degrees (default 40)")
@@ -82,26 +97,32 @@ def _load_cameras(path: str):
     return [Camera.from_dict(c) for c in flat]
 
 
-def _framing(cloud, fov_deg: float):
-    import math
+def _clip(cam, cloud, a, fixed: bool):
+    """``cam`` with the planes of ``--near`` / ``--far``, else (orbit cameras) those of the cloud."""
+    from ..camera import clip_planes
 
-    import numpy as np
-
-    m = cloud.means.detach().cpu().numpy()
-    m = m[np.isfinite(m).all(1)]
-    if len(m) == 0:
-        return np.zeros(3), 1.0
-    lo, hi = np.percentile(m, 1, axis=0), np.percentile(m, 99, axis=0)
-    centre = 0.5 * (lo + hi)
-    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
-    return centre, 1.1 * radius / math.sin(math.radians(fov_deg) / 2)
+    near, far = a.near, a.far
+    if not fixed and (near is None or far is None):
+        auto_near, auto_far = clip_planes(cam.viewmat, cloud.means)
+        near = auto_near if near is None else near
+        far = auto_far if far is None else far
+    if near is None and far is None:
+        return cam
+    near = cam.near if near is None else near
+    far = cam.far if far is None else far
+    if a.far is None and far <= near:  # --near beyond the scene: keep a far plane behind it
+        far = 2.0 * near
+    if a.near is None and near >= far:
+        near = 1e-3 * far
+    return cam.with_clip(near, far)
 
 
 def run_render(a) -> int:
     import numpy as np
     import torch
 
-    from ..camera import Camera
+    from ..camera import Camera, frame_points
+    from ..render.diagnose import EMPTY_ALPHA, explain_empty_render, is_empty
     from ..render.rasterize import render_cloud, to_uint8
 
     gl = None
@@ -131,8 +152,11 @@ def run_render(a) -> int:
     else:
         print("dgh render: --resolution takes N or W H", file=sys.stderr)
         return 2
+    if a.near is not None and a.far is not None and a.near >= a.far:
+        print(f"dgh render: error: --near ({a.near:g}) must be smaller than --far ({a.far:g})", file=sys.stderr)
+        return 2
     first = read_ply(files[0], drop_nonfinite=True)
-    target, dist = _framing(first, a.fov)
+    target, dist = frame_points(first.means, a.fov, W / H)
     if a.target is not None:
         target = np.asarray(a.target, np.float64)
     if a.distance is not None:
@@ -160,6 +184,7 @@ def run_render(a) -> int:
     if out.suffix.lower() == ".png" and len(jobs) > 1:
         out = out.with_suffix("")  # a folder of PNGs named after the stem
     images = []
+    empty: list[tuple[int, str]] = []  # (image index, why it is empty)
     t0 = time.perf_counter()
     render_s = 0.0
     cache = {files[0]: first}
@@ -174,15 +199,20 @@ def run_render(a) -> int:
             cache.clear()
             cloud = read_ply(path, drop_nonfinite=True)
             cache[path] = cloud
+        cam = _clip(cam, cloud, a, fixed is not None)
         t1 = time.perf_counter()
         if gl is not None:
-            images.append(gl.render(cloud, cam, background=tuple(a.background), sh_degree=a.sh_degree))
+            rgb, alpha = gl.render_float(cloud, cam, background=tuple(a.background), sh_degree=a.sh_degree)
+            images.append(to_uint8(torch.from_numpy(rgb)))
         else:
             with torch.no_grad():
                 o = render_cloud(cloud, cam, background=a.background, sh_degree=a.sh_degree, backend=backend,
-                                 return_depth=False)
+                                 return_depth=False, warn_empty=False)
             images.append(to_uint8(o.rgb))
+            alpha = o.alpha
         render_s += time.perf_counter() - t1
+        if len(cloud) and is_empty(torch.as_tensor(alpha)):
+            empty.append((len(images) - 1, explain_empty_render(cloud.means, cam, cloud.opacities())))
     outputs = []
     from ..io_utils import atomic_write
 
@@ -212,7 +242,12 @@ def run_render(a) -> int:
                 outputs.append(str(p))
     res = {"input": str(inp), "frames": len(images), "resolution": [W, H], "backend": "gl" if gl is not None else backend,
            "gaussians": len(first), "render_seconds": render_s, "seconds_per_frame": render_s / max(len(images), 1),
-           "total_seconds": time.perf_counter() - t0, "outputs": outputs if len(outputs) <= 10 else [str(out)]}
+           "total_seconds": time.perf_counter() - t0, "outputs": outputs if len(outputs) <= 10 else [str(out)],
+           "empty_images": [i for i, _ in empty], "empty_reason": empty[0][1] if empty else None}
+    if empty:
+        which = f"image {empty[0][0]}" if len(images) > 1 else "the image"
+        print(f"dgh render: warning: {len(empty)} of {len(images)} image(s) came out empty (alpha < "
+              f"{100 * EMPTY_ALPHA:g}% everywhere); {which}: {empty[0][1]}", file=sys.stderr)
     print(f"rendered {len(images)} image(s) at {W}x{H} ({res['seconds_per_frame'] * 1000:.0f} ms each) -> "
           f"{outputs[0] if len(outputs) == 1 else out}")
     if a.json:

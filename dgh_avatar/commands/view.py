@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+from ._args import positive_float
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -22,14 +24,21 @@ def register(subparsers) -> None:
     p.add_argument("--motion", default=None, help="live: play this head motion (.npz from dgh motion, or .bvh)")
     p.add_argument("--style", default="straight", help="live: groom style of the demo avatar (default straight)")
     p.add_argument("--strands", type=int, default=1000, help="live: hair strands of the demo avatar (default 1000)")
-    p.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
-                   help="live: hair model (auto: the shipped learned model when present, else rigid; default auto)")
+    p.add_argument("--model", default="auto", choices=("auto", "learned", "coarse", "xpbd", "rigid"),
+                   help="live: hair model (auto: the shipped learned model when present, else rigid; xpbd: the "
+                        "physics layer; coarse: --hair DIR's coarse stage only; default auto)")
+    p.add_argument("--hair", default=None, metavar="DIR",
+                   help="live: a dgh fit folder (its avatar and hair layer) instead of the demo avatar (default: none)")
     p.add_argument("--size", default="1280x720", help="window size WxH (default 1280x720)")
     p.add_argument("--fov", type=float, default=40.0, help="vertical field of view in degrees (default 40)")
     p.add_argument("--background", type=float, nargs=3, default=[0.08, 0.08, 0.1], metavar=("R", "G", "B"),
                    help="background colour, 0-1 per channel (default 0.08 0.08 0.1)")
     p.add_argument("--sh-degree", type=int, default=None, help="use SH bands up to this degree (default: all the scene has)")
     p.add_argument("--mode", default="color", choices=("color", "depth", "hair", "strands"), help="render mode at start (default color)")
+    p.add_argument("--near", type=positive_float, default=None,
+                   help="near clip plane in scene units (default: from the shown frame's bounds, so any units work)")
+    p.add_argument("--far", type=positive_float, default=None,
+                   help="far clip plane in scene units (default: from the shown frame's bounds, beyond all of it)")
     p.add_argument("--screenshot", default=None, metavar="PNG",
                    help="write the last frame here and exit (with --frames; default 1 frame)")
     p.add_argument("--frames", type=int, default=None, help="draw this many frames, then exit (automation; default: run until closed)")
@@ -85,6 +94,9 @@ def run_view(a) -> int:
         print("dgh view: error: --headless draws offscreen; give --frames N and/or --screenshot PNG", file=sys.stderr)
         return 2
     frames = a.frames if a.frames is not None else (1 if a.screenshot else None)
+    if a.near is not None and a.far is not None and a.near >= a.far:
+        print(f"dgh view: error: --near ({a.near:g}) must be smaller than --far ({a.far:g})", file=sys.stderr)
+        return 2
 
     from ..viewer.sources import open_source
     from ._inputs import read_motion_file
@@ -93,14 +105,15 @@ def run_view(a) -> int:
     try:
         if a.live:
             motion = read_motion_file(a.motion) if a.motion else None
-            source = open_source(avatar=live_avatar(a.style, a.strands, a.model, a.seed), motion=motion)
+            source = open_source(avatar=live_avatar(a.hair or a.style, a.strands, a.model, a.seed), motion=motion)
         else:
             source = open_source(a.input)
     except (OSError, ValueError, RuntimeError) as e:  # unreadable input: 1, as the other commands (2: usage)
         print(f"dgh view: error: {e}", file=sys.stderr)
         return 1
     load_s = time.perf_counter() - t0
-    kw = dict(background=tuple(a.background), sh_degree=a.sh_degree, fov=a.fov, screenshot_dir=a.screenshot_dir)
+    kw = dict(background=tuple(a.background), sh_degree=a.sh_degree, fov=a.fov, screenshot_dir=a.screenshot_dir,
+              near=a.near, far=a.far)
 
     from ..viewer import app as viewer_app
 
@@ -134,11 +147,14 @@ def run_view(a) -> int:
     res = {"input": a.input, "live": bool(a.live), "frames": n, "size": list(size), "load_seconds": load_s,
            "seconds": seconds, "fps": n / seconds if seconds > 0 else None, "gl": info,
            "headless": bool(a.headless), "timings_last_frame": dict(app.timings),
-           "screenshots": [str(p) for p in app.screenshots]}
+           "screenshots": [str(p) for p in app.screenshots], "notice": app.notice}
+    notice = app.notice
     app.release()
     if wnd is not None:
         wnd.close()
         wnd.destroy()
+    if notice:  # the last frame showed nothing (the overlay said why; say it here too)
+        print(f"dgh view: warning: {notice}", file=sys.stderr)
     if a.screenshot:
         print(f"dgh view: {n} frame(s) at {size[0]}x{size[1]} on {info['renderer']} -> {a.screenshot}")
     if a.json:
