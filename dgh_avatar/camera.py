@@ -6,6 +6,18 @@ Convention:
     lands at pixel ``(fx x / z + cx, fy y / z + cy)`` where pixel ``(i, j)`` covers
     ``[i, i+1) x [j, j+1)`` so its centre is at ``(i + 0.5, j + 0.5)``. These are the tensors
     gsplat's ``rasterization(viewmats=..., Ks=...)`` takes.
+
+    Clip planes: a Gaussian whose mean has camera-space depth ``z <= near`` or ``z >= far`` is
+    culled. They are in scene units, which need not be metres (3DGS captures come in
+    centimetres, millimetres or arbitrary units), so none is a fixed distance:
+
+    - ``Camera(...)``: gsplat's ``near = 0.01``, ``far = 1e10`` (no far culling).
+    - ``look_at`` / ``orbit`` without ``bounds``: ``near = 1e-3 x`` the eye-target distance,
+      ``far = 1e10``.
+    - with ``bounds`` (the points they frame): :func:`clip_planes` of those points, which
+      brackets every one of them with a margin of one bounding-box diagonal.
+    - :meth:`Camera.framing` fits an orbit camera to points (robust bounds, :func:`frame_points`)
+      and sets the planes from all of them.
 """
 from __future__ import annotations
 
