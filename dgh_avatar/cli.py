@@ -24,6 +24,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _missing_input(args: argparse.Namespace) -> str | None:
+    """The positional ``input`` path of the command when it names nothing on disk, else None."""
+    from pathlib import Path
+
+    value = getattr(args, "input", None)
+    return value if isinstance(value, str) and value and not Path(value).exists() else None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -31,6 +39,14 @@ def main(argv: list[str] | None = None) -> int:
         # a group without its subcommand: show that group's help
         parser.parse_args((argv or sys.argv[1:])[:1] + ["--help"]) if (argv or sys.argv[1:]) else parser.print_help()
         return 2
+    missing = _missing_input(args)
+    if missing is not None:  # answered before any heavy import: a typo costs no torch start-up
+        print(f"dgh {args.command}: error: {missing}: no such file or folder", file=sys.stderr)
+        return 1
+    from . import threads
+
+    if threads._configured is None:
+        threads.configure()  # the thread policy on torch and numba (``--threads N`` narrows it later)
     import warnings
 
     def show(message, category, filename, lineno, file=None, line=None):  # one line, no source excerpt
