@@ -38,8 +38,8 @@ from dgh_avatar.volume import Grid
 from .avatar_estimate import CONFIDENCE_THRESHOLDS, FrameEstimate, estimate_frame, front_cues
 from .avatar_frames import (AXES, AvatarError, AxisSpec, FrameTransform, axis_name, canonicalize, check_cloud,
                             frame_rotation, parse_axis, points_weights, unit)
-from .avatar_groom import (BakedHair, GroomFit, fit_groom_to_head, inside_share, push_strands_out, remove_baked_hair,
-                           treat_baked_hair)
+from .avatar_groom import (BakedHair, GroomFit, PlacedGroom, fit_groom_to_head, inside_share, place_groom_on_avatar,
+                           push_strands_out, remove_baked_hair, treat_baked_hair)
 from .avatar_pivot import (TYPICAL_HEAD_HEIGHT, PivotEstimate, ScaleEstimate, crop_upper_body, estimate_pivot,
                            estimate_scale, find_head_pivot, width_profile)
 from .avatar_preview import before_after_preview, estimate_preview
@@ -50,11 +50,11 @@ from .avatar_weights import (HEAD_WEIGHT_KEY, FaceShear, WeightMode, face_shear,
 
 __all__ = [
     "AXES", "AvatarError", "BakedHair", "CONFIDENCE_THRESHOLDS", "FaceShear", "FrameEstimate", "FrameTransform",
-    "GroomFit", "PivotEstimate", "PreparedAvatar", "ScaleEstimate", "UnsureEstimateError", "VoxelizeSettings",
+    "GroomFit", "PlacedGroom", "PivotEstimate", "PreparedAvatar", "ScaleEstimate", "UnsureEstimateError", "VoxelizeSettings",
     "avatar_collider", "axis_name", "before_after_preview", "body_solid", "canonicalize", "crop_upper_body",
     "estimate_frame", "estimate_pivot", "estimate_preview", "estimate_scale", "face_shear", "find_head_pivot",
     "fit_groom_to_head", "frame_rotation", "front_cues", "head_weight_volume", "head_weights", "inside_share",
-    "parse_axis", "prepare_avatar", "push_strands_out", "remove_baked_hair", "splat_density",
+    "parse_axis", "place_groom_on_avatar", "prepare_avatar", "push_strands_out", "remove_baked_hair", "splat_density",
     "splat_density_reference", "treat_baked_hair", "voxelize", "width_profile", "with_head_weights",
     "HEAD_WEIGHT_KEY", "TYPICAL_HEAD_HEIGHT", "WeightMode", "auto_grid", "check_cloud", "points_weights", "unit",
 ]

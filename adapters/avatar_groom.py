@@ -270,3 +270,47 @@ def treat_baked_hair(cloud: GaussianCloud, groom: Groom, mode: BakedHair = "remo
     sh[idx, 0] = rgb_to_sh0(rgb[None].expand(len(idx), 3))
     return GaussianCloud(cloud.means, cloud.quats, cloud.log_scales, cloud.logit_opacities, sh, dict(cloud.extras),
                          cloud.normals), mask
+
+
+class PlacedGroom(NamedTuple):
+    groom: Groom  # fitted to the scalp, outside the body (canonical frame)
+    prepared: object  # the PreparedAvatar with its baked hair kept, recoloured or removed (SDF, collider rebuilt after a removal)
+    baked: np.ndarray  # [N] bool: the avatar's Gaussians taken for baked hair (of the input cloud)
+    report: dict  # fit numbers (root SDF, inside shares), baked-hair count, preview path
+
+
+def place_groom_on_avatar(groom: Groom, prepared, baked_hair: BakedHair = "remove", preview=None,
+                          scale: float | Literal["fit"] = 1.0, margin: float = 0.01) -> PlacedGroom:
+    """Everything a command does with a groom and a :class:`~.avatar.PreparedAvatar`: the groom
+    fitted to the scalp (:func:`fit_groom_to_head`: roots 1 mm out, strands pushed outside the
+    body), then the avatar's baked hair under it kept, recoloured or removed
+    (:func:`treat_baked_hair`, ``margin`` metres around the new strands placed by their root sphere
+    alone: the SDF's surface is the old hair's, not the scalp), and with ``preview`` a
+    before/after PNG (:func:`~.avatar_preview.before_after_preview`). A removal changes the body:
+    it is voxelized again on the same grid (and its collider rebuilt) and the groom fitted again,
+    so the roots sit on the scalp that was under the baked hair, not on top of the old hair."""
+    from .avatar_preview import before_after_preview
+    from .avatar_voxel import avatar_collider
+
+    before = prepared.cloud
+    # where the baked hair is: the groom placed by its root sphere alone (no SDF refinement), so its
+    # roots sit at the groom's own scalp radius, under the old hair's outer surface that the SDF sees
+    rough = fit_groom_to_head(groom, prepared, pivot=prepared.pivot, scale=scale, refine=False, project=False,
+                              push_out=False)
+    cloud, baked = treat_baked_hair(prepared.cloud, rough.groom, baked_hair, margin)
+    fit = fit_groom_to_head(groom, prepared, pivot=prepared.pivot, scale=scale)
+    if baked_hair == "remove" and baked.any():
+        vol, grid = voxelize(cloud, grid=prepared.grid)
+        col = avatar_collider(cloud, prepared.pivot, grid=prepared.grid) if prepared.collider is not None else None
+        prepared = prepared._replace(cloud=cloud, sdf_volume=vol, collider=col)
+        fit = fit_groom_to_head(groom, (vol, grid), pivot=prepared.pivot, scale=scale)
+    else:
+        prepared = prepared._replace(cloud=cloud)
+    report = {"root_sdf_before_m": fit.root_sdf_before, "root_sdf_after_m": fit.root_sdf_after,
+              "max_root_shift_m": fit.max_root_shift, "inside_before_push": fit.inside_before,
+              "inside": fit.inside_after, "baked_hair": baked_hair, "baked_hair_gaussians": int(baked.sum()),
+              "transform": fit.transform.to_dict()}
+    if preview is not None:
+        before_after_preview(preview, before, cloud, fit.groom.strands, title=f"baked hair: {baked_hair}")
+        report["preview"] = str(preview)
+    return PlacedGroom(fit.groom, prepared, baked, report)

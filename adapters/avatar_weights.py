@@ -226,15 +226,24 @@ def face_shear(cloud: GaussianCloud, pivot: Sequence[float], face: np.ndarray, t
                radius: float = 0.01, weights: np.ndarray | None = None) -> FaceShear:
     """How much a head turn of ``turn_deg`` (yaw about the pivot) shears the avatar.
 
-    Every Gaussian turns by ``w * turn_deg`` (:func:`dgh_avatar.layer.skin_head`), so the angles
-    are ``w * turn``: ``face_spread_deg`` is the largest deviation from the median on the ``face``
-    mask (0 for a rigid face; a height-only weight leaves the chin behind the eyes), and
-    ``neck_max_step_deg`` the largest angle difference between two Gaussians closer than
-    ``radius`` (a tear where it is large; smooth skinning keeps it at ``radius * |grad w| * turn``)."""
+    The cloud is skinned for the turn (:func:`dgh_avatar.layer.skin_head`, head weights from
+    ``extras["head_weight"]`` or ``weights``) and each Gaussian's rotation angle is read off its
+    orientation before and after (``angles_deg``): ``face_spread_deg`` is the largest deviation
+    from the median on the ``face`` mask (0 for a rigid face; a height-only weight leaves the chin
+    behind the eyes), ``neck_max_step_deg`` the largest angle difference between two Gaussians
+    closer than ``radius`` (a tear where it is large; smooth skinning keeps it near
+    ``radius * |grad w| * turn``)."""
     from scipy.spatial import cKDTree
 
+    from dgh_avatar.layer import skin_head
+    from dgh_avatar.motion import HeadPose
+
     w = np.asarray(cloud.extras[HEAD_WEIGHT_KEY] if weights is None else weights, np.float64)
-    ang = w * float(turn_deg)
+    moved = skin_head(cloud, HeadPose.from_euler(yaw=float(turn_deg), pivot=np.asarray(pivot, np.float64)), weights=w)
+    R0 = cloud.rotations().detach().cpu().numpy().astype(np.float64)
+    R1 = moved.rotations().detach().cpu().numpy().astype(np.float64)
+    tr = np.einsum("nij,nij->n", R1, R0)  # trace(R1 R0^T)
+    ang = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
     face = np.asarray(face, bool)
     if face.sum() == 0:
         raise AvatarError("face_shear: the face mask selects no Gaussian")

@@ -219,3 +219,34 @@ def test_real_donut_is_refused(tmp_path):
     e = _refusal(read_ply(DONUT), tmp_path)
     print("\ndonut: " + ", ".join(f"{k} {v:.2f}" for k, v in e.confidence.items()) + f"; unsure {e.unsure}")
     assert "pivot" in e.unsure and e.confidence["pivot"] == 0.0 and e.confidence["up"] < 0.3
+
+
+def test_place_groom_on_an_avatar_with_baked_hair(toy, tmp_path):
+    """A y-down centimetre capture whose head wears 5 mm thick baked hair: place_groom_on_avatar
+    removes it, voxelizes the body again and fits the groom on the scalp underneath (roots 1 mm
+    out of the clean body, < 1 % of the hair inside it), with a before/after preview."""
+    from dgh_avatar.adapters.avatar import place_groom_on_avatar
+    from dgh_avatar.volume import sample_trilinear
+
+    body = toy_body()
+    groom = make_groom("straight", 150, 16, seed=1, body=body)
+    rng = np.random.default_rng(0)
+    pts = groom.points[:, 2:6].reshape(-1, 3)  # vertices 2-5 of every strand (off the scalp): a cap of hair
+    baked = splats(pts + rng.normal(0, 0.002, pts.shape), 0.002, (0.05, 0.04, 0.03), 1.0)
+    cap = capture(type(toy).concat([toy, baked]), R_YDOWN, 100.0)
+    # hair baked at the back outweighs the face's forward reach: the front is refused, not guessed
+    with pytest.raises(UnsureEstimateError, match="front_sign"):
+        prepare_avatar(cap, voxel_size=0.006, collider=False)
+    pa = prepare_avatar(cap, front="-z", voxel_size=0.006)
+    png = tmp_path / "hair.png"
+    placed = place_groom_on_avatar(groom, pa, "remove", preview=png)
+    n = len(toy)
+    rep = placed.report
+    print(f"\nbaked hair: removed {placed.baked[n:].sum()} of {len(baked)} baked and {placed.baked[:n].sum()} of "
+          f"{n} body Gaussians; hair inside {rep['inside']:.2%}")
+    assert placed.baked[n:].mean() > 0.9 and placed.baked[:n].mean() < 0.01
+    clean, grid = placed.prepared.sdf_volume, placed.prepared.grid
+    roots = sample_trilinear(clean, grid, placed.groom.roots)
+    assert np.abs(roots - 0.001).max() < 1.5e-3  # on the scalp, not on the removed hair
+    assert inside_share(list(placed.groom.strands), clean, grid) < 0.01
+    assert placed.prepared.collider is not None and png.stat().st_size > 1000
