@@ -21,7 +21,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
-Model = Literal["auto", "learned", "rigid"]
+Model = Literal["auto", "learned", "rigid", "coarse", "xpbd"]  # the last two: model folders only
 
 
 class PretrainedError(FileNotFoundError):
@@ -61,10 +61,100 @@ def checkpoint_paths(style: str = "straight") -> PretrainedPaths:
     return found[style]
 
 
+class HairModel(NamedTuple):
+    """A model folder written by ``dgh fit`` (:mod:`dgh_avatar.fit`), read by :func:`load_hair_model`."""
+
+    root: Path
+    manifest: dict
+    coarse: Path
+    fine: Path
+    appearance: Path | None
+    canonical: np.ndarray  # [D, V, 3] rendered groom, gravity-free, head frame
+    settled: np.ndarray  # [D, V, 3] the same hanging at rest (what the learned layer renders from)
+    guides: np.ndarray  # [S] indices of the simulated / learned strands in ``canonical``
+    settled_guides: np.ndarray  # [S, V, 3]
+    colors: np.ndarray  # [D, 3]
+    collider: object  # dgh_avatar.sim.BodyCollider: the voxelized avatar
+    body_path: Path  # the avatar's Gaussians (canonical frame, extras["head_weight"]; baked hair removed)
+    pivot: np.ndarray  # [3]
+
+    def body_cloud(self):
+        """The avatar's GaussianCloud (reads ``body.ply``)."""
+        from .adapters.ply import read_ply
+
+        return read_ply(self.body_path)
+
+
+def is_model_folder(path) -> bool:
+    """Whether ``path`` is a folder with a ``dgh fit`` manifest."""
+    p = Path(path)
+    return p.is_dir() and (p / "manifest.json").is_file()
+
+
+def load_hair_model(root: str | os.PathLike) -> HairModel:
+    """Read a ``dgh fit`` model folder; every missing or foreign file is named in the error."""
+    import json
+
+    from .sim import BodyCollider
+
+    root = Path(root)
+    mpath = root / "manifest.json"
+    if not mpath.is_file():
+        raise PretrainedError(f"{mpath}: no manifest; not a model folder written by dgh fit")
+    try:
+        man = json.loads(mpath.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise PretrainedError(f"{mpath}: unreadable manifest: {e}") from e
+    from .fit import MODEL_FORMAT
+
+    if man.get("format") != MODEL_FORMAT:
+        raise PretrainedError(f"{mpath}: format {man.get('format')!r}, expected {MODEL_FORMAT!r}")
+    files = {k: root / v for k, v in man.get("files", {}).items()}
+    for k in ("coarse", "fine", "groom", "body", "collider"):
+        if k not in files or not files[k].is_file():
+            raise PretrainedError(f"{files.get(k, root / k)}: missing ({k} of the model folder {root})")
+    try:
+        with np.load(files["groom"], allow_pickle=False) as z:
+            g = {k: z[k] for k in ("points", "settled", "colors", "guides", "settled_guides")}
+    except (OSError, ValueError, KeyError) as e:
+        raise PretrainedError(f"{files['groom']}: cannot read the groom: {e}") from e
+    app = files.get("appearance")
+    return HairModel(root, man, files["coarse"], files["fine"], app if app is not None and app.is_file() else None,
+                     g["points"].astype(np.float32), g["settled"].astype(np.float32), g["guides"].astype(np.int64),
+                     g["settled_guides"].astype(np.float32), g["colors"].astype(np.float32),
+                     BodyCollider.load(files["collider"]), files["body"], np.asarray(man["pivot"], np.float64))
+
+
+def hair_layer_from_folder(root: str | os.PathLike, model: Literal["auto", "learned", "coarse", "xpbd", "rigid"] = "auto",
+                           appearance: bool = True, projection: str = "output", device: str = "cpu", sim_config=None):
+    """The hair layer of a ``dgh fit`` folder: ``"auto"``/``"learned"`` the learned model the fit found best
+    held out (``manifest["default_model"]``: coarse only, or coarse + fine), ``"coarse"`` coarse only,
+    ``"xpbd"`` the physics layer on the same groom and voxelized body, ``"rigid"`` the settled groom
+    attached to the head. All render the folder's whole groom (the guides drive it)."""
+    from .groom import Groom
+    from .layer import HairLayer, RigidHairLayer
+
+    m = load_hair_model(root)
+    if model == "xpbd":
+        from .physics_layer import PhysicsHairLayer
+
+        return PhysicsHairLayer(m.canonical[m.guides], m.collider, render_groom=m.canonical, colors=m.colors,
+                                settled=m.settled_guides, sim_config=sim_config)
+    if model == "rigid":
+        return RigidHairLayer(Groom.from_points(m.settled, colors=m.colors))
+    if model not in ("auto", "learned", "coarse"):
+        raise ValueError(f"model must be 'auto', 'learned', 'coarse', 'xpbd' or 'rigid', got {model!r}")
+    fine = None if model == "coarse" or m.manifest.get("default_model") == "coarse" else m.fine
+    layer = HairLayer.from_checkpoints(m.coarse, fine, m.appearance if appearance else None, body=m.collider,
+                                       projection=projection, device=device)
+    return HairLayer(layer.dynamics, layer.appearance, render_groom=m.settled, colors=m.colors)
+
+
 def load_hair_layer(style: str = "straight", model: Model = "auto", render_strands: int | None = None,
                     appearance: bool = True, body=None, projection: str = "output", fine: bool = True,
                     seed: int = 0, device: str = "cpu"):
-    """A hair layer for a toy groom style.
+    """A hair layer for a toy groom style, or for a ``dgh fit`` model folder (``style`` = its path:
+    see :func:`hair_layer_from_folder`; ``model`` ``"rigid"`` or ``"xpbd"`` there too).
 
     ``model``: ``"learned"`` (shipped checkpoints; error if missing), ``"rigid"`` (the training groom
     rigidly attached to the head), ``"auto"`` (learned when the checkpoints are there).
@@ -84,6 +174,8 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     from .groom import Groom
     from .layer import HairLayer, RigidHairLayer
 
+    if is_model_folder(style):
+        return hair_layer_from_folder(style, model, appearance=appearance, projection=projection, device=device)
     if model not in ("auto", "learned", "rigid"):
         raise ValueError(f"model must be 'auto', 'learned' or 'rigid', got {model!r}")
     found = available()
@@ -125,11 +217,24 @@ def load_demo_avatar(style: str = "straight", strands: int | None = 1000, model:
                      body_gaussians: int = 20000, appearance: bool = True, projection: str = "output",
                      fine: bool = True, seed: int = 0):
     """The toy avatar (body Gaussians that turn their head) with a hair layer: what ``dgh demo`` and
-    ``dgh view --live`` show. ``strands`` is the rendered strand count (None: all guides)."""
+    ``dgh view --live`` show. ``strands`` is the rendered strand count (None: all guides).
+    ``model="xpbd"``: the physics layer on the toy groom; ``style`` a ``dgh fit`` folder: that folder's
+    avatar and hair (``model`` as in :func:`hair_layer_from_folder`)."""
     from .layer import LayeredAvatar
     from .toy import toy_body_gaussians
 
+    if is_model_folder(style):  # a dgh fit folder: its own avatar and groom
+        m = load_hair_model(style)
+        return LayeredAvatar(m.body_cloud(), {"hair": hair_layer_from_folder(style, model, appearance=appearance,
+                                                                            projection=projection)})
+    body = toy_body_gaussians(count=body_gaussians, seed=seed)
+    if model == "xpbd":  # the physics layer on the toy groom and the toy body
+        from .dynamics import default_body
+        from .physics_layer import PhysicsHairLayer
+        from .toy import make_groom
+
+        groom = make_groom(style, num_strands=strands or 1000, num_vertices=24, seed=seed)
+        return LayeredAvatar(body, {"hair": PhysicsHairLayer.from_groom(groom, default_body(), max_guides=1000)})
     hair = load_hair_layer(style, model=model, render_strands=strands, appearance=appearance, projection=projection,
                            fine=fine, seed=seed)
-    body = toy_body_gaussians(count=body_gaussians, seed=seed)
     return LayeredAvatar(body, {"hair": hair})

@@ -22,4 +22,4 @@ builds every parser in milliseconds. A new group is a module here plus its name 
 
 #: the command groups in the order ``dgh --help`` lists them
 GROUPS: tuple[str, ...] = ("demo", "groom", "motion", "avatar", "animate", "bench", "simulate", "dataset", "render",
-                           "train", "eval", "view")
+                           "train", "eval", "view", "fit")

@@ -11,9 +11,17 @@ from ._args import add_common, positive_int
 def register(sub) -> None:
     an = add_common(sub.add_parser("animate", help="hair model + groom + avatar + motion -> merged 3DGS PLY per frame, MP4, report"),
                     json_out=True)
-    an.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
-                    help="hair model: learned (shipped checkpoints of --style, or --coarse/--fine), rigid, auto = learned when "
-                         "shipped (default auto)")
+    an.add_argument("--model", default="auto", choices=("auto", "learned", "coarse", "xpbd", "rigid"),
+                    help="hair model: learned (shipped checkpoints of --style, --coarse/--fine, or --hair DIR), coarse "
+                         "(--hair DIR's coarse stage only), xpbd (the physics layer: the XPBD simulator on the "
+                         "avatar's voxelized body, no training; any --groom on any --avatar), rigid, auto = learned when "
+                         "available (default auto)")
+    an.add_argument("--hair", default=None, metavar="DIR",
+                    help="a hair-layer folder written by dgh fit: its models, groom and avatar (default: none; not "
+                         "with --avatar/--groom)")
+    an.add_argument("--guides", type=positive_int, default=1000,
+                    help="--model xpbd: simulated guide strands (evenly spaced strands of the groom; the others "
+                         "follow them; default 1000)")
     an.add_argument("--style", default="straight", help="toy groom / shipped checkpoints: straight or ponytail (default straight)")
     an.add_argument("--coarse", default=None, metavar="CKPT", help="your Stage I coarse checkpoint (dgh train coarse)")
     an.add_argument("--fine", default=None, metavar="CKPT", help="your Stage I fine checkpoint (default: coarse only with --coarse)")
@@ -108,6 +116,26 @@ def _user_groom(a, avatar_cloud=None):
     return g.resample(a.vertices)
 
 
+def _xpbd_layer(a, collider, avatar_cloud):
+    """``--model xpbd``: the physics layer on ``--groom`` (or the toy ``--style`` groom, fitted to the
+    head of an ``--avatar``) colliding with the avatar's voxelized body (the toy body's collider without one)."""
+    from ..physics_layer import PhysicsHairLayer
+    from ..toy import make_groom
+    from ._inputs import toy_collider
+
+    if a.groom:
+        groom, what = _user_groom(a, avatar_cloud), f"groom {a.groom}"
+    else:
+        groom, what = make_groom(a.style, num_strands=a.strands or 1000, num_vertices=a.vertices, seed=a.seed), f"toy {a.style} groom"
+        if a.avatar:  # the toy groom's roots are the toy head's: put them on this avatar's scalp
+            from ..adapters.avatar import fit_groom_to_head
+            from ..motion import DEFAULT_PIVOT
+
+            groom = fit_groom_to_head(groom, avatar_cloud, pivot=DEFAULT_PIVOT).groom
+    layer = PhysicsHairLayer.from_groom(groom, collider if collider is not None else toy_collider(), max_guides=a.guides)
+    return layer, f"xpbd ({len(layer.guides)} simulated guides, {layer.num_strands} rendered strands, {what})"
+
+
 def _hair_layer_from_args(a, body=None, avatar_cloud=None):
     """The hair layer from the command line (``body``: the collider; ``avatar_cloud``: the body
     Gaussians, which ``--fit-groom`` fits the groom to)."""
@@ -116,6 +144,13 @@ def _hair_layer_from_args(a, body=None, avatar_cloud=None):
 
     if a.fit_groom and not a.groom:
         raise ValueError("--fit-groom places a --groom strand file on the head; give --groom")
+    if getattr(a, "hair", None):
+        layer = load_hair_layer(a.hair, model=a.model, projection=a.projection)
+        return layer, f"{a.model if a.model != 'auto' else 'learned'} (dgh fit folder {a.hair})"
+    if a.model == "xpbd":
+        return _xpbd_layer(a, body, avatar_cloud)
+    if a.model == "coarse":
+        raise ValueError("--model coarse needs --hair DIR (a dgh fit folder); with shipped checkpoints use --no-use-fine")
     if getattr(a, "coarse", None):
         groom = _user_groom(a, avatar_cloud).points if a.groom else None
         return HairLayer.from_checkpoints(a.coarse, a.fine, a.appearance, groom=groom, body=body,
@@ -148,6 +183,13 @@ def _avatar_body(a):
     """Body Gaussians (+ collision proxy): the toy avatar or a 3DGS PLY."""
     from ..toy import toy_body_gaussians
 
+    if getattr(a, "hair", None):
+        if a.avatar or a.groom:
+            raise ValueError("--hair DIR brings its own avatar and groom (those it was fitted to); drop --avatar/--groom")
+        from ..pretrained import load_hair_model
+
+        m = load_hair_model(a.hair)
+        return m.body_cloud(), m.collider, {"avatar": m.manifest.get("sources", {}).get("avatar"), "hair_folder": str(a.hair)}
     if not a.avatar:
         return toy_body_gaussians(count=a.body_gaussians, seed=a.seed), None, {"avatar": "toy"}
     from ._inputs import prepare_avatar_cli
@@ -178,7 +220,7 @@ def run_animate(a) -> int:
     hair, kind = _hair_layer_from_args(a, body=collider, avatar_cloud=body)
     avatar = LayeredAvatar(body, {"hair": hair})
     learned = hasattr(hair, "dynamics")
-    body_sdf = collider if collider is not None else (None if learned else toy_collider())
+    body_sdf = collider if collider is not None else (getattr(hair, "collider", None) or (None if learned else toy_collider()))
     rep = animate_to_folder(avatar, motion, a.out, video=not a.no_video, preview=not a.no_preview, usd=a.usd,
                             body_sdf=body_sdf, sh_degree=a.sh_degree, compress=a.compress, abc=a.abc,
                             describe={"hair_model": kind, **info, "motion": {"frames": len(motion), "fps": motion.fps,

@@ -284,7 +284,9 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
     """Simulate ``config.num_sequences`` sequences into ``out`` (see the module docstring).
 
     groom: a :class:`Groom` (default: ``config.groom_path`` or the toy ``config.style`` groom).
-    body: a :class:`~dgh_avatar.body.BodyModel` (default: ``config.body_path`` or the toy body).
+    body: a :class:`~dgh_avatar.body.BodyModel` (default: ``config.body_path`` or the toy body), or a
+        voxelized avatar as a :class:`~dgh_avatar.sim.BodyCollider` (e.g. ``prepare_avatar(...).collider``:
+        SDF grids, head part + pivot), used as the simulator's body as it is (no mesh is stored).
     resume: continue a dataset with the same settings (finished shards are kept); ``False`` starts
         over (removes the old shards). Returns a summary dict (also what ``--json`` reports).
     """
@@ -302,8 +304,10 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
     groom = _load_groom(cfg, groom)
     body = _load_body(cfg, body)
     groom_hash = groom.content_hash()
-    body_hash = _hash_arrays(np.asarray(body.vertices, np.float32), np.asarray(body.faces, np.int64),
-                             np.asarray(body.head_weights, np.float32))
+    voxel_body = isinstance(body, BodyCollider)  # a voxelized avatar (no mesh): its SDF grids are the body
+    body_hash = (_hash_arrays(*body.to_arrays().values()) if voxel_body else
+                 _hash_arrays(np.asarray(body.vertices, np.float32), np.asarray(body.faces, np.int64),
+                              np.asarray(body.head_weights, np.float32)))
     fingerprint = _hash_arrays(np.frombuffer(json.dumps(cfg.to_dict(), sort_keys=True).encode(), np.uint8),
                                np.frombuffer((groom_hash + body_hash).encode(), np.uint8))
 
@@ -336,7 +340,7 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
             settled = z["settled"]
         settle_info = old.get("settle", {})
     else:
-        collider = BodyCollider.from_body(body, voxel_size=cfg.voxel_size)
+        collider = body if voxel_body else BodyCollider.from_body(body, voxel_size=cfg.voxel_size)
         collider_seconds = time.perf_counter() - t0
         sim = HairSimulator(groom, collider, cfg.sim)
         t1 = time.perf_counter()
@@ -346,10 +350,11 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
                        "collider_seconds": collider_seconds}
         from ..io_utils import atomic_write
 
+        mesh = {} if voxel_body else dict(
+            body_vertices=np.asarray(body.vertices, np.float32), body_faces=np.asarray(body.faces, np.int32),
+            body_head_weights=np.asarray(body.head_weights, np.float32))
         arrays = dict(canonical=groom.points.astype(np.float32), settled=settled.astype(np.float32),
-                      colors=groom.colors, thickness=groom.thickness,
-                      body_vertices=np.asarray(body.vertices, np.float32), body_faces=np.asarray(body.faces, np.int32),
-                      body_head_weights=np.asarray(body.head_weights, np.float32),
+                      colors=groom.colors, thickness=groom.thickness, **mesh,
                       body_pivot=np.asarray(body.pivot, np.float64), **collider.to_arrays())
         with atomic_write(cpath) as tmp:
             with open(tmp, "wb") as f:
@@ -612,10 +617,13 @@ class GeometryDataset:
                                      name=str((self.manifest.get("groom") or {}).get("name", "groom")))
 
     def body(self):
-        """The body as a :class:`~dgh_avatar.body.BodyModel`."""
+        """The body as a :class:`~dgh_avatar.body.BodyModel`; for a dataset of a voxelized avatar (no
+        mesh) its :class:`~dgh_avatar.sim.BodyCollider`."""
         from ..body import BodyModel
 
         a = self._canonical_arrays
+        if "body_vertices" not in a:
+            return self.collider()
         return BodyModel(a["body_vertices"], a["body_faces"], a["body_pivot"], a["body_head_weights"],
                          self.manifest.get("body", {}).get("name", "body"))
 
