@@ -211,3 +211,26 @@ def test_non_empty_and_empty_cloud_do_not_warn():
     with warnings.catch_warnings():
         warnings.simplefilter("error", EmptyRenderWarning)
         render_cloud(nothing, AXIS, backend="fast")
+
+
+def test_a_real_capture_renders_alike_in_other_units():
+    """A Mip-Splatting capture (~0.2 units across, /work/shared/data) as it is and rescaled to
+    1000x and 1/1000x its size: the framed renders agree."""
+    from pathlib import Path
+
+    from dgh_avatar.adapters.ply import read_ply
+
+    path = Path("/work/shared/data/gs_sh0_mipsplatting_donut_45624_nonormals.ply")
+    if not path.exists():
+        pytest.skip(f"{path} is not here (third-party test data, see /work/shared/data/SOURCES.md)")
+    c = read_ply(path, drop_nonfinite=True)
+    ref = render(c, framed(c))
+    assert float((ref.alpha > 0.5).float().mean()) > 0.2
+    for s in SCALES:
+        cs = GaussianCloud(c.means * s, c.quats, c.log_scales + math.log(s), c.logit_opacities, c.sh)
+        out = render(cs, framed(cs))
+        d = (out.rgb - ref.rgb).abs().max(-1).values
+        # float32 rounding: 45k Gaussians, a few at the 1/255 alpha cutoff flip (the metre scene
+        # scaled by 1 + 1e-7 already moves a pixel by 3e-4). Measured at x1000: one pixel of 4320
+        # by 0.0071, the mean 2.5e-6; at x0.001: max 1.9e-4.
+        assert float(d.mean()) < 1e-5 and float((d > 1e-3).float().mean()) < 1e-3 and float(d.max()) < 2 / 255, s
