@@ -27,6 +27,10 @@ Convention:
       they are), ``[N]`` floats or bools (one channel), or ``[N]`` integer ids (one-hot with
       ``L = max id + 1`` channels).
     - A list of cameras renders each and stacks the outputs along a new first axis.
+    - Culling by the camera's clip planes, in scene units (:mod:`dgh_avatar.camera`: the default
+      far plane is 1e10, as gsplat's). ``render_cloud`` warns (``EmptyRenderWarning``, with the
+      likely cause) when a non-empty cloud gives alpha below 1 % everywhere; ``rasterize``, the
+      tensor API that training calls, stays silent (:mod:`dgh_avatar.render.diagnose`).
 """
 from __future__ import annotations
 
