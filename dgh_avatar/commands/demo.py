@@ -13,7 +13,8 @@ def register(sub) -> None:
         "demo", help="end-to-end demo: toy avatar + shipped checkpoints + random head motion",
         description="Drive the built-in toy avatar's head with a random spline motion and animate its hair with the "
                     "shipped checkpoints (Stage I coarse + fine, Stage II appearance), then write into --out: one "
-                    "merged 3DGS PLY per frame (about 250 bytes per Gaussian at SH degree 3; open in any 3DGS viewer), "
+                    "merged 3DGS PLY per frame (open in any 3DGS viewer; at the defaults 66,000 Gaussians = 20,000 body + "
+                    "2,000 strands x 23 segments, 252 bytes each at SH degree 3: 16.6 MB a frame, about 1 GB for 60 frames), "
                     "video.mp4, preview.png, the strands (npz, and hair.usda when usd-core is installed), motion.npz, "
                     "groom.npz and report.json. Without shipped checkpoints the hair is rigid."))
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out/)")
