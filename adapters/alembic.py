@@ -319,13 +319,23 @@ def read_alembic_groom(path: str | os.PathLike, units: Units | None = None, up: 
         for child in obj.children:
             visit(child)
 
+    try:
+        return _read_groom(path, top, visit, found, meta, units, up, Abc, AbcGeom)
+    except RuntimeError as e:  # alembic3d turns the library's exceptions (corrupt streams) into RuntimeError
+        last = [ln for ln in str(e).strip().splitlines() if ln.strip()]
+        raise AlembicError(f"{path}: corrupt Alembic data ({(last[-1] if last else 'unreadable')[:200]})") from None
+
+
+def _read_groom(path: Path, top, visit, found: list, meta: dict, units, up, Abc, AbcGeom) -> AbcGroom:
     visit(top)
     if not found:
         raise AlembicError(f"{path}: no curves (ICurves) in the file; a groom is stored as Alembic curves")
     declared = meta["mpu"] is not None and meta["up"] is not None
-    mpu = UNITS[units] if units is not None else (meta["mpu"] if meta["mpu"] is not None else UNITS["cm"])
     if units is not None and units not in UNITS:
         raise AlembicError(f"{path}: units must be one of {sorted(UNITS)}, got {units!r}")
+    mpu = UNITS[units] if units is not None else (meta["mpu"] if meta["mpu"] is not None else UNITS["cm"])
+    if not (np.isfinite(mpu) and mpu > 0):
+        raise AlembicError(f"{path}: dgh_meters_per_unit is {mpu}; it must be a positive number")
     up_axis = str(up if up is not None else (meta["up"] or "Y")).upper().lstrip("+")
     R, _ = _file_map("m", up_axis, str(path))
     curves: dict[str, AbcCurveSet] = {}

@@ -182,6 +182,20 @@ def test_bad_input_names_the_file(tmp_path):
 
     with pytest.raises(StrandFormatError, match="junk.abc"):
         read_strands(junk)
+    # damaged streams inside a valid archive: one error naming the file, not alembic3d's RuntimeError
+    good = abcmod.write_alembic_groom(tmp_path / "good.abc", np.random.default_rng(0).normal(size=(3, 40, 6, 3)))
+    data = bytearray(good.read_bytes())
+    rng = np.random.default_rng(1)
+    for trial in range(6):
+        bad = bytearray(data)
+        for i in rng.integers(16, len(bad), 12):
+            bad[i] = 0xFF
+        p = tmp_path / f"bad{trial}.abc"
+        p.write_bytes(bytes(bad))
+        try:
+            abcmod.read_alembic_groom(p)
+        except abcmod.AlembicError as e:
+            assert str(e).startswith(str(p))
 
 
 def test_missing_package_is_one_clear_line(monkeypatch):

@@ -191,7 +191,11 @@ def test_real_strands_info():
 
 def test_real_files_convert(tmp_path, real_grooms):
     g = real_grooms["ply_binary"]
+    from dgh_avatar.adapters.alembic import alembic_available
+
     for ext in STRAND_WRITE_EXTENSIONS:  # every format written is read back (the real groom: 5-21 points per strand)
+        if ext == ".abc" and not alembic_available():
+            continue  # the optional alembic3d package; tests/test_alembic.py says it is skipped
         _assert_same_geometry(g, read_strands(write_strands(tmp_path / f"c{ext}", g)))
 
 
