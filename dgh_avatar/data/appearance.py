@@ -108,8 +108,9 @@ def hair_frame_bounds(points: np.ndarray) -> tuple[np.ndarray, float]:
 def _camera(centre, distance, az, el, cfg: AppearanceConfig):
     from ..camera import Camera
 
+    # clip planes follow the distance (near = 1e-3 x distance, no far culling): grooms in any units
     return Camera.orbit(centre, distance, az, el, width=cfg.resolution, height=cfg.resolution,
-                        fov_y_deg=cfg.fov_y_deg, near=0.01, far=100.0)
+                        fov_y_deg=cfg.fov_y_deg)
 
 
 def camera_distance(radius: float, cfg: AppearanceConfig) -> float:
