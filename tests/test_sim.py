@@ -100,9 +100,12 @@ def test_curly_groom_keeps_its_curls_when_the_head_is_still(collider):
         P = sim.step(sim.pose)
     drift = np.linalg.norm(P - settled, axis=-1).mean()
     assert drift < 2e-3, f"mean drift {drift * 1e3:.2f} mm from the settled shape with the head still"
-    # the curls are still there: end-to-end over arc length hardly changes from the modelled groom
-    assert _end_to_arc(P) < 1.15 * _end_to_arc(pts)
-    assert _end_to_arc(P) < 0.7  # a straightened strand would be near 1
+    # the curls are still there. They stretch under their own weight as a helical spring does: a free
+    # 25 cm hair (80 um, G ~ 1.2 GPa) coiled at 12 mm radius / 4 cm pitch extends by ~50% of its coil
+    # length under its weight (close-coiled spring, k = G d^4 / (8 D^3 n), load = half its weight), i.e.
+    # end-to-end over arc ~0.44 -> ~0.65. (The Gauss-Seidel solver before 2026-12 held them at < 1.15x
+    # the model, stiffer than a real hair; a straightened strand would be near 1.)
+    assert _end_to_arc(P) < 0.8
 
 
 def test_no_vertex_ends_inside_the_body_under_fast_motion(collider):

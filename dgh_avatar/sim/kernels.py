@@ -5,7 +5,8 @@ a frame (``prange`` over strands): the strand's data stay in cache and the frame
 Each strand is computed in the same order whatever the thread count, so results are bit-identical
 between runs and thread counts.
 
-State is float64 (positions, velocities); volumes are float32.
+State is float64 (positions, velocities); volumes are float32. The model is described in
+:mod:`dgh_avatar.sim.simulator`.
 """
 from __future__ import annotations
 
@@ -71,80 +72,74 @@ def _extract_rotation(A, qs, p, j, iters, Q):
 
 
 @numba.njit(cache=True, inline="always")
-def _window_fit(x, rest, sm_mass, p, j, W, A, Qprev, kappa):
-    """Weighted centroids (current c, rest r) of window ``j`` (vertices j..j+W-1) of strand ``p`` and
-    ``A = sum m (x - c)(x0 - r)^T + kappa * sum m |x0 - r|^2 * Qprev`` (kinematic vertices weigh a lot:
-    they anchor the root window). The small ``Qprev`` term (the root-ward window's rotation, or the
-    head's) makes the best-fit rotation unique for straight windows, whose twist the shape alone does
-    not fix: twist is then carried along from the root, and tracking and a fresh fit agree."""
-    mt = 0.0
-    c0 = 0.0
-    c1 = 0.0
-    c2 = 0.0
-    r0 = 0.0
-    r1 = 0.0
-    r2 = 0.0
-    for i in range(j, j + W):
-        m = sm_mass[p, i]
-        mt += m
-        c0 += m * x[p, i, 0]
-        c1 += m * x[p, i, 1]
-        c2 += m * x[p, i, 2]
-        r0 += m * rest[p, i, 0]
-        r1 += m * rest[p, i, 1]
-        r2 += m * rest[p, i, 2]
-    c0 /= mt
-    c1 /= mt
-    c2 /= mt
-    r0 /= mt
-    r1 /= mt
-    r2 /= mt
+def _curvature(y, il, i, out):
+    """Discrete curvature vector at vertex ``i`` of one strand ``y [V, 3]`` (``il [V-1]`` inverse rest
+    lengths): D y_i = e_i / l_i - e_{i-1} / l_{i-1} -> ``out [3]``."""
+    d0 = il[i - 1]
+    d2 = il[i]
+    for c in range(3):
+        out[c] = d0 * (y[i - 1, c] - y[i, c]) + d2 * (y[i + 1, c] - y[i, c])
+
+
+@numba.njit(cache=True, inline="always")
+def _curvature_window(dx, kappa0, seg_mid, nwin, p, j, K, A, Qprev, kappa):
+    """``A = sum_i (x) (D x_i) kappa0_i^T / (lbar_i n_i) + kappa * sum_i |kappa0_i|^2 / (lbar_i n_i) * Qprev``
+    over the curvature vertices i = j+1..j+K of window ``j`` (``dx [V, 3]`` the current D x_i, ``n_i`` the
+    number of windows holding vertex i). The window's rotation maximises tr(Q^T A), i.e. minimises the
+    window's share of the bending energy: the envelope theorem then makes the force at fixed rotations
+    the exact gradient (conservative, so curls cannot gain energy). The small ``Qprev`` term (the
+    root-ward window's rotation, or the head's) makes the rotation unique where the rest curvature
+    vectors are parallel (planar waves) or zero."""
     for r in range(3):
         for c in range(3):
             A[r, c] = 0.0
     spread = 0.0
-    for i in range(j, j + W):
-        m = sm_mass[p, i]
-        e0 = m * (x[p, i, 0] - c0)
-        e1 = m * (x[p, i, 1] - c1)
-        e2 = m * (x[p, i, 2] - c2)
-        f0 = rest[p, i, 0] - r0
-        f1 = rest[p, i, 1] - r1
-        f2 = rest[p, i, 2] - r2
-        A[0, 0] += e0 * f0
-        A[0, 1] += e0 * f1
-        A[0, 2] += e0 * f2
-        A[1, 0] += e1 * f0
-        A[1, 1] += e1 * f1
-        A[1, 2] += e1 * f2
-        A[2, 0] += e2 * f0
-        A[2, 1] += e2 * f1
-        A[2, 2] += e2 * f2
-        if i >= 2:  # the kinematic vertices' huge weights would swamp the scale
-            spread += m * (f0 * f0 + f1 * f1 + f2 * f2)
+    for i in range(j + 1, j + K + 1):
+        wgt = 1.0 / (seg_mid[p, i] * nwin[i])
+        k0, k1, k2 = kappa0[p, i, 0], kappa0[p, i, 1], kappa0[p, i, 2]
+        for r in range(3):
+            e = wgt * dx[i, r]
+            A[r, 0] += e * k0
+            A[r, 1] += e * k1
+            A[r, 2] += e * k2
+        spread += wgt * (k0 * k0 + k1 * k1 + k2 * k2)
     k = kappa * spread
     for r in range(3):
         for c in range(3):
             A[r, c] += k * Qprev[r, c]
-    return c0, c1, c2, r0, r1, r2
+
+
+@numba.njit(cache=True, inline="always")
+def _window_counts(V, K, nwin):
+    """Number of curvature windows (vertices j+1..j+K, j = 0..V-2-K) holding each vertex -> ``nwin [V]``."""
+    for i in range(V):
+        nwin[i] = 0.0
+    for j in range(V - 1 - K):
+        for i in range(j + 1, j + K + 1):
+            nwin[i] += 1.0
 
 
 @numba.njit(cache=True, parallel=True)
-def fit_rotations(x, rest, sm_mass, window, qs, iters, R, kappa):
-    """Best-fit rotation of every shape window for the positions ``x`` (``qs [S, nreg, 4]`` wxyz,
+def fit_rotations(x, inv_len, seg_mid, kappa0, window, qs, iters, R, kappa):
+    """Best-fit rotation of every curvature window for the positions ``x`` (``qs [S, nreg, 4]`` wxyz,
     warm-started from its content and refined by ``iters`` iterations): used on reset, so that a
     strand started in a deformed (e.g. settled) shape is at equilibrium from the first substep."""
     V = x.shape[1]
-    W = min(window, V)
+    K = max(min(window, V) - 2, 1)
     for p in numba.prange(x.shape[0]):
         A = np.empty((3, 3))
         Q = np.empty((3, 3))
         Qp = np.empty((3, 3))
+        dx = np.zeros((V, 3))
+        nwin = np.zeros(V)
+        _window_counts(V, K, nwin)
+        for i in range(1, V - 1):
+            _curvature(x[p], inv_len[p], i, dx[i])
         for r in range(3):
             for c in range(3):
                 Qp[r, c] = R[r, c]
-        for j in range(V - W + 1):
-            _window_fit(x, rest, sm_mass, p, j, W, A, Qp, kappa)
+        for j in range(V - 1 - K):
+            _curvature_window(dx, kappa0, seg_mid, nwin, p, j, K, A, Qp, kappa)
             _extract_rotation(A, qs, p, j, iters, Q)
             for r in range(3):
                 for c in range(3):
@@ -210,8 +205,177 @@ def _body_sdf(x0, x1, x2, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo,
     return best, nx, ny, nz, part
 
 
+@numba.njit(cache=True, inline="always")
+def _band_cholesky(Lb, n, b):
+    """In-place Cholesky factor of a symmetric positive definite band matrix of half-bandwidth ``b``
+    stored by rows, ``Lb[i, k] = A[i, i - k]`` (k = 0..b); afterwards ``Lb[i, k] = L[i, i - k]``."""
+    for i in range(n):
+        for k in range(min(i, b), -1, -1):
+            j = i - k
+            s = Lb[i, k]
+            for q in range(max(0, i - b), j):
+                s -= Lb[i, i - q] * Lb[j, j - q]
+            if k == 0:
+                Lb[i, 0] = np.sqrt(max(s, 1e-300))
+            else:
+                Lb[i, k] = s / Lb[j, 0]
+
+
+@numba.njit(cache=True, inline="always")
+def _band_solve(Lb, n, b, r):
+    """Solve ``L L^T y = r`` in place for the three columns of ``r [n, 3]`` (factor from :func:`_band_cholesky`)."""
+    for i in range(n):
+        for c in range(3):
+            s = r[i, c]
+            for q in range(max(0, i - b), i):
+                s -= Lb[i, i - q] * r[q, c]
+            r[i, c] = s / Lb[i, 0]
+    for i in range(n - 1, -1, -1):
+        for c in range(3):
+            s = r[i, c]
+            for q in range(i + 1, min(n, i + b + 1)):
+                s -= Lb[q, q - i] * r[q, c]
+            r[i, c] = s / Lb[i, 0]
+
+
+@numba.njit(cache=True, inline="always")
+def _damp_window(x, v, mass, inv_mass, p, j, W, k):
+    """Pull the velocities of window ``j``'s free vertices a fraction ``k`` towards the window's
+    best-fit rigid velocity (mass-weighted linear and angular momentum). What is removed carries no
+    linear or angular momentum, so a strand moving rigidly (swinging, turning) is not slowed at all:
+    only deformation (bending, twisting) is damped."""
+    mt = 0.0
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    u0 = 0.0
+    u1 = 0.0
+    u2 = 0.0
+    for i in range(j, j + W):
+        m = mass[p, i]
+        mt += m
+        c0 += m * x[p, i, 0]
+        c1 += m * x[p, i, 1]
+        c2 += m * x[p, i, 2]
+        u0 += m * v[p, i, 0]
+        u1 += m * v[p, i, 1]
+        u2 += m * v[p, i, 2]
+    c0 /= mt
+    c1 /= mt
+    c2 /= mt
+    u0 /= mt
+    u1 /= mt
+    u2 /= mt
+    # angular momentum about the centroid and inertia tensor
+    l0 = 0.0
+    l1 = 0.0
+    l2 = 0.0
+    i00 = 0.0
+    i01 = 0.0
+    i02 = 0.0
+    i11 = 0.0
+    i12 = 0.0
+    i22 = 0.0
+    for i in range(j, j + W):
+        m = mass[p, i]
+        r0 = x[p, i, 0] - c0
+        r1 = x[p, i, 1] - c1
+        r2 = x[p, i, 2] - c2
+        w0 = v[p, i, 0] - u0
+        w1 = v[p, i, 1] - u1
+        w2 = v[p, i, 2] - u2
+        l0 += m * (r1 * w2 - r2 * w1)
+        l1 += m * (r2 * w0 - r0 * w2)
+        l2 += m * (r0 * w1 - r1 * w0)
+        rr = r0 * r0 + r1 * r1 + r2 * r2
+        i00 += m * (rr - r0 * r0)
+        i11 += m * (rr - r1 * r1)
+        i22 += m * (rr - r2 * r2)
+        i01 -= m * r0 * r1
+        i02 -= m * r0 * r2
+        i12 -= m * r1 * r2
+    # a straight window has no inertia about its axis (and no momentum about it): regularise
+    eps = 1e-9 * (i00 + i11 + i22) + 1e-300
+    i00 += eps
+    i11 += eps
+    i22 += eps
+    a00 = i11 * i22 - i12 * i12
+    a01 = i02 * i12 - i01 * i22
+    a02 = i01 * i12 - i02 * i11
+    a11 = i00 * i22 - i02 * i02
+    a12 = i01 * i02 - i00 * i12
+    a22 = i00 * i11 - i01 * i01
+    det = i00 * a00 + i01 * a01 + i02 * a02
+    o0 = (a00 * l0 + a01 * l1 + a02 * l2) / det
+    o1 = (a01 * l0 + a11 * l1 + a12 * l2) / det
+    o2 = (a02 * l0 + a12 * l1 + a22 * l2) / det
+    for i in range(j, j + W):
+        if inv_mass[p, i] <= 0.0:
+            continue
+        r0 = x[p, i, 0] - c0
+        r1 = x[p, i, 1] - c1
+        r2 = x[p, i, 2] - c2
+        v[p, i, 0] -= k * (v[p, i, 0] - u0 - (o1 * r2 - o2 * r1))
+        v[p, i, 1] -= k * (v[p, i, 1] - u1 - (o2 * r0 - o0 * r2))
+        v[p, i, 2] -= k * (v[p, i, 2] - u2 - (o0 * r1 - o1 * r0))
+
+
+@numba.njit(cache=True, inline="always")
+def _stretch(x, xp, shake, p, V, s0, nfix, inv_mass, rest_len, stretch_alpha, en, nn, lo, dg, up, rh, cp):
+    """All segment lengths of strand ``p`` at once (segments s0..V-2): one Newton step of the
+    tridiagonal system (J W N^T + alpha) dlam = -C (Thomas algorithm; Deul et al. 2018 solve rods
+    directly too). The corrections act along the segment directions at the *start* of the substep
+    (``xp``), as in SHAKE (Ryckaert et al. 1977), not along the current ones as in PBD: projecting
+    along the current directions is implicit Euler on the constraint forces and damped a swinging
+    strand at a rate ~omega^2 h (a 5 cm pendulum lost 60% of its energy per second at 16 substeps)."""
+    for j in range(s0, V - 1):
+        dx = x[p, j + 1, 0] - x[p, j, 0]
+        dy = x[p, j + 1, 1] - x[p, j, 1]
+        dz = x[p, j + 1, 2] - x[p, j, 2]
+        ln = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if ln > _EPS:
+            en[j, 0], en[j, 1], en[j, 2] = dx / ln, dy / ln, dz / ln
+        else:
+            en[j, 0], en[j, 1], en[j, 2] = 0.0, 0.0, 0.0
+        ox = xp[j + 1, 0] - xp[j, 0]
+        oy = xp[j + 1, 1] - xp[j, 1]
+        oz = xp[j + 1, 2] - xp[j, 2]
+        lo_ = np.sqrt(ox * ox + oy * oy + oz * oz)
+        dot = (ox * en[j, 0] + oy * en[j, 1] + oz * en[j, 2]) / lo_ if lo_ > _EPS else 0.0
+        if shake and dot > 0.5:
+            nn[j, 0], nn[j, 1], nn[j, 2] = ox / lo_, oy / lo_, oz / lo_
+        else:  # turned by more than 60 degrees in one substep (extreme input): PBD's direction
+            nn[j, 0], nn[j, 1], nn[j, 2] = en[j, 0], en[j, 1], en[j, 2]
+        rh[j] = -(ln - rest_len[p, j]) if ln > _EPS else 0.0
+    for j in range(s0, V - 1):
+        wa = inv_mass[p, j]
+        wb = inv_mass[p, j + 1]
+        dg[j] = (wa + wb) * (en[j, 0] * nn[j, 0] + en[j, 1] * nn[j, 1] + en[j, 2] * nn[j, 2]) + stretch_alpha + 1e-12
+        lo[j] = -wa * (en[j, 0] * nn[j - 1, 0] + en[j, 1] * nn[j - 1, 1] + en[j, 2] * nn[j - 1, 2]) if j > s0 else 0.0
+        up[j] = -wb * (en[j, 0] * nn[j + 1, 0] + en[j, 1] * nn[j + 1, 1] + en[j, 2] * nn[j + 1, 2]) if j + 1 < V - 1 else 0.0
+    # forward sweep
+    for j in range(s0, V - 1):
+        if j > s0:
+            m = dg[j] - lo[j] * cp[j - 1]
+            rh[j] = (rh[j] - lo[j] * rh[j - 1]) / m
+            cp[j] = up[j] / m
+        else:
+            rh[j] = rh[j] / dg[j]
+            cp[j] = up[j] / dg[j]
+    # back substitution: rh becomes dlam
+    for j in range(V - 3, s0 - 1, -1):
+        rh[j] -= cp[j] * rh[j + 1]
+    for i in range(nfix, V):
+        w = inv_mass[p, i]
+        l1 = rh[i - 1]
+        l2 = rh[i] if i < V - 1 else 0.0
+        for c in range(3):
+            x[p, i, c] += w * (nn[i - 1, c] * l1 - (nn[i, c] * l2 if i < V - 1 else 0.0))
+
+
 @numba.njit(cache=True)
-def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, twist_reg,
+def _strand(p, x, v, qs, anchors, nfix, rest, rest_len, inv_len, seg_mid, inv_mass, mass, bend_weight, kappa0,
+            curvature_rest, window, rot_iters, twist_reg,
             Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
             friction, margin, strict_length,
             has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
@@ -221,15 +385,52 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
     gx, gy, gz = gravity[0], gravity[1], gravity[2]
     xp = np.empty((V, 3))
     W = min(window, V)
-    nreg = V - W + 1
-    lam = np.zeros((nreg, W, 3))
     A = np.empty((3, 3))
     Q = np.empty((3, 3))
     Qp = np.empty((3, 3))
-    # tridiagonal stretch solve
+    # bending: the banded system (M + h^2 K) of the free vertices (K = D^T diag(B / l) D, D the
+    # curvature operator below), constant, so it is factored once per frame
+    nf = V - nfix
+    bw = 2
+    bend = bend_weight[p] > 0.0 and nf > 0 and V >= 3
+    curved = curvature_rest[p] > 0.0
+    Lb = np.zeros((max(nf, 1), bw + 1))
+    rhs = np.zeros((max(nf, 1), 3))
+    kap = np.zeros((V, 3))  # curvature residual D x - Q kappa0 at each interior vertex
+    tgt = np.zeros((V, 3))  # rotated rest curvature
+    K = max(W - 2, 1)  # curvature vertices per window
+    nreg = V - 1 - K
+    nwin = np.zeros(V)
+    _window_counts(V, K, nwin)
+    lamf = np.zeros((V, 3))  # accumulated bending force x h^2 of this substep (XPBD's J^T lambda)
+    if bend:
+        for i in range(nfix, V):
+            Lb[i - nfix, 0] = mass[p, i]
+        for i in range(1, V - 1):
+            wi = bend_weight[p] / seg_mid[p, i]
+            # D row i: x_{i-1} / l_{i-1} - x_i (1 / l_{i-1} + 1 / l_i) + x_{i+1} / l_i
+            d0 = inv_len[p, i - 1]
+            d2 = inv_len[p, i]
+            d1 = -(d0 + d2)
+            for a in range(3):
+                va = i - 1 + a
+                if va < nfix:
+                    continue
+                ca = d0 if a == 0 else (d1 if a == 1 else d2)
+                for b in range(a + 1):
+                    vb = i - 1 + b
+                    if vb < nfix:
+                        continue
+                    cb_ = d0 if b == 0 else (d1 if b == 1 else d2)
+                    Lb[va - nfix, va - vb] += wi * ca * cb_
+        _band_cholesky(Lb, nf, bw)
+    # tridiagonal stretch solve over the segments that touch a free vertex
+    s0 = nfix - 1
     en = np.zeros((V, 3))
+    nn = np.zeros((V, 3))
+    lo = np.zeros(V)
+    up = np.zeros(V)
     dg = np.zeros(V)
-    od = np.zeros(V)
     rh = np.zeros(V)
     cp = np.zeros(V)
     # contact planes found this substep (for the length post-stabilisation)
@@ -240,14 +441,14 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
     for s in range(nsub):
         R = Rs[s + 1]
         T = Ts[s + 1]
-        # 1. kinematic root and second vertex follow the head
-        for a in range(2):
+        # 1. kinematic vertices (root, and the next one for a clamped root) follow the head
+        for a in range(nfix):
             ax, ay, az = anchors[p, a, 0], anchors[p, a, 1], anchors[p, a, 2]
             for c in range(3):
                 xp[a, c] = x[p, a, c]
                 x[p, a, c] = R[c, 0] * ax + R[c, 1] * ay + R[c, 2] * az + T[c]
         # 2. predict
-        for i in range(2, V):
+        for i in range(nfix, V):
             v0 = v[p, i, 0] + gx * h
             v1 = v[p, i, 1] + gy * h
             v2 = v[p, i, 2] + gz * h
@@ -263,84 +464,81 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
             x[p, i, 0] += v0 * h
             x[p, i, 1] += v1 * h
             x[p, i, 2] += v2 * h
-        for j in range(nreg):
-            for i in range(W):
-                lam[j, i, 0] = 0.0
-                lam[j, i, 1] = 0.0
-                lam[j, i, 2] = 0.0
+        for i in range(V):
+            lamf[i, 0] = 0.0
+            lamf[i, 1] = 0.0
+            lamf[i, 2] = 0.0
         for it in range(iterations):
-            # 3a. shape: chain shape matching (Rungjiratananon et al. 2012), Gauss-Seidel over the
-            #     overlapping windows of W vertices from root to tip. Each window's goal is its rest
-            #     shape moved by the best-fit rigid motion (centroid + rotation, the rotation found by
-            #     Mueller et al. 2016's iteration warm-started from the last substep). Because that
-            #     rotation minimises the window's misfit, pulling to the goal follows the gradient of
-            #     a true elastic energy (envelope theorem): stable, shape- and chirality-preserving.
-            if alpha_shape[p] >= 0.0:
-                for r in range(3):
-                    for c in range(3):
-                        Qp[r, c] = R[r, c]
-                for j in range(nreg):
-                    c0, c1, c2, r0, r1, r2 = _window_fit(x, rest, sm_mass, p, j, W, A, Qp, twist_reg)
-                    _extract_rotation(A, qs, p, j, rot_iters, Q)
+            # 3a. stretch (direct, see _stretch), before the bending solve, so that the bending Newton
+            #     step sees length-consistent positions and a static strand settles at its equilibrium;
+            #     and again after it, so that the velocities see consistent lengths (the bending step
+            #     changes lengths a little; left to the position-only post-stabilisation, that change
+            #     would stay in the velocities: a curly strand crept instead of resting)
+            _stretch(x, xp, True, p, V, s0, nfix, inv_mass, rest_len, stretch_alpha, en, nn, lo, dg, up, rh, cp)
+            # 3b. bending (discrete elastica): the curvature vector at vertex i is the change of the
+            #     unit tangent, D x_i = e_i / l_i - e_{i-1} / l_{i-1} (exact for inextensible strands),
+            #     pulled towards its rest value kappa0_i (head frame) turned by the rotation of the shape
+            #     window around vertex i; energy sum_i B |D x_i - Q_i kappa0_i|^2 / (2 lbar_i). One Newton
+            #     step of the XPBD system (M + h^2 K) dx = -(h^2 grad E + J^T lambda), K constant and
+            #     factored above: a direct solve along the strand, so global bending needs no sweeps.
+            #     After the stretch block, so that a static strand settles at its exact equilibrium.
+            if bend:
+                for i in range(1, V - 1):
+                    _curvature(x[p], inv_len[p], i, kap[i])
+                if curved:
+                    # rotations of the curvature windows (Mueller et al. 2016, warm-started), fitted to the
+                    # current positions, where the Newton step linearises: the force at fixed rotations is
+                    # then the exact gradient of the energy (conservative). The target of vertex i is the
+                    # mean over its windows of Q_w kappa0_i.
                     for r in range(3):
                         for c in range(3):
-                            Qp[r, c] = Q[r, c]
-                    al = alpha_shape[p]
-                    for i in range(j, j + W):
-                        w = inv_mass[p, i]
-                        if w <= 0.0:
-                            continue
-                        f0 = rest[p, i, 0] - r0
-                        f1 = rest[p, i, 1] - r1
-                        f2 = rest[p, i, 2] - r2
-                        # per-vertex compliance alpha / m (mass-independent response), over h^2 already
-                        at = al * w
-                        ii = i - j
+                            Qp[r, c] = R[r, c]
+                    for i in range(V):
+                        tgt[i, 0] = 0.0
+                        tgt[i, 1] = 0.0
+                        tgt[i, 2] = 0.0
+                    for j in range(nreg):
+                        _curvature_window(kap, kappa0, seg_mid, nwin, p, j, K, A, Qp, twist_reg)
+                        _extract_rotation(A, qs, p, j, rot_iters, Q)
+                        for r in range(3):
+                            for c in range(3):
+                                Qp[r, c] = Q[r, c]
+                        for i in range(j + 1, j + K + 1):
+                            a0_, a1_, a2_ = kappa0[p, i, 0], kappa0[p, i, 1], kappa0[p, i, 2]
+                            f = 1.0 / nwin[i]
+                            for c in range(3):
+                                tgt[i, c] += f * (Q[c, 0] * a0_ + Q[c, 1] * a1_ + Q[c, 2] * a2_)
+                if curved:
+                    for i in range(1, V - 1):
                         for c in range(3):
-                            g = Q[c, 0] * f0 + Q[c, 1] * f1 + Q[c, 2] * f2 + (c0 if c == 0 else (c1 if c == 1 else c2))
-                            Cc = x[p, i, c] - g
-                            dl = (-Cc - at * lam[j, ii, c]) / (w + at)
-                            lam[j, ii, c] += dl
-                            x[p, i, c] += w * dl
-            # 3b. stretch: all segment lengths at once, one Newton step of the tridiagonal system
-            #     (J W J^T + alpha) dlam = -C (Thomas algorithm), as in Deul et al. 2018 for rods
-            for j in range(1, V - 1):
-                dx = x[p, j + 1, 0] - x[p, j, 0]
-                dy = x[p, j + 1, 1] - x[p, j, 1]
-                dz = x[p, j + 1, 2] - x[p, j, 2]
-                ln = np.sqrt(dx * dx + dy * dy + dz * dz)
-                if ln > _EPS:
-                    en[j, 0], en[j, 1], en[j, 2] = dx / ln, dy / ln, dz / ln
-                else:
-                    en[j, 0], en[j, 1], en[j, 2] = 0.0, 0.0, 0.0
-                dg[j] = inv_mass[p, j] + inv_mass[p, j + 1] + stretch_alpha + 1e-12
-                rh[j] = -(ln - rest_len[p, j]) if ln > _EPS else 0.0
-                if j > 1:
-                    od[j] = -inv_mass[p, j] * (en[j - 1, 0] * en[j, 0] + en[j - 1, 1] * en[j, 1]
-                                               + en[j - 1, 2] * en[j, 2])
-            # forward sweep
-            cp[1] = 0.0
-            for j in range(1, V - 1):
-                if j > 1:
-                    m = dg[j] - od[j] * cp[j - 1]
-                    rh[j] = (rh[j] - od[j] * rh[j - 1]) / m
-                    cp[j] = od[j + 1] / m if j + 1 < V - 1 else 0.0
-                else:
-                    rh[j] = rh[j] / dg[j]
-                    cp[j] = od[j + 1] / dg[j] if j + 1 < V - 1 else 0.0
-            # back substitution: rh becomes dlam
-            for j in range(V - 3, 0, -1):
-                rh[j] -= cp[j] * rh[j + 1]
-            for i in range(2, V):
-                w = inv_mass[p, i]
-                l1 = rh[i - 1]
-                l2 = rh[i] if i < V - 1 else 0.0
-                for c in range(3):
-                    x[p, i, c] += w * (en[i - 1, c] * l1 - (en[i, c] * l2 if i < V - 1 else 0.0))
+                            kap[i, c] -= tgt[i, c]
+                for i in range(nf):
+                    for c in range(3):
+                        rhs[i, c] = -lamf[i + nfix, c]
+                for i in range(1, V - 1):
+                    wi = bend_weight[p] / seg_mid[p, i]
+                    d0 = inv_len[p, i - 1]
+                    d2 = inv_len[p, i]
+                    d1 = -(d0 + d2)
+                    for c in range(3):
+                        g = wi * kap[i, c]
+                        if i - 1 >= nfix:
+                            rhs[i - 1 - nfix, c] -= d0 * g
+                        if i >= nfix:
+                            rhs[i - nfix, c] -= d1 * g
+                        if i + 1 >= nfix:
+                            rhs[i + 1 - nfix, c] -= d2 * g
+                _band_solve(Lb, nf, bw, rhs)
+                for i in range(nf):
+                    m = mass[p, i + nfix]
+                    for c in range(3):
+                        x[p, i + nfix, c] += rhs[i, c]
+                        lamf[i + nfix, c] += m * rhs[i, c]
+                _stretch(x, xp, False, p, V, s0, nfix, inv_mass, rest_len, stretch_alpha, en, nn, lo, dg, up, rh, cp)
         # 4. body collision with friction
         Rp = Rs[s]
         Tp = Ts[s]
-        for i in range(2, V):
+        for i in range(nfix, V):
             hit[i] = False
             if has_head or has_torso:
                 sdf, nx, ny, nz, part = _body_sdf(x[p, i, 0], x[p, i, 1], x[p, i, 2], R, T, has_head, hvol,
@@ -380,21 +578,23 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
                             x[p, i, 0] -= f * tx
                             x[p, i, 1] -= f * ty
                             x[p, i, 2] -= f * tz
-        # 5. velocities from positions, then damping (tip to root: parents still undamped)
+        # 5. velocities from positions, then internal damping and air drag
         inv_h = 1.0 / h
         for i in range(V):
             for c in range(3):
                 v[p, i, c] = (x[p, i, c] - xp[i, c]) * inv_h
-        for i in range(V - 1, 1, -1):
+        if internal_factor > 0.0 and W >= 2:
+            # internal (deformation) damping: towards each window's rigid velocity, root to tip
+            for j in range(nreg):
+                _damp_window(x, v, mass, inv_mass, p, j, W, internal_factor)
+        for i in range(nfix, V):
             for c in range(3):
-                vi = v[p, i, c]
-                vi -= internal_factor * (vi - v[p, i - 1, c])
-                v[p, i, c] = vi * air_factor
+                v[p, i, c] *= air_factor
         # 6. length post-stabilisation (positions only, velocities untouched: no energy is injected):
         #    restore each rest length from root to tip, staying on the free side of this substep's
         #    contact planes (the nearest point of the circle sphere ∩ plane when the plain fix would enter)
         if strict_length:
-            for i in range(2, V):
+            for i in range(nfix, V):
                 L = rest_len[p, i - 1]
                 cx, cy, cz = x[p, i - 1, 0], x[p, i - 1, 1], x[p, i - 1, 2]
                 dx = x[p, i, 0] - cx
@@ -449,21 +649,34 @@ def _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape
     status[p] = 1 if bad else 0
 
 
+
 @numba.njit(cache=True, parallel=True)
-def step_frame(x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, twist_reg,
-           Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
-           friction, margin, strict_length,
-           has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
+def step_frame(x, v, qs, anchors, nfix, rest, rest_len, inv_len, seg_mid, inv_mass, mass, bend_weight, kappa0,
+               curvature_rest, window, rot_iters, twist_reg,
+               Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity,
+               friction, margin, strict_length,
+               has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status):
     """Advance every strand by ``Rs.shape[0] - 1`` substeps of length ``h``.
 
-    x, v: [S, V, 3] float64 state (updated in place)
-    anchors: [S, 2, 3] head-frame positions of the root and the vertex after it (kinematic)
-    rest_dir: [S, V-1, 3] unit rest edge directions in the head frame (0 for zero-length edges)
-    rest_len: [S, V-1]; inv_mass: [S, V] (0 for the kinematic vertices); alpha_bend: [S, V-1]
-        bending compliance per edge (already divided by h^2)
+    x, v: [S, V, 3] float64 state (updated in place); qs: [S, V - W + 1, 4] window rotations (wxyz)
+    anchors: [S, 2, 3] head-frame positions of the root and the vertex after it; the first ``nfix``
+        (1 pinned root, 2 clamped root) are kinematic
+    rest: [S, V, 3] rest shape; rest_len: [S, V-1]; inv_mass, mass: [S, V] (inv_mass 0 for the
+        kinematic vertices; masses per unit linear density)
+    inv_len: [S, V-1] inverse rest segment lengths (floored); seg_mid: [S, V] rest length per vertex
+        (mean of the two adjacent segments)
+    bend_weight: [S] bending stiffness x h^2 (B h^2, <= 0 disables bending); kappa0: [S, V, 3] rest
+        curvature vectors D x0 (head frame); curvature_rest: [S] > 0 where a strand has rest curvature
+        (only those need the window rotations)
     Rs, Ts: [n+1, 3, 3], [n+1, 3] head transform (x -> R x + T) at the start and the end of each substep
+    air_factor: velocity factor of the air drag per substep; internal_factor: fraction of a window's
+        deformation velocity removed per window pass
     status: [S] int32 out: 0 ok, 1 non-finite values were met (the caller raises)
     """
     # the parallel loop stays tiny: numba's parfor passes are slow on large bodies
     for p in numba.prange(x.shape[0]):
-        _strand(p, x, v, qs, anchors, rest, rest_len, inv_mass, sm_mass, alpha_shape, window, rot_iters, twist_reg, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor, max_velocity, friction, margin, strict_length, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, status)
+        _strand(p, x, v, qs, anchors, nfix, rest, rest_len, inv_len, seg_mid, inv_mass, mass, bend_weight, kappa0,
+                curvature_rest, window, rot_iters,
+                twist_reg, Rs, Ts, h, gravity, stretch_alpha, iterations, air_factor, internal_factor,
+                max_velocity, friction, margin, strict_length, has_head, hvol, hlo, hinv, has_torso, tvol, tlo,
+                tinv, status)

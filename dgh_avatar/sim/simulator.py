@@ -3,36 +3,37 @@
 Model (per strand, all substeps of a frame in one numba thread):
 
 1. **Kinematic root.** The root and the vertex after it follow the head transform interpolated
-   within the frame (slerp of the rotation, linear translation), which clamps the root tangent.
+   within the frame (slerp of the rotation, linear translation), which clamps the root tangent
+   (``root="clamped"``, a follicle); with ``root="pinned"`` only the root does (a hinge).
 2. **Prediction** with gravity and a speed clamp (``max_velocity``).
-3. **Shape (bending + torsion)**: chain shape matching (Rungjiratananon et al. 2012, made for curly
-   hairstyles) as XPBD constraints. Overlapping windows of ``shape_window`` consecutive vertices
-   (default 4, i.e. three segments: enough to fix curvature *and* torsion, so a curl keeps its
-   handedness) are pulled towards their rest shape moved by the window's best-fit rigid motion;
-   the rotation comes from Mueller et al. 2016's iteration, warm-started from the previous substep.
-   Because that rotation minimises the window's misfit, the pull is the gradient of a genuine
-   elastic energy (envelope theorem), which makes the model stable for any rest shape.
-   *Why not rest edges in a frame transported from the root?* We built that first (discrete Bishop
-   frames, and a local minimal-rotation variant): the frame's dependence on upstream positions is
-   not in the constraint gradient, so the forces are not conservative, and curly strands gained
-   energy (a 24-vertex curl never came to rest); straight strands were fine.
-   Compliance per window ``SHAPE_CALIBRATION * (W - 2) * L^4 / bend_stiffness`` (L the mean segment
-   length), which sets the order of magnitude only. Caveat (as any Gauss-Seidel PBD, e.g. Houdini
-   Vellum hair): global bending of long strands converges slowly, so what you get depends on the
-   solver budget. A clamped horizontal 10 cm, 24-vertex strand sags ~40x the beam-theory value at
-   the default 16 substeps x 1 iteration, 0.4x at 64 x 32. Local shape (curls, waves) is held well
-   at the defaults; raise ``iterations`` for stiffer-looking long hair.
-   A small pull of each window's rotation towards its root-ward neighbour's
-   (``TWIST_REGULARISATION``) fixes the twist of straight windows, which their shape leaves free;
-   :meth:`HairSimulator.reset` fits all window rotations to the start shape, so a settled groom is
-   at rest from the first substep.
-4. **Stretch**: every segment length at once, one Newton step of the tridiagonal system
-   ``(J W J^T + alpha) dlambda = -C`` per iteration (a direct solver, as Deul et al. 2018 do for
-   rods): no Gauss-Seidel stretch residual, no root bias.
+3. **Stretch**: every segment length at once, one Newton step of the tridiagonal system (a direct
+   solve, as Deul et al. 2018 do for rods), the corrections along the segment directions at the start
+   of the substep (SHAKE, Ryckaert et al. 1977). PBD's projection along the current directions is
+   implicit Euler on the constraint forces: it damped a swinging strand at ~omega^2 h (a 5 cm pendulum
+   lost 60% of its energy per second at 16 substeps); SHAKE's keeps it within ~2%.
+4. **Bending (discrete elastica)**: curvature vectors ``D x_i = e_i / l_i - e_{i-1} / l_{i-1}`` (the
+   change of unit tangent; ``|D x|^2 / lbar^2`` is the squared curvature of an inextensible strand),
+   energy ``sum_i B |D x_i - Q_i kappa0_i|^2 / (2 lbar_i)`` with ``B = bend_stiffness = EI / (rho A)``:
+   the Euler-Bernoulli / elastica energy, no fitted constant. ``kappa0`` is the rest curvature (head
+   frame) turned by the rotation ``Q`` of the curvature windows around vertex i (``shape_window - 2``
+   curvature vectors per window, Mueller et al. 2016's rotation extraction, warm-started): the rotation
+   that minimises the window's energy, so the force at fixed rotations is its exact gradient (envelope
+   theorem), and curls keep their shape and handedness. Straight strands need no rotations (skipped).
+   One Newton step of ``(M + h^2 K) dx = -(h^2 grad E + J^T lambda)`` per iteration, ``K = D^T diag(B /
+   lbar) D`` constant (pentadiagonal, factored once per frame): a direct solve along the strand, so
+   global bending converges in one step. (The Gauss-Seidel chain shape matching used before sagged
+   ~10-40x the beam value on short or long strands at 16 substeps.) The stretch block runs before it
+   (so a static strand settles at its exact equilibrium: clamped cantilevers are within 3% of
+   Euler-Bernoulli measured from the middle of the kinematic root segment, 9% short of it from the root
+   at 24 vertices) and again after it (with PBD directions), so that the velocities see consistent
+   lengths. A rigidly moving strand feels no bending force (D x is invariant).
 5. **Collision** with the posed body SDF (head part in the head frame, torso in the world; see
    :mod:`dgh_avatar.sim.collider`): vertices are pushed out to ``collision_margin`` along the SDF
    gradient, with Coulomb friction on the motion relative to the moving body surface.
-6. **Velocities** ``(x - x_prev) / h``, internal damping (relative to the parent vertex), air drag.
+6. **Velocities** ``(x - x_prev) / h``; internal damping pulls each shape window's velocities towards
+   the window's best-fit rigid velocity (so deformation is damped, a rigid swing or turn is not);
+   air drag ``exp(-damping h)`` on world velocities (a pendulum's amplitude then decays as
+   ``exp(-damping t / 2)``, checked in tests/test_sim_physics.py).
 7. **Length post-stabilisation** (``strict_length``): every rest length restored from root to tip
    (positions only, velocities untouched, so no energy is injected; moves stay on the free side of
    this substep's contact planes). Lengths then hold to float precision at every frame.
@@ -57,7 +58,6 @@ from .config import SimConfig, SimulationError, open_npz
 from .kernels import fit_rotations, step_frame
 
 SEQUENCE_FORMAT = "dgh-sequence/1"
-SHAPE_CALIBRATION = 0.15
 TWIST_REGULARISATION = 0.02  # pull of a window's rotation towards its root-ward neighbour's (see kernels)
 
 
@@ -189,17 +189,25 @@ class HairSimulator:
         mass = np.zeros((S, V))
         mass[:, :-1] += seg / 2
         mass[:, 1:] += seg / 2
-        mass = np.maximum(mass, floor)
-        self.inv_mass = 1.0 / mass
-        self.inv_mass[:, :2] = 0.0
-        # shape-matching weights: the kinematic vertices anchor the root window (x10; much more makes
-        # the window's best-fit rotation ill-conditioned: slow to track and to fit)
-        self.sm_mass = mass.copy()
-        self.sm_mass[:, :2] = mass.max(1, keepdims=True) * 10
+        self.mass = np.ascontiguousarray(np.maximum(mass, floor))
+        self.num_fixed = 1 if self.config.root == "pinned" else min(2, V)
+        self.inv_mass = 1.0 / self.mass
+        self.inv_mass[:, :self.num_fixed] = 0.0
         self.window = int(min(self.config.shape_window, V))
         self.mean_seg = np.maximum(seg.mean(1), 1e-9)
         self.anchors = np.ascontiguousarray(pts[:, :2])
-        self._alpha_cache: tuple[float, np.ndarray] | None = None
+        # discrete curvature D x_i = e_i / l_i - e_{i-1} / l_{i-1}: rest lengths floored like the masses
+        # (zero-length segments), per-vertex length lbar_i (mean of the adjacent segments)
+        seg_f = np.maximum(seg, floor)
+        self.inv_len = np.ascontiguousarray(1.0 / seg_f)
+        self.seg_mid = np.ones((S, V))
+        self.seg_mid[:, 1:-1] = 0.5 * (seg_f[:, :-1] + seg_f[:, 1:])
+        edges = np.diff(pts, axis=1) * self.inv_len[..., None]  # [S, V-1, 3] rest tangents (unit or shorter)
+        self.kappa0 = np.zeros((S, V, 3))
+        self.kappa0[:, 1:-1] = edges[:, 1:] - edges[:, :-1]
+        # strands whose rest curvature is numerically zero skip the window rotations (they are not needed)
+        self.curvature_rest = np.ascontiguousarray(np.abs(self.kappa0).max((1, 2)) > 1e-7, dtype=np.float64)
+        self.curvature_rest = np.where(self.curvature_rest > 0, 1.0, 0.0)
         self.x = np.empty_like(self.rest)
         self.v = np.zeros_like(self.rest)
         self.qs = np.zeros((S, V - self.window + 1, 4))
@@ -235,25 +243,14 @@ class HairSimulator:
         self.qs[:] = Rotation.from_matrix(pose.rotation).as_quat(scalar_first=True)
         if self.window >= 3:
             # the windows' rotations for this (possibly deformed) start, so that it is at rest at once
-            fit_rotations(self.x, self.rest, self.sm_mass, self.window, self.qs, 100,
+            fit_rotations(self.x, self.inv_len, self.seg_mid, self.kappa0, self.window, self.qs, 100,
                           np.ascontiguousarray(pose.rotation), TWIST_REGULARISATION)
         self.pose = pose
 
-    def _alpha_shape(self, h: float) -> np.ndarray:
-        """Per-strand shape compliance over h^2 (-1 disables). A window of W vertices resists bending
-        like a rod of stiffness B = EI / rho when alpha = SHAPE_CALIBRATION * (W - 2) * L^4 / B
-        (L the mean segment length); the constant is fitted on the small-deflection cantilever
-        (see tests/test_sim.py::test_cantilever_matches_beam_theory)."""
-        B = self.config.bend_stiffness
-        key = (h, B)
-        if self._alpha_cache is not None and self._alpha_cache[0] == key:
-            return self._alpha_cache[1]
-        if B <= 0 or self.window < 3:
-            a = np.full(self.num_strands, -1.0)
-        else:
-            a = SHAPE_CALIBRATION * (self.window - 2) * self.mean_seg ** 4 / B / (h * h)
-        self._alpha_cache = (key, np.ascontiguousarray(a))
-        return self._alpha_cache[1]
+    def _bend_weight(self, h: float) -> np.ndarray:
+        """Per-strand ``B h^2`` (XPBD's inverse compliance scale; -1 disables bending)."""
+        B = float(self.config.bend_stiffness)
+        return np.full(self.num_strands, B * h * h if B > 0 else -1.0)
 
     # ------------------------------------------------------------------ stepping
     def step(self, pose: HeadPose, dt: float | None = None, damping: float | None = None) -> np.ndarray:
@@ -267,13 +264,16 @@ class HairSimulator:
         h = dt / n
         Rs, Ts = substep_transforms(self.pose, pose, n)
         air = float(np.exp(-(cfg.damping if damping is None else damping) * h))
-        internal = float(1.0 - np.exp(-cfg.internal_damping * h))
+        # each free vertex is in up to W windows, each pass removing a share of its deformation velocity
+        internal = float(1.0 - np.exp(-cfg.internal_damping * h / max(self.window, 1)))
         status = np.zeros(self.num_strands, np.int32)
         cargs = self.collider.kernel_args() if self.collider is not None else (
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3),
             False, np.ones((2, 2, 2), np.float32), np.zeros(3), np.ones(3))
-        step_frame(self.x, self.v, self.qs, self.anchors, self.rest, self.rest_len, self.inv_mass, self.sm_mass,
-                   self._alpha_shape(h), self.window, int(cfg.rotation_iterations), TWIST_REGULARISATION, Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
+        step_frame(self.x, self.v, self.qs, self.anchors, self.num_fixed, self.rest, self.rest_len,
+                   self.inv_len, self.seg_mid, self.inv_mass, self.mass, self._bend_weight(h), self.kappa0,
+                   self.curvature_rest, self.window, int(cfg.rotation_iterations), TWIST_REGULARISATION,
+                   Rs, Ts, h, np.asarray(cfg.gravity, np.float64),
                    float(cfg.stretch_compliance) / (h * h), int(cfg.iterations), air, internal,
                    float(cfg.max_velocity), float(cfg.friction), float(cfg.collision_margin),
                    bool(cfg.strict_length), *cargs, status)
