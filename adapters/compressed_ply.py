@@ -167,7 +167,8 @@ def _pack_rotation(quats: np.ndarray) -> np.ndarray:
 
 
 def _quantise_sh(v: np.ndarray) -> np.ndarray:
-    return np.clip(np.floor((v / (2 * SH_RANGE) + 0.5) * 256.0), 0, 255).astype(np.uint8)
+    return np.clip(np.floor((v * np.float32(1.0 / (2 * SH_RANGE)) + np.float32(0.5)) * np.float32(256.0)),
+                   0, 255).astype(np.uint8)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -201,7 +202,8 @@ def write_compressed_ply(path: str | os.PathLike, cloud: GaussianCloud, sh_degre
     if extras not in ("drop", "keep"):
         raise CompressedPlyError(f"{path}: extras must be 'drop' or 'keep', got {extras!r}")
     means, quats, log_scales = _np(cloud.means), _np(cloud.quats), _np(cloud.log_scales)
-    opac, sh = _np(cloud.logit_opacities), _np(cloud.sh)
+    opac = _np(cloud.logit_opacities)
+    sh = cloud.sh.detach().to("cpu", torch.float32).numpy()  # float32 is exact enough for 8-bit levels
     finite = (np.isfinite(means).all(1) & np.isfinite(quats).all(1) & np.isfinite(log_scales).all(1)
               & np.isfinite(opac) & np.isfinite(sh.reshape(n, sh.shape[1] * 3)).all(1))
     if not finite.all():
@@ -224,7 +226,7 @@ def write_compressed_ply(path: str | os.PathLike, cloud: GaussianCloud, sh_degre
     starts = np.arange(n_chunks) * CHUNK_SIZE
     ci = np.arange(n) // CHUNK_SIZE
     log_scales = np.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT)
-    rgb = sh[:, 0] * C0 + 0.5
+    rgb = sh[:, 0].astype(np.float64) * C0 + 0.5
     chunk = np.zeros(n_chunks, np.dtype([(p, "<f4") for p in _CHUNK_PROPS]))
     vertex = np.zeros(n, np.dtype([(p, "<u4") for p in _VERTEX_PROPS]
                                   + [(k, a.dtype.newbyteorder("<")) for k, a in extra_cols.items()]))
