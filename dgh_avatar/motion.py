@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
@@ -246,3 +247,122 @@ def random_motion(frames: int = 100, fps: float = 30.0, seed: int = 0, ranges: M
         eul = np.repeat(keys[:1], frames, 0)
     R = Rotation.from_euler("YXZ", eul, degrees=True)
     return HeadMotion(R.as_rotvec(), np.zeros((frames, 3)), pivot, fps)
+
+
+# ---------------------------------------------------------------------- stops, shakes and turns
+MotionKind = Literal["spline", "stop_and_go", "shake_stop", "nod_stop", "slow_turn"]
+MOTION_KINDS: tuple[str, ...] = ("spline", "stop_and_go", "shake_stop", "nod_stop", "slow_turn")
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """Minimum-jerk profile 10 s^3 - 15 s^4 + 6 s^5 on [0, 1] (clamped outside): the shape of human
+    point-to-point movements (Flash & Hogan 1985); peak speed 1.875x the mean."""
+    s = np.clip(np.asarray(s, np.float64), 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s * s)
+
+
+def _euler_motion(eul_deg: np.ndarray, fps: float, pivot) -> HeadMotion:
+    R = Rotation.from_euler("YXZ", np.asarray(eul_deg, np.float64), degrees=True)
+    return HeadMotion(R.as_rotvec(), np.zeros((len(eul_deg), 3)), pivot, fps)
+
+
+def _check(frames: int, fps: float) -> None:
+    if frames < 1:
+        raise MotionError(f"a head motion needs at least one frame, got {frames}")
+    if not (np.isfinite(fps) and fps > 0):
+        raise MotionError(f"fps must be positive, got {fps}")
+
+
+def nod_stop(frames: int = 90, fps: float = 30.0, angle: float = 30.0, duration: float = 0.4,
+             start: float = 0.1, pivot=DEFAULT_PIVOT) -> HeadMotion:
+    """Nod and stop: still for ``start`` s, pitch down by ``angle`` degrees (+x, the chin moves down)
+    along a minimum-jerk profile lasting ``duration`` s, then hold still. Defaults: 30 deg in 0.4 s
+    (peak 140 deg/s, a brisk human nod)."""
+    _check(frames, fps)
+    if not duration > 0:
+        raise MotionError(f"nod_stop: duration must be positive, got {duration}")
+    t = np.arange(frames) / fps
+    a = angle * min_jerk((t - start) / duration)
+    return _euler_motion(np.stack([0 * a, a, 0 * a], -1), fps, pivot)
+
+
+def shake_stop(frames: int = 105, fps: float = 30.0, amplitude: float = 40.0, frequency: float = 2.0,
+               duration: float = 2.0, start: float = 0.0, pivot=DEFAULT_PIVOT) -> HeadMotion:
+    """Head shake, then still: yaw ``amplitude * sin(2 pi frequency (t - start))`` degrees for
+    ``duration`` s from ``start``, then held where it ends (0 for whole cycles: an abrupt stop at peak
+    speed, 2 pi f A = 500 deg/s at the defaults, 40 deg at 2 Hz for 2 s)."""
+    _check(frames, fps)
+    t = np.arange(frames) / fps
+    u = np.clip(t - start, 0.0, duration)
+    yaw = amplitude * np.sin(2 * np.pi * frequency * u)
+    return _euler_motion(np.stack([yaw, 0 * yaw, 0 * yaw], -1), fps, pivot)
+
+
+def slow_turn(frames: int = 120, fps: float = 30.0, angle: float = 60.0, duration: float = 2.5,
+              start: float = 0.1, pivot=DEFAULT_PIVOT) -> HeadMotion:
+    """A slow look to the side and stop: yaw by ``angle`` degrees along a minimum-jerk profile of
+    ``duration`` s from ``start``, then hold (defaults: 60 deg in 2.5 s, peak 45 deg/s)."""
+    _check(frames, fps)
+    if not duration > 0:
+        raise MotionError(f"slow_turn: duration must be positive, got {duration}")
+    t = np.arange(frames) / fps
+    a = angle * min_jerk((t - start) / duration)
+    return _euler_motion(np.stack([a, 0 * a, 0 * a], -1), fps, pivot)
+
+
+def stop_and_go(frames: int = 100, fps: float = 30.0, seed: int = 0, ranges: MotionRanges | None = None,
+                pivot=DEFAULT_PIVOT, amplitude: float = 1.0, move: tuple[float, float] = (0.25, 0.8),
+                hold: tuple[float, float] = (0.3, 1.0)) -> HeadMotion:
+    """Random moves between key poses, each a minimum-jerk movement of ``move`` s (uniform), separated
+    by holds of ``hold`` s: the head comes to a full stop after every move (human turns at 60-300 deg/s
+    peak), which the PCHIP splines of :func:`random_motion` rarely do. Key poses are drawn within
+    ``ranges * amplitude`` (Euler yaw, pitch, roll) as there; the first pose is the rest pose."""
+    _check(frames, fps)
+    rng = np.random.default_rng(seed)
+    r = ranges or MotionRanges()
+    t = np.arange(frames) / fps
+    eul = np.zeros((frames, 3))
+    cur = np.zeros(3)
+    time = rng.uniform(*hold) * 0.5
+    while time < t[-1]:
+        nxt = np.array([rng.uniform(-r.yaw, r.yaw), rng.uniform(-r.pitch_up, r.pitch_down),
+                        rng.uniform(-r.roll, r.roll)]) * amplitude
+        d = rng.uniform(*move)
+        s = min_jerk((t - time) / d)[:, None]
+        after = t >= time
+        eul[after] = (cur + s * (nxt - cur))[after]
+        cur = nxt
+        time += d + rng.uniform(*hold)
+    return _euler_motion(eul, fps, pivot)
+
+
+def motion_of_kind(kind: str, frames: int, fps: float = 30.0, seed: int = 0, pivot=DEFAULT_PIVOT,
+                   amplitude: float = 1.0) -> HeadMotion:
+    """A head motion of one kind with parameters drawn from ``seed`` within human ranges (used by the
+    dataset writer to mix kinds): ``spline`` = :func:`random_motion`; ``stop_and_go``; ``shake_stop``
+    (yaw, or pitch for a "yes", 15-45 deg at 1.5-3 Hz for 2-5 half cycles, then still); ``nod_stop``
+    (pitch 15-40 deg, down or up, in 0.3-0.6 s); ``slow_turn`` (yaw 30-70 deg either way in 1.5-3 s).
+    The stop motions start within the first quarter of the sequence and end by 70% of it. ``amplitude`` scales the angles."""
+    if kind not in MOTION_KINDS:
+        raise MotionError(f"unknown motion kind {kind!r}; choose from {list(MOTION_KINDS)}")
+    if kind == "spline":
+        return random_motion(frames, fps, seed=seed, pivot=pivot, amplitude=amplitude)
+    if kind == "stop_and_go":
+        return stop_and_go(frames, fps, seed=seed, pivot=pivot, amplitude=amplitude)
+    _check(frames, fps)
+    rng = np.random.default_rng(seed)
+    dur = (frames - 1) / fps
+    start = rng.uniform(0.0, dur / 4)
+    room = max(0.7 * dur - start, 0.3)  # the motion ends by 70% of the sequence: the rest shows the settling
+    sign = rng.choice([-1.0, 1.0])
+    if kind == "shake_stop":
+        f = rng.uniform(1.5, 3.0)
+        half_cycles = int(min(rng.integers(2, 6), max(1, np.floor(room * 2 * f))))
+        m = shake_stop(frames, fps, sign * amplitude * rng.uniform(15, 45), f, half_cycles / (2 * f), start, pivot)
+        if rng.random() < 0.3:  # a "yes" shake: the same about the pitch axis
+            rv = Rotation.from_rotvec(m.rotvecs).as_euler("YXZ", degrees=True)
+            m = _euler_motion(rv[:, [1, 0, 2]], fps, pivot)
+        return m
+    if kind == "nod_stop":
+        return nod_stop(frames, fps, sign * amplitude * rng.uniform(15, 40), min(rng.uniform(0.3, 0.6), room), start, pivot)
+    return slow_turn(frames, fps, sign * amplitude * rng.uniform(30, 70), min(rng.uniform(1.5, 3.0), room), start, pivot)

@@ -66,6 +66,12 @@ class GeometryDatasetConfig:
         extra training data that leaves the first folder's test split untouched). Omitted from
         ``to_dict`` when 0, so manifests written before it existed keep their fingerprint.
     motion_amplitude: scale of the random head-motion ranges (``dgh_avatar.motion.MotionRanges``).
+    motion_mix: share of each motion kind (``dgh_avatar.motion.MOTION_KINDS``: random splines,
+        stop-and-go moves, shakes / nods / slow turns that end still), e.g.
+        ``{"spline": 0.5, "stop_and_go": 0.2, "shake_stop": 0.1, "nod_stop": 0.1, "slow_turn": 0.1}``;
+        sequence ``i``'s kind and parameters follow from its motion seed (:func:`sequence_motion`).
+        None (the default) = splines only; omitted from ``to_dict`` then, so older manifests keep
+        their fingerprint.
     voxel_size: collider SDF voxel size of the head part (the torso's is 1.5x).
     """
 
@@ -80,6 +86,7 @@ class GeometryDatasetConfig:
     test_fraction: float = 0.1
     first_sequence: int = 0
     motion_amplitude: float = 1.0
+    motion_mix: dict | None = None
     voxel_size: float = 0.006
     groom_path: str | None = None
     groom_scale: float = 1.0
@@ -97,6 +104,15 @@ class GeometryDatasetConfig:
             raise GeometryDatasetError("fps and voxel_size must be positive")
         if self.first_sequence < 0:
             raise GeometryDatasetError(f"first_sequence must be >= 0, got {self.first_sequence}")
+        if self.motion_mix is not None:
+            from ..motion import MOTION_KINDS
+
+            bad = sorted(set(self.motion_mix) - set(MOTION_KINDS))
+            if bad:
+                raise GeometryDatasetError(f"motion_mix: unknown motion kinds {bad}; choose from {list(MOTION_KINDS)}")
+            w = np.asarray(list(self.motion_mix.values()), np.float64)
+            if w.size == 0 or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+                raise GeometryDatasetError(f"motion_mix: shares must be finite, >= 0 and not all 0, got {self.motion_mix}")
 
     @property
     def sequence_ids(self) -> range:
@@ -107,6 +123,8 @@ class GeometryDatasetConfig:
         d["sim"] = self.sim.to_dict()
         if d["first_sequence"] == 0:
             del d["first_sequence"]
+        if d["motion_mix"] is None:
+            del d["motion_mix"]
         return d
 
     @classmethod
@@ -153,6 +171,19 @@ def split_sequences(num_sequences: int, test_fraction: float, seed: int, first: 
 def sequence_seed(seed: int, index: int) -> int:
     """Motion seed of sequence ``index`` (independent streams per sequence)."""
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def sequence_motion(cfg: GeometryDatasetConfig, index: int, pivot) -> tuple[str, HeadMotion]:
+    """Motion kind and head motion of sequence ``index`` (deterministic in ``cfg.seed`` and ``index``)."""
+    from ..motion import motion_of_kind
+
+    seed = sequence_seed(cfg.seed, index)
+    if not cfg.motion_mix:
+        return "spline", random_motion(cfg.frames, cfg.fps, seed=seed, pivot=pivot, amplitude=cfg.motion_amplitude)
+    kinds = sorted(cfg.motion_mix)
+    w = np.asarray([cfg.motion_mix[k] for k in kinds], np.float64)
+    kind = kinds[int(np.random.default_rng([seed, 7]).choice(len(kinds), p=w / w.sum()))]
+    return kind, motion_of_kind(kind, cfg.frames, cfg.fps, seed=seed, pivot=pivot, amplitude=cfg.motion_amplitude)
 
 
 def shard_name(index: int) -> str:
@@ -261,11 +292,11 @@ def _simulate_one(index: int) -> dict:
     cfg: GeometryDatasetConfig = w["cfg"]
     sim = w["sim"]
     seed = sequence_seed(cfg.seed, index)
-    motion = random_motion(cfg.frames, cfg.fps, seed=seed, pivot=sim.pivot, amplitude=cfg.motion_amplitude)
+    kind, motion = sequence_motion(cfg, index, sim.pivot)
     res = sim.simulate(motion, progress=False)
     split = "test" if index in set(w["manifest"]["split"]["test"]) else "train"
     arrays = res.to_arrays()
-    arrays.update(seq_id=np.int64(index), seed=np.int64(seed), split=np.asarray(split))
+    arrays.update(seq_id=np.int64(index), seed=np.int64(seed), split=np.asarray(split), motion_kind=np.asarray(kind))
     path = w["root"] / shard_name(index)
     with atomic_write(path) as tmp:
         with open(tmp, "wb") as f:
