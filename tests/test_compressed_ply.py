@@ -275,3 +275,19 @@ def test_dgh_animate_compress_and_abc(tmp_path):
         g = read_alembic_groom(out / "hair.abc")
         np.testing.assert_allclose(g.curves["strands"].frames(), pts, atol=1e-6)
         assert rep["outputs"]["abc"] == str(out / "hair.abc")
+
+
+def test_dgh_render_reads_layered_folders(tmp_path):
+    """dgh render (commands/render.py) renders every frame of a layered folder, as rebuilt by the reader."""
+    from PIL import Image
+
+    from dgh_avatar.cli import main
+    from dgh_avatar.motion import random_motion
+
+    avatar = _toy_avatar(strands=40, body=500, sh=0)
+    export_layered_sequence(avatar, random_motion(2, seed=1), tmp_path / "seq", compress=True)
+    assert main(["render", str(tmp_path / "seq"), "--out", str(tmp_path / "r.png"), "--resolution", "48"]) == 0
+    pngs = sorted((tmp_path / "r").glob("*.png"))
+    assert len(pngs) == 2
+    a, b = (np.asarray(Image.open(p), np.float32) for p in pngs)
+    assert a.shape[:2] == (48, 48) and (a < 250).any()  # something drawn on the white background

@@ -73,6 +73,11 @@ def _frames_of(path: Path) -> tuple[list[Path], float | None]:
             info = json.loads(man.read_text())
             names = info.get("frames")
             fps = info.get("fps")
+            if isinstance(info, dict) and info.get("layout") == "layered":  # body once + hair per frame
+                from ..adapters.compressed_ply import read_layered_sequence
+
+                seq = read_layered_sequence(path)
+                return [_LayeredFrame(seq, i) for i in range(seq.num_frames)], fps
             if names:
                 return [path / n for n in names], fps
         except (OSError, json.JSONDecodeError):
@@ -81,6 +86,19 @@ def _frames_of(path: Path) -> tuple[list[Path], float | None]:
     if not files:
         raise ValueError(f"{path}: no .ply files")
     return files, fps
+
+
+class _LayeredFrame(tuple):
+    """Frame ``i`` of a layered sequence folder (adapters/compressed_ply.py), loaded by :func:`_read`."""
+
+    def __new__(cls, seq, i: int):
+        return super().__new__(cls, (seq, i))
+
+
+def _read(item):
+    from ..adapters.ply import read_ply
+
+    return item[0].frame(item[1]) if isinstance(item, _LayeredFrame) else read_ply(item, drop_nonfinite=True)
 
 
 def _load_cameras(path: str):
@@ -138,8 +156,6 @@ def run_render(a) -> int:
         if not gsplat_available():
             print("dgh render: --backend gsplat needs CUDA and the gsplat package; use --backend cpu", file=sys.stderr)
             return 2
-    from ..adapters.ply import read_ply
-
     torch.manual_seed(a.seed)
     inp = Path(a.input)
     files, seq_fps = _frames_of(inp)
@@ -155,7 +171,7 @@ def run_render(a) -> int:
     if a.near is not None and a.far is not None and a.near >= a.far:
         print(f"dgh render: error: --near ({a.near:g}) must be smaller than --far ({a.far:g})", file=sys.stderr)
         return 2
-    first = read_ply(files[0], drop_nonfinite=True)
+    first = _read(files[0])
     target, dist = frame_points(first.means, a.fov, W / H)
     if a.target is not None:
         target = np.asarray(a.target, np.float64)
@@ -197,7 +213,7 @@ def run_render(a) -> int:
         cloud = cache.get(path)
         if cloud is None:
             cache.clear()
-            cloud = read_ply(path, drop_nonfinite=True)
+            cloud = _read(path)
             cache[path] = cloud
         cam = _clip(cam, cloud, a, fixed is not None)
         t1 = time.perf_counter()
