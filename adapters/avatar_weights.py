@@ -19,8 +19,10 @@ Convention:
        chin's underside and the occiput down to the shoulders, then a C1 smoothstep flattens its
        ends;
     4. when the head stays joined to the torso outside the column (long baked hair on the
-       shoulders, raised hands), the joined part is split by height: above the band 1, under it 0,
-       in the band free (harmonic), so the result degrades to a height blend there, never worse;
+       shoulders, a hand on the cheek), thin parts (:data:`THIN`) are opened away and, if that
+       separates them, get the harmonic blend along their length (hair on the shoulders stays,
+       hair at the scalp turns); otherwise the joined part is split by height: above the band 1,
+       under it 0, in the band free (harmonic), a height blend there, never worse;
     5. each Gaussian takes its voxel's value (voxels outside the solid copy their nearest solid
        voxel), trilinearly interpolated where that voxel is on the neck blend, so the head is
        exactly 1 and the torso exactly 0.
@@ -40,6 +42,9 @@ from .avatar_frames import AvatarError, check_cloud, points_weights
 from .avatar_pivot import width_profile
 
 HEAD_WEIGHT_KEY = "head_weight"  # == dgh_avatar.layer.HEAD_WEIGHT_KEY (not imported: layer pulls in torch models)
+THIN = 0.012
+"""Parts thinner than about twice this (metres) are opened away when head and torso stay joined
+(strands of baked hair, fingers touching the face); they get the harmonic blend along them."""
 WeightMode = Literal["geometry", "height"]
 
 
@@ -86,14 +91,19 @@ def head_weight_volume(cloud: GaussianCloud, pivot: Sequence[float], solid: np.n
           (X[..., 1] >= y0) & (X[..., 1] <= y1) & solid
     # 2. head / torso parts of the rest
     rest = solid & ~col
-    lab, n = ndimage.label(rest, ndimage.generate_binary_structure(3, 1))
     crown = X[..., 1] > pv[1] + 0.5 * (float(p[:, 1].max()) - pv[1])
-    counts = np.bincount(lab[crown & rest], minlength=n + 1)
-    head_id = int(np.argmax(counts[1:]) + 1) if n and counts[1:].max() > 0 else 0
-    value = np.full(solid.shape, np.nan)
+    below = X[..., 1] < y0
+    lab, n, is_head, split = _parts(rest, crown, below)
     free = col.copy()
-    is_head = lab == head_id if head_id else np.zeros(solid.shape, bool)
-    split = bool(head_id) and not (is_head & (X[..., 1] < y0)).any()
+    bridged = False
+    if not split and is_head.any():  # thin bridges (hair on the shoulders, a hand on the cheek): open them
+        opened = ndimage.binary_opening(rest, ndimage.generate_binary_structure(3, 1),
+                                        iterations=max(1, int(np.ceil(THIN / h))))
+        lab2, n2, is_head2, split2 = _parts(opened, crown, below)
+        if split2:
+            free |= rest & ~opened  # the thin parts: harmonic between head and torso along them
+            rest, lab, n, is_head, split, bridged = opened, lab2, n2, is_head2, True, True
+    value = np.full(solid.shape, np.nan)
     if split:
         value[is_head] = 1.0
     elif head_id:  # 4. joined to the torso outside the column: split the joined part by height
@@ -118,9 +128,23 @@ def head_weight_volume(cloud: GaussianCloud, pivot: Sequence[float], solid: np.n
     full = value[tuple(idx)].astype(np.float32)
     blended = free[tuple(idx)]  # voxels whose value is interpolated (the rest is exactly 0 or 1 or the height rule)
     info = {"mode": "geometry", "column_radii": [float(rx), float(rz)], "band": [float(y0), float(y1)],
+            "thin_bridges_opened": bridged,
             "head_voxels": int(is_head.sum()), "column_voxels": int(col.sum()), "split": split,
             "voxel_size": h}
     return HeadWeightVolume(full, grid, blended, info)
+
+
+def _parts(rest: np.ndarray, crown: np.ndarray, below: np.ndarray):
+    """Label ``rest``; the head is the component holding most crown voxels; ``split``: it has no
+    voxel under the band (it is not joined to the torso)."""
+    from scipy import ndimage
+
+    lab, n = ndimage.label(rest, ndimage.generate_binary_structure(3, 1))
+    counts = np.bincount(lab[crown & rest], minlength=n + 1)
+    head_id = int(np.argmax(counts[1:]) + 1) if n and counts[1:].max() > 0 else 0
+    is_head = lab == head_id if head_id else np.zeros(rest.shape, bool)
+    split = bool(head_id) and not (is_head & below).any()
+    return lab, n, is_head, split
 
 
 def _harmonic(value: np.ndarray, free: np.ndarray, solid: np.ndarray) -> np.ndarray:

@@ -250,3 +250,31 @@ def test_place_groom_on_an_avatar_with_baked_hair(toy, tmp_path):
     assert np.abs(roots - 0.001).max() < 1.5e-3  # on the scalp, not on the removed hair
     assert inside_share(list(placed.groom.strands), clean, grid) < 0.01
     assert placed.prepared.collider is not None and png.stat().st_size > 1000
+
+
+def test_head_joined_to_the_shoulders_by_baked_hair(toy):
+    """Long hair baked onto the shoulders joins head and torso outside the neck column; the thin
+    strands are opened away, so head and torso split again and the hair blends along its length;
+    nothing of the body under the band moves and nothing over it lags."""
+    from dgh_avatar.toy import make_groom
+
+    body = toy_body()
+    g = make_groom("straight", 200, 16, length=0.30, seed=2, body=body)
+    pts = g.points[:, 2:].reshape(-1, 3)
+    long_hair = splats(pts, 0.006, (0.1, 0.08, 0.06), 1.0)
+    cloud = type(toy).concat([toy, long_hair])
+    pa = prepare_avatar(cloud, up="+y", front="+z", scale=1.0, pivot=DEFAULT_PIVOT, crop=False, collider=False)
+    info = pa.report["head_weights"]
+    w = pa.cloud.extras["head_weight"]
+    y = pa.cloud.means.numpy()[:, 1]
+    n = len(toy)
+    print(f"\nlong baked hair: split {info['split']}, thin bridges opened {info['thin_bridges_opened']}")
+    assert info["split"] is True and info["thin_bridges_opened"] is True
+    lo, hi = info["band"]
+    top = w[:n][y[:n] > hi + 0.006]
+    print(f"body over the band: min weight {top.min():.4f}, {np.mean(top < 1):.1%} under 1")
+    assert (w[:n][y[:n] < lo - 0.006] == 0).all() and top.min() > 0.99
+    hw, hy = w[n:], y[n:]
+    print("hair weight by height: " + ", ".join(f"{a:.2f}-{a + 0.05:.2f} m: {hw[(hy >= a) & (hy < a + 0.05)].mean():.2f}"
+                                                for a in np.arange(1.30, 1.75, 0.05) if ((hy >= a) & (hy < a + 0.05)).any()))
+    assert hw[hy > 1.60].mean() > 0.95 and hw[hy < 1.40].mean() < 0.2
