@@ -65,8 +65,8 @@ def register(sub) -> None:
                          "sample per frame; needs alembic3d; default: off)")
     an.add_argument("--compress", action="store_true",
                     help="write the compact layered sequence instead of frame_*.ply: the body once and the hair per "
-                         "frame as SuperSplat compressed PLY (*.compressed.ply; ~5.8x smaller on the demo; dgh view "
-                         "reads it; default: off)")
+                         "frame as SuperSplat compressed PLY (*.compressed.ply; 5.9x smaller on the demo; dgh view and "
+                         "dgh render read it; default: off)")
     an.add_argument("--no-video", action="store_true", help="do not write video.mp4 (default: write it)")
     an.add_argument("--no-preview", action="store_true", help="do not write preview.png (default: write it)")
     an.add_argument("--out", required=True, metavar="DIR", help="output folder: frame_*.ply, manifest.json, report.json, video ...")
