@@ -33,6 +33,9 @@ def register(sub) -> None:
                         "extends an N-sequence dataset with new motions of the same groom (with --test-fraction 0: "
                         "extra training data for `dgh train --extra-data`)")
     g.add_argument("--amplitude", type=float, default=None, help="scale of the random motion ranges (default 1)")
+    g.add_argument("--motion-mix", default=None, metavar="KIND=SHARE,...",
+                   help="mix head-motion kinds (spline, stop_and_go, shake_stop, nod_stop, slow_turn), e.g. "
+                        "spline=0.5,stop_and_go=0.2,shake_stop=0.1,nod_stop=0.1,slow_turn=0.1 (default: random splines only)")
     add_sim_args(g)
     g.add_argument("--workers", type=int, default=1, help="processes simulating sequences at once (default 1)")
     g.add_argument("--out", required=True, help="dataset folder")
@@ -84,7 +87,14 @@ def run_geometry(a) -> int:
     from ..io_utils import write_json
     from ._inputs import sim_config
 
-    cfg = preset_config(a.preset, style=a.style, num_strands=a.strands, num_vertices=a.vertices,
+    mix = None
+    if a.motion_mix:
+        try:
+            mix = {k.strip(): float(v) for k, v in (item.split("=") for item in a.motion_mix.split(",") if item.strip())}
+        except ValueError:
+            print(f"dgh dataset geometry: error: --motion-mix wants KIND=SHARE,..., got {a.motion_mix!r}", file=sys.stderr)
+            return 2
+    cfg = preset_config(a.preset, style=a.style, num_strands=a.strands, num_vertices=a.vertices, motion_mix=mix,
                         num_sequences=a.sequences, frames=a.frames, fps=a.fps, seed=a.seed,
                         test_fraction=a.test_fraction, first_sequence=a.first_sequence, motion_amplitude=a.amplitude,
                         groom_path=str(Path(a.groom).resolve()) if a.groom else None, groom_scale=a.groom_scale,

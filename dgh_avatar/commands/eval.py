@@ -1,4 +1,4 @@
-"""``dgh eval deformation|appearance``: the paper's tables as JSON + Markdown (+ plots)."""
+"""``dgh eval deformation|appearance|dynamics``: the paper's tables and the dynamics table as JSON + Markdown (+ plots)."""
 from __future__ import annotations
 
 import argparse
@@ -57,6 +57,63 @@ def register(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=run_appearance)
+
+    y = whats.add_parser("dynamics", help="tip overshoot and settling time after the head stops (XPBD vs rigid, coarse, full)",
+                         description="For the nod_stop, shake_stop and slow_turn motions: overshoot (mm) and settling "
+                                     "time (s) of the 20 farthest-reaching tips in the head frame, and L2 to XPBD, for "
+                                     "the default simulator, rigid hair and the shipped (or given) Stage I models. "
+                                     "Definitions: dgh_avatar/eval/dynamics.py.")
+    y.add_argument("--json", default="out/eval/dynamics.json", metavar="FILE",
+                   help="report path; dynamics.md and one dynamics_MOTION.png per motion go beside it (default out/eval/dynamics.json)")
+    y.add_argument("--grooms", default=None, metavar="LIST",
+                   help="comma-separated shipped groom styles (default: every style with a shipped checkpoint)")
+    y.add_argument("--motions", default=",".join(DYN_MOTIONS), metavar="LIST",
+                   help=f"comma-separated motions (default {','.join(DYN_MOTIONS)})")
+    y.add_argument("--methods", default=",".join(DYN_METHODS), metavar="LIST",
+                   help=f"comma-separated methods (default {','.join(DYN_METHODS)})")
+    y.add_argument("--seed", type=int, default=0, help="random seed, for the common interface: the motions and the simulator draw no random numbers (default 0)")
+    y.add_argument("--threads", type=positive_int, default=None, help="torch / numba threads (default: all cores)")
+    y.add_argument("--quiet", action="store_true", help="no progress bar")
+    y.set_defaults(func=run_dynamics)
+
+
+# spelled out so that `dgh --help` does not import the evaluation (tests/test_eval_dynamics.py checks them)
+DYN_MOTIONS = ("nod_stop", "shake_stop", "slow_turn")
+DYN_METHODS = ("xpbd", "rigid", "coarse", "full")
+
+
+def run_dynamics(a) -> int:
+    from ..eval.dynamics import dynamics_report, markdown_table, write_dynamics_report
+    from ..pretrained import available
+
+    def _list(text, allowed, what):
+        items = [x.strip() for x in text.split(",") if x.strip()]
+        bad = [x for x in items if x not in allowed]
+        if bad or not items:
+            print(f"dgh eval dynamics: unknown {what} {bad or text!r}; choose from {','.join(allowed)}", file=sys.stderr)
+            return None
+        return items
+
+    have = list(available())
+    grooms = _list(a.grooms, have, "grooms") if a.grooms else have
+    motions = _list(a.motions, list(DYN_MOTIONS), "motions")
+    methods = _list(a.methods, list(DYN_METHODS), "methods")
+    if not grooms or motions is None or methods is None:
+        if not have:
+            print("dgh eval dynamics: no shipped Stage I checkpoints found", file=sys.stderr)
+        return 2
+    if a.threads:
+        import numba
+        import torch
+
+        torch.set_num_threads(a.threads)
+        numba.set_num_threads(min(a.threads, numba.config.NUMBA_NUM_THREADS))
+    report = dynamics_report(grooms, motions, methods, progress=not a.quiet)
+    report["command"] = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:])
+    paths = write_dynamics_report(report, a.json)
+    print(markdown_table(report), end="")
+    print(f"wrote {', '.join(paths.values())}")
+    return 0
 
 
 def _linear_train_data(a, spec: str, extra: list[str]):
