@@ -85,7 +85,10 @@ def estimate_frame(cloud: GaussianCloud, snap_degrees: float = 5.0, slab: float 
     1. opacity-weighted PCA of the means (Gaussians with opacity >= 0.1): the axis of largest
        variance is the body's height (up to sign), the second the shoulders' left-right axis, the
        third the front-back depth axis; ``confidence["up"]`` / ``["front"]`` are the relative
-       eigenvalue gaps ``1 - l1/l0`` and ``1 - l2/l1`` (0: the axes are interchangeable);
+       eigenvalue gaps ``1 - l1/l0`` and ``1 - l2/l1`` (0: the axes are interchangeable). When the
+       first gap is under 0.5 (a T-pose is as wide as tall), the first two axes are both tried as
+       the height with the neck search of step 2; the better profile wins and ``confidence["up"]``
+       is the larger of the gap and the difference of the two scores;
     2. up's sign: the neck search of :func:`~.avatar_pivot.find_head_pivot` runs on both ends; the
        end with a head on a neck on shoulders wins, ``confidence["up_sign"]`` = the difference of
        the two scores. When neither end scores (a head-only capture, a scene), the narrower end
@@ -110,6 +113,17 @@ def estimate_frame(cloud: GaussianCloud, snap_degrees: float = 5.0, slab: float 
         raise AvatarError("estimate_frame: the Gaussians' means are all (nearly) at one point")
     up, side, depth = vec[:, 0], vec[:, 1], vec[:, 2]
     info: dict = {}
+    up_conf = float(1 - lam[1] / lam[0])
+    if up_conf < 0.5:  # as tall as wide (a T-pose, a short bust): the neck profile picks the height axis
+        def best(u, sd):
+            return max(estimate_pivot(np.stack([q @ (s * sd), q @ (s * u), q @ depth], 1)).confidence
+                       for s in (1.0, -1.0)) if len(q) >= 50 else 0.0
+
+        s0, s1 = best(vec[:, 0], vec[:, 1]), best(vec[:, 1], vec[:, 0])
+        info["profile_score_axes"] = [s0, s1]
+        if s1 > s0:
+            up, side = vec[:, 1], vec[:, 0]
+        up_conf = max(up_conf, abs(s1 - s0))
     # 2. up's sign from the neck search at both ends (points in a y-up frame: x side, y up, z depth)
     scores, found = {}, {}
     for s in (1.0, -1.0):
@@ -150,7 +164,7 @@ def estimate_frame(cloud: GaussianCloud, snap_degrees: float = 5.0, slab: float 
         front_conf = float(min(abs(offset) / float(np.sqrt(max(lam[2], 1e-30))), 1.0))
         info["front_cues"] = {"top_offset": offset}
     depth = front_sign * depth
-    conf = {"up": float(1 - lam[1] / lam[0]), "front": float(1 - lam[2] / max(lam[1], 1e-30)),
+    conf = {"up": up_conf, "front": float(1 - lam[2] / max(lam[1], 1e-30)),
             "up_sign": float(up_sign_conf), "front_sign": front_conf}
     up_s, up_name = _snap(up, snap_degrees)
     fr = depth - (depth @ up_s) * up_s

@@ -63,13 +63,18 @@ def with_plinth(cloud: GaussianCloud, seed: int = 0, count: int = 6000) -> Gauss
     return GaussianCloud.concat([cloud, splats(np.concatenate([foot, block]), 0.006, PLINTH_COLOR, 0.0)])
 
 
-def with_full_body(cloud: GaussianCloud, seed: int = 0, count: int = 12000) -> GaussianCloud:
+def with_full_body(cloud: GaussianCloud, seed: int = 0, count: int = 12000, t_pose: bool = False) -> GaussianCloud:
     """Hips, legs and arms hanging at the sides under the toy's chest (down to the floor at
-    y = 0), a 1.74 m tall person."""
+    y = 0), a 1.74 m tall person; ``t_pose``: the arms stretched out sideways at shoulder height
+    instead (1.70 m from hand to hand: as wide as tall)."""
     rng = np.random.default_rng(seed)
     hips = _box_surface([-0.17, 0.85, -0.11], [0.17, 1.06, 0.11], count // 6, rng)
     legs = [_cylinder_surface((sx * 0.09, 0.0), 0.0, 0.86, 0.07, count // 4, rng) for sx in (-1, 1)]
-    arms = [_cylinder_surface((sx * 0.25, 0.0), 0.80, 1.38, 0.045, count // 6, rng) for sx in (-1, 1)]
+    if t_pose:  # a cylinder along x: swap the generator's y (axis) and x
+        arms = [_cylinder_surface((1.37, 0.0), 0.2, 0.85, 0.045, count // 6, rng)[:, [1, 0, 2]] * [sx, 1, 1]
+                for sx in (-1, 1)]
+    else:
+        arms = [_cylinder_surface((sx * 0.25, 0.0), 0.80, 1.38, 0.045, count // 6, rng) for sx in (-1, 1)]
     pts = np.concatenate([hips, *legs, *arms])
     return GaussianCloud.concat([cloud, splats(pts, 0.008, (0.3, 0.3, 0.35), 0.0)])
 

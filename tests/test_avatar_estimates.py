@@ -278,3 +278,16 @@ def test_head_joined_to_the_shoulders_by_baked_hair(toy):
     print("hair weight by height: " + ", ".join(f"{a:.2f}-{a + 0.05:.2f} m: {hw[(hy >= a) & (hy < a + 0.05)].mean():.2f}"
                                                 for a in np.arange(1.30, 1.75, 0.05) if ((hy >= a) & (hy < a + 0.05)).any()))
     assert hw[hy > 1.60].mean() > 0.95 and hw[hy < 1.40].mean() < 0.2
+
+
+def test_short_bust_up_axis_from_the_neck_profile(toy):
+    """A bust cut at the chest (0.47 m tall, 0.46 m wide): the PCA cannot tell height from width
+    (eigenvalue gap < 0.5), the neck profile can; up is right with confidence >= its threshold."""
+    from dgh_avatar.adapters.avatar import estimate_frame
+
+    bust = toy.select(toy.means[:, 1].numpy() > 1.25)
+    for R, s, up in ((R_YDOWN, 100.0, "-y"), (R_ZUP, 1.0, "+z")):
+        e = estimate_frame(capture(bust, R, s))
+        print(f"\nshort bust: up {e.up_axis}, confidence {e.confidence}, profile scores {e.info['profile_score_axes']}")
+        assert e.up_axis == up and e.confidence["up"] >= CONFIDENCE_THRESHOLDS["up"]
+        assert e.info["profile_score_axes"][0] > 0.9 > 0.1 > e.info["profile_score_axes"][1]
