@@ -332,17 +332,31 @@ def read_usd_groom(path: str | os.PathLike) -> UsdGroom:
     :class:`~dgh_avatar.adapters.curve_sets.CurveSet` in the project frame (``metersPerUnit`` and
     ``upAxis`` undone), with the groom primvars :func:`write_usd_curves` writes (absent ones default:
     ids 0..C-1, group 0, no colour / root UV; widths per curve, the root vertex's for vertex widths)."""
-    from pxr import Usd, UsdGeom
+    from pxr import Tf
 
-    from .curve_sets import CurveSet, up_rotation
+    from .strands import _exception_text
 
     path = Path(path)
     if not path.is_file():
         raise UsdCurvesError(f"{path}: no such file")
-    try:
-        stage = Usd.Stage.Open(str(path))
-    except Exception as e:  # pxr raises Tf.ErrorException for unparsable layers
-        raise UsdCurvesError(f"{path}: not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
+    try:  # USD reports a corrupt crate value only when it is read; messages may quote invalid UTF-8
+        groom = _read_usd_groom(path)
+    except (Tf.ErrorException, ValueError, TypeError, RuntimeError, OverflowError) as e:
+        if isinstance(e, UsdCurvesError):
+            raise
+        raise UsdCurvesError(f"{path}: not a readable USD groom ({_exception_text(e)})") from None
+    for name, c in groom.curves.items():
+        if not (np.isfinite(c.points).all() and np.isfinite(c.widths).all()):
+            raise UsdCurvesError(f"{path}: curves {name!r} hold NaN or Inf points or widths")
+    return groom
+
+
+def _read_usd_groom(path: Path) -> UsdGroom:
+    from pxr import Usd, UsdGeom
+
+    from .curve_sets import CurveSet, up_rotation
+
+    stage = Usd.Stage.Open(str(path))
     root = stage.GetDefaultPrim()
     prims = [p for p in (Usd.PrimRange(root) if root else stage.Traverse()) if p.IsA(UsdGeom.BasisCurves)]
     if not prims:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mutators import mutate
-from targets import TARGETS, folder_kinds
+from targets import SHARED, TARGETS, folder_kinds
 
 HERE = Path(__file__).resolve().parent
 PYTHON = sys.executable
@@ -107,12 +107,21 @@ class Report:
                 "seconds": round(self.seconds, 1), "slowest_case_s": round(self.slowest, 2)}
 
 
+def pick_seed(target: str, seeds: list[Path], i: int) -> Path:
+    """Seed of case ``i``: the tiny generated seeds in turn, a real (larger) file every tenth case."""
+    real = [p for p in seeds if SHARED in p.parents]
+    made = [p for p in seeds if p not in real] or real
+    if real and i % 10 == 9:
+        return real[(i // 10) % len(real)]
+    return made[i % len(made)]
+
+
 def write_mutant(target: str, seeds: list[Path], i: int, workdir: Path) -> Path:
     """Mutant ``i`` of ``target`` under ``workdir`` (a file, or a copy of a seed folder with one file
     mutated or deleted); its name is unique so no library cache can hand back an older mutant."""
     t, _ = TARGETS[target]
     key = f"{target}:{i}"
-    seed = seeds[i % len(seeds)]
+    seed = pick_seed(target, seeds, i)
     if not t.folder:
         out = workdir / f"{target}_{i}{t.suffix}"
         out.write_bytes(mutate(seed.read_bytes(), t.kinds, key))

@@ -52,7 +52,13 @@ def main(argv=None) -> int:
     bad_total = 0
     try:
         for name in names:
-            rep = campaign(worker, name, seeds[name], args.mutants, root / "mutants", args.start)
+            def save_partial(rep, name=name):
+                if args.json and rep.mutants % 500 == 0:
+                    report["targets"][name] = {**rep.to_dict(), "partial": True}
+                    report["seconds"] = round(time.monotonic() - t0, 1)
+                    Path(args.json).write_text(json.dumps(report, indent=2))
+
+            rep = campaign(worker, name, seeds[name], args.mutants, root / "mutants", args.start, save_partial)
             report["targets"][name] = rep.to_dict()
             bad = sum(rep.outcomes[k] for k in BAD)
             bad_total += bad

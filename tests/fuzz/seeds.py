@@ -76,7 +76,9 @@ def _checkpoints(d: Path) -> dict[str, list[Path]]:
 
     out = []
     for kind, cls in (("coarse", CoarseModel), ("fine", FineModel)):
-        cfg = preset("toy", kind, volume={"resolution": 16})
+        # narrow: the file format is the same, and a case builds the model (fuzz speed)
+        cfg = preset("toy", kind, volume={"resolution": 16}, unet_base=2, feature_channels=4, mlp_hidden=(8, 8),
+                     mlp_skips=(1,))
         g = grid(cfg.volume.resolution)
         model = cls(cfg, g)
         out.append(save_checkpoint(d / f"stage1_{kind}.pt", kind=kind, config=cfg.to_dict(),
@@ -150,6 +152,10 @@ def make_seeds(d: Path, targets: list[str] | None = None) -> dict[str, list[Path
         put("strands_usdc", write_usd_curves(d / "g.usdc", _strand_frames(T=1)[0]))
     if "usd_curves" in want:
         put("usd_curves", write_usd_curves(d / "seq.usda", _strand_frames(), fps=24.0))
+    if "usd_groom" in want:
+        f = _strand_frames(T=2, S=3, V=4)
+        put("usd_groom", write_usd_curves(d / "groom.usda", f, guides=f[:, :2] + 0.001, root_uv=np.zeros((3, 2)),
+                                          group_ids=1, units="cm", up="Z"))
     if "strand_sequence" in want:
         put("strand_sequence", write_strands_npz_sequence(d / "seq.npz", _strand_frames(), fps=24.0,
                                                           colors=np.full((3, 3), 0.5), thickness=np.full(3, 1e-4)))

@@ -79,6 +79,16 @@ def read_usd_curves(p):
     return c
 
 
+def read_usd_groom(p):
+    from dgh_avatar.adapters.usd import read_usd_groom
+
+    g = read_usd_groom(p)
+    for c in g.curves.values():
+        _finite("points", c.points)
+        assert c.points.shape[1] == int(c.counts.sum()) and len(c.widths) == len(c.counts)
+    return g
+
+
 def read_strand_sequence(p):
     from dgh_avatar.adapters.usd import read_strands_npz_sequence
 
@@ -184,6 +194,7 @@ _add(Target("strands_npz", ["bytes", "npz"], ".npz", _STR), read_strands)
 _add(Target("strands_usda", ["bytes", "text"], ".usda", _STR), read_strands)
 _add(Target("strands_usdc", ["bytes", "nan"], ".usdc", _STR), read_strands)
 _add(Target("usd_curves", ["bytes", "text"], ".usda", "dgh_avatar.adapters.usd.UsdCurvesError"), read_usd_curves)
+_add(Target("usd_groom", ["bytes", "text"], ".usda", "dgh_avatar.adapters.usd.UsdCurvesError"), read_usd_groom)
 _add(Target("strand_sequence", ["bytes", "npz"], ".npz", "dgh_avatar.adapters.usd.UsdCurvesError"),
      read_strand_sequence)
 _add(Target("motion_npz", ["bytes", "npz"], ".npz", "dgh_avatar.motion.MotionError"), read_motion)
