@@ -291,3 +291,23 @@ def test_dgh_render_reads_layered_folders(tmp_path):
     assert len(pngs) == 2
     a, b = (np.asarray(Image.open(p), np.float32) for p in pngs)
     assert a.shape[:2] == (48, 48) and (a < 250).any()  # something drawn on the white background
+
+
+def test_layered_static_body_has_no_skinning(tmp_path):
+    """A body without head weights is stored once and shown unchanged in every frame."""
+    from dgh_avatar.layer import HEAD_WEIGHT_KEY, LayeredAvatar
+    from dgh_avatar.motion import random_motion
+
+    a = _toy_avatar(strands=30, body=400, sh=0)
+    body = a.body
+    still = GaussianCloud(body.means, body.quats, body.log_scales, body.logit_opacities, body.sh,
+                          {k: v for k, v in body.extras.items() if k != HEAD_WEIGHT_KEY})
+    avatar = LayeredAvatar(still, a.layers)
+    seen = []
+    export_layered_sequence(avatar, random_motion(2, seed=3), tmp_path, compress=False,
+                            on_frame=lambda i, c, f: seen.append(c))
+    assert json.loads((tmp_path / "manifest.json").read_text())["body_skinning"] is None
+    assert not (tmp_path / "body_skin.npz").exists()
+    seq = read_layered_sequence(tmp_path)
+    for i in range(2):
+        np.testing.assert_array_equal(seq.frame(i).means.numpy(), seen[i].means.numpy())
