@@ -38,14 +38,22 @@ def test_importing_an_inference_module_imports_no_trainer(module):
 def test_running_the_shipped_model_imports_no_trainer():
     """Checkpoint loading happens inside the calls: load both stages and run two frames."""
     code = """
-from dgh_avatar.pretrained import available, load_hair_layer
+from dgh_avatar.appearance import HairAppearance
+from dgh_avatar.dynamics import HairDynamics
 from dgh_avatar.motion import random_motion
+from dgh_avatar.pretrained import available, checkpoint_paths, load_hair_layer
 if not available():
     raise SystemExit("no shipped checkpoints")
-layer = load_hair_layer("straight", model="learned")
-assert layer.appearance is not None and layer.dynamics.fine is not None
+paths = checkpoint_paths("straight")
+dyn = HairDynamics.from_checkpoints(paths.coarse, paths.fine)  # both Stage I formats
+assert dyn.fine is not None
+HairAppearance.from_checkpoint(paths.appearance)  # the Stage II format
+layer = load_hair_layer("straight", model="learned")  # whatever dynamics the shipped layer uses
+assert layer.appearance is not None
+dyn.reset()
 layer.reset()
 for pose in random_motion(2, seed=0):
+    dyn.step(pose)
     layer.step(pose)
 """ + _LOADED.format(prefixes="{'dgh_avatar'}")
     loaded = _fresh(code)
