@@ -227,6 +227,8 @@ def run_fit(cfg: FitConfig, *, message: Callable[[str], None] = print, progress:
     run = FitRun(cfg, message, progress)
     run.check_folder()
     run.work.mkdir(parents=True, exist_ok=True)
+    for stale in list(run.work.glob(".*.tmp*")) + list(run.out.glob(".*.tmp*")):
+        stale.unlink()  # atomic_write temporaries of a killed run
     message(run.plan_text())
     run.write_plan()
     est = run.estimates()

@@ -80,12 +80,32 @@ def stage_groom(run: FitRun) -> dict:
     inside = float((collider.sdf(full.points.reshape(-1, 3)) < 0).mean())
     _save_groom(run.work / "groom.npz", full, guides=idx.astype(np.int64))
     removed = 0
+    before = cloud
     if not c.keep_baked_hair:
         cloud, mask = remove_baked_hair(cloud, fit.groom)
         removed = int(mask.sum())
     write_ply(run.work / "body.ply", cloud)
+    _preview(run.work / "preview_baked_hair.png", before, cloud, pivot)
     return {"strands": full.num_strands, "guides": len(idx), "vertices": z.vertices, "baked_hair_removed": removed,
             "root_sdf_after_m": fit.root_sdf_after, "inside_body": inside, "scale": float(fit.transform.scale)}
+
+
+def _preview(path: Path, before, after, pivot: np.ndarray, size: int = 256) -> None:
+    """The avatar's head before | after the baked-hair removal, front and back (software rasterizer)."""
+    import imageio.v2 as imageio
+    import torch
+
+    from .camera import Camera
+    from .io_utils import atomic_write
+    from .render.rasterize import render_cloud, to_uint8
+
+    target = (np.asarray(pivot, np.float64) + [0.0, 0.12, 0.0]).tolist()
+    cams = [Camera.orbit(target, 0.7, az, 5.0, width=size, height=size, fov_y_deg=35) for az in (0.0, 180.0)]
+    with torch.no_grad():
+        tiles = [np.concatenate([to_uint8(render_cloud(c, cam, background=(1.0, 1.0, 1.0), return_depth=False).rgb)
+                                 for cam in cams], 0) for c in (before, after)]
+    with atomic_write(path) as tmp:
+        imageio.imwrite(tmp, np.concatenate(tiles, 1))
 
 
 # ---------------------------------------------------------------------- 3. dataset

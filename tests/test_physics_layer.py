@@ -177,3 +177,33 @@ def test_from_grid_checks_its_input(toy_grid):
         BodyCollider.from_grid(vol, g, part="head", head_weights=w)
     only_torso = BodyCollider.from_grid(vol, g, head_weights=np.zeros_like(w))
     assert only_torso.head is None and only_torso.torso is not None
+
+
+# ---------------------------------------------------------------------- dgh animate --model xpbd
+def test_cli_animate_xpbd_on_a_y_down_centimetre_capture(tmp_path):
+    """A real-style capture (the toy avatar y-down, in centimetres, as COLMAP-style captures come):
+    the physics layer runs end to end on its voxelized body, hair on the head, < 1% inside."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    from dgh_avatar.adapters.ply import write_ply
+    from dgh_avatar.cli import main
+
+    R = Rotation.from_euler("x", 180, degrees=True).as_matrix()
+    cloud = toy_body_gaussians(count=8000, seed=0)
+    cap = cloud.transform(R, scale=100.0)
+    write_ply(tmp_path / "capture.ply", cap)
+    pivot = R @ np.asarray(DEFAULT_PIVOT) * 100.0
+    out = tmp_path / "frames"
+    rc = main(["animate", "--model", "xpbd", "--avatar", str(tmp_path / "capture.ply"), "--up=-y", "--front=-z",
+               "--scale", "0.01", "--pivot", ",".join(f"{v:g}" for v in pivot), "--strands", "60", "--guides", "20",
+               "--vertices", "12", "--frames", "6", "--no-video", "--no-preview", "--out", str(out)])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 6 and "xpbd" in rep["hair_model"]
+    assert rep["metrics"]["penetration"] < 0.01
+    pts = np.load(out / "strands_hair.npz")["points"]
+    assert pts.shape == (6, 60, 12, 3)
+    # on the head: roots within 2 cm of the scalp's height band (above the neck pivot)
+    assert (pts[0, :, 0, 1] > DEFAULT_PIVOT[1]).all()
