@@ -19,8 +19,11 @@ from .avatar_pivot import estimate_pivot
 
 CONFIDENCE_THRESHOLDS = {"up": 0.3, "up_sign": 0.3, "front": 0.1, "front_sign": 0.3, "scale": 0.5, "pivot": 0.5}
 """Refusal levels of :func:`prepare_avatar` per estimate. Measured on the real-style test captures
-(tests/avatar_captures.py): the toy bust, with a plinth, a full body, a face, rotated and in
-centimetres, scores >= 0.6 on every one; the shared donut PLY scores 0 on the pivot."""
+(tests/avatar_captures.py: the toy bust, with a plinth, a full body, a nose and chin; y-down cm
+and z-up m): up >= 0.69, up_sign >= 0.91, front >= 0.43, front_sign >= 0.58, scale and pivot 1.0.
+Refused: a head without shoulders (pivot 0.01, up_sign 0.13), a bust in unknown units (scale 0),
+a front-back symmetric body (front_sign < 0.1), hair baked at the back of the head (front_sign
+0.17), the shared donut PLY (pivot 0, up 0.07)."""
 
 
 class FrameEstimate(NamedTuple):
