@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import math
 import os
 import tempfile
@@ -27,10 +28,38 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp_path
         make_shareable(tmp_path)
         os.replace(tmp_path, path)
+    except OSError as e:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise write_error(path, e) from e
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+
+
+_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
+def write_error(path: Path, e: OSError) -> OSError:
+    """``e`` reworded to name ``path`` and, for a full disk, say so: a short write of numpy's
+    ``tofile`` says only "2880 requested and 688 written", with no errno."""
+    import shutil
+
+    reason = e.strerror or str(e)
+    if str(path) in reason:
+        return e
+    full = e.errno in _FULL_ERRNOS or (e.errno is None and "requested and" in str(e))
+    msg = f"{path}: cannot write ({reason})"
+    if full:
+        try:
+            free = f"; {shutil.disk_usage(path.parent).free} bytes free there"
+        except OSError:
+            free = ""
+        msg += f": the disk is full or a file-size limit was reached{free}; the previous file is kept"
+    err = (type(e) if type(e).__module__ == "builtins" else OSError)(msg)  # PermissionError stays one
+    err.errno = e.errno if e.errno is not None else (errno.ENOSPC if full else None)
+    return err
 
 
 def make_shareable(path: str | os.PathLike) -> None:
@@ -64,6 +93,14 @@ def write_json(path: str | os.PathLike | None, data, indent: int = 2) -> None:
 
     with atomic_write(path) as tmp:
         tmp.write_text(json.dumps(data, indent=indent, default=json_default))
+
+
+def write_png(path: str | os.PathLike, image) -> None:
+    """Atomic PNG write of a ``uint8`` image ``[H, W, 3]`` (or ``[H, W]``, ``[H, W, 4]``)."""
+    from PIL import Image
+
+    with atomic_write(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
 
 
 NPZ_MAX_RATIO = 1100
