@@ -150,8 +150,10 @@ def read_npz(path: str | os.PathLike, error=ValueError, what: str = "npz") -> Np
         raise fail(f"no such {what} file") from None
     except IsADirectoryError:
         raise fail(f"is a directory, not a {what} file") from None
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-        raise fail(f"not a readable {what} (not a zip archive: truncated, corrupt or another format; {e})") from None
+    except Exception as e:  # parsing untrusted bytes: BadZipFile, EOFError, NotImplementedError ("zip file version
+        # 10.9" of a damaged directory entry), struct errors ... all mean the same to the caller
+        raise fail(f"not a readable {what} (not a zip archive: truncated, corrupt or another format; "
+                   f"{type(e).__name__}: {e})") from None
     out = NpzArrays()
     with zf:
         for info in zf.infolist():

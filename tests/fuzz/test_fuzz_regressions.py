@@ -90,6 +90,17 @@ def test_npz_compression_method_unknown(tmp_path):
     _raises(MotionError, p, HeadMotion.load)
 
 
+def test_npz_with_an_unsupported_zip_version(tmp_path):
+    """Found by the long run: zipfile.ZipFile() itself raised NotImplementedError('zip file version 10.9')."""
+    data = bytearray(_npz_bytes({"points": np.zeros((4, 3), np.float32), "counts": np.array([2, 2])}))
+    j = data.find(b"PK\x01\x02")
+    data[j + 6] = 109  # central directory: version needed to extract = 10.9
+    p = tmp_path / "g.npz"
+    p.write_bytes(bytes(data))
+    _raises(StrandFormatError, p, read_strands)
+    _raises(MotionError, p, HeadMotion.load)
+
+
 def test_read_npz_matches_np_load(tmp_path):
     arrays = {"a": np.arange(6.0).reshape(2, 3), "f": np.asfortranarray(np.arange(6).reshape(2, 3)),
               "s": np.float64(3.5), "e": np.zeros((0, 3), np.float32), "t": np.array("text")}
