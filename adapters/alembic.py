@@ -38,6 +38,7 @@ Problems raise :class:`AlembicError` (a ``ValueError``) naming the file.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -295,7 +296,9 @@ def read_alembic_groom(path: str | os.PathLike, units: Units | None = None, up: 
     properties decide, else centimetres and y up (Unreal's). Curve sets come back under their object names
     (``strands``, ``guides`` for this SDK's files; a name seen twice gets a ``_<n>`` suffix). A curve set
     without ``groom_guide`` counts as render strands; without ``groom_width`` its ``widths`` are used;
-    colours are read from ``groom_color`` (vertex or uniform scope). Animated topology is refused.
+    colours are read from ``groom_color`` (vertex or uniform scope). Parent ``IXform`` transforms are
+    applied (their first sample; a ``UserWarning`` when they are animated), cubic curves are read as the
+    polylines of their control points (with a ``UserWarning``), animated topology is refused.
     """
     Abc, AbcGeom, AbcCoreAbstract, imath = _abc()
     path = Path(path)
@@ -309,15 +312,26 @@ def read_alembic_groom(path: str | os.PathLike, units: Units | None = None, up: 
     meta = {"version": [None, None], "tool": None, "mpu": None, "up": None}
     found: list = []
 
-    def visit(obj) -> None:
+    def visit(obj, parent: np.ndarray) -> None:
         md = obj.getMetaData()
+        world = parent
         if AbcGeom.IXform.matches(md):
             x = AbcGeom.IXform(obj, Abc.WrapExistingFlag.kWrapExisting)
-            _groom_props(x.getSchema().getUserProperties(), meta, Abc)
+            schema = x.getSchema()
+            _groom_props(schema.getUserProperties(), meta, Abc)
+            sample = schema.getValue()  # the first sample: animated transforms are not followed
+            m = sample.getMatrix()
+            local = np.array([[m[i][j] for j in range(4)] for i in range(4)], np.float64)
+            # Alembic matrices act on row vectors (p' = p M): the child's matrix comes first
+            world = local if not sample.getInheritsXforms() else local @ parent
+            if not schema.isConstant() and not meta.get("warned_xform"):
+                meta["warned_xform"] = True
+                warnings.warn(f"{path}: animated Xform {obj.getFullName()}: its first sample is applied to every "
+                              f"frame", UserWarning, stacklevel=4)
         elif AbcGeom.ICurves.matches(md):
-            found.append(AbcGeom.ICurves(obj, Abc.WrapExistingFlag.kWrapExisting))
+            found.append((AbcGeom.ICurves(obj, Abc.WrapExistingFlag.kWrapExisting), parent))
         for child in obj.children:
-            visit(child)
+            visit(child, world)
 
     try:
         return _read_groom(path, top, visit, found, meta, units, up, Abc, AbcGeom)
@@ -327,7 +341,7 @@ def read_alembic_groom(path: str | os.PathLike, units: Units | None = None, up: 
 
 
 def _read_groom(path: Path, top, visit, found: list, meta: dict, units, up, Abc, AbcGeom) -> AbcGroom:
-    visit(top)
+    visit(top, np.eye(4))
     if not found:
         raise AlembicError(f"{path}: no curves (ICurves) in the file; a groom is stored as Alembic curves")
     declared = meta["mpu"] is not None and meta["up"] is not None
@@ -341,8 +355,8 @@ def _read_groom(path: Path, top, visit, found: list, meta: dict, units, up, Abc,
     curves: dict[str, AbcCurveSet] = {}
     times = None
     fps = 30.0
-    for c in found:
-        cs, ts, f = _read_curves(path, c, R, mpu, Abc, AbcGeom)
+    for c, xf in found:
+        cs, ts, f = _read_curves(path, c, xf, R, mpu, Abc, AbcGeom)
         key = cs.name
         n = 1
         while key in curves:
@@ -377,7 +391,7 @@ def _groom_props(props, meta: dict, Abc) -> None:
             meta["up"] = Abc.IStringProperty(props, nm).getValue()
 
 
-def _read_curves(path: Path, curves, R: np.ndarray, mpu: float, Abc, AbcGeom):
+def _read_curves(path: Path, curves, xform: np.ndarray, R: np.ndarray, mpu: float, Abc, AbcGeom):
     schema = curves.getSchema()
     name = curves.getName()
     n = schema.getNumSamples()
@@ -388,8 +402,11 @@ def _read_curves(path: Path, curves, R: np.ndarray, mpu: float, Abc, AbcGeom):
     frames, counts = [], None
     # ISampleSelector by time: alembic3d resolves a Python int to the time overload, not the index one
     first = Abc.ISampleSelector(float(times[0])) if n else Abc.ISampleSelector()
+    first_type = []
     for i in range(n):
         s = schema.getValue(Abc.ISampleSelector(float(times[i])))
+        if i == 0:
+            first_type.append(s.getType())
         c = _array(s.getCurvesNumVertices()).astype(np.int32)
         if counts is None:
             counts = c
@@ -403,7 +420,14 @@ def _read_curves(path: Path, curves, R: np.ndarray, mpu: float, Abc, AbcGeom):
     if counts is None or len(counts) == 0:
         raise AlembicError(f"{path}: {name}: no curves")
     C, P = len(counts), int(counts.sum())
-    pts = (np.stack(frames) * mpu) @ R  # file -> metres, then back to y up (R is project -> file)
+    pts = np.stack(frames)
+    if not np.array_equal(xform, np.eye(4)):  # the parents' transforms (none in this SDK's files)
+        pts = pts @ xform[:3, :3] + xform[3, :3]
+    pts = (pts * mpu) @ R  # file -> metres, then back to y up (R is project -> file)
+    kind = str(first_type[0]) if first_type else "kLinear"
+    if kind != "kLinear":
+        warnings.warn(f"{path}: {name}: {kind} curves; their control points are read as polyline vertices",
+                      UserWarning, stacklevel=4)
     arb = schema.getArbGeomParams()
     params = {}
     if arb and arb.valid():

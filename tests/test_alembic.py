@@ -238,3 +238,34 @@ def test_groom_convert_to_and_from_abc(tmp_path, capsys):
     assert main(["groom", "convert", str(src), str(tmp_path / "z.abc"), "--abc-units", "mm", "--abc-up", "Z"]) == 0
     np.testing.assert_allclose(read_strands(tmp_path / "z.abc").points, g.points, atol=1e-6)
     assert abcmod.read_alembic_groom(tmp_path / "z.abc").meters_per_unit == 0.001
+
+
+def test_foreign_parent_transforms_and_cubic_curves(tmp_path):
+    """Positions under a scaled, translated parent Xform come back in world space (Alembic's p' = p M);
+    cubic curves are read as their control points, with a warning."""
+    from alembic3d import Abc, AbcGeom
+    import imath
+
+    path = str(tmp_path / "xf.abc")
+
+    def write():
+        arch = Abc.OArchive(path)
+        xf = AbcGeom.OXform(arch.getTop(), "grp")
+        smp = AbcGeom.XformSample()
+        smp.setTranslation(imath.V3d(0, 100, 0))  # op order: translate, then scale inside it
+        smp.setScale(imath.V3d(2, 2, 2))
+        m = smp.getMatrix()
+        assert [m[3][j] for j in range(3)] == [0, 100, 0] and m[0][0] == 2  # p' = 2 p + (0, 100, 0)
+        xf.getSchema().set(smp)
+        curves = AbcGeom.OCurves(xf, "hair")
+        pts = np.array([[0, 0, 0], [0, -5, 1], [0, -10, 2], [0, -15, 3]], np.float32)
+        curves.getSchema().set(AbcGeom.OCurvesSchemaSample(imath.V3fArrayFromBuffer(pts),
+                                                           imath.IntArrayFromBuffer(np.array([4], np.int32)),
+                                                           AbcGeom.CurveType.kCubic))
+
+    write()
+    with pytest.warns(UserWarning, match="kCubic curves"):
+        g = abcmod.read_alembic_groom(path)
+    got = g.curves["hair"].points[0]
+    np.testing.assert_allclose(got, (np.array([[0, 0, 0], [0, -5, 1], [0, -10, 2], [0, -15, 3]]) * 2 + [0, 100, 0]) * 0.01,
+                               atol=1e-6)
