@@ -34,7 +34,7 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 
-from ..io_utils import read_npz
+from ..io_utils import read_npz, write_json, write_png
 
 FORMAT = "dgh-appearance/1"
 SPLITS = ("train", "test")
@@ -163,24 +163,12 @@ def _png_name(frame: int, view: int) -> str:
     return f"f{frame:05d}_v{view:02d}.png"
 
 
-def _save_png(path: Path, arr: np.ndarray) -> None:
-    from PIL import Image
-
-    from ..io_utils import atomic_write
-
-    with atomic_write(path) as tmp:
-        Image.fromarray(arr).save(tmp, format="PNG")
 
 
 def _to_u8(x: np.ndarray) -> np.ndarray:
     return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def _write_json(path: Path, data: dict) -> None:
-    from ..io_utils import atomic_write
-
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=1))
 
 
 def _hash_arrays(*arrays) -> str:
@@ -316,7 +304,7 @@ def write_appearance_dataset(
                         "body": "8-bit body coverage", "cameras": "Camera.to_dict (OpenCV, viewmat world->camera)"},
         "info": dict(info or {}),
     }
-    _write_json(mpath, manifest)
+    write_json(mpath, manifest, indent=1)
 
     for name, seq, cams in (("train", train, None), ("test", test, cams_test)):
         d = root / name
@@ -335,7 +323,7 @@ def write_appearance_dataset(
             cam_json = {"per_frame": False, "cameras": [c.to_dict() for c in cams_train], "kinds": kinds}
         else:
             cam_json = {"per_frame": True, "cameras": [[c.to_dict() for c in vs] for vs in cams]}
-        _write_json(d / "cameras.json", cam_json)
+        write_json(d / "cameras.json", cam_json, indent=1)
 
     settings = _render_settings(cfg)
     jobs = []
@@ -367,14 +355,14 @@ def write_appearance_dataset(
             bv = posed_cache[key]
         r = render_strands(seq.points[t], cam, colors, body=(bv, bfaces) if use_body else None, settings=settings)
         fn = _png_name(t, v)
-        _save_png(root / name / "mask" / fn, _to_u8(r.mask))
+        write_png(root / name / "mask" / fn, _to_u8(r.mask))
         if use_body and cfg.save_body_mask:
-            _save_png(root / name / "body" / fn, _to_u8(r.body_mask))
-        _save_png(root / name / "rgb" / fn, _to_u8(r.rgb))  # last: its presence marks the image done
+            write_png(root / name / "body" / fn, _to_u8(r.body_mask))
+        write_png(root / name / "rgb" / fn, _to_u8(r.rgb))  # last: its presence marks the image done
     manifest["complete"] = True
     manifest["render_seconds"] = time.perf_counter() - t0
     manifest["rendered_this_run"] = len(todo)
-    _write_json(mpath, manifest)
+    write_json(mpath, manifest, indent=1)
     return mpath
 
 

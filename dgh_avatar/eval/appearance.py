@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..io_utils import atomic_write
+from ..io_utils import atomic_write, write_json, write_png
 from ..models.appearance import METHODS
 
 TABLE1 = ("gs3d", "haircut", "full")
@@ -142,8 +142,6 @@ def to_markdown(report: dict, command: str | None = None) -> str:
 
 
 def write_reports(report: dict, strips: dict, out_dir, command: str | None = None, json_path=None) -> dict:
-    from PIL import Image
-
     from ..render.appearance import image_strip
 
     out_dir = Path(out_dir)
@@ -152,8 +150,7 @@ def write_reports(report: dict, strips: dict, out_dir, command: str | None = Non
     if command:
         report["command"] = command
     jp = Path(json_path) if json_path else out_dir / "appearance.json"
-    with atomic_write(jp) as tmp:
-        tmp.write_text(json.dumps(report, indent=1))
+    write_json(jp, report, indent=1)
     paths["json"] = str(jp)
     with atomic_write(out_dir / "appearance.md") as tmp:
         tmp.write_text(to_markdown(report, command))
@@ -168,8 +165,7 @@ def write_reports(report: dict, strips: dict, out_dir, command: str | None = Non
     if rows:
         w = max(r.shape[1] for r in rows)
         rows = [np.pad(r, ((0, 2), (0, w - r.shape[1]), (0, 0)), constant_values=128) for r in rows]
-        with atomic_write(out_dir / "appearance_strip.png") as tmp:
-            Image.fromarray(np.concatenate(rows, 0)).save(tmp, format="PNG")
+        write_png(out_dir / "appearance_strip.png", np.concatenate(rows, 0))
         paths["strip"] = str(out_dir / "appearance_strip.png")
     return paths
 

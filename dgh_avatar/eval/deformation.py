@@ -22,7 +22,6 @@ Convention:
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass
@@ -84,16 +83,13 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
     ``max_frames`` keeps the first frames of each sequence (every method starts from frame 0);
     ``train``: the training sequences, for the ``linear`` / ``linear_motion`` references (skipped without
     them); ``linear_motion_history``: the frames of head motion ``linear_motion`` sees."""
-    import dataclasses
-
     from ..dynamics import HairDynamics
     from ..models.checkpoint import load_checkpoint
 
     methods = [m for m in methods if m in METHODS]
     seqs = test.sequences[:max_sequences] if max_sequences else test.sequences
     if max_frames:
-        seqs = [dataclasses.replace(s, positions=s.positions[:max_frames], rotvecs=s.rotvecs[:max_frames],
-                                    translations=s.translations[:max_frames]) for s in seqs]
+        seqs = [s.slice(0, max_frames) for s in seqs]
     if not seqs:
         raise ValueError("evaluation needs at least one test sequence")
     diag = test.bbox_diagonal()
@@ -281,7 +277,7 @@ def flow_plot(report: dict, path: str | os.PathLike) -> None:
 
 def write_reports(report: dict, out_dir: str | os.PathLike, command: str | None = None,
                   json_path: str | os.PathLike | None = None, stem: str = "deformation") -> dict[str, str]:
-    from ..io_utils import atomic_write
+    from ..io_utils import atomic_write, write_json
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -290,8 +286,7 @@ def write_reports(report: dict, out_dir: str | os.PathLike, command: str | None 
     rep = dict(report)
     if command:
         rep["command"] = command
-    with atomic_write(paths["json"]) as tmp:
-        tmp.write_text(json.dumps(rep, indent=2))
+    write_json(paths["json"], rep)
     with atomic_write(paths["markdown"]) as tmp:
         tmp.write_text(markdown_report(report, command))
     flow_plot(report, paths["plot"])

@@ -11,6 +11,7 @@ import torch
 
 from ..camera import Camera
 from ..gaussians import GaussianCloud
+from ..io_utils import write_png
 from ..sh import sh_to_rgb
 
 
@@ -59,11 +60,4 @@ def render_preview(cloud: GaussianCloud, camera: Camera, background=(1.0, 1.0, 1
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-def save_png(path, image: np.ndarray) -> None:
-    """Atomic PNG write."""
-    from PIL import Image
-
-    from ..io_utils import atomic_write
-
-    with atomic_write(path) as tmp:
-        Image.fromarray(image).save(tmp, format="PNG")
+save_png = write_png  # the name this module's callers use

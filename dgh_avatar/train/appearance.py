@@ -24,18 +24,16 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from ..host import record_host
-from ..io_utils import atomic_write
+from ..io_utils import write_png
 from ..models.appearance import (AppearanceConfigError, AppearanceModelConfig, build_appearance_model,
                                  check_same_architecture)
 # the checkpoint format lives beside the models (inference reads it without the trainer); these
@@ -46,7 +44,7 @@ from ..models.checkpoint import AppearanceCheckpointError, load_appearance_check
 from ..models.checkpoint import build_appearance_from_checkpoint as build_from_checkpoint  # noqa: F401
 from ..models.checkpoint import strands_hash
 from ..render.appearance import VolumeCache, image_strip, render_output  # noqa: F401
-from .loop import exponential_lr, optimizer_step, stop_between_steps
+from .loop import exponential_lr, optimizer_step, restore_rng, rng_state, stop_between_steps, truncate_log
 
 
 # ---------------------------------------------------------------------- checkpoints
@@ -114,35 +112,6 @@ class AppearanceTrainResult:
         return asdict(self)
 
 
-def _rng_state(rng) -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": json.dumps(rng.bit_generator.state)}
-
-
-def _restore_rng(state: dict, rng) -> None:
-    torch.set_rng_state(state["torch"])
-    rng.bit_generator.state = json.loads(state["numpy"])
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line).get("step", 0) <= step:
-                keep.append(line)
-        except json.JSONDecodeError:
-            continue
-    path.write_text("".join(s + "\n" for s in keep))
-
-
-def _save_png(path: Path, arr: np.ndarray) -> None:
-    from PIL import Image
-
-    with atomic_write(path) as tmp:
-        Image.fromarray(arr).save(tmp, format="PNG")
-
-
 def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 0, resume: bool = True,
                      progress: bool = True, log=None, samples=None, stop_after: int | None = None,
                      plot: bool = True, message=print) -> AppearanceTrainResult:
@@ -150,7 +119,6 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
     from ..data.appearance import AppearanceDataset
     from ..metrics import lpips, lpips_available, ssim_loss
     from ..models.volumes import head_grid
-    from ..volume import Grid
 
     cfg.validate()
     out = Path(out)
@@ -210,12 +178,12 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
     if ck is not None and ck.get("optimizer"):
         opt.load_state_dict(ck["optimizer"])
     if ck is not None and ck.get("rng"):
-        _restore_rng(ck["rng"], rng)
+        restore_rng(ck["rng"], rng)
     vols = VolumeCache(model)
 
     def save(step: int, last: dict) -> None:
         save_appearance_checkpoint(out, config=cfg.to_dict(), model=model.state_dict(), optimizer=opt.state_dict(),
-                                   step=step, rng=_rng_state(rng), meta=meta, metrics=last)
+                                   step=step, rng=rng_state(rng, numpy_as_json=True), meta=meta, metrics=last)
 
     def sample_png(step: int) -> None:
         imgs = []
@@ -225,10 +193,10 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
                 s = d.sample(f, v)
                 o = model(s.points, s.camera.position, volume=vols.get((split, f), s.points), roots=d.roots)
                 imgs += [s.image, render_output(o, s.camera, background).rgb.numpy()]
-        _save_png(sample_dir / f"step_{step:06d}.png", image_strip(imgs))
+        write_png(sample_dir / f"step_{step:06d}.png", image_strip(imgs))
 
     if ck is not None:
-        _truncate_log(log_path, step0)
+        truncate_log(log_path, step0)
     elif log_path.exists():
         log_path.unlink()
     log_path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""Stage I checkpoints, the training side: resume checks, RNG state, exports for shipping, and the
+"""Stage I checkpoints, the training side: resume checks, exports for shipping, and the
 edits of a trained checkpoint the experiments use (attention removed, correction zeroed).
 
 The file format itself (:func:`save_checkpoint`, :func:`load_checkpoint`, :func:`build_model`,
@@ -15,6 +15,7 @@ import torch
 from ..models.checkpoint import (FORMAT, VERSION, CheckpointError, build_model, load_checkpoint,  # noqa: F401
                                  read_torch_file, save_checkpoint)
 from ..models.config import ConfigError, check_same_architecture, config_from_dict
+from .loop import restore_rng, rng_state  # noqa: F401  (the shared RNG-state helpers, importable from here as before)
 
 
 def check_compatible(ck: dict, cfg) -> None:
@@ -24,17 +25,6 @@ def check_compatible(ck: dict, cfg) -> None:
     except ConfigError as e:
         raise CheckpointError(f"{ck.get('path', 'checkpoint')}: {e}\n(start a new run with another --out, or use the "
                               f"checkpoint's preset {ck['config'].get('preset')!r})") from e
-
-
-# ---------------------------------------------------------------------- RNG state
-def rng_state(np_rng) -> dict:
-    """torch + numpy Generator state as plain values (weights_only-loadable)."""
-    return {"torch": torch.get_rng_state(), "numpy": np_rng.bit_generator.state}
-
-
-def restore_rng(state: dict, np_rng) -> None:
-    torch.set_rng_state(state["torch"])
-    np_rng.bit_generator.state = state["numpy"]
 
 
 def export_for_inference(src: str | os.PathLike, dst: str | os.PathLike, keep_canonical: bool = True) -> Path:

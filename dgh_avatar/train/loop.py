@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import signal
 import threading
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -29,6 +31,36 @@ def optimizer_step(opt: torch.optim.Optimizer, model: torch.nn.Module, loss: tor
     if grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     opt.step()
+
+
+def truncate_log(path: Path, step: int) -> None:
+    """Cut a metrics JSONL back to its rows of steps ``<= step`` (a resumed run appends the same
+    rows an uninterrupted one writes); a line cut by a kill is dropped."""
+    path = Path(path)
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by a kill
+    path.write_text("".join(s + "\n" for s in keep))
+
+
+def rng_state(np_rng, numpy_as_json: bool = False) -> dict:
+    """torch + numpy Generator state as plain values (``weights_only``-loadable). The appearance
+    checkpoints store the numpy state as a JSON string (``numpy_as_json=True``), Stage I as a dict;
+    :func:`restore_rng` reads both."""
+    state = np_rng.bit_generator.state
+    return {"torch": torch.get_rng_state(), "numpy": json.dumps(state) if numpy_as_json else state}
+
+
+def restore_rng(state: dict, np_rng) -> None:
+    torch.set_rng_state(state["torch"])
+    s = state["numpy"]
+    np_rng.bit_generator.state = json.loads(s) if isinstance(s, str) else s
 
 
 class TrainingStopped(KeyboardInterrupt):
