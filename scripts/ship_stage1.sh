@@ -63,7 +63,7 @@
 #   phase 10 (session 13): a per-point linear fit on the current pose plus the head's motion over
 #            the last 16 frames reached 0.31x rigid on the ponytail where the pose alone reaches 0.61x
 #            (the linear_motion reference of `dgh eval deformation --linear-baseline`), and M alone
-#            gained 18% from the same input (scripts/mlp_pose_diversity.py --motion 16). The runs of
+#            gained 18% from the same input (experiments/mlp_pose_diversity.py --motion 16). The runs of
 #            phases 1-9 are gone (only their exports were kept), so all four models of each of the
 #            P10_GROOMS start from the phase-9 exports (the shipped files at commit P10_FROM_COMMIT,
 #            extracted to runs/stage1_p10/from): coarse, a new decoder-stage run (--init-from; same
@@ -75,7 +75,7 @@
 #            recipe, 1e-4 decaying to 0.1x); fine_noatt, the same fine export with its cross-attention
 #            removed (dgh_avatar.train.checkpoint.without_attention: the exact function of the full
 #            model with the attention's residual at zero), continued the same way with --no-attention
-#            (phase 9's fine_noatt runs are gone). Ponytail coarse held-out L2 (scripts/coarse_heldout.py
+#            (phase 9's fine_noatt runs are gone). Ponytail coarse held-out L2 (experiments/coarse_heldout.py
 #            --every 5): phase 9 0.0349, this recipe 0.0246, the same recipe without the motion input
 #            0.0346;
 # the last phase that trained a model gives its shipped checkpoint; then both grooms are evaluated

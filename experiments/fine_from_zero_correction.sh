@@ -4,7 +4,7 @@
 # starts exactly as the coarse model), D* given 16 frames of head motion, trained on the phase-10
 # coarse anchors; then the same from the copy without attention. Needs the phase-10 runs
 # (FROM_PHASE=10 scripts/ship_stage1.sh) and the datasets of phases 1 and 5.
-#   usage: scripts/fine_from_zero_correction.sh GROOM STEPS [OUT_DIR]     (GROOM: straight | ponytail)
+#   usage: experiments/fine_from_zero_correction.sh GROOM STEPS [OUT_DIR]     (GROOM: straight | ponytail)
 # Then evaluate, e.g.:
 #   dgh eval deformation --data runs/stage1_pony/data_ponytail --name ponytail \
 #     --coarse runs/stage1_p10/ponytail_coarse.pt --fine OUT_DIR/ponytail_fine_at300.pt --max-sequences 2 --max-frames 40

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # An experiment of session 14 (docs/experiments.md): the phase-10 coarse models continued in the
 # decoder stage (a new run from their weights, the phase-10 pool settings and head-motion input).
-#   usage: scripts/coarse_decoder_more.sh GROOM STEPS LR [OUT_DIR]     e.g. straight 4000 3e-4
-# Then: .venv/bin/python scripts/coarse_heldout.py --data runs/stage1_cpu/data_straight \
+#   usage: experiments/coarse_decoder_more.sh GROOM STEPS LR [OUT_DIR]     e.g. straight 4000 3e-4
+# Then: .venv/bin/python experiments/coarse_heldout.py --data runs/stage1_cpu/data_straight \
 #         runs/stage1_p10/straight_coarse.pt OUT_DIR/straight_coarse.pt
 set -euo pipefail
 cd "$(dirname "$0")/.."

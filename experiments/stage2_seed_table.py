@@ -1,9 +1,9 @@
 """Stage II results over training seeds -> results/appearance_seeds.{json,md}
 (:mod:`dgh_avatar.eval.seeds`). Each ``--run SEED JSON`` is a `dgh eval appearance` report:
 results/appearance.json for the shipped seed-0 models, runs/stage2_seed<S>_<groom>/results/appearance.json
-from scripts/stage2_seed_check.sh.
+from experiments/stage2_seed_check.sh.
 
-    .venv/bin/python scripts/stage2_seed_table.py --run 0 results/appearance.json \\
+    .venv/bin/python experiments/stage2_seed_table.py --run 0 results/appearance.json \\
         --run 1 runs/stage2_seed1_ponytail/results/appearance.json --run 2 runs/stage2_seed2_ponytail/results/appearance.json \\
         --run 1 runs/stage2_seed1_straight/results/appearance.json --run 2 runs/stage2_seed2_straight/results/appearance.json \\
         --out results/appearance_seeds
@@ -37,7 +37,7 @@ def main() -> None:
         table = seed_table(runs, a.groom)
     except SeedTableError as e:
         sys.exit(str(e))
-    command = "scripts/stage2_seed_table.py " + " ".join(
+    command = "experiments/stage2_seed_table.py " + " ".join(
         [f"--groom {g}" for g in a.groom or []] + [f"--run {s} {j}" for s, j in a.run] + [f"--out {a.out}"])
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

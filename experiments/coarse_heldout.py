@@ -5,7 +5,7 @@ this only answers "did the coarse model get better on held-out motion?" between 
 in about a minute per checkpoint on one core. L2 = mean point distance / the groom's bounding-box
 diagonal, as in the evaluation. Sessions 8-9 quoted these numbers (straight, ``--every 10``).
 
-    .venv/bin/python scripts/coarse_heldout.py --data runs/stage1_cpu/data_straight runs/stage1_p9/straight_coarse.pt
+    .venv/bin/python experiments/coarse_heldout.py --data runs/stage1_cpu/data_straight runs/stage1_p9/straight_coarse.pt
 """
 from __future__ import annotations
 

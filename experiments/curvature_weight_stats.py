@@ -11,7 +11,7 @@ Session 12 (test splits, 40 frames x 1000 strands x 23 segments each), mean turn
 w / w > 0.7: straight 5.0 deg / 0.18 / 0.10 / 5%; ponytail 6.8 deg / 0.23 / 0.11 / 8%; curly
 55.1 deg / 0.67 / 0.66 / 36%.
 
-    .venv/bin/python scripts/curvature_weight_stats.py straight=runs/stage2_cpu/data_straight \\
+    .venv/bin/python experiments/curvature_weight_stats.py straight=runs/stage2_cpu/data_straight \\
         ponytail=runs/stage2_pony/data_ponytail curly=runs/stage2_curly/data_curly
 """
 from __future__ import annotations

@@ -25,12 +25,12 @@ Session 13, the head's motion over the last 16 frames as an extra input (``--mot
 (training 0.0156) without it, 0.0307 (0.0124) with it (-18%; rigid 0.0709). M alone overfits the
 27 sequences either way; the per-point linear fit on the same inputs reaches 0.0271 on all test frames.
 
-    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0
-    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 2
-    .venv/bin/python scripts/mlp_pose_diversity.py --linear
-    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0 --steps 3000 --hidden 512,512,256,128 --lr 1e-3 --lr-final 1e-4
-    .venv/bin/python scripts/mlp_pose_diversity.py --fpb 0 --steps 3000 --pe canonical --lr 1e-3 --lr-final 1e-4
-    .venv/bin/python scripts/mlp_pose_diversity.py --data runs/stage1_pony/data_ponytail --fpb 0 --steps 3000 --pe canonical --lr 1e-3 --lr-final 1e-4 --motion 16
+    .venv/bin/python experiments/mlp_pose_diversity.py --fpb 0
+    .venv/bin/python experiments/mlp_pose_diversity.py --fpb 2
+    .venv/bin/python experiments/mlp_pose_diversity.py --linear
+    .venv/bin/python experiments/mlp_pose_diversity.py --fpb 0 --steps 3000 --hidden 512,512,256,128 --lr 1e-3 --lr-final 1e-4
+    .venv/bin/python experiments/mlp_pose_diversity.py --fpb 0 --steps 3000 --pe canonical --lr 1e-3 --lr-final 1e-4
+    .venv/bin/python experiments/mlp_pose_diversity.py --data runs/stage1_pony/data_ponytail --fpb 0 --steps 3000 --pe canonical --lr 1e-3 --lr-final 1e-4 --motion 16
 """
 import sys, time, argparse
 import numpy as np, torch

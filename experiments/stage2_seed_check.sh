@@ -9,10 +9,10 @@
 # all three ablations side by side (LANES=1 each) took 98 min with a third job on the cores (session 10);
 # one straight seed of all three (LANES=2) took 39-53 min, evaluation included, beside other jobs (session 11).
 # Two curly seeds of all three side by side (LANES=1 each) took 68 min, evaluation included (session 12).
-# scripts/stage2_seed_table.py gathers several seeds into results/appearance_seeds.{json,md}.
+# experiments/stage2_seed_table.py gathers several seeds into results/appearance_seeds.{json,md}.
 #
-#   GROOM=straight SEED=1 scripts/stage2_seed_check.sh
-#   GROOM=ponytail SEED=2 METHODS="full no_blend no_tangent_blend" scripts/stage2_seed_check.sh
+#   GROOM=straight SEED=1 experiments/stage2_seed_check.sh
+#   GROOM=ponytail SEED=2 METHODS="full no_blend no_tangent_blend" experiments/stage2_seed_check.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
