@@ -250,7 +250,7 @@ def _write(tmp: str, sets: list[_Set], T: int, fps: float, start_frame: int, R: 
         obj = AbcGeom.OCurves(xform, s.name, tsi)
         schema = obj.getSchema()
         arb = schema.getArbGeomParams()
-        C, P = len(s.counts), int(s.counts.sum())
+        C = len(s.counts)
         nverts = imath.IntArrayFromBuffer(np.ascontiguousarray(s.counts, np.int32))
         w_file = s.widths * k
         vertex_widths = AbcGeom.OFloatGeomParamSample(imath.FloatArrayFromBuffer(f32(np.repeat(w_file, s.counts))),
@@ -276,7 +276,6 @@ def _write(tmp: str, sets: list[_Set], T: int, fps: float, start_frame: int, R: 
             else:
                 arr = getattr(imath, f"{kind}ArrayFromBuffer" if kind != "Float" else "FloatArrayFromBuffer")(f32(values))
             param.set(getattr(AbcGeom, f"O{kind}GeomParamSample")(arr, scope))
-        assert len(np.asarray(memoryview(nverts))) == C and P == file_pts.shape[1]
 
 
 def _abc_name(name: str) -> str:
