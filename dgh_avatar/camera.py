@@ -21,7 +21,6 @@ Convention:
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, replace
 
@@ -208,6 +207,3 @@ class Camera:
     def from_dict(cls, d: dict) -> "Camera":
         return cls(torch.tensor(d["viewmat"]), torch.tensor(d["K"]), d["width"], d["height"],
                    d.get("near", 0.01), d.get("far", FAR_NONE))
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict())

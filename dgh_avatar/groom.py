@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
@@ -164,9 +163,3 @@ class Groom:
         if points.shape[0] != self.num_strands:
             raise GroomError(f"with_points: {points.shape[0]} strands given, groom has {self.num_strands}")
         return Groom(list(points), self.colors, self.thickness, self.name, dict(self.extras))
-
-
-def concat_grooms(grooms: Sequence[Groom], name: str = "groom") -> Groom:
-    strands = [s for g in grooms for s in g.strands]
-    return Groom(strands, np.concatenate([g.colors for g in grooms]),
-                 np.concatenate([g.thickness for g in grooms]), name)

@@ -5,7 +5,6 @@ axis-angle vectors have the rotation angle (radians) as their norm.
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -80,18 +79,3 @@ def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
     # sin(half) / (2 half) = sinc(half / pi) / 2, finite at 0 (torch.sinc is the normalised sinc)
     xyz = rotvec * (0.5 * torch.sinc(half / torch.pi))
     return quat_to_matrix(torch.cat([torch.cos(half), xyz], -1))
-
-
-def axis_angle_to_matrix_np(rotvec: np.ndarray) -> np.ndarray:
-    """rotvec: [..., 3] -> [..., 3, 3] (Rodrigues, float64)."""
-    from scipy.spatial.transform import Rotation
-
-    rv = np.asarray(rotvec, dtype=np.float64)
-    return Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(rv.shape[:-1] + (3, 3))
-
-
-def matrix_to_axis_angle_np(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    R = np.asarray(R, dtype=np.float64)
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))

@@ -62,11 +62,6 @@ class Projection(NamedTuple):
     cov2d: Tensor  # [N, 2, 2] with eps2d on the diagonal
 
 
-def camera_tensors(camera, dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
-    """(viewmat [4, 4], K [3, 3]) of a :class:`~dgh_avatar.camera.Camera` in ``dtype``."""
-    return camera.viewmat.to(device=device, dtype=dtype), camera.K.to(device=device, dtype=dtype)
-
-
 def project_gaussians(
     means: Tensor,  # [N, 3] world
     quats: Tensor,  # [N, 4] wxyz, any norm
@@ -257,22 +252,3 @@ def _composite_pixels(px: Tensor, py: Tensor, m2d: Tensor, conic: Tensor, opac: 
     T = torch.cat([torch.ones_like(T_incl[:, :1]), T_incl[:, :-1]], 1)  # before each Gaussian
     w = a * T
     return 1.0 - T_incl[:, -1], w @ feat
-
-
-def rasterize_reference(
-    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, extra_features: Tensor | None,
-    rgb: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int, near: float, far: float,
-    eps2d: float = EPS2D, tile_size: int = TILE_SIZE, with_depth: bool = True,
-) -> tuple[Tensor, Tensor, Projection]:
-    """Project, then composite ``[rgb, extra_features, depth]``: ``(acc [H, W, C], alpha [H, W], projection)``."""
-    proj = project_gaussians(means, quats, scales, viewmat, K, width, height, near, far, eps2d)
-    feats = [rgb]
-    if extra_features is not None:
-        feats.append(extra_features)
-    if with_depth:
-        feats.append(proj.depths[:, None])
-    f = torch.cat(feats, 1)
-    acc, alpha = composite_reference(proj.means2d, proj.conics, opacities, f, proj.depths, proj.radii,
-                                     width, height, tile_size)
-    return acc, alpha, proj
-
