@@ -45,6 +45,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from dgh_avatar.errors import DGHError
 from dgh_avatar.io_utils import atomic_write
 
 from .curve_sets import UNITS, CurveSet, Units, UpAxis, normalise_up, up_rotation
@@ -58,7 +59,7 @@ GROOM_VERSION = (1, 5)
 _INSTALL = "pip install alembic3d"
 
 
-class AlembicError(ValueError):
+class AlembicError(ValueError, DGHError):
     """An Alembic file that cannot be read or written as asked; the message names the file."""
 
 

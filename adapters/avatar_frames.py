@@ -18,6 +18,7 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from dgh_avatar.errors import DGHError
 from dgh_avatar.gaussians import GaussianCloud
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
@@ -25,7 +26,7 @@ AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 AxisSpec = Union[str, Sequence[float], np.ndarray]
 
 
-class AvatarError(ValueError):
+class AvatarError(ValueError, DGHError):
     """Bad avatar input (empty cloud, NaN means, bad axis strings, no neck found, ...)."""
 
 

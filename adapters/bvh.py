@@ -35,6 +35,7 @@ from typing import Iterator, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from dgh_avatar.errors import DGHError
 from dgh_avatar.motion import DEFAULT_PIVOT, HeadMotion, MotionError
 
 from .bvh_units import BvhUnits, estimate_bvh_units
@@ -53,7 +54,7 @@ __all__ = [
 ]
 
 
-class BvhError(ValueError):
+class BvhError(ValueError, DGHError):
     """A BVH file that cannot be read; the message names the file (and line where one applies)."""
 
 

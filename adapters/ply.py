@@ -43,6 +43,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from dgh_avatar.errors import DGHError
 from dgh_avatar.gaussians import GaussianCloud
 from dgh_avatar.io_utils import atomic_write
 
@@ -91,7 +92,7 @@ _CHUNK_COLOR_NAMES = ["min_r", "min_g", "min_b", "max_r", "max_g", "max_b"]
 _NonFinite = Literal["raise", "drop", "ignore"]
 
 
-class PlyError(ValueError):
+class PlyError(ValueError, DGHError):
     """A PLY file that cannot be read (or a cloud that cannot be written); the message names the file."""
 
 

@@ -53,6 +53,7 @@ from typing import Literal
 
 import numpy as np
 
+from dgh_avatar.errors import DGHError
 from dgh_avatar.groom import Groom, GroomError
 from dgh_avatar.io_utils import atomic_write, read_npz
 
@@ -91,7 +92,7 @@ _UP_ROTATIONS = {
 }
 
 
-class StrandFormatError(ValueError):
+class StrandFormatError(ValueError, DGHError):
     """A strand file that cannot be read or written as asked; ``path`` and ``problem`` say why."""
 
     def __init__(self, path: str | os.PathLike, problem: str | None = None):

@@ -37,6 +37,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dgh_avatar.errors import DGHError
 from dgh_avatar.io_utils import atomic_write, read_npz
 
 __all__ = ["GROOM_API", "StrandSequence", "UsdCurves", "UsdCurvesError", "UsdGroom", "read_strands_npz_sequence",
@@ -45,7 +46,7 @@ __all__ = ["GROOM_API", "StrandSequence", "UsdCurves", "UsdCurvesError", "UsdGro
 _USD_SUFFIXES = (".usd", ".usda", ".usdc")
 
 
-class UsdCurvesError(ValueError):
+class UsdCurvesError(ValueError, DGHError):
     """Bad strand arrays for USD/npz export, or an unreadable file."""
 
 

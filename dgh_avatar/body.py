@@ -50,12 +50,13 @@ from typing import Literal
 import numba
 import numpy as np
 
+from .errors import DGHError
 from .motion import DEFAULT_PIVOT, HeadPose
 
 Backend = Literal["auto", "numba", "open3d", "reference"]
 
 
-class BodyError(ValueError):
+class BodyError(ValueError, DGHError):
     """Invalid body mesh or body file."""
 
 

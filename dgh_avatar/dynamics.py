@@ -27,6 +27,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from .errors import DGHError
 from .groom import Groom
 from .motion import HeadMotion, HeadPose
 from .models.fine import head_motion
@@ -36,7 +37,7 @@ from .models.volumes import BodyLike, body_sdf, body_sdf_volume, hair_distance_v
 Projection = Literal["none", "output", "state"]
 
 
-class DynamicsError(ValueError):
+class DynamicsError(ValueError, DGHError):
     """Incompatible checkpoints, grooms or inputs."""
 
 

@@ -34,6 +34,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
+from .errors import DGHError
 from .io_utils import atomic_write, write_json
 
 MODEL_FORMAT = "dgh-hair-model/1"
@@ -41,7 +42,7 @@ STAGES = ("avatar", "groom", "dataset", "coarse", "fine", "appearance_data", "ap
 PresetName = Literal["quick", "cpu", "paper", "tiny"]
 
 
-class FitError(ValueError):
+class FitError(ValueError, DGHError):
     """The inputs, the settings or an existing output folder do not allow the fit."""
 
 

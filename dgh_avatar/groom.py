@@ -15,11 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import DGHError
+
 DEFAULT_COLOR = (0.25, 0.16, 0.09)  # medium brown
 DEFAULT_THICKNESS = 7e-5  # 70 micrometres, a typical human hair diameter
 
 
-class GroomError(ValueError):
+class GroomError(ValueError, DGHError):
     """Invalid groom data (empty groom, one-vertex strands, non-finite points, ...)."""
 
 

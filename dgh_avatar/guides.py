@@ -20,10 +20,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .errors import DGHError
 from .motion import HeadPose
 
 
-class GuideError(ValueError):
+class GuideError(ValueError, DGHError):
     pass
 
 

@@ -18,11 +18,13 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
+from .errors import DGHError
+
 DEFAULT_PIVOT = (0.0, 1.50, 0.0)
 """Neck joint of the toy avatar (metres)."""
 
 
-class MotionError(ValueError):
+class MotionError(ValueError, DGHError):
     pass
 
 

@@ -37,6 +37,7 @@ import time
 import numpy as np
 import torch
 
+from .errors import DGHError
 from .groom import Groom
 from .guides import GuideInterpolation
 from .layer import LayerFrame
@@ -48,7 +49,7 @@ from .strand_gaussians import DEFAULT_OPACITY, DEFAULT_RADIUS, LengthRule, stran
 PROJECTION_STEPS = 4  # SDF projections of the rendered points per frame (see PhysicsHairLayer._push_out)
 
 
-class PhysicsLayerError(ValueError):
+class PhysicsLayerError(ValueError, DGHError):
     """The physics layer cannot be built from the given groom, body or settings."""
 
 

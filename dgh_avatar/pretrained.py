@@ -20,11 +20,13 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from .errors import DGHError
+
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 Model = Literal["auto", "learned", "rigid", "coarse", "xpbd"]  # the last two: model folders only
 
 
-class PretrainedError(FileNotFoundError):
+class PretrainedError(FileNotFoundError, DGHError):
     pass
 
 

@@ -29,10 +29,12 @@ from typing import Literal, Sequence
 import numba
 import numpy as np
 
+from .errors import DGHError
+
 Outside = Literal["clamp", "extrapolate"]
 
 
-class VolumeError(ValueError):
+class VolumeError(ValueError, DGHError):
     """Invalid grid or volume (shape mismatch, empty box, ...)."""
 
 

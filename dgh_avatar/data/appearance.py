@@ -34,13 +34,14 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 
+from ..errors import DGHError
 from ..io_utils import read_npz, write_json, write_png
 
 FORMAT = "dgh-appearance/1"
 SPLITS = ("train", "test")
 
 
-class AppearanceDatasetError(ValueError):
+class AppearanceDatasetError(ValueError, DGHError):
     pass
 
 

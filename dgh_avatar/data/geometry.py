@@ -36,6 +36,7 @@ from typing import Iterator, Literal, NamedTuple
 
 import numpy as np
 
+from ..errors import DGHError
 from ..groom import Groom
 from ..motion import HeadMotion, random_motion
 from ..io_utils import read_npz
@@ -45,7 +46,7 @@ FORMAT = "dgh-geometry-dataset/1"
 Split = Literal["train", "test", "all"]
 
 
-class GeometryDatasetError(ValueError):
+class GeometryDatasetError(ValueError, DGHError):
     """A geometry dataset folder or shard is missing, inconsistent or was written with other settings."""
 
 

@@ -14,6 +14,7 @@ import json
 import statistics
 from pathlib import Path
 
+from ..errors import DGHError
 from ..models.appearance import METHODS
 
 GAPS = (("full", "no_blend"), ("no_blend", "no_tangent_blend"), ("full", "no_tangent_blend"))
@@ -30,7 +31,7 @@ def _fingerprint(data: str) -> str | None:
     return json.loads(man.read_text()).get("fingerprint") if man.is_file() else None
 
 
-class SeedTableError(ValueError):
+class SeedTableError(ValueError, DGHError):
     """Reports that cannot be gathered into one table (missing, duplicated, other datasets)."""
 
 

@@ -60,6 +60,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..errors import DGHError
 from ..sh import C0
 from ..strand_gaussians import segment_frames, segment_scale, tangent_rotations
 from ..volume import Grid
@@ -74,7 +75,7 @@ OUT_DIM = 3 * NUM_SH + 2  # 50: SH, length factor, opacity
 BLEND_EPS = 1e-6
 
 
-class AppearanceConfigError(ValueError):
+class AppearanceConfigError(ValueError, DGHError):
     """Unknown preset or method, invalid fields, or a config that does not match a checkpoint."""
 
 

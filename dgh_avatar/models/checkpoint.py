@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..errors import DGHError
 from ..io_utils import atomic_write
 from ..volume import Grid
 from .config import ConfigError, config_from_dict
@@ -51,11 +52,11 @@ APPEARANCE_FORMAT = "dgh-appearance"
 APPEARANCE_VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ValueError, DGHError):
     """Missing, corrupt or incompatible Stage I checkpoint."""
 
 
-class AppearanceCheckpointError(ValueError):
+class AppearanceCheckpointError(ValueError, DGHError):
     """Missing, corrupt or incompatible appearance checkpoint."""
 
 

@@ -33,11 +33,13 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
+from ..errors import DGHError
+
 Preset = Literal["toy", "cpu", "paper"]
 PRESETS: tuple[str, ...] = ("toy", "cpu", "paper")
 
 
-class ConfigError(ValueError):
+class ConfigError(ValueError, DGHError):
     """Unknown preset, unknown or invalid config fields, or a config that does not match a checkpoint."""
 
 

@@ -15,8 +15,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..errors import DGHError
 
-class GsplatUnavailable(RuntimeError):
+
+class GsplatUnavailable(RuntimeError, DGHError):
     pass
 
 

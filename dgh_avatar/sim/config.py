@@ -7,10 +7,12 @@ from typing import Literal
 
 import numpy as np
 
+from ..errors import DGHError
+
 RootMode = Literal["clamped", "pinned"]
 
 
-class SimulationError(ValueError, RuntimeError):
+class SimulationError(ValueError, RuntimeError, DGHError):
     """The simulation cannot run (bad settings or input) or produced non-finite values.
 
     A ``ValueError`` (bad settings are bad values: the command lines report those as one line) and,

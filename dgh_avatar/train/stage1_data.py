@@ -18,12 +18,13 @@ from typing import Literal
 
 import numpy as np
 
+from ..errors import DGHError
 from ..models.checkpoint import strands_hash
 from ..models.volumes import BodyLike, describe_body
 from ..motion import HeadMotion, HeadPose, MotionError
 
 
-class DataError(ValueError):
+class DataError(ValueError, DGHError):
     """Empty, inconsistent or mismatched training data."""
 
 
