@@ -1,6 +1,7 @@
 """``dgh bench``: the performance table.
 
-Each module ``benchmarks/bench_<name>.py`` of the source checkout defines ``run(quick: bool)
+Each module ``benchmarks/bench_<name>.py`` (of the checkout, or installed as
+``dgh_avatar/benchmarks``) defines ``run(quick: bool)
 -> list[dict]`` returning rows ``{"name", "params", "seconds", "per_second", "baseline",
 "ratio"}``; ``ratio`` compares a row with its ``baseline`` row measured in the same run, so
 numbers from different machines are never compared directly.
@@ -19,11 +20,14 @@ import torch
 
 
 def benchmarks_dir() -> Path:
-    d = Path(__file__).resolve().parents[1] / "benchmarks"
-    if not d.is_dir():
-        raise FileNotFoundError(f"benchmarks folder not found at {d}: `dgh bench` runs from a source checkout "
-                                "(pip install -e .)")
-    return d
+    """``benchmarks/`` of the source checkout (an editable install), else the copy an installed
+    package carries as ``dgh_avatar/benchmarks`` (pyproject.toml maps it)."""
+    here = Path(__file__).resolve().parent
+    for d in (here.parent / "benchmarks", here / "benchmarks"):
+        if d.is_dir() and any(d.glob("bench_*.py")):
+            return d
+    raise FileNotFoundError(f"no benchmarks found in {here.parent / 'benchmarks'} (a checkout) or {here / 'benchmarks'} "
+                            "(an installed package): reinstall dgh-avatar")
 
 
 def available() -> list[str]:
