@@ -80,6 +80,7 @@ def main(argv=None) -> int:
     out = a.out or fast_checkpoint_for(paths.coarse)
     state = {k: (v.cpu() if isinstance(v, torch.Tensor) else (torch.from_numpy(v) if isinstance(v, np.ndarray) else v))
              for k, v in model.state().items()}
+    state["basis"] = state["basis"].half()  # half the file; the rounding (1e-3 relative) is far below the fit's residual
     with atomic_write(out) as tmp:
         torch.save({"format": FORMAT, "state": state, "meta": meta}, tmp)
     print(f"{out}: rank {model.rank}, {report['frames']} teacher frames, explained variance "

@@ -72,7 +72,7 @@ def evaluate(style: str, data, reference: bool, chamfer_every: int = 5) -> dict:
             frames += len(s)
             per.append(_sequence_metrics(pred, s, data, diag, chamfer_every))
         out[name] = {k: float(np.mean([p[k].mean() for p in per if p[k].size])) for k in ("l2", "chamfer", "flow", "penetration")}
-        out[name]["seconds_per_frame"] = (time.perf_counter() - t0) / frames
+        out[name]["eval_seconds_per_frame"] = (time.perf_counter() - t0) / frames  # with the metrics: not a speed figure
         print(style, name, {k: round(v, 5) for k, v in out[name].items()}, file=sys.stderr, flush=True)
     if reference:
         dev = [np.linalg.norm(a - b, axis=-1).mean() / diag for a, b in zip(preds["fast"], preds["coarse_projected"])]
