@@ -93,6 +93,8 @@ def _load(path_or_cloud: CloudOrPath, drop_nonfinite: bool = False) -> tuple[Gau
     from .ply import read_ply
 
     p = Path(path_or_cloud)
+    if p.is_dir():
+        raise AvatarError(f"{p}: is a folder; the avatar is one 3DGS PLY file (e.g. {p / 'point_cloud.ply'})")
     if not p.is_file():
         raise AvatarError(f"{p}: no such avatar file")
     return read_ply(p, drop_nonfinite=drop_nonfinite), str(p)

@@ -381,7 +381,10 @@ class LayeredSequence:
     def __init__(self, folder: str | os.PathLike):
         from dgh_avatar.motion import HeadMotion, MotionError
 
+        from dgh_avatar.run_folder import check_complete
+
         self.folder = Path(folder)
+        check_complete(self.folder)  # an interrupted run (INCOMPLETE marker): its frames are partial
         man = self.folder / "manifest.json"
         try:
             info = json.loads(man.read_text())

@@ -17,12 +17,24 @@ Convention:
     once, the head motion, hair_00000.compressed.ply ... per frame; adapters/compressed_ply.py).
         video.mp4                  the merged scene from a fixed camera (software rasterizer)
         preview.png                the middle frame from three views
-        report.json                what ran, timings, metrics
+        report.json                what ran, timings, metrics, plausibility warnings
+        INCOMPLETE                 only while a run is under way, or after one that stopped early
+
+    Reruns (:mod:`dgh_avatar.run_folder`): a folder holding a previous dgh run is replaced whole (the
+    ``INCOMPLETE`` marker goes up first, the old run's files are deleted, the marker comes down after
+    report.json); files of a run's names that no dgh run wrote are refused unless ``force=True``.
 
     Hair metrics in the report (``metrics``): ``penetration`` = share of hair points with body SDF
     < 0 (the body proxy the hair model collides with), ``length_error`` = mean relative change of
     segment lengths against the canonical groom, ``displacement_from_rigid`` = mean distance of the
     hair points from the rigidly attached groom, in units of the groom's bounding-box diagonal.
+
+    Plausibility (``plausibility``, and one line per problem in ``warnings``): the hair has left the
+    region its model was trained on when a frame's RMS displacement from rigid exceeds
+    :data:`TRAINING_RANGE_FACTOR` times the training data's (the coarse checkpoint's
+    ``displacement_scale``: the RMS over its training frames; learned layers only), and it is
+    physically impossible when a point is farther from its rigid position than twice its arc length
+    from the root (an inextensible strand pinned at the root cannot get there; any layer).
 """
 from __future__ import annotations
 
@@ -37,6 +49,11 @@ from .camera import Camera
 from .io_utils import atomic_write, write_json
 from .layer import LayeredAvatar
 from .motion import HeadMotion
+from .run_folder import estimate_sequence_size, finish_run, format_bytes, start_run
+
+TRAINING_RANGE_FACTOR = 3.0
+"""A frame is outside the training range when its RMS displacement from rigid is above this many times the
+training data's RMS (a frame at 3x the RMS of a roughly normal spread is beyond almost every training frame)."""
 
 
 def default_cameras(target=(0.0, 1.45, 0.0), distance: float = 1.3, size: int = 384) -> dict[str, Camera]:
@@ -59,7 +76,8 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
                       preview: bool = True, usd: bool = False, video_camera: Camera | None = None,
                       video_size: int = 384, body_sdf=None, progress: bool = True,
                       describe: dict | None = None, sh_degree: int | None = None, compress: bool = False,
-                      abc: bool = False) -> dict:
+                      abc: bool = False, force: bool = False, finish: bool = True,
+                      command: str = "animate_to_folder") -> dict:
     """Animate ``avatar`` over ``motion`` into ``out`` (see the module docstring) -> the report dict.
 
     ``body_sdf``: object with ``sdf(points, pose)`` for the penetration metric (default: the hair
@@ -67,12 +85,21 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
     ``sh_degree``: the PLY frames' SH degree (default: the merged scene's, the highest of its layers).
     ``compress``: write the layered compact sequence instead of frame_*.ply (the body once, the hair per
     frame, SuperSplat compressed PLY; :func:`dgh_avatar.adapters.compressed_ply.export_layered_sequence`).
-    ``abc``: also write the hair strands as an Unreal groom Alembic file (hair.abc, centimetres, y up)."""
+    ``abc``: also write the hair strands as an Unreal groom Alembic file (hair.abc, centimetres, y up).
+    ``force``: replace files of a run's names in ``out`` that no dgh run wrote (default: refuse them; a
+    previous dgh run is always replaced, see the module docstring). ``finish``: remove the ``INCOMPLETE``
+    marker at the end (``False``: the caller adds to report.json first, then :func:`write_report` with
+    ``finish=True``). ``command``: named in the marker and the messages. With ``progress`` the sizes and
+    the expected time are printed (stderr) once the first frame is computed, before it is written."""
     from .render.preview import save_png
     from .render.rasterize import render_cloud, to_uint8
 
+    import sys
+
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    removed = start_run(out, command, force=force)
+    if progress and removed:
+        print(f"{command}: replaced the previous run in {out} ({len(removed)} files)", file=sys.stderr)
     cams = default_cameras(size=video_size)
     vcam = video_camera or cams["video"]
     hair = _hair_layer(avatar)
@@ -88,6 +115,8 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
 
     frames_rgb: list[np.ndarray] = []
     per_frame = {"penetration": [], "length_error": [], "displacement_from_rigid": []}
+    plaus = {"rms_m": [], "impossible": []}  # per frame: RMS displacement from rigid (m), share beyond 2x arc length
+    arc = None if rest_len is None else np.concatenate([np.zeros((len(rest_len), 1)), np.cumsum(rest_len, 1)], 1)
     timing = {"render_video": 0.0, "metrics": 0.0}
     hair_parts: dict[str, float] = {}
     mid = len(motion) // 2
@@ -107,7 +136,10 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
                 seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
                 per_frame["length_error"].append(float(np.mean(np.abs(seg - rest_len) / np.maximum(rest_len, 1e-9))))
                 rigid = pose.apply(np.asarray(canonical, np.float64))
-                per_frame["displacement_from_rigid"].append(float(np.linalg.norm(pts - rigid, axis=-1).mean() / diag))
+                dist = np.linalg.norm(pts - rigid, axis=-1)  # [S, V]
+                per_frame["displacement_from_rigid"].append(float(dist.mean() / diag))
+                plaus["rms_m"].append(float(np.sqrt(np.mean(dist ** 2))))
+                plaus["impossible"].append(float(np.mean(dist > 2.0 * arc + 1e-3)))  # 1 mm: float slack
             if sdf_body is not None:
                 d = sdf_body.sdf(pts.reshape(-1, 3).astype(np.float32), pose)
                 per_frame["penetration"].append(float(np.mean(np.asarray(d) < 0)))
@@ -120,6 +152,10 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         if i == mid:
             mid_cloud["cloud"] = cloud
         timing["render_video"] += time.perf_counter() - t0
+        if i == 0 and progress:
+            _announce(command, out, cloud, frames, len(motion), sh_degree, usd=usd, compress=compress,
+                      body_gaussians=len(avatar.body), video=video, video_size=video_size,
+                      first_seconds=time.perf_counter() - t_all)
 
     t_all = time.perf_counter()
     if compress:
@@ -131,18 +167,19 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
     total_export = time.perf_counter() - t_all
     result: dict = {"frames": len(motion), "directory": str(out), "manifest": str(rec.manifest)}
     written = {"ply": f"{out}/body.compressed.ply + hair_*.compressed.ply (layered)" if compress else f"{out}/frame_*.ply"}
+    stage = _stages(command, progress)
     if video and frames_rgb:
         import imageio.v2 as imageio
 
         t0 = time.perf_counter()
         mp4 = out / "video.mp4"
-        with atomic_write(mp4) as tmp:
+        with stage("encoding video.mp4"), atomic_write(mp4) as tmp:
             imageio.mimsave(tmp, frames_rgb, fps=float(motion.fps), macro_block_size=1)
         timing["encode_video"] = time.perf_counter() - t0
         written["video"] = str(mp4)
     if preview and "cloud" in mid_cloud:
         t0 = time.perf_counter()
-        with torch.no_grad():
+        with stage("rendering preview.png"), torch.no_grad():
             img = np.concatenate([to_uint8(render_cloud(mid_cloud["cloud"], c, background=(1.0, 1.0, 1.0),
                                                         return_depth=False).rgb) for c in cams["previews"]], axis=1)
         png = out / "preview.png"
@@ -157,7 +194,8 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         with np.load(out / manifest["strands"]["hair"]) as z:
             pts = z["points"]
         usd_path = out / "hair.usda"
-        write_usd_curves(usd_path, pts, fps=float(motion.fps))
+        with stage("writing hair.usda"):
+            write_usd_curves(usd_path, pts, fps=float(motion.fps))
         timing["usd"] = time.perf_counter() - t0
         written["usd"] = str(usd_path)
     if abc and "hair" in manifest.get("strands", {}):
@@ -166,7 +204,8 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         t0 = time.perf_counter()
         with np.load(out / manifest["strands"]["hair"]) as z:
             pts = z["points"]
-        written["abc"] = str(write_alembic_groom(out / "hair.abc", pts, fps=float(motion.fps)))
+        with stage("writing hair.abc"):
+            written["abc"] = str(write_alembic_groom(out / "hair.abc", pts, fps=float(motion.fps)))
         timing["abc"] = time.perf_counter() - t0
     if "hair" in manifest.get("strands", {}):
         written["strands"] = str(out / manifest["strands"]["hair"])
@@ -187,10 +226,84 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         "metrics": metrics,
         "per_frame": per_frame,
     })
+    result["plausibility"], result["warnings"] = _plausibility(hair, plaus, rest_len)
+    if progress:
+        for w in result["warnings"]:
+            print(f"{command}: warning: {w}", file=sys.stderr)
     if describe:
         result = {**describe, **result}
+    if finish:
+        finish_run(out)
     return result
 
 
-def write_report(path: str | Path, report: dict) -> None:
+def write_report(path: str | Path, report: dict, finish: bool = True) -> None:
+    """Write report.json; ``finish``: then remove the folder's ``INCOMPLETE`` marker (the run is whole)."""
     write_json(path, report)
+    if finish:
+        finish_run(Path(path).parent)
+
+
+def _stages(command: str, enabled: bool):
+    from .progress import Stage
+
+    return lambda name: Stage(command, name, enabled)
+
+
+def _announce(command: str, out: Path, cloud, frames: dict, n: int, sh_degree, *, usd: bool, compress: bool,
+              body_gaussians: int, video: bool, video_size: int, first_seconds: float) -> None:
+    """Say what the run will write and how long it will take, from the first frame (before it is written)."""
+    import shutil
+    import sys
+
+    from .progress import format_seconds
+
+    sh = cloud.sh_degree if sh_degree is None else int(sh_degree)
+    hair = frames.get("hair")
+    points = 0 if hair is None or hair.strands is None else int(np.prod(np.shape(hair.strands)[:2]))
+    est = estimate_sequence_size(n, len(cloud), sh, points, usd=usd, compress=compress, body_gaussians=body_gaussians,
+                                 video=video, video_size=video_size)
+    parts = ", ".join(f"{k} {format_bytes(v)}" for k, v in est.parts.items() if v)
+    from tqdm import tqdm  # its write() keeps the progress bar below the text
+
+    say = lambda text: tqdm.write(text, file=sys.stderr)  # noqa: E731
+    say(f"{command}: will write {n} frames x {len(cloud):,} Gaussians at SH degree {sh} into {out}: about "
+          f"{format_bytes(est.total)} ({parts}); the first frame took {format_seconds(first_seconds)}, so about "
+          f"{format_seconds(first_seconds * n)} for all {n} (the bar shows the rate)")
+    free = shutil.disk_usage(out).free
+    if est.total > free:
+        say(f"{command}: warning: {out} has {format_bytes(free)} free, less than the {format_bytes(est.total)} "
+            f"this run writes (--sh-degree 0 or --compress write less)")
+
+
+def _plausibility(hair, plaus: dict, rest_len) -> tuple[dict, list[str]]:
+    """The report's ``plausibility`` block and its warnings (module docstring)."""
+    warnings: list[str] = []
+    info: dict = {"rms_displacement_from_rigid_m": [round(v, 5) for v in plaus["rms_m"]]}
+    coarse = getattr(getattr(hair, "dynamics", None), "coarse", None)
+    scale = getattr(coarse, "displacement_scale", None)
+    if scale is not None and plaus["rms_m"]:
+        train = float(scale)
+        ratio = np.asarray(plaus["rms_m"]) / train
+        beyond = [int(i) for i in np.flatnonzero(ratio > TRAINING_RANGE_FACTOR)]
+        info["training_range"] = {
+            "training_rms_m": round(train, 5), "factor": TRAINING_RANGE_FACTOR, "max_ratio": round(float(ratio.max()), 3),
+            "frames_beyond": beyond,
+            "source": "coarse checkpoint meta displacement_scale: RMS displacement from rigid over its training frames"}
+        if beyond:
+            warnings.append(f"the hair left the region its training data covered on {len(beyond)} of {len(ratio)} frames "
+                            f"(first {beyond[0]}): RMS displacement from rigid up to {ratio.max():.1f}x the training "
+                            f"data's {train * 100:.1f} cm (bound {TRAINING_RANGE_FACTOR:g}x); expect implausible hair "
+                            f"there (report.json plausibility)")
+    else:
+        info["training_range"] = None  # no learned model: no training data to compare with
+    if plaus["impossible"]:
+        share = np.asarray(plaus["impossible"])
+        bad = [int(i) for i in np.flatnonzero(share > 0)]
+        info["physical"] = {"rule": "point farther from its rigid position than 2x its arc length from the root",
+                            "max_share": round(float(share.max()), 5), "frames": bad}
+        if bad:
+            warnings.append(f"on {len(bad)} frames (first {bad[0]}) up to {share.max():.1%} of the hair points are "
+                            f"farther from their rigid positions than twice their distance along the strand from the "
+                            f"root: physically impossible for an inextensible strand (report.json plausibility)")
+    return info, warnings

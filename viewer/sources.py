@@ -81,7 +81,10 @@ class SequenceSource:
     live = False
 
     def __init__(self, folder, cache: int = 8):
+        from dgh_avatar.run_folder import check_complete
+
         folder = Path(folder)
+        check_complete(folder)  # an interrupted run's frames are partial (INCOMPLETE marker)
         self.folder = folder
         self.fps = 30.0
         names = None

@@ -24,6 +24,8 @@ def prepare_avatar_cli(path, **kw):
     from ..adapters.avatar import AvatarError, prepare_avatar
     from ..adapters.ply import PlyError
 
+    if Path(path).is_dir():
+        raise AvatarError(f"{path}: is a folder; --avatar takes one 3DGS PLY file (e.g. {Path(path) / 'point_cloud.ply'})")
     if not Path(path).is_file():
         raise AvatarError(f"{path}: no such avatar file")
     try:

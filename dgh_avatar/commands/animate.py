@@ -70,6 +70,9 @@ def register(sub) -> None:
     an.add_argument("--no-video", action="store_true", help="do not write video.mp4 (default: write it)")
     an.add_argument("--no-preview", action="store_true", help="do not write preview.png (default: write it)")
     an.add_argument("--out", required=True, metavar="DIR", help="output folder: frame_*.ply, manifest.json, report.json, video ...")
+    an.add_argument("--force", action="store_true",
+                    help="replace files of the output's names (frame_*.ply, manifest.json, ...) in --out that no dgh "
+                         "run wrote (default: refuse them; a previous dgh run there is always replaced whole)")
     an.set_defaults(func=run_animate)
 
 
@@ -202,10 +205,15 @@ def _avatar_body(a):
 
 
 def run_animate(a) -> int:
-    from ..animate import animate_to_folder, write_report
-    from ..io_utils import write_json
-    from ..layer import LayeredAvatar
-    from ._inputs import toy_collider
+    from ..progress import Stage
+    from ..run_folder import check_run_folder
+
+    check_run_folder(a.out, force=a.force)  # refuse at once, not after the set-up
+    with Stage("dgh animate", "loading torch"):
+        from ..animate import animate_to_folder, write_report
+        from ..io_utils import write_json
+        from ..layer import LayeredAvatar
+        from ._inputs import toy_collider
 
     if a.abc:  # say it before the frames are computed, not after
         from ..adapters.alembic import AlembicUnavailable, require_alembic
@@ -215,14 +223,16 @@ def run_animate(a) -> int:
         except AlembicUnavailable as e:
             print(f"dgh animate: error: --abc: {e}", file=sys.stderr)
             return 1
-    motion = load_motion(a.motion, a.frames, a.fps, a.seed)
-    body, collider, info = _avatar_body(a)
-    hair, kind = _hair_layer_from_args(a, body=collider, avatar_cloud=body)
+    with Stage("dgh animate", "reading the motion, preparing the avatar and the hair model"):
+        motion = load_motion(a.motion, a.frames, a.fps, a.seed)
+        body, collider, info = _avatar_body(a)
+        hair, kind = _hair_layer_from_args(a, body=collider, avatar_cloud=body)
     avatar = LayeredAvatar(body, {"hair": hair})
     learned = hasattr(hair, "dynamics")
     body_sdf = collider if collider is not None else (getattr(hair, "collider", None) or (None if learned else toy_collider()))
     rep = animate_to_folder(avatar, motion, a.out, video=not a.no_video, preview=not a.no_preview, usd=a.usd,
                             body_sdf=body_sdf, sh_degree=a.sh_degree, compress=a.compress, abc=a.abc,
+                            force=a.force, finish=False, command="dgh animate",
                             describe={"hair_model": kind, **info, "motion": {"frames": len(motion), "fps": motion.fps,
                                                                             "source": a.motion or "random"}})
     write_report(Path(a.out) / "report.json", rep)

@@ -16,12 +16,21 @@ def register(sub) -> None:
                     "merged 3DGS PLY per frame (open in any 3DGS viewer; at the defaults 66,000 Gaussians = 20,000 body + "
                     "2,000 strands x 23 segments, 252 bytes each at SH degree 3: 16.6 MB a frame, about 1 GB for 60 frames), "
                     "video.mp4, preview.png, the strands (npz, and hair.usda when usd-core is installed), motion.npz, "
-                    "groom.npz and report.json. Without shipped checkpoints the hair is rigid."))
+                    "groom.npz and report.json. Without shipped checkpoints the hair is rigid. It says what it will write and "
+                    "about how long it takes once the first frame is computed. A rerun into the same --out replaces "
+                    "the previous run whole; a run that stops early leaves an INCOMPLETE marker that dgh view and "
+                    "dgh render refuse."))
     d.add_argument("--out", default="demo_out", help="output folder (default demo_out/)")
     d.add_argument("--frames", type=positive_int, default=60, help="frames of the random head motion, at 30 fps (default 60)")
     d.add_argument("--style", default="straight", help="groom of the shipped checkpoints: straight or ponytail (default straight)")
     d.add_argument("--strands", type=positive_int, default=None, help="rendered strands (default: the model's guide strands)")
     d.add_argument("--body-gaussians", type=int, default=20000, help="Gaussians of the toy body (default 20000)")
+    d.add_argument("--sh-degree", type=int, default=None, choices=(0, 1, 2, 3),
+                   help="SH degree of the PLY frames (default: the scene's, 3 with the shipped appearance model: "
+                        "16.6 MB a frame; 0: 5.5 MB a frame, no view-dependent colour)")
+    d.add_argument("--force", action="store_true",
+                   help="replace files of the output's names (frame_*.ply, manifest.json, ...) in --out that no dgh "
+                        "run wrote (default: refuse them; a previous dgh run there is always replaced)")
     d.add_argument("--model", default="auto", choices=("auto", "learned", "rigid"),
                    help="hair model: learned (shipped checkpoints), rigid, auto = learned when shipped (default auto)")
     d.add_argument("--fine", dest="use_fine", action=argparse.BooleanOptionalAction, default=True,
@@ -37,30 +46,27 @@ def _usd_available() -> bool:
 
 
 def run_demo(a) -> int:
-    from ..animate import animate_to_folder, write_report
-    from ..motion import random_motion
-    from ..pretrained import available, load_demo_avatar
-    from ._inputs import toy_collider
+    from ..progress import Stage
+    from ..run_folder import check_run_folder
 
     out = Path(a.out)
     t0 = time.perf_counter()
-    shipped = available()
-    model = a.model
-    avatar = load_demo_avatar(a.style, strands=a.strands, model=model, body_gaussians=a.body_gaussians,
-                              fine=a.use_fine, seed=a.seed)
+    check_run_folder(out, force=a.force)  # refuse at once, not after a minute of set-up
+    with Stage("dgh demo", "loading torch and the shipped checkpoints, building the toy avatar"):
+        from ..animate import animate_to_folder, write_report
+        from ..motion import random_motion
+        from ..pretrained import available, load_demo_avatar
+        from ._inputs import toy_collider
+
+        shipped = available()
+        avatar = load_demo_avatar(a.style, strands=a.strands, model=a.model, body_gaussians=a.body_gaussians,
+                                  fine=a.use_fine, seed=a.seed)
     hair = avatar.layers["hair"]
     learned = hasattr(hair, "dynamics")
     motion = random_motion(a.frames, fps=30, seed=a.seed)
     t_build = time.perf_counter() - t0
     motion_path = out / "motion.npz"
     groom_path = out / "groom.npz"
-    out.mkdir(parents=True, exist_ok=True)
-    motion.save(motion_path)
-    from ..adapters.strands import write_strands
-    from ..groom import Groom
-
-    canonical = hair.canonical if learned else hair.groom.points
-    write_strands(groom_path, Groom.from_points(canonical, name=f"demo_{a.style}"))  # the canonical groom shown
     describe = {
         "what": ("toy avatar + shipped Stage I" + (" + Stage II" if learned and hair.appearance is not None else "")
                  + f" checkpoints ({a.style} groom), head driven by a random spline motion") if learned else
@@ -80,9 +86,15 @@ def run_demo(a) -> int:
     }
     body_sdf = None if learned else toy_collider()  # the learned layer measures against its own collision body
     rep = animate_to_folder(avatar, motion, out, video=True, preview=True, usd=_usd_available(), describe=describe,
-                            body_sdf=body_sdf)
+                            body_sdf=body_sdf, sh_degree=a.sh_degree, force=a.force, finish=False, command="dgh demo")
+    from ..adapters.strands import write_strands
+    from ..groom import Groom
+
+    motion.save(motion_path)  # after animate_to_folder replaced the previous run, before the marker comes down
+    canonical = hair.canonical if learned else hair.groom.points
+    write_strands(groom_path, Groom.from_points(canonical, name=f"demo_{a.style}"))  # the canonical groom shown
     rep["total_seconds"] = round(time.perf_counter() - t0, 3)
-    write_report(out / "report.json", rep)
+    write_report(out / "report.json", rep)  # last: removes the INCOMPLETE marker
     m = rep["metrics"]
     print("\ndgh demo finished:")
     print(f"  hair model   : {describe['what']}")

@@ -66,6 +66,9 @@ def _frames_of(path: Path) -> tuple[list[Path], float | None]:
         return [path], None
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such file or folder")
+    from ..run_folder import check_complete
+
+    check_complete(path)  # an interrupted run (INCOMPLETE marker): refuse, its frames are partial
     fps = None
     man = path / "manifest.json"
     if man.exists():

@@ -141,5 +141,5 @@ def interrupt_exit(args, e: KeyboardInterrupt) -> int:
         print(f"\n{command}: stopped at step {e.step}; {e.checkpoint} saved: rerun the same command to continue",
               file=sys.stderr)
     else:
-        print(f"\n{command}: interrupted ({e or 'Ctrl-C'})", file=sys.stderr)
+        print(f"\n{command}: interrupted ({str(e) or 'Ctrl-C'})", file=sys.stderr)
     return 130

@@ -1,0 +1,182 @@
+"""Reruns into an existing output folder, the interrupted-run marker, size estimates and the
+plausibility block of ``dgh animate`` / ``dgh demo`` (dgh_avatar/run_folder.py, dgh_avatar/animate.py)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dgh_avatar.cli import main
+from dgh_avatar.run_folder import (MARKER, IncompleteRunError, RunFolderError, check_complete,
+                                   estimate_sequence_size, ply_bytes_per_gaussian, start_run)
+
+REPO = Path(__file__).resolve().parents[1]
+ANIMATE = ["animate", "--model", "rigid", "--strands", "40", "--body-gaussians", "800", "--no-video", "--no-preview",
+           "--seed", "1"]
+
+
+def _frames(out: Path) -> list[str]:
+    return sorted(p.name for p in out.glob("frame_*.ply"))
+
+
+def test_shorter_rerun_leaves_no_stale_frames(tmp_path):
+    out = tmp_path / "run"
+    assert main(ANIMATE + ["--frames", "6", "--out", str(out)]) == 0
+    assert len(_frames(out)) == 6
+    (out / "notes.txt").write_text("mine")  # not a run file: kept
+    assert main(ANIMATE + ["--frames", "2", "--out", str(out)]) == 0
+    assert _frames(out) == ["frame_00000.ply", "frame_00001.ply"]
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["frames"] == _frames(out)
+    assert json.loads((out / "report.json").read_text())["frames"] == 2
+    assert (out / "notes.txt").read_text() == "mine" and not (out / MARKER).exists()
+    check_complete(out)
+
+
+def test_layered_rerun_replaces_a_ply_run(tmp_path):
+    out = tmp_path / "run"
+    assert main(ANIMATE + ["--frames", "3", "--out", str(out)]) == 0
+    assert main(ANIMATE + ["--frames", "2", "--compress", "--out", str(out)]) == 0
+    assert _frames(out) == []  # the PLY run's frames went with it
+    assert json.loads((out / "manifest.json").read_text())["layout"] == "layered"
+    assert len(list(out.glob("hair_*.compressed.ply"))) == 2
+
+
+def test_foreign_files_refused_without_force(tmp_path, capsys):
+    out = tmp_path / "theirs"
+    out.mkdir()
+    (out / "frame_00000.ply").write_bytes(b"somebody else's frame")
+    (out / "frame_00099.ply").write_bytes(b"and another")
+    assert main(ANIMATE + ["--frames", "2", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "frame_00000.ply" in err and "no dgh run" in err and "--force" in err
+    assert (out / "frame_00099.ply").read_bytes() == b"and another" and not (out / MARKER).exists()
+    assert main(ANIMATE + ["--frames", "2", "--force", "--out", str(out)]) == 0
+    assert _frames(out) == ["frame_00000.ply", "frame_00001.ply"]  # frame_00099 replaced with the rest
+
+
+def test_out_that_is_a_file_is_refused(tmp_path):
+    f = tmp_path / "x"
+    f.write_text("")
+    with pytest.raises(RunFolderError, match="not a folder"):
+        start_run(f, "test")
+
+
+def test_marker_is_up_during_a_run_and_readers_refuse(tmp_path):
+    out = tmp_path / "run"
+    start_run(out, "dgh animate --frames 9")
+    (out / "frame_00000.ply").write_bytes(b"partial")
+    with pytest.raises(IncompleteRunError, match=r"interrupted run .*dgh animate --frames 9.*rerun the command"):
+        check_complete(out)
+    from dgh_avatar.viewer.sources import SequenceSource
+
+    with pytest.raises(IncompleteRunError):
+        SequenceSource(out)
+    from dgh_avatar.adapters.compressed_ply import LayeredSequence
+
+    with pytest.raises(IncompleteRunError):
+        LayeredSequence(out)
+
+
+@pytest.mark.slow
+def test_killed_animate_leaves_marker_that_view_and_render_refuse(tmp_path):
+    """A real `dgh animate` killed (SIGKILL) after its first frame: the marker stays, dgh view and dgh
+    render answer one line naming it, and a rerun of the same command replaces the partial run."""
+    out = tmp_path / "killed"
+    args = [sys.executable, "-m", "dgh_avatar.cli"] + ANIMATE + ["--frames", "400", "--out", str(out)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 600
+        while not (out / "frame_00001.ply").exists():
+            assert p.poll() is None, p.stderr.read().decode()
+            assert time.monotonic() < deadline, "no frame in 600 s"
+            time.sleep(0.2)
+        p.send_signal(signal.SIGKILL)
+    finally:
+        p.wait()
+    assert (out / MARKER).is_file() and json.loads((out / MARKER).read_text())["command"] == "dgh animate"
+    assert not (out / "manifest.json").exists()
+    for cmd in (["view", str(out), "--headless", "--screenshot", str(tmp_path / "s.png")],
+                ["render", str(out), "--out", str(tmp_path / "r.png")]):
+        r = subprocess.run([sys.executable, "-m", "dgh_avatar.cli"] + cmd, cwd=tmp_path, capture_output=True,
+                           text=True, timeout=600)
+        assert r.returncode == 1, (cmd, r.stderr)
+        lines = [ln for ln in r.stderr.strip().splitlines() if ln]
+        assert len(lines) == 1 and "interrupted run" in lines[0] and MARKER in lines[0], (cmd, r.stderr)
+    assert main(ANIMATE + ["--frames", "2", "--out", str(out)]) == 0  # the same command again: replaced
+    assert _frames(out) == ["frame_00000.ply", "frame_00001.ply"] and not (out / MARKER).exists()
+
+
+def test_ctrl_c_message_names_the_interrupt(capsys):
+    from types import SimpleNamespace
+
+    from dgh_avatar.train.loop import interrupt_exit
+
+    assert interrupt_exit(SimpleNamespace(command="demo"), KeyboardInterrupt()) == 130
+    assert capsys.readouterr().err.strip() == "dgh demo: interrupted (Ctrl-C)"
+    interrupt_exit(SimpleNamespace(command="animate"), KeyboardInterrupt("SIGTERM"))
+    assert capsys.readouterr().err.strip() == "dgh animate: interrupted (SIGTERM)"
+
+
+def test_size_estimate_matches_the_written_files(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(ANIMATE + ["--frames", "3", "--sh-degree", "1", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    man = json.loads((out / "manifest.json").read_text())
+    n = man["gaussians_per_frame"]
+    # Inria layout at SH 1: xyz, normals, 3 x 4 SH, opacity, 3 scales, 4 quaternion, layer = 27 x 4 bytes
+    assert ply_bytes_per_gaussian(1) == 108 and ply_bytes_per_gaussian(3) == 252 and ply_bytes_per_gaussian(0, 0) == 68
+    for f in out.glob("frame_*.ply"):
+        header = f.read_bytes().index(b"end_header\n") + len(b"end_header\n")
+        assert f.stat().st_size - header == n * 108
+    with __import__("numpy").load(out / "strands_hair.npz") as z:
+        points = z["points"].shape[1] * z["points"].shape[2]
+    est = estimate_sequence_size(3, n, 1, points, video=False)
+    assert est.parts["ply"] == 3 * n * 108 and est.parts["strands_npz"] == 3 * points * 12
+    assert f"will write 3 frames x {n:,} Gaussians at SH degree 1" in err and "the first frame took" in err
+
+
+def test_plausibility_of_rigid_hair_is_clean(tmp_path):
+    out = tmp_path / "run"
+    assert main(ANIMATE + ["--frames", "2", "--out", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    pl = rep["plausibility"]
+    assert pl["training_range"] is None  # no learned model
+    assert pl["rms_displacement_from_rigid_m"] == [0.0, 0.0] and pl["physical"]["frames"] == [] and rep["warnings"] == []
+
+
+def test_plausibility_flags_hair_beyond_training_and_physics():
+    """Hand-made: a 2-segment strand (arc lengths 0, 0.1, 0.2 m), training RMS 1 cm."""
+    import numpy as np
+
+    from dgh_avatar.animate import _plausibility
+
+    class Coarse:
+        displacement_scale = 0.01
+
+    class Dyn:
+        coarse = Coarse()
+
+    class Hair:
+        dynamics = Dyn()
+
+    rest = np.array([[0.1, 0.1]])
+    info, warn = _plausibility(Hair(), {"rms_m": [0.01, 0.05], "impossible": [0.0, 1 / 3]}, rest)
+    assert info["training_range"]["frames_beyond"] == [1] and info["training_range"]["max_ratio"] == 5.0
+    assert info["physical"]["frames"] == [1]
+    assert len(warn) == 2 and "5.0x the training data's 1.0 cm" in warn[0] and "physically impossible" in warn[1]
+    info, warn = _plausibility(Hair(), {"rms_m": [0.02], "impossible": [0.0]}, rest)
+    assert warn == [] and info["training_range"]["frames_beyond"] == []
+
+
+def test_animate_avatar_folder_message(tmp_path, capsys):
+    assert main(ANIMATE + ["--avatar", str(tmp_path), "--frames", "1", "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "is a folder" in err and "one 3DGS PLY file" in err and "no such" not in err
