@@ -33,16 +33,25 @@ _EXPORTS = {
     "MotionError": ".motion",
     "random_motion": ".motion",
     "PhysicsHairLayer": ".physics_layer",
+    "HairLayer": ".layer",
+    "LayeredAvatar": ".layer",
+    "RigidHairLayer": ".layer",
+    "load_hair_layer": ".pretrained",
+    "load_demo_avatar": ".pretrained",
+    "DGHError": ".errors",
 }
 
 __all__ = [*_EXPORTS, "__version__"]
 
 if TYPE_CHECKING:
     from .camera import Camera
+    from .errors import DGHError
     from .gaussians import GaussianCloud, merge_layers
     from .groom import Groom, GroomError
+    from .layer import HairLayer, LayeredAvatar, RigidHairLayer
     from .motion import HeadMotion, HeadPose, MotionError, random_motion
     from .physics_layer import PhysicsHairLayer
+    from .pretrained import load_demo_avatar, load_hair_layer
 
 
 def __getattr__(name: str):
