@@ -72,7 +72,7 @@ def _sequence_metrics(pred: np.ndarray, seq, data, diag: float, chamfer_every: i
     flow = flow_error_per_step(pred, gt, diag) if len(seq) > 1 else np.zeros(0)
     frames = range(0, len(seq), max(chamfer_every, 1))
     ch = np.array([chamfer_distance(pred[t], gt[t], diag) for t in frames])
-    pen = np.array([float((body_sdf(data.body, pred[t].reshape(-1, 3), seq.pose(t)) < 0).mean()) for t in range(len(seq))])
+    pen = np.array([float((body_sdf(data.collider, pred[t].reshape(-1, 3), seq.pose(t)) < 0).mean()) for t in range(len(seq))])
     return {"l2": l2, "flow": flow, "chamfer": ch, "penetration": pen}
 
 
@@ -129,7 +129,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
             if trained_on not in (None, test.groom_hash):
                 raise ValueError(f"{c}: trained on groom {trained_on}, the test data ({test.name}) come from groom "
                                  f"{test.groom_hash}: evaluate a checkpoint on the dataset of its own groom")
-            dyn = HairDynamics.from_checkpoints(c, f, groom=test.canonical, body=test.body, projection=proj)
+            dyn = HairDynamics.from_checkpoints(c, f, groom=test.canonical, body=test.collider, projection=proj)
         per = []
         frames = 0
         for s in seqs:

@@ -172,7 +172,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             from ..models.fine import FineModel
 
             if cfg.anchor == "coarse":
-                scales.update(residual_scales(data, coarse, VolumeMaker(grid, data.body, cfg.volume.truncation_voxels), seed))
+                scales.update(residual_scales(data, coarse, VolumeMaker(grid, data.collider, cfg.volume.truncation_voxels), seed))
             anchor_scale = scales.get("anchor_scale", scales["displacement_scale"] + scales["flow_scale"])
             noise = 2.0 * cfg.input_noise * scales["acceleration_scale"]  # targets also undo the input noise
             output_scale = {"zero": scales["flow_scale"],
@@ -187,7 +187,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             _init_weights(model, init_ck, init_from, kind, cfg, data)
         step0 = 0
     model.train()
-    vm = VolumeMaker(grid, data.body, cfg.volume.truncation_voxels)
+    vm = VolumeMaker(grid, data.collider, cfg.volume.truncation_voxels)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     if ck is not None and ck.get("optimizer"):
         opt.load_state_dict(ck["optimizer"])

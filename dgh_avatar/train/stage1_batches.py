@@ -49,15 +49,20 @@ from .stage1_data import DataError, Sequence, Stage1Data
 class VolumeMaker:
     """Hair distance and posed-body SDF volumes on one grid (numpy, metres)."""
 
-    def __init__(self, grid: Grid, body: BodyLike, truncation_voxels: float):
-        self.grid, self.body = grid, body
+    def __init__(self, grid: Grid, collider: BodyLike, truncation_voxels: float):
+        self.grid, self.collider = grid, collider
         self.truncation = float(truncation_voxels * np.max(grid.size))
 
     def hair(self, points: np.ndarray) -> np.ndarray:  # [..., 3] -> [R, R, R]
         return hair_distance_volume(points, self.grid, self.truncation)
 
+    @property
+    def body(self) -> BodyLike:
+        """The collider under its older name."""
+        return self.collider
+
     def body_sdf(self, pose: HeadPose) -> np.ndarray:  # -> [R, R, R]
-        return body_sdf_volume(self.body, self.grid, pose)
+        return body_sdf_volume(self.collider, self.grid, pose)
 
 
 def data_grid(data: Stage1Data, resolution: int, padding: float, max_points: int = 400_000, seed: int = 0) -> Grid:

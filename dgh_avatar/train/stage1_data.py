@@ -3,8 +3,8 @@ dataset, merged, split, or made synthetically for tests.
 
 Convention:
     :class:`Stage1Data` is a canonical groom in the head frame (the settled groom the sequences
-    start from, ``[S, V, 3]``), the body (anything with ``sdf(points, pose)``: the collider of the
-    dataset or the analytic test body) and :class:`Sequence` s of simulated world positions
+    start from, ``[S, V, 3]``), the ``collider`` (anything with ``sdf(points, pose)``: the collider
+    of the dataset or the analytic test body; ``body`` is the same object, its older name) and :class:`Sequence` s of simulated world positions
     ``[T, S, V, 3]`` with the :class:`~dgh_avatar.motion.HeadMotion` that drove them. Metres; all
     sequences of one data set turn the head about one pivot.
 """
@@ -107,7 +107,7 @@ groom_hash = strands_hash
 class Stage1Data:
     canonical: np.ndarray  # [S, V, 3] settled groom in the head frame
     sequences: list[Sequence]
-    body: BodyLike
+    collider: BodyLike  # what the hair collides with: sdf(points, pose)
     name: str = "data"
     extra: dict = field(default_factory=dict)
 
@@ -126,6 +126,11 @@ class Stage1Data:
             if not np.allclose(s.pivot, self.sequences[0].pivot, atol=1e-6):
                 raise DataError(f"sequence {s.name!r} turns the head about {s.pivot.tolist()}, sequence "
                                 f"{self.sequences[0].name!r} about {self.sequences[0].pivot.tolist()}: one dataset has one head pivot")
+
+    @property
+    def body(self) -> BodyLike:
+        """The collider under its older name (kept for callers)."""
+        return self.collider
 
     @property
     def groom_hash(self) -> str:
@@ -148,7 +153,7 @@ class Stage1Data:
     def summary(self) -> dict:
         S, V = self.canonical.shape[:2]
         return {"name": self.name, "sequences": len(self.sequences), "frames": self.num_frames, "strands": S,
-                "vertices": V, "groom_hash": self.groom_hash, "body": describe_body(self.body), **self.extra}
+                "vertices": V, "groom_hash": self.groom_hash, "body": describe_body(self.collider), **self.extra}
 
 
 def load_geometry_data(root: str | os.PathLike, split: str = "train", limit: int | None = None,
@@ -213,7 +218,7 @@ def merge_data(parts: list[Stage1Data]) -> Stage1Data:
     extra = dict(first.extra)
     extra["roots"] = [where(d) for d in parts]
     extra["root"] = "+".join(extra["roots"])
-    return Stage1Data(first.canonical, [s for d in parts for s in d.sequences], first.body,
+    return Stage1Data(first.canonical, [s for d in parts for s in d.sequences], first.collider,
                       name="+".join(d.name for d in parts), extra=_plain(extra))
 
 
@@ -232,13 +237,13 @@ def synthetic_data(num_sequences: int = 4, frames: int = 40, num_strands: int = 
     from ..sim.analytic import analytic_collider, make_strands
 
     strands = make_strands(num_strands, num_vertices, length, style, seed=seed)
-    body = analytic_collider(voxel_size=0.006)
+    collider = analytic_collider(voxel_size=0.006)
     motions = [random_motion(frames, fps=fps, seed=seed * 1000 + i + 1, amplitude=amplitude) for i in range(num_sequences)]
     seqs = []
     if dynamics == "xpbd":
         from ..sim import HairSimulator, SimConfig
 
-        sim = HairSimulator(strands, body, SimConfig(settle_frames=80))
+        sim = HairSimulator(strands, collider, SimConfig(settle_frames=80))
         canonical = sim.settle()
         for i, m in enumerate(motions):
             r = sim.simulate(m, progress=False)
@@ -265,7 +270,7 @@ def synthetic_data(num_sequences: int = 4, frames: int = 40, num_strands: int = 
             seqs.append(Sequence.from_motion(out, m, f"synthetic_{i:03d}"))
     else:
         raise ValueError(f"unknown synthetic dynamics {dynamics!r}")
-    return Stage1Data(canonical, seqs, body, name=f"synthetic-{dynamics}-{style}",
+    return Stage1Data(canonical, seqs, collider, name=f"synthetic-{dynamics}-{style}",
                       extra={"synthetic": dynamics, "seed": seed})
 
 
