@@ -91,10 +91,16 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
     marker at the end (``False``: the caller adds to report.json first, then :func:`write_report` with
     ``finish=True``). ``command``: named in the marker and the messages. With ``progress`` the sizes and
     the expected time are printed (stderr) once the first frame is computed, before it is written."""
-    from .render.preview import save_png
-    from .render.rasterize import render_cloud, to_uint8
-
     import sys
+
+    from .progress import Stage
+
+    with Stage(command, "loading the renderer and the PLY writer", progress):
+        from tqdm import tqdm  # noqa: F401  (imported here so that the stage covers them)
+
+        from .adapters.ply import write_ply  # noqa: F401
+        from .render.preview import save_png
+        from .render.rasterize import render_cloud, to_uint8
 
     out = Path(out)
     removed = start_run(out, command, force=force)

@@ -45,8 +45,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     from . import threads
 
-    if threads._configured is None:
-        threads.configure()  # the thread policy on torch and numba (``--threads N`` narrows it later)
+    if threads._configured is None:  # the thread policy on torch and numba (``--threads N`` narrows it later)
+        from .progress import Stage
+
+        # commands that set ``announce`` say so before torch loads (seconds; a minute on a busy machine)
+        with Stage(f"dgh {args.command}", "loading torch", enabled=getattr(args, "announce", False)):
+            threads.configure()
     import warnings
 
     def show(message, category, filename, lineno, file=None, line=None):  # one line, no source excerpt

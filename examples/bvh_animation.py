@@ -25,12 +25,15 @@ def main() -> None:
     ap.add_argument("--strands", type=int, default=1000)
     a = ap.parse_args()
 
+    print(f"reading {a.bvh}, loading the shipped hair ...", flush=True)
     motion = read_bvh_head_motion(a.bvh, joint=a.joint, fps=30.0)
     if a.frames:
         motion = motion.slice(0, a.frames)
     avatar = load_demo_avatar("straight", strands=a.strands, model=a.model, body_gaussians=15000)
-    report = animate_to_folder(avatar, motion, a.out, video=True, preview=True, video_size=320,
-                               describe={"motion": {"source": a.bvh, "frames": len(motion), "fps": motion.fps}})
+    # progress: the sizes and the expected time once the first frame is computed, then a bar; a previous
+    # run in --out is replaced whole (dgh_avatar/run_folder.py); the INCOMPLETE marker comes down with report.json
+    report = animate_to_folder(avatar, motion, a.out, video=True, preview=True, video_size=320, finish=False,
+                               command="examples/bvh_animation.py", describe={"motion": {"source": a.bvh, "frames": len(motion), "fps": motion.fps}})
     write_report(f"{a.out}/report.json", report)
     print(json.dumps({k: report[k] for k in ("frames", "outputs", "metrics")}, indent=1))
 

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from dgh_avatar.adapters import read_ply, write_ply
+from dgh_avatar.io_utils import write_json
+from dgh_avatar.run_folder import check_complete, finish_run, start_run
 
 
 def main() -> None:
@@ -27,10 +29,15 @@ def main() -> None:
     ap.add_argument("--layer", default=None, help="keep only this layer (name from manifest.json)")
     a = ap.parse_args()
     src, dst = Path(a.input), Path(a.output)
-    files = sorted(src.glob("*.ply"))
+    check_complete(src)  # an interrupted run (INCOMPLETE marker): its frames are partial
+    manifest = json.loads((src / "manifest.json").read_text()) if (src / "manifest.json").exists() else {}
+    if manifest.get("layout") == "layered":
+        raise SystemExit(f"{src}: a layered (--compress) sequence; convert a frame_*.ply sequence")
+    # the manifest's frame list, not every *.ply: a folder may hold other PLYs
+    files = [src / n for n in manifest["frames"]] if manifest.get("frames") else sorted(src.glob("*.ply"))
     if not files:
         raise SystemExit(f"{src}: no .ply files")
-    manifest = json.loads((src / "manifest.json").read_text()) if (src / "manifest.json").exists() else {}
+    start_run(dst, "examples/convert_sequence.py")  # a previous conversion in dst is replaced whole
     layer_id = None
     if a.layer is not None:
         layers = manifest.get("layers", {})
@@ -38,7 +45,9 @@ def main() -> None:
             raise SystemExit(f"{src}/manifest.json: no layer {a.layer!r} (have: {', '.join(layers) or 'none'})")
         layer_id = layers[a.layer]
     R = np.diag([1.0, -1.0, -1.0]) if a.y_down else np.eye(3)
-    for f in files:
+    for i, f in enumerate(files):
+        if i % 10 == 0:
+            print(f"frame {i + 1}/{len(files)} ...", flush=True)
         cloud = read_ply(f)
         if layer_id is not None:
             cloud = cloud.select(cloud.extras["layer"] == layer_id)
@@ -46,10 +55,12 @@ def main() -> None:
         if a.sh_degree is not None:
             cloud = cloud.with_sh_degree(a.sh_degree)
         write_ply(dst / f.name, cloud)
-    if manifest:
-        manifest = {**manifest, "converted_from": str(src), "sh_degree": a.sh_degree if a.sh_degree is not None
-                    else manifest.get("sh_degree"), "frame_transform": {"rotation": R.tolist(), "scale": a.scale}}
-        (dst / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    manifest = {"format": "3DGS PLY (Inria layout), one file per frame", **manifest,
+                "frames": [f.name for f in files], "converted_from": str(src),
+                "sh_degree": a.sh_degree if a.sh_degree is not None else manifest.get("sh_degree"),
+                "frame_transform": {"rotation": R.tolist(), "scale": a.scale}}
+    write_json(dst / "manifest.json", manifest)
+    finish_run(dst)
     print(f"converted {len(files)} frames: {src} -> {dst}")
 
 

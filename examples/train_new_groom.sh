@@ -8,9 +8,11 @@
 # Bring your own groom with GROOM=path/to/file.hair (GROOM_SCALE=0.001 for millimetres); it must sit
 # on the toy avatar's head (see `dgh groom info` and adapters.avatar.fit_groom_to_head), or give
 # your body with BODY=body.npz. Every step resumes when rerun with the same WORK_DIR.
+# WORK_DIR, GROOM and BODY are relative to the folder you run this from (the default WORK_DIR:
+# ./runs/new_groom there).
 set -euo pipefail
-cd "$(dirname "$0")/.."
-DGH=${DGH:-.venv/bin/dgh}
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+DGH=${DGH:-$REPO/.venv/bin/dgh}
 WORK=${1:-runs/new_groom}
 PRESET=${PRESET:-toy}
 STYLE=${STYLE:-wavy}

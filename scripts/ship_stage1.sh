@@ -82,6 +82,8 @@
 # on their held-out sequences (the first EVAL_SEQUENCES, first EVAL_FRAMES frames each).
 # Resumable: rerun after a kill (FROM_PHASE=N skips phases 1..N-1 once they are done). Bigger budgets: raise the STEPS_* values.
 set -euo pipefail
+source "$(dirname "$0")/_paths.sh"
+caller_paths PY ROLL  # the paths you give are relative to your working directory, the defaults to the repository
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 EVAL_SEQUENCES=${EVAL_SEQUENCES:-2}

@@ -15,6 +15,8 @@
 # per groom ~10 min of simulation, ~70 min of training, ~25 min of evaluation; ~3.5 h for both grooms.
 # Quick smoke run of the whole pipeline:  QUICK=1 scripts/train_stage1_cpu.sh
 set -euo pipefail
+source "$(dirname "$0")/_paths.sh"
+caller_paths PY WORK SHIP RESULTS  # the paths you give are relative to your working directory, the defaults to the repository
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 WORK=${WORK:-runs/stage1_cpu}                 # datasets and full (resumable) training checkpoints

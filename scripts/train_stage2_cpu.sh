@@ -31,6 +31,8 @@
 # bound numba's pool, crowded runs were up to 10x slower); evaluation ~5 min; the second cycle
 # (1500 steps) took 26 min per groom.  Quick smoke run: QUICK=1 scripts/train_stage2_cpu.sh
 set -euo pipefail
+source "$(dirname "$0")/_paths.sh"
+caller_paths PY WORK SHIP RESULTS GEOMETRY DATA  # the paths you give are relative to your working directory, the defaults to the repository
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 GROOM=${GROOM:-straight}

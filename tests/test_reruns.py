@@ -180,3 +180,47 @@ def test_animate_avatar_folder_message(tmp_path, capsys):
     assert main(ANIMATE + ["--avatar", str(tmp_path), "--frames", "1", "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err
     assert "is a folder" in err and "one 3DGS PLY file" in err and "no such" not in err
+
+
+def test_stage_lines_without_a_terminal():
+    import io
+
+    from dgh_avatar.progress import Stage, format_seconds
+
+    buf = io.StringIO()
+    with Stage("dgh demo", "loading", stream=buf):
+        pass
+    lines = buf.getvalue().splitlines()
+    assert lines[0] == "dgh demo: loading ..." and lines[1].startswith("dgh demo: loading: done (")
+    buf = io.StringIO()
+    with pytest.raises(KeyboardInterrupt), Stage("x", "y", stream=buf):
+        raise KeyboardInterrupt
+    assert buf.getvalue() == "x: y ...\n"  # no 'done' after an interrupt (interrupt_exit says what happened)
+    assert format_seconds(4.25) == "4.2 s" and format_seconds(75) == "1 min 15 s" and format_seconds(3725) == "1 h 02 min"
+
+
+def test_script_paths_resolve_against_the_callers_folder(tmp_path):
+    r = subprocess.run(["bash", "-c", f'source "{REPO}/scripts/_paths.sh"; WORK=mine; SHIP=/abs/x; '
+                        'caller_paths WORK SHIP RESULTS; echo "$WORK|$SHIP|${RESULTS-unset}"'],
+                       cwd=tmp_path, capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == f"{tmp_path}/mine|/abs/x|unset"
+    for script in ("scripts/demo.sh", "examples/train_new_groom.sh"):  # no `cd` to the repository any more
+        text = (REPO / script).read_text()
+        assert "\ncd " not in text and 'REPO=$(cd "$(dirname "$0")/.." && pwd)' in text, script
+
+
+def test_convert_sequence_reads_the_manifest_frames_and_refuses_an_interrupted_run(tmp_path):
+    from dgh_avatar.layer import LayeredAvatar, RigidHairLayer
+    from dgh_avatar.motion import random_motion
+    from dgh_avatar.toy import make_groom, toy_body_gaussians
+
+    seq = tmp_path / "seq"
+    LayeredAvatar(toy_body_gaussians(count=200), {"hair": RigidHairLayer(make_groom("short", 20))}).export_sequence(
+        random_motion(2, seed=0), seq)
+    (seq / "frame_00007.ply").write_bytes((seq / "frame_00000.ply").read_bytes())  # a stray older frame
+    conv = [sys.executable, str(REPO / "examples" / "convert_sequence.py"), str(seq), str(tmp_path / "out")]
+    subprocess.run(conv, capture_output=True, text=True, check=True, timeout=600)
+    assert _frames(tmp_path / "out") == ["frame_00000.ply", "frame_00001.ply"]
+    start_run(seq, "dgh animate")
+    r = subprocess.run(conv, capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0 and "interrupted run" in r.stderr

@@ -73,7 +73,7 @@ def register(sub) -> None:
     an.add_argument("--force", action="store_true",
                     help="replace files of the output's names (frame_*.ply, manifest.json, ...) in --out that no dgh "
                          "run wrote (default: refuse them; a previous dgh run there is always replaced whole)")
-    an.set_defaults(func=run_animate)
+    an.set_defaults(func=run_animate, announce=True)  # announce: cli.main prints a stage line before torch loads
 
 
 def load_motion(spec: str | None, frames: int | None, fps: float, seed: int, amplitude: float = 1.0):
@@ -209,7 +209,7 @@ def run_animate(a) -> int:
     from ..run_folder import check_run_folder
 
     check_run_folder(a.out, force=a.force)  # refuse at once, not after the set-up
-    with Stage("dgh animate", "loading torch"):
+    with Stage("dgh animate", "loading dgh_avatar"):
         from ..animate import animate_to_folder, write_report
         from ..io_utils import write_json
         from ..layer import LayeredAvatar

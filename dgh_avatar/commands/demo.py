@@ -36,7 +36,7 @@ def register(sub) -> None:
     d.add_argument("--fine", dest="use_fine", action=argparse.BooleanOptionalAction, default=True,
                    help="run the shipped fine stage after the coarse one (default; --no-fine: coarse only, about "
                         "half the time per frame)")
-    d.set_defaults(func=run_demo)
+    d.set_defaults(func=run_demo, announce=True)  # announce: cli.main prints a stage line before torch loads
 
 
 def _usd_available() -> bool:
@@ -52,7 +52,7 @@ def run_demo(a) -> int:
     out = Path(a.out)
     t0 = time.perf_counter()
     check_run_folder(out, force=a.force)  # refuse at once, not after a minute of set-up
-    with Stage("dgh demo", "loading torch and the shipped checkpoints, building the toy avatar"):
+    with Stage("dgh demo", "loading the shipped checkpoints, building the toy avatar"):
         from ..animate import animate_to_folder, write_report
         from ..motion import random_motion
         from ..pretrained import available, load_demo_avatar
