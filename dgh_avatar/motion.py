@@ -77,10 +77,6 @@ class HeadPose:
         out = (p.astype(np.float64) - self.pivot - self.translation) @ self.rotation + self.pivot
         return out.astype(p.dtype if np.issubdtype(p.dtype, np.floating) else np.float64)
 
-    def vector(self) -> np.ndarray:
-        """Pose as the network input the paper calls H: axis-angle (3) + translation (3)."""
-        return np.concatenate([self.rotvec, self.translation]).astype(np.float32)
-
 
 @dataclass
 class HeadMotion:
@@ -140,18 +136,6 @@ class HeadMotion:
     @classmethod
     def still(cls, frames: int, fps: float = 30.0, pivot=DEFAULT_PIVOT) -> "HeadMotion":
         return cls(np.zeros((frames, 3)), np.zeros((frames, 3)), pivot, fps)
-
-    def pose_at(self, time: float) -> HeadPose:
-        """Pose at a time in seconds (slerp between frames, clamped to the ends)."""
-        f = np.clip(time * self.fps, 0, len(self) - 1)
-        i0 = int(np.floor(f))
-        i1 = min(i0 + 1, len(self) - 1)
-        a = f - i0
-        if i1 == i0:
-            return self[i0]
-        r = Slerp([0, 1], Rotation.from_rotvec(self.rotvecs[[i0, i1]]))([a])[0]
-        tr = (1 - a) * self.translations[i0] + a * self.translations[i1]
-        return HeadPose(r.as_matrix(), tr, self.pivot)
 
     def resampled(self, fps: float) -> "HeadMotion":
         """Same motion at another frame rate (slerp for rotations, linear for translations)."""
