@@ -149,13 +149,56 @@ def bench_size(n: int, size: tuple[int, int], repeat: int, software: bool = True
     return rows
 
 
+def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: tuple[int, int] = (640, 360),
+                       frames: int = 10) -> dict:
+    """``viewer_live_learned_<S>k_<W>x<H>``: live mode with the shipped learned hair (the SDK default:
+    the fast Stage I path, the Stage II appearance model) at ``strands`` rendered strands on the toy
+    avatar's ``body_gaussians``: the **mean** frame time over ``frames`` frames after a warm-up (not the
+    best: a frame rate is what a user sees), with the split of the hair step."""
+    from dgh_avatar.pretrained import load_demo_avatar
+    from dgh_avatar.viewer.app import offscreen_app
+    from dgh_avatar.viewer.sources import LiveSource
+
+    avatar = load_demo_avatar("straight", strands=strands, body_gaussians=body_gaussians)
+    hair = avatar.layers["hair"]
+    live = offscreen_app(LiveSource(avatar), size)
+    live.sync_timings = True
+    state = {"yaw": 0.0}
+    parts: dict[str, float] = {}
+
+    def frame():
+        state["yaw"] = (state["yaw"] + 3.0) % 60.0 - 30.0
+        live.controls.set_head(state["yaw"], 0.0)
+        live.render_frame(1 / 30)
+
+    frame()
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        frame()
+        for k, v in list(live.timings.items()) + [("hair_" + k, v) for k, v in getattr(hair, "timings", {}).items()]:
+            parts[k] = parts.get(k, 0.0) + float(v)
+    secs = (time.perf_counter() - t0) / frames
+    live.release()
+    W, H = size
+    import os
+
+    return {"name": f"viewer_live_learned_{strands // 1000}k_{W}x{H}",
+            "params": {"strands": strands, "body_gaussians": body_gaussians, "resolution": [W, H], "frames_timed": frames,
+                       "stage1": type(getattr(hair, "dynamics", hair)).__name__,
+                       "appearance": getattr(hair, "appearance", None) is not None,
+                       "load_average": round(os.getloadavg()[0], 2), "target_per_second": 10,
+                       **{f"{k}_seconds": round(v / frames, 4) for k, v in parts.items()}},
+            "seconds": secs, "per_second": 1.0 / secs, "baseline": None, "ratio": None}
+
+
 def run(quick: bool = False, repeat: int = 3) -> list[dict]:
     """The rows (``dgh bench`` calls ``run(quick)``)."""
     if quick:
         jobs = [(20_000, (640, 360)), (50_000, (640, 360))]
     else:
         jobs = [(100_000, (1280, 720)), (500_000, (1280, 720))]
-    rows = []
+    rows = [bench_live_learned(frames=5 if quick else 10)]
+    print(f"{rows[0]['name']:36s} {rows[0]['seconds'] * 1000:8.1f} ms  ({rows[0]['per_second']:5.2f} fps)", file=sys.stderr)
     for n, size in jobs:
         rows += bench_size(n, size, repeat)
     return rows

@@ -17,6 +17,11 @@ Convention:
 
     ``timings`` after each step: seconds spent on the volumes (hair distance + body SDF), the
     U-Net encoders, the per-point MLP, and the projection.
+
+    This is the reference path (the paper's networks). The SDK's hair layer runs the coarse model
+    distilled into a per-groom displacement basis by default (:mod:`dgh_avatar.fast`, 10-100x faster,
+    the same held-out L2: results/stage1_fast.json); ``HairLayer.from_checkpoints(..., fast=False)``
+    runs this one.
 """
 from __future__ import annotations
 

@@ -64,8 +64,9 @@ class RigidHairLayer:
 
 
 class HairLayer:
-    """Learned dynamic hair: Stage I (:class:`~dgh_avatar.dynamics.HairDynamics`) moves the guide
-    strands, Stage II (:class:`~dgh_avatar.appearance.HairAppearance`) gives their Gaussians a
+    """Learned dynamic hair: Stage I (:class:`~dgh_avatar.fast.FastHairDynamics`, the distilled
+    model, by default from :meth:`from_checkpoints`; or the networks, :class:`~dgh_avatar.dynamics.HairDynamics`)
+    moves the guide strands, Stage II (:class:`~dgh_avatar.appearance.HairAppearance`) gives their Gaussians a
     motion- and view-dependent appearance.
 
     ``reset()`` starts a sequence; ``step(pose)`` returns the frame's strands and hair cloud. The

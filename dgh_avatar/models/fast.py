@@ -18,8 +18,6 @@ Convention:
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -30,17 +28,6 @@ FORMAT = "dgh-stage1-fast/1"
 
 def pose_feature_count(motion_history: int) -> int:
     return 1 + 9 + 45 + 6 * int(motion_history)
-
-
-def _rotvec_to_matrix(rv: Tensor) -> Tensor:
-    """Rodrigues, float64 on the tensor's device: ``rv [3]`` -> ``[3, 3]``."""
-    th = torch.linalg.vector_norm(rv)
-    if float(th) < 1e-12:
-        return torch.eye(3, dtype=rv.dtype, device=rv.device)
-    k = rv / th
-    Kx = torch.zeros(3, 3, dtype=rv.dtype, device=rv.device)
-    Kx[0, 1], Kx[0, 2], Kx[1, 0], Kx[1, 2], Kx[2, 0], Kx[2, 1] = -k[2], k[1], k[2], -k[0], -k[1], k[0]
-    return torch.eye(3, dtype=rv.dtype, device=rv.device) + math.sin(float(th)) * Kx + (1 - math.cos(float(th))) * (Kx @ Kx)
 
 
 class FastStage1:
