@@ -71,18 +71,22 @@ class FitPreset:
 FIT_PRESETS: dict[str, FitPreset] = {
     # tests: seconds per stage
     "tiny": FitPreset("tiny", 24, 8, 3, 12, 0.34, "toy", 6, 4, 0, "toy", 3, (2, 2), 0.01, 0, 30),
-    # a first model in well under half an hour on 2 CPU cores
-    "quick": FitPreset("quick", 300, 16, 24, 60, 0.125, "toy", 600, 150, 8, "toy", 150, (8, 4)),
+    # a first model within half an hour on 2 CPU cores. Measured with 600 coarse steps and 8 frames of
+    # motion (toy avatar, curly groom): 237 CPU seconds in all, held-out L2 0.86x rigid; 500 steps with
+    # 16 frames of motion reached 0.84x (250: 0.92x), so the coarse stage gets 3000 steps (~6 CPU
+    # minutes more; this setting is not measured yet)
+    "quick": FitPreset("quick", 300, 16, 24, 60, 0.125, "toy", 3000, 150, 16, "toy", 150, (8, 4)),
     # the shipped checkpoints' sizes (DESIGN.md presets): hours on 2 cores
     "cpu": FitPreset("cpu", 2000, 24, 100, 100, 0.1, "cpu", 3000, 1200, 16, "cpu", 500, (60, 40), 0.004),
     # the paper's sizes (GPU machines for the training stages)
     "paper": FitPreset("paper", 150000, 24, 100, 100, 0.1, "paper", 200000, 50000, 16, "paper", 20000, (500, 100), 0.004),
 }
 
-# seconds per unit on the 2-core reference machine (measured with the tiny and quick presets);
-# the plan scales them by the sizes, the progress lines by the stages measured so far
-_COST = {"avatar": 4e-4, "groom": 2e-4, "sim": 4.0e-6, "coarse": 0.55, "fine": 1.2, "render": 0.25,
-         "appearance": 0.35, "eval": 1.0e-5}
+# seconds per unit on an unloaded 2-core machine: the CPU seconds the quick preset took per unit
+# (toy avatar, curly groom; the process's CPU time, all threads: an upper bound of the wall time on
+# 2 free cores); the plan scales them by the sizes, the progress lines by the stages measured so far
+_COST = {"avatar": 1.5e-4, "groom": 2e-4, "sim": 6.0e-6, "coarse": 0.12, "fine": 0.23, "render": 0.02,
+         "appearance": 0.08, "eval": 2.0e-5}
 
 
 @dataclass
@@ -179,8 +183,8 @@ class FitRun:
         ev_frames = n_test * (z.eval_frames or z.frames)
         s1 = lambda n: (n / 4096) * (1 if z.stage1 == "toy" else 8)  # noqa: E731  (cost ~ points x width)
         return {
-            "avatar": ("voxelize the avatar, find axes, scale, neck pivot", 20 + _COST["avatar"] * 50_000),
-            "groom": ("fit the groom to the scalp, pick guides, remove baked hair", 10.0),
+            "avatar": ("voxelize the avatar, find axes, scale, neck pivot", 5 + _COST["avatar"] * 50_000),
+            "groom": ("fit the groom to the scalp, pick guides, remove baked hair", 5.0),
             "dataset": (f"settle + simulate {z.sequences} motions x {z.frames} frames of {z.guides} guides x {z.vertices}",
                         _COST["sim"] * pts * (z.settle_frames + z.sequences * z.frames) * 16 / 16),
             "coarse": (f"train coarse ({z.stage1} model) {z.coarse_steps} steps", z.coarse_steps * _COST["coarse"] * s1(4096)),
@@ -188,7 +192,7 @@ class FitRun:
             "appearance_data": (f"render {train_img + test_img} images at {rp.resolution} px", (train_img + test_img) * _COST["render"]
                                 * (rp.resolution / 64) ** 2),
             "appearance": (f"train appearance ({z.appearance}) {z.appearance_steps} steps", z.appearance_steps * _COST["appearance"]),
-            "eval": (f"{n_test} held-out motions, {ev_frames} frames, 4 methods", 10 + ev_frames * pts * _COST["eval"] * 4),
+            "eval": (f"{n_test} held-out motions, {ev_frames} frames: rigid + 4 learned", 10 + ev_frames * pts * _COST["eval"] * 4),
             "export": ("write the model folder", 2.0),
         }
 

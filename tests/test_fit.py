@@ -86,6 +86,19 @@ def test_the_folder_loads_as_every_layer(reference):
         np.testing.assert_allclose(frames["hair"].strands[:, 0], pose.apply(m.canonical[:, 0]), atol=2e-5)
         assert len(merged) == len(body) + 200 * 7
     assert isinstance(load_hair_layer(str(out), model="xpbd"), PhysicsHairLayer)
+    # the command line takes the folder as it is
+    from dgh_avatar.cli import main
+
+    frames = out.parent / "frames"
+    assert main(["animate", "--hair", str(out), "--frames", "3", "--no-video", "--no-preview", "--out", str(frames)]) == 0
+    rep = json.loads((frames / "report.json").read_text())
+    assert rep["frames"] == 3 and "dgh fit folder" in rep["hair_model"] and rep["metrics"]["penetration"] is not None
+    # the folder's physics layer: the same groom on the same voxelized body, colliding
+    assert main(["animate", "--hair", str(out), "--model", "xpbd", "--frames", "3", "--no-video", "--no-preview",
+                 "--out", str(frames / "xpbd")]) == 0
+    rep = json.loads((frames / "xpbd" / "report.json").read_text())
+    assert rep["hair_model"].startswith("xpbd") and rep["metrics"]["penetration"] < 0.01
+    assert main(["animate", "--hair", str(out), "--groom", "x.data", "--out", str(frames)]) == 1  # its own groom
     (out / "broken").mkdir(exist_ok=True)
     (out / "broken" / "manifest.json").write_text("{")
     with pytest.raises(PretrainedError, match="unreadable manifest"):
