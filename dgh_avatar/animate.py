@@ -32,7 +32,8 @@ Convention:
     Plausibility (``plausibility``, and one line per problem in ``warnings``): the hair has left the
     region its model was trained on when a frame's RMS displacement from rigid exceeds
     :data:`TRAINING_RANGE_FACTOR` times the training data's (the coarse checkpoint's
-    ``displacement_scale``: the RMS over its training frames; learned layers only), and it is
+    ``displacement_scale``, or a distilled model's ``fit.rms_displacement_m``: the RMS over its training
+    frames; learned layers only), and it is
     physically impossible when a point is farther from its rigid position than twice its arc length
     from the root (an inextensible strand pinned at the root cannot get there; any layer).
 """
@@ -51,9 +52,11 @@ from .layer import LayeredAvatar
 from .motion import HeadMotion
 from .run_folder import estimate_sequence_size, finish_run, format_bytes, start_run
 
-TRAINING_RANGE_FACTOR = 3.0
+TRAINING_RANGE_FACTOR = 2.5
 """A frame is outside the training range when its RMS displacement from rigid is above this many times the
-training data's RMS (a frame at 3x the RMS of a roughly normal spread is beyond almost every training frame)."""
+training data's RMS. Measured: in the distilled straight model's fitting data (runs/distill/straight_*.npz, 450
+frames of the coarse model on training motions) the largest frame RMS is 2.0-2.1x the overall RMS; 2.5x
+leaves a margin above that."""
 
 
 def default_cameras(target=(0.0, 1.45, 0.0), distance: float = 1.3, size: int = 384) -> dict[str, Camera]:
@@ -282,20 +285,31 @@ def _announce(command: str, out: Path, cloud, frames: dict, n: int, sh_degree, *
             f"this run writes (--sh-degree 0 or --compress write less)")
 
 
+def _training_rms(dynamics) -> tuple[float | None, str | None]:
+    """The RMS displacement from rigid (m) of the data a learned Stage I model was trained on, and where it is from."""
+    coarse = getattr(dynamics, "coarse", None)
+    if getattr(coarse, "displacement_scale", None) is not None:
+        return float(coarse.displacement_scale), ("coarse checkpoint meta displacement_scale: RMS displacement from "
+                                                  "rigid over its training frames")
+    fit = (getattr(dynamics, "meta", None) or {}).get("fit")
+    if isinstance(fit, dict) and fit.get("rms_displacement_m"):
+        return float(fit["rms_displacement_m"]), ("distilled model meta fit.rms_displacement_m: RMS displacement "
+                                                  "from rigid over the frames it was fitted to")
+    return None, None
+
+
 def _plausibility(hair, plaus: dict, rest_len) -> tuple[dict, list[str]]:
     """The report's ``plausibility`` block and its warnings (module docstring)."""
     warnings: list[str] = []
     info: dict = {"rms_displacement_from_rigid_m": [round(v, 5) for v in plaus["rms_m"]]}
-    coarse = getattr(getattr(hair, "dynamics", None), "coarse", None)
-    scale = getattr(coarse, "displacement_scale", None)
+    scale, source = _training_rms(getattr(hair, "dynamics", None))
     if scale is not None and plaus["rms_m"]:
         train = float(scale)
         ratio = np.asarray(plaus["rms_m"]) / train
         beyond = [int(i) for i in np.flatnonzero(ratio > TRAINING_RANGE_FACTOR)]
         info["training_range"] = {
             "training_rms_m": round(train, 5), "factor": TRAINING_RANGE_FACTOR, "max_ratio": round(float(ratio.max()), 3),
-            "frames_beyond": beyond,
-            "source": "coarse checkpoint meta displacement_scale: RMS displacement from rigid over its training frames"}
+            "frames_beyond": beyond, "source": source}
         if beyond:
             warnings.append(f"the hair left the region its training data covered on {len(beyond)} of {len(ratio)} frames "
                             f"(first {beyond[0]}): RMS displacement from rigid up to {ratio.max():.1f}x the training "

@@ -149,9 +149,10 @@ def estimate_sequence_size(frames: int, gaussians: int, sh_degree: int, strand_p
                            usd: bool = False, compress: bool = False, body_gaussians: int = 0,
                            video: bool = True, video_size: int = 384) -> SizeEstimate:
     """Bytes a run writes: PLY frames (exact but for the headers), the strands npz (float32 points, exact
-    but for the zip headers), hair.usda (~40 bytes of text per point and frame, measured on the demo) and
-    video.mp4 (~0.1 byte per pixel and frame, measured). ``compress``: the SuperSplat layout, 16 bytes +
-    one byte per SH coefficient per hair Gaussian per frame and the body once (chunk headers ignored)."""
+    but for the zip headers), hair.usda (~39 bytes of text per point and frame: 112.8 MB for the demo's
+    60 x 2000 x 24 points) and video.mp4 (~0.005 byte per pixel and frame: 39 kB for the 60-frame 384^2
+    demo; it depends on the picture). ``compress``: the SuperSplat layout, 16 bytes + one byte per SH
+    coefficient per hair Gaussian per frame and the body once (chunk headers ignored)."""
     k = (sh_degree + 1) ** 2
     if compress:
         per = 16 + 3 * (k - 1)
@@ -160,9 +161,9 @@ def estimate_sequence_size(frames: int, gaussians: int, sh_degree: int, strand_p
         ply = frames * gaussians * ply_bytes_per_gaussian(sh_degree)
     parts = {"ply": ply, "strands_npz": frames * strand_points * 12}
     if usd:
-        parts["usd"] = frames * strand_points * 40
+        parts["usd"] = frames * strand_points * 39
     if video:
-        parts["video"] = int(frames * video_size * video_size * 0.1)
+        parts["video"] = int(frames * video_size * video_size * 0.005)
     return SizeEstimate(int(sum(parts.values())), parts)
 
 

@@ -175,6 +175,15 @@ def test_plausibility_flags_hair_beyond_training_and_physics():
     info, warn = _plausibility(Hair(), {"rms_m": [0.02], "impossible": [0.0]}, rest)
     assert warn == [] and info["training_range"]["frames_beyond"] == []
 
+    class Fast:  # a distilled model: the scale is in its meta
+        meta = {"fit": {"rms_displacement_m": 0.02}}
+
+    class FastHair:
+        dynamics = Fast()
+
+    info, warn = _plausibility(FastHair(), {"rms_m": [0.04, 0.06], "impossible": [0.0, 0.0]}, rest)
+    assert info["training_range"]["frames_beyond"] == [1] and "distilled" in info["training_range"]["source"]
+
 
 def test_animate_avatar_folder_message(tmp_path, capsys):
     assert main(ANIMATE + ["--avatar", str(tmp_path), "--frames", "1", "--out", str(tmp_path / "o")]) == 1

@@ -27,7 +27,7 @@ def register(sub) -> None:
     d.add_argument("--body-gaussians", type=int, default=20000, help="Gaussians of the toy body (default 20000)")
     d.add_argument("--sh-degree", type=int, default=None, choices=(0, 1, 2, 3),
                    help="SH degree of the PLY frames (default: the scene's, 3 with the shipped appearance model: "
-                        "16.6 MB a frame; 0: 5.5 MB a frame, no view-dependent colour)")
+                        "16.6 MB a frame at the defaults; 0: 4.8 MB a frame, no view-dependent colour)")
     d.add_argument("--force", action="store_true",
                    help="replace files of the output's names (frame_*.ply, manifest.json, ...) in --out that no dgh "
                         "run wrote (default: refuse them; a previous dgh run there is always replaced)")
