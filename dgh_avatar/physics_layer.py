@@ -204,26 +204,47 @@ class PhysicsHairLayer:
         return LayerFrame(pts, cloud)
 
     def _push_out(self, pts: np.ndarray, pose: HeadPose) -> np.ndarray:
-        """Rendered points inside the body -> on the body surface plus the collision margin. The two
-        root vertices are left alone: they are pinned to the scalp (kinematic in the simulator too),
-        where a voxelized body's surface may sit a voxel off the groom's."""
-        free = np.ascontiguousarray(pts[:, 2:]).reshape(-1, 3)
-        margin = float(self.config.collision_margin)
-        moved = False
-        # a few projections: one step along the gradient of a voxel SDF can land short where the
-        # field bends (creases between the head and the shoulders)
-        for _ in range(PROJECTION_STEPS):
-            d, n = self.collider.sdf(free, pose, normals=True)
-            bad = np.nonzero(d < 0)[0]
-            if len(bad) == 0:
-                break
-            free[bad] += ((margin - d[bad])[:, None] * n[bad]).astype(np.float32)
-            moved = True
-        if not moved:
-            return pts
-        out = pts.copy()
-        out[:, 2:] = free.reshape(pts.shape[0], -1, 3)
-        return out
+        return push_out_of_body(pts, self.collider, pose, float(self.config.collision_margin))
 
 
-__all__ = ["PhysicsHairLayer", "PhysicsLayerError", "pick_guides"]
+def push_out_of_body(pts: np.ndarray, collider: BodyCollider, pose: HeadPose, margin: float = 0.002,
+                     pinned: int = 2) -> np.ndarray:
+    """Strand points ``[S, V, 3]`` inside the posed body -> on its surface plus ``margin`` (metres),
+    along the SDF gradient. The first ``pinned`` vertices of each strand are left alone: they are
+    pinned to the scalp (kinematic in the simulator too), where a voxelized body's surface may sit a
+    voxel off the groom's."""
+    free = np.ascontiguousarray(pts[:, pinned:], np.float32).reshape(-1, 3)
+    moved = False
+    # a few projections: one step along the gradient of a voxel SDF can land short where the
+    # field bends (creases between the head and the shoulders)
+    for _ in range(PROJECTION_STEPS):
+        d, n = collider.sdf(free, pose, normals=True)
+        bad = np.nonzero(d < 0)[0]
+        if len(bad) == 0:
+            break
+        free[bad] += ((margin - d[bad])[:, None] * n[bad]).astype(np.float32)
+        moved = True
+    if not moved:
+        return pts
+    out = np.array(pts, np.float32)
+    out[:, pinned:] = free.reshape(pts.shape[0], -1, 3)
+    return out
+
+
+class BodyProjectedInterpolation:
+    """A :class:`~dgh_avatar.guides.GuideInterpolation` whose dense strands are pushed out of the body
+    (:func:`push_out_of_body`): interpolating between guides that each clear the body can still put a
+    dense strand inside it (between two guides wrapped around the neck). Same ``apply``; the other
+    attributes are the wrapped interpolation's."""
+
+    def __init__(self, interp: GuideInterpolation, collider: BodyCollider, margin: float = 0.002):
+        self.interp, self.collider, self.margin = interp, collider, float(margin)
+
+    def __getattr__(self, name):
+        return getattr(self.interp, name)
+
+    def apply(self, guides_t: np.ndarray, pose: HeadPose) -> np.ndarray:
+        return push_out_of_body(self.interp.apply(guides_t, pose), self.collider, pose, self.margin)
+
+
+__all__ = ["BodyProjectedInterpolation", "PhysicsHairLayer", "PhysicsLayerError", "pick_guides", "push_out_of_body"]

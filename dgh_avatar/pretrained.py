@@ -149,7 +149,12 @@ def hair_layer_from_folder(root: str | os.PathLike, model: Literal["auto", "lear
     fine = None if model == "coarse" or m.manifest.get("default_model") == "coarse" else m.fine
     layer = HairLayer.from_checkpoints(m.coarse, fine, m.appearance if appearance else None, body=m.collider,
                                        projection=projection, device=device)
-    return HairLayer(layer.dynamics, layer.appearance, render_groom=m.settled, colors=m.colors)
+    layer = HairLayer(layer.dynamics, layer.appearance, render_groom=m.settled, colors=m.colors)
+    if projection != "none":  # the rendered strands too, not only the guides the network moves
+        from .physics_layer import BodyProjectedInterpolation
+
+        layer.interp = BodyProjectedInterpolation(layer.interp, m.collider)
+    return layer
 
 
 def load_hair_layer(style: str = "straight", model: Model = "auto", render_strands: int | None = None,
