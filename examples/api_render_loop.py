@@ -7,6 +7,12 @@ learned hair when the checkpoints are in the package, else the rigid layer). Eac
 merged GaussianCloud (body + hair, ``extras["layer"]``); every 10th frame is written as a 3DGS PLY
 and rendered with the software 3DGS rasterizer. The hair's view-dependent appearance is evaluated
 for the camera you render from: set ``view_origin`` before stepping.
+
+Time: it prints its set-up stages, the first frame's time with an estimate for all frames, and
+progress every 5 frames. Measured at the defaults (30 frames, 800 learned strands) on the 2-core
+machine at load average 25 (session 30, ~7 jobs sharing it): 220 s in all, 39 s of set-up
+(imports 21 s), then about 5 s a frame. An idle machine is several times faster; ``--model rigid``
+skips the hair networks. ``dgh view OUT`` plays the written frames (manifest.json).
 """
 import argparse
 import time

@@ -85,22 +85,29 @@ def test_marker_is_up_during_a_run_and_readers_refuse(tmp_path):
 
 
 @pytest.mark.slow
-def test_killed_animate_leaves_marker_that_view_and_render_refuse(tmp_path):
-    """A real `dgh animate` killed (SIGKILL) after its first frame: the marker stays, dgh view and dgh
-    render answer one line naming it, and a rerun of the same command replaces the partial run."""
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_killed_animate_leaves_marker_that_view_and_render_refuse(tmp_path, sig):
+    """A real `dgh animate` killed (SIGKILL) or interrupted (SIGINT, as Ctrl-C) after its first frame:
+    the marker stays, dgh view and dgh render answer one line naming it, and a rerun of the same command
+    replaces the partial run."""
     out = tmp_path / "killed"
     args = [sys.executable, "-m", "dgh_avatar.cli"] + ANIMATE + ["--frames", "400", "--out", str(out)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    p = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    log = open(tmp_path / "stderr.txt", "w+b")  # a file, not a pipe: tqdm's output cannot fill a buffer and block
+    p = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=log)
     try:
         deadline = time.monotonic() + 600
         while not (out / "frame_00001.ply").exists():
-            assert p.poll() is None, p.stderr.read().decode()
+            assert p.poll() is None, (tmp_path / "stderr.txt").read_text()
             assert time.monotonic() < deadline, "no frame in 600 s"
             time.sleep(0.2)
-        p.send_signal(signal.SIGKILL)
+        p.send_signal(sig)
     finally:
-        p.wait()
+        p.wait(timeout=600)
+    log.close()
+    err = (tmp_path / "stderr.txt").read_text()
+    if sig == signal.SIGINT:
+        assert p.returncode == 130 and err.rstrip().splitlines()[-1] == "dgh animate: interrupted (Ctrl-C)", err[-500:]
     assert (out / MARKER).is_file() and json.loads((out / MARKER).read_text())["command"] == "dgh animate"
     assert not (out / "manifest.json").exists()
     for cmd in (["view", str(out), "--headless", "--screenshot", str(tmp_path / "s.png")],
