@@ -92,7 +92,8 @@ def test_the_folder_loads_as_every_layer(reference):
     frames = out.parent / "frames"
     assert main(["animate", "--hair", str(out), "--frames", "3", "--no-video", "--no-preview", "--out", str(frames)]) == 0
     rep = json.loads((frames / "report.json").read_text())
-    assert rep["frames"] == 3 and "dgh fit folder" in rep["hair_model"] and rep["metrics"]["penetration"] is not None
+    # the learned layer's rendered strands are pushed out of the voxelized body too (not only its guides)
+    assert rep["frames"] == 3 and "dgh fit folder" in rep["hair_model"] and rep["metrics"]["penetration"] < 0.01
     # the folder's physics layer: the same groom on the same voxelized body, colliding
     assert main(["animate", "--hair", str(out), "--model", "xpbd", "--frames", "3", "--no-video", "--no-preview",
                  "--out", str(frames / "xpbd")]) == 0
