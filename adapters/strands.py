@@ -540,6 +540,41 @@ def _read_usd(path: Path) -> _RawStrands:
         raise StrandFormatError(path, f"not a readable USD file ({_exception_text(e)})") from None
 
 
+_CRATE_COUNTED = (b"TOKENS", b"FIELDS", b"FIELDSETS", b"PATHS", b"SPECS", b"STRINGS")
+_CRATE_MAX_PER_BYTE = 1024
+"""Entries a crate section can hold per byte: USD's integer coding takes >= 2 bits an entry, and LZ4 on top
+expands at most ~255x; a count beyond that is a corrupt file."""
+
+
+def check_usd_crate(path: Path, error) -> None:
+    """Bound a ``.usdc`` crate file's section counts by their sizes before USD opens it: usd-core trusts
+    them, and one flipped bit in the SPECS count (16.7M specs in a 69-byte section of a 1.4 KB file) kept
+    it busy for 99 s allocating. Text layers and other files pass through (USD checks those itself)."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+        if len(head) < 24 or head[:8] != b"PXR-USDC":
+            return
+        size = path.stat().st_size
+        (toc,) = struct.unpack_from("<q", head, 16)
+        if not 24 <= toc <= size - 8:
+            raise error(f"{path}: corrupt USD crate file (table of contents at {toc} in a {size}-byte file)")
+        f.seek(toc)
+        (n,) = struct.unpack("<q", f.read(8))
+        if not 0 <= n <= (size - toc - 8) // 32:
+            raise error(f"{path}: corrupt USD crate file ({n} sections in the table of contents)")
+        sections = [struct.unpack("<16sqq", f.read(32)) for _ in range(n)]
+        for name, start, nbytes in sections:
+            name = name.rstrip(b"\0")
+            if start < 0 or nbytes < 0 or start + nbytes > size:
+                raise error(f"{path}: corrupt USD crate file (section {name!r} at {start}+{nbytes} of {size} bytes)")
+            if name in _CRATE_COUNTED and nbytes >= 8:
+                f.seek(start)
+                (count,) = struct.unpack("<Q", f.read(8))
+                if count > _CRATE_MAX_PER_BYTE * nbytes:
+                    raise error(f"{path}: corrupt USD crate file (section {name.decode(errors='replace')} declares "
+                                f"{count} entries in {nbytes} bytes)")
+
+
 def _read_usd_stage(path: Path) -> _RawStrands:
     """The first ``BasisCurves`` prim of a USD file (``.usda`` text, ``.usdc``/``.usd`` crate), at its
     earliest time sample. Curves keep their own vertex counts; ``widths`` and
@@ -552,6 +587,7 @@ def _read_usd_stage(path: Path) -> _RawStrands:
         from pxr import Usd, UsdGeom
     except ImportError as e:  # the optional `usd` extra
         raise StrandFormatError(path, "reading USD needs the usd-core package (pip install usd-core)") from e
+    check_usd_crate(path, lambda msg: StrandFormatError(path, msg.removeprefix(f"{path}: ")))
     try:
         stage = Usd.Stage.Open(str(path))
     except Exception as e:  # pxr raises Tf.ErrorException for unparsable layers

@@ -283,6 +283,9 @@ def read_usd_curves(path: str | os.PathLike, prim_path: str | None = None) -> Us
 def _read_usd_curves(path: Path, prim_path: str | None) -> UsdCurves:
     from pxr import Usd, UsdGeom
 
+    from .strands import check_usd_crate
+
+    check_usd_crate(path, UsdCurvesError)  # usd-core trusts a crate's counts
     stage = Usd.Stage.Open(str(path))
     if stage is None:
         raise UsdCurvesError(f"{path}: not a USD file")
@@ -356,7 +359,9 @@ def _read_usd_groom(path: Path) -> UsdGroom:
     from pxr import Usd, UsdGeom
 
     from .curve_sets import CurveSet, up_rotation
+    from .strands import check_usd_crate
 
+    check_usd_crate(path, UsdCurvesError)  # usd-core trusts a crate's counts
     stage = Usd.Stage.Open(str(path))
     root = stage.GetDefaultPrim()
     prims = [p for p in (Usd.PrimRange(root) if root else stage.Traverse()) if p.IsA(UsdGeom.BasisCurves)]

@@ -152,6 +152,27 @@ def test_usd_with_invalid_utf8_names_the_file(tmp_path):
         _raises(exc, p, fn)  # UnicodeDecodeError from str(Tf.ErrorException) / a raw ErrorException before
 
 
+def test_usd_crate_with_a_huge_section_count_fails_fast(tmp_path):
+    """Found by the long run (strands_usdc case 526): one bit of the SPECS count (16.7M specs in a 69-byte
+    section) kept usd-core busy for 99 s; the section counts are now bounded by their sizes first."""
+    import struct
+
+    seeds = make_seeds(tmp_path / "s", ["strands_usdc"])
+    data = bytearray(seeds["strands_usdc"][0].read_bytes())
+    (toc,) = struct.unpack_from("<q", data, 16)
+    (n,) = struct.unpack_from("<q", data, toc)
+    specs = next(struct.unpack_from("<16sqq", data, toc + 8 + 32 * k) for k in range(n)
+                 if struct.unpack_from("<16s", data, toc + 8 + 32 * k)[0].rstrip(b"\0") == b"SPECS")
+    data[specs[1] + 3] ^= 1
+    p = tmp_path / "huge.usdc"
+    p.write_bytes(bytes(data))
+    e = _raises(StrandFormatError, p, read_strands)
+    assert "SPECS declares" in str(e)
+    q = tmp_path / "huge_curves.usdc"
+    q.write_bytes(bytes(data))
+    _raises(UsdCurvesError, q, read_usd_curves)
+
+
 def test_usd_curves_with_nan_points(tmp_path):
     seeds = make_seeds(tmp_path / "s", ["usd_curves"])
     text = seeds["usd_curves"][0].read_text()
