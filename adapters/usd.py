@@ -311,7 +311,8 @@ def _read_usd_curves(path: Path, prim_path: str | None) -> UsdCurves:
         frames = [np.asarray(pattr.Get(), np.float32)]
     for f in frames:
         if f.shape != (S * V, 3):
-            raise UsdCurvesError(f"{path}: a points sample has {f.shape[0]} points, the counts say {S * V}")
+            got = f.shape[0] if f.ndim else 0  # a sample that is not an array of points (0-d)
+            raise UsdCurvesError(f"{path}: a points sample has {got} points, the counts say {S * V}")
     pts = np.stack(frames).reshape(len(frames), S, V, 3)
     w = curves.GetWidthsAttr().Get()
     pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")

@@ -173,6 +173,15 @@ def test_usd_crate_with_a_huge_section_count_fails_fast(tmp_path):
     _raises(UsdCurvesError, q, read_usd_curves)
 
 
+def test_usd_curves_without_points(tmp_path):
+    """Found by the long run (usd_curves case 4500): a renamed points attribute made the error message
+    itself raise IndexError (a 0-d sample has no shape[0])."""
+    seeds = make_seeds(tmp_path / "s", ["usd_curves"])
+    p = tmp_path / "nopoints.usda"
+    p.write_text(seeds["usd_curves"][0].read_text().replace("points.timeSamples", "pmints.timeSamples"))
+    _raises(UsdCurvesError, p, read_usd_curves)
+
+
 def test_usd_curves_with_nan_points(tmp_path):
     seeds = make_seeds(tmp_path / "s", ["usd_curves"])
     text = seeds["usd_curves"][0].read_text()
