@@ -2,12 +2,24 @@
 # Train Stage I hair dynamics for a new groom from scratch, with the project's own tools only:
 # groom -> XPBD simulation dataset -> coarse model -> fine model -> evaluation -> animation.
 #
-#   bash examples/train_new_groom.sh [WORK_DIR]              # toy size: ~5-10 min on 2 cores
+#   bash examples/train_new_groom.sh [WORK_DIR]              # toy size: 4-21 min on a busy 2-core machine (below)
 #   PRESET=cpu SEQUENCES=100 FRAMES=100 STRANDS=2000 STEPS=3000 bash examples/train_new_groom.sh runs/mygroom
 #
 # Bring your own groom with GROOM=path/to/file.hair (GROOM_SCALE=0.001 for millimetres); it must sit
 # on the toy avatar's head (see `dgh groom info` and adapters.avatar.fit_groom_to_head), or give
 # your body with BODY=body.npz. Every step resumes when rerun with the same WORK_DIR.
+#
+# Time at the defaults (toy preset, 300 strands, 8 sequences x 30 frames, 300 steps), measured on the
+# project's 2-core machine shared with other jobs (session 30, run with nice -n 10; the stage lines carry
+# the load average):
+#   load 7-9:    252 s = 4.2 min (data 28 s, coarse 62 s at 0.18 s/step, fine 113 s at 0.34 s/step,
+#                evaluation 22 s, animation 12 s); 159 CPU-seconds in all (user 147 + sys 12), so an idle
+#                machine should need about 1.5-3 min (estimated from the CPU time, not measured idle)
+#   load 16-25:  1256 s = 21 min (data 2.3 min, coarse 4.9 min at 0.81 s/step, fine 10 min at 1.9 s/step,
+#                evaluation 1.5 min, animation 0.5 min)
+# Both runs gave the same models. At these settings the coarse model beats rigid hair (held-out L2 0.64x
+# rigid) but the full model does not (1.19x): 300 fine steps are too few; raise STEPS (and the data) for a
+# model worth animating (the second command line above is the shipped checkpoints' scale: hours).
 # WORK_DIR, GROOM and BODY are relative to the folder you run this from (the default WORK_DIR:
 # ./runs/new_groom there).
 set -euo pipefail
