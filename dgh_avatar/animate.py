@@ -21,8 +21,8 @@ Convention:
         INCOMPLETE                 only while a run is under way, or after one that stopped early
 
     Reruns (:mod:`dgh_avatar.run_folder`): a folder holding a previous dgh run is replaced whole (the
-    ``INCOMPLETE`` marker goes up first, the old run's files are deleted, the marker comes down after
-    report.json); files of a run's names that no dgh run wrote are refused unless ``force=True``.
+    ``INCOMPLETE`` marker goes up first, the old run's files move aside and are deleted when the new run
+    is whole, the marker comes down after report.json; an error puts the old run back); files of a run's names that no dgh run wrote are refused unless ``force=True``.
 
     Hair metrics in the report (``metrics``): ``penetration`` = share of hair points with body SDF
     < 0 (the body proxy the hair model collides with), ``length_error`` = mean relative change of
@@ -50,7 +50,7 @@ from .camera import Camera
 from .io_utils import atomic_write, write_json
 from .layer import LayeredAvatar
 from .motion import HeadMotion
-from .run_folder import estimate_sequence_size, finish_run, format_bytes, start_run
+from .run_folder import abort_run, estimate_sequence_size, finish_run, format_bytes, start_run
 
 TRAINING_RANGE_FACTOR = 2.5
 """A frame is outside the training range when its RMS displacement from rigid is above this many times the
@@ -167,12 +167,16 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
                       first_seconds=time.perf_counter() - t_all)
 
     t_all = time.perf_counter()
-    if compress:
-        from .adapters.compressed_ply import export_layered_sequence
+    try:
+        if compress:
+            from .adapters.compressed_ply import export_layered_sequence
 
-        rec = export_layered_sequence(avatar, motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
-    else:
-        rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
+            rec = export_layered_sequence(avatar, motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
+        else:
+            rec = avatar.export_sequence(motion, out, progress=progress, on_frame=on_frame, sh_degree=sh_degree)
+    except Exception:  # an error (full disk, bad data), not Ctrl-C or a kill: the previous run comes back
+        abort_run(out)
+        raise
     total_export = time.perf_counter() - t_all
     result: dict = {"frames": len(motion), "directory": str(out), "manifest": str(rec.manifest)}
     written = {"ply": f"{out}/body.compressed.ply + hair_*.compressed.ply (layered)" if compress else f"{out}/frame_*.ply"}

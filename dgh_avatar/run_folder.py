@@ -5,9 +5,11 @@ Convention (the rule for reruns):
     * A folder that holds a previous dgh run (a sequence ``manifest.json`` written by
       ``export_sequence`` / ``export_layered_sequence``, or the :data:`MARKER` of an interrupted run)
       is replaced: the marker is written first, then every file of the previous run
-      (:data:`RUN_PATTERNS`) is deleted, then the new run writes, and the marker is removed last.
-      So at no moment can a reader see new frames beside old ones: either the folder is one whole
-      run, or it carries the marker and the readers refuse it.
+      (:data:`RUN_PATTERNS`) is moved into the hidden :data:`PREVIOUS` subfolder, then the new run
+      writes, and at the end the previous files are deleted and the marker removed. So at no moment
+      can a reader see new frames beside old ones: either the folder is one whole run, or it carries
+      the marker and the readers refuse it. A run that fails with an error (e.g. a full disk) puts
+      the previous run back (:func:`abort_run`).
     * A folder that holds files of those names but no dgh run (e.g. somebody's own ``frame_*.ply``)
       is refused unless ``force=True`` (``--force``); other files in the folder are never touched.
     * A run that stops early (Ctrl-C, kill, full disk, crash) leaves the marker, ``INCOMPLETE``: one
@@ -27,12 +29,15 @@ from typing import NamedTuple
 
 from .errors import DGHError
 
-__all__ = ["MARKER", "RUN_PATTERNS", "RunFolderError", "IncompleteRunError", "check_run_folder", "start_run", "finish_run",
+__all__ = ["MARKER", "RUN_PATTERNS", "RunFolderError", "IncompleteRunError", "check_run_folder", "start_run", "finish_run", "abort_run",
            "incomplete_marker", "check_complete", "SizeEstimate", "estimate_sequence_size", "ply_bytes_per_gaussian",
            "format_bytes"]
 
 MARKER = "INCOMPLETE"
 """Name of the interrupted-run marker (written first, removed last)."""
+
+PREVIOUS = ".dgh-previous-run"
+"""Hidden subfolder that holds the previous run's files while a new run is under way (removed at the end)."""
 
 RUN_PATTERNS = ("frame_*.ply", "hair_*.ply", "body.ply", "body.compressed.ply", "body_skin.npz", "manifest.json",
                 "strands_*.npz", "hair.usda", "hair.abc", "video.mp4", "preview.png", "report.json", "motion.npz",
@@ -97,14 +102,45 @@ def start_run(folder: str | os.PathLike, command: str, force: bool = False) -> l
         tmp.write_text(json.dumps({"command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                    "pid": os.getpid(), "note": "this run has not finished; its files are partial"})
                        + "\n")
-    for p in old:
-        p.unlink(missing_ok=True)
+    import shutil
+
+    keep = out / PREVIOUS
+    if keep.is_dir():  # an older run kept by a run that was killed: the folder's last whole run is gone by now
+        shutil.rmtree(keep)
+    keep.mkdir()
+    for p in old:  # renames: cheap, and undone by abort_run if the new run fails
+        if p.name.startswith("."):
+            p.unlink(missing_ok=True)  # atomic-write temporaries of a killed run
+        else:
+            os.replace(p, keep / p.name)
     return old
 
 
 def finish_run(folder: str | os.PathLike) -> None:
-    """The run in ``folder`` is whole: remove the marker (the last thing a run does)."""
+    """The run in ``folder`` is whole: drop the previous run's files and remove the marker (the last thing a run does)."""
+    import shutil
+
+    shutil.rmtree(Path(folder) / PREVIOUS, ignore_errors=True)
     (Path(folder) / MARKER).unlink(missing_ok=True)
+
+
+def abort_run(folder: str | os.PathLike) -> None:
+    """A run in ``folder`` failed with an error (full disk, bad data): delete what it wrote and put the
+    previous run's files back, so that the folder is the previous run again (not for Ctrl-C or a kill:
+    those leave the marker)."""
+    import shutil
+
+    out = Path(folder)
+    keep = out / PREVIOUS
+    if not keep.is_dir():
+        return
+    for p in _run_files(out):
+        if p.name != MARKER:
+            p.unlink(missing_ok=True)
+    for p in keep.iterdir():
+        os.replace(p, out / p.name)
+    shutil.rmtree(keep, ignore_errors=True)
+    (out / MARKER).unlink(missing_ok=True)
 
 
 def incomplete_marker(folder: str | os.PathLike) -> dict | None:

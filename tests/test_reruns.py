@@ -240,3 +240,19 @@ def test_convert_sequence_reads_the_manifest_frames_and_refuses_an_interrupted_r
     start_run(seq, "dgh animate")
     r = subprocess.run(conv, capture_output=True, text=True, timeout=600)
     assert r.returncode != 0 and "interrupted run" in r.stderr
+
+
+def test_a_failed_rerun_puts_the_previous_run_back(tmp_path):
+    from dgh_avatar.run_folder import PREVIOUS, abort_run, finish_run
+
+    out = tmp_path / "run"
+    assert main(ANIMATE + ["--frames", "3", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    start_run(out, "dgh animate")
+    assert _frames(out) == [] and (out / MARKER).exists() and len(list((out / PREVIOUS).iterdir())) == len(before)
+    (out / "frame_00000.ply").write_bytes(b"new, partial")
+    abort_run(out)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # marker, new frame and backup gone
+    start_run(out, "dgh animate")
+    finish_run(out)  # a whole new run: the previous files go
+    assert not any(out.iterdir())
