@@ -180,12 +180,23 @@ class PhysicsHairLayer:
 
     def step(self, pose: HeadPose) -> LayerFrame:
         t0 = time.perf_counter()
-        if self._fresh:
+        fresh = self._fresh
+        if fresh:
             self.sim.reset(self.sim.settled, pose)
             guides = self.sim.points()
             self._fresh = False
         else:
             guides = self.sim.step(pose)
+        if fresh and self.project and self.collider is not None:
+            # the first frame is the settled groom rigidly posed, before any collision step: at a pose
+            # far from rest (a clip's first frame) it can lie inside the body (17% of the points on the
+            # Mixamo test clip), so its guides are projected out with their lengths kept (the
+            # simulator's own collision clears its state from the next step on)
+            from .projection import project_strands
+
+            rest = np.linalg.norm(np.diff(guides.astype(np.float64), axis=1), axis=-1)
+            guides = project_strands(guides, guides[:, 0], rest, self.collider, pose, rounds=4,
+                                     margin=float(self.config.collision_margin))
         tm = {"simulate": time.perf_counter() - t0}
         t0 = time.perf_counter()
         pts = self.interp.apply(guides, pose) if self.interp is not None else guides

@@ -7,7 +7,7 @@ after the warm-up frames under ``RSS_GROWTH_MB``).
 
 Short versions run in the suite (the physics layer for a few hundred frames; the learned layer, whose
 shipped models run 2000 guides through 64^3 U-Nets, 1-10 s a frame on a busy 2-core machine, for
-``LEARNED_FRAMES`` frames). The penetration bound holds from frame 1: frame 0 is reported apart
+``LEARNED_FRAMES`` frames). The penetration bound holds from frame 0; frame 0 is also reported apart
 (``first_frame_penetration``). The long versions
 (10,000 frames) are marked slow and run with ``DGH_SOAK_LONG=1``, or as a script with a JSON report:
 
@@ -108,10 +108,11 @@ def soak(layer, sdf, canonical: np.ndarray, motion: HeadMotion, name: str, kind:
             st.max_length_error = max(st.max_length_error, float(np.max(np.abs(seg - rest) / rest)))
             pen = float(np.mean(np.asarray(sdf(pts.reshape(-1, 3).astype(np.float32), pose)) < 0))
             if i == 0:
-                # the physics layer's first frame is the settled groom rigidly posed, with no collision
-                # step yet: a clip starting far from rest (the Mixamo file) puts 17% of it inside the body
+                # reported apart as well: the physics layer's first frame is the settled groom rigidly
+                # posed before any collision step (a clip starting far from rest, the Mixamo file, put
+                # 17% of it inside the body until the layer projected that frame out too)
                 st.first_frame_penetration = pen
-            elif pen > st.max_penetration:
+            if pen > st.max_penetration:
                 st.max_penetration, st.worst_frame = pen, i
             pen_sum += pen
         st.frames += 1
@@ -209,3 +210,15 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def test_physics_layer_first_frame_at_a_far_pose_is_outside_the_body():
+    """The first frame after reset() at the Mixamo clip's first pose (far from rest): 17.2% of the
+    points were inside the body before the layer projected that frame out; now none (the same 60
+    strands x 12 on the toy body as the soak)."""
+    layer, sdf, _ = physics_layer()
+    motion = make_motion("mocap", 2)
+    layer.reset()
+    for pose in motion:
+        pts = np.asarray(layer.step(pose).strands, np.float32).reshape(-1, 3)
+        assert float(np.mean(np.asarray(sdf(pts, pose)) < 0)) == 0.0
