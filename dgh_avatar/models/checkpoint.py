@@ -98,6 +98,18 @@ def check_fields(path: Path, ck: dict, error: type[Exception], keys: tuple[str, 
         raise error(f"{path}: checkpoint 'model' must be a dict of tensors")
 
 
+def _load_weights(where: str, model, state, error: type[Exception]):
+    """``state`` into ``model`` (strict), checked finite (:func:`check_weights`) -> the model in eval mode;
+    a mismatch raises ``error`` naming ``where``."""
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise error(f"{where}: weights do not fit the config: {e}") from e
+    check_weights(where, model, error)
+    model.eval()
+    return model
+
+
 def check_weights(where, model: torch.nn.Module, error: type[Exception]) -> None:
     """Refuse NaN/Inf weights: a damaged checkpoint would otherwise animate NaN hair."""
     bad = [n for n, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
@@ -164,13 +176,7 @@ def build_model(ck: dict):
         if isinstance(e, CheckpointError):
             raise
         raise CheckpointError(f"{where}: checkpoint meta does not fit its config ({type(e).__name__}: {e})") from None
-    try:
-        model.load_state_dict(ck["model"])
-    except (RuntimeError, TypeError, AttributeError) as e:
-        raise CheckpointError(f"{where}: weights do not fit the config: {e}") from e
-    check_weights(where, model, CheckpointError)
-    model.eval()
-    return model
+    return _load_weights(where, model, ck["model"], CheckpointError)
 
 
 # ---------------------------------------------------------------------- Stage II
@@ -221,13 +227,7 @@ def build_appearance_from_checkpoint(ck: dict):
     except _BUILD_ERRORS as e:
         raise AppearanceCheckpointError(f"{where}: checkpoint meta does not fit its config "
                                         f"({type(e).__name__}: {e})") from None
-    try:
-        model.load_state_dict(ck["model"])
-    except (RuntimeError, TypeError, AttributeError) as e:
-        raise AppearanceCheckpointError(f"{where}: weights do not fit the config: {e}") from e
-    check_weights(where, model, AppearanceCheckpointError)
-    model.eval()
-    return model, cfg
+    return _load_weights(where, model, ck["model"], AppearanceCheckpointError), cfg
 
 
 def strands_hash(points: np.ndarray) -> str:
