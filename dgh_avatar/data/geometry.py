@@ -311,7 +311,7 @@ def _simulate_one(index: int) -> dict:
 # ---------------------------------------------------------------------- writer
 def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig | None = None,
                            groom: Groom | None = None, body=None, workers: int = 1, resume: bool = True,
-                           progress: bool = True) -> dict:
+                           progress: bool = True, on_settled=None) -> dict:
     """Simulate ``config.num_sequences`` sequences into ``out`` (see the module docstring).
 
     groom: a :class:`Groom` (default: ``config.groom_path`` or the toy ``config.style`` groom).
@@ -320,6 +320,8 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
         SDF grids, head part + pivot), used as the simulator's body as it is (no mesh is stored).
     resume: continue a dataset with the same settings (finished shards are kept); ``False`` starts
         over (removes the old shards). Returns a summary dict (also what ``--json`` reports).
+    on_settled: called as ``on_settled(seconds_per_frame, canonical_arrays)`` after settling, before
+        the first file is written (``dgh dataset geometry`` announces its size and time there).
     """
     from ..sim import BodyCollider, HairSimulator
 
@@ -387,6 +389,8 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
         arrays = dict(canonical=groom.points.astype(np.float32), settled=settled.astype(np.float32),
                       colors=groom.colors, thickness=groom.thickness, **mesh,
                       body_pivot=np.asarray(body.pivot, np.float64), **collider.to_arrays())
+        if on_settled is not None:
+            on_settled(settle_seconds / max(int(sim.settle_frames_used), 1), arrays)
         with atomic_write(cpath) as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
