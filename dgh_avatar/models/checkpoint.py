@@ -96,6 +96,36 @@ def check_fields(path: Path, ck: dict, error: type[Exception], keys: tuple[str, 
         raise error(f"{path}: checkpoint 'meta' and 'config' must be dicts")
     if not isinstance(ck["model"], dict) or not all(isinstance(t, torch.Tensor) for t in ck["model"].values()):
         raise error(f"{path}: checkpoint 'model' must be a dict of tensors")
+    bad = _not_plain(ck["config"], "config")
+    if bad:
+        raise error(f"{path}: checkpoint {bad} (a config holds only numbers, strings, booleans, None, lists and dicts)")
+
+
+_PLAIN = (str, int, float, bool, type(None))
+
+
+def _not_plain(value: Any, where: str, depth: int = 0) -> str:
+    """Where a config value is not plain (a tensor in a config made ``if x <= 0`` raise RuntimeError deep
+    inside validation: fuzz case checkpoint_stage1:121) -> a description, or '' when all is plain."""
+    if isinstance(value, _PLAIN):
+        return ""
+    if depth > 8:
+        return f"{where} is nested too deeply"
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                return f"{where} has a key {k!r} that is not a string"
+            bad = _not_plain(v, f"{where}[{k!r}]", depth + 1)
+            if bad:
+                return bad
+        return ""
+    if isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            bad = _not_plain(v, f"{where}[{i}]", depth + 1)
+            if bad:
+                return bad
+        return ""
+    return f"{where} is a {type(value).__name__}"
 
 
 def _load_weights(where: str, model, state, error: type[Exception]):

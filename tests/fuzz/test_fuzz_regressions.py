@@ -222,6 +222,9 @@ def test_damaged_stage1_checkpoints_name_the_file(checkpoints, tmp_path):
         "version": lambda ck: ck.__setitem__("version", "x"),  # int('x')
         "model_list": lambda ck: ck.__setitem__("model", [1, 2]),
         "nan_weight": nan_weight,  # loaded silently before: NaN hair
+        # fuzz case checkpoint_stage1:121: RuntimeError "Boolean value of Tensor ... is ambiguous" in validate()
+        "tensor_lr": lambda ck: ck["config"].__setitem__("lr", torch.zeros(2)),
+        "tensor_in_volume": lambda ck: ck["config"]["volume"].__setitem__("resolution", torch.tensor(16)),
     }
     for name, edit in edits.items():
         p = _edited(src, tmp_path / f"{name}.pt", edit)
@@ -237,6 +240,7 @@ def test_damaged_appearance_checkpoints_name_the_file(checkpoints, tmp_path):
         "grid_min": lambda ck: ck["meta"]["grid"].__setitem__("min", [1e308, 1.3, -0.25]),
         "grid_ragged": lambda ck: ck["meta"]["grid"].__setitem__("min", [[1, 2], 3, 4]),
         "res_inf": lambda ck: ck["meta"]["grid"].__setitem__("resolution", float("inf")),  # OverflowError
+        "tensor_in_config": lambda ck: ck["config"].__setitem__(next(iter(ck["config"])), torch.zeros(2)),
     }
     for name, edit in edits.items():
         p = _edited(src, tmp_path / f"{name}.pt", edit)
