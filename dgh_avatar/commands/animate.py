@@ -38,9 +38,16 @@ def register(sub) -> None:
     an.add_argument("--groom-front", default=None,
                     help="the direction the --groom file's head faces: +x -x +y -y +z -z, turned to +z "
                          "(default: +z, or what --groom-up's turn makes of it)")
-    an.add_argument("--fit-groom", action="store_true",
-                    help="place the --groom strands on the avatar's head (roots onto the scalp: "
-                         "adapters.avatar.fit_groom_to_head) before animating")
+    an.add_argument("--fit-groom", dest="fit_groom", action=argparse.BooleanOptionalAction, default=None,
+                    help="place the groom (--groom, or the shipped/toy one) on the avatar's head before animating: "
+                         "roots onto the scalp, strands pushed out of the body (adapters.avatar.place_groom_on_avatar); "
+                         "prints the share of hair points inside the body before and after (default: on with "
+                         "--avatar, off without; --no-fit-groom keeps the groom where it is)")
+    an.add_argument("--baked-hair", default="keep", choices=("keep", "recolour", "remove"),
+                    help="with --avatar and the groom fitted: the avatar's own hair Gaussians under the new groom "
+                         "(those farther out than the groom's own scalp, placed by its root sphere) are kept, "
+                         "recoloured to the groom's mean colour, or removed (default keep: the groom sits on the "
+                         "captured surface; remove takes skin of a head bigger than the groom's scalp for hair)")
     an.add_argument("--strands", type=positive_int, default=None, help="rendered strands (default: the model's guides)")
     an.add_argument("--vertices", type=positive_int, default=24, help="vertices per strand the --groom file is resampled to (default 24)")
     an.add_argument("--avatar", default=None, help="body 3DGS PLY: Inria, gsplat, SuperSplat compressed (default: the toy avatar)")
@@ -94,11 +101,53 @@ def load_motion(spec: str | None, frames: int | None, fps: float, seed: int, amp
     return motion
 
 
-def _user_groom(a, avatar_cloud=None):
-    """``--groom``: read (``--groom-scale``), placed on the avatar's head (``--fit-groom``),
-    resampled to ``--vertices`` per strand."""
-    import numpy as np
+class _GroomPlacer:
+    """Puts every groom the command animates on the avatar's head (``--fit-groom``, the default
+    with ``--avatar``): :func:`~dgh_avatar.adapters.avatar.place_groom_on_avatar` on the prepared
+    avatar (roots 1 mm out of the scalp, strands pushed outside the body, baked hair per
+    ``--baked-hair``), or without ``--avatar`` :func:`fit_groom_to_head` on the toy avatar. A
+    baked-hair removal changes the body, so ``cloud``/``collider`` are read after :meth:`place`."""
 
+    def __init__(self, a, cloud, collider, prepared):
+        self.a, self.cloud, self.collider, self.prepared = a, cloud, collider, prepared
+        self.enabled = bool(a.avatar) if a.fit_groom is None else a.fit_groom
+        self.report: dict | None = None
+
+    def place(self, groom, what: str):
+        if not self.enabled:
+            return groom
+        from ..adapters.avatar import fit_groom_to_head, inside_share, place_groom_on_avatar
+        from ..motion import DEFAULT_PIVOT
+
+        if self.prepared is None:  # the toy avatar (no --avatar): its Gaussians, voxelized
+            fit = fit_groom_to_head(groom, self.cloud, pivot=DEFAULT_PIVOT)
+            placed, rep = fit.groom, {"inside_before": fit.inside_before, "inside": fit.inside_after,
+                                      "root_sdf_before_m": fit.root_sdf_before, "root_sdf_after_m": fit.root_sdf_after}
+            before = None
+        else:
+            pa = self.prepared
+            before = inside_share(list(groom.strands), pa.sdf_volume, pa.grid)  # as given, on this body
+            res = place_groom_on_avatar(groom, pa, self.a.baked_hair)
+            placed, rep = res.groom, dict(res.report)
+            self.prepared, self.cloud, self.collider = res.prepared, res.prepared.cloud, res.prepared.collider
+            rep["inside_as_given"] = before
+        import numpy as np
+
+        rep["roots_moved_mean_m"] = float(np.linalg.norm(placed.roots - groom.roots, axis=1).mean())
+        rep["groom"] = what
+        self.report = rep
+        was = f"{before:.2%} of the hair points inside the body before, " if before is not None else ""
+        baked = (f"; baked hair: {rep['baked_hair_gaussians']} Gaussians {rep['baked_hair']}"
+                 + ("d" if rep["baked_hair"] == "remove" else "") if "baked_hair" in rep else "")
+        print(f"fitted {what} to the head: {was}{rep['inside']:.2%} after; roots moved {rep['roots_moved_mean_m']:.3f} m "
+              f"on average, mean root |SDF| {rep['root_sdf_before_m'] * 1e3:.1f} -> {rep['root_sdf_after_m'] * 1e3:.1f} mm"
+              f"{baked} (--no-fit-groom: as given)", flush=True)
+        return placed
+
+
+def _user_groom(a, placer: _GroomPlacer):
+    """``--groom``: read (``--groom-scale``, ``--groom-up/--groom-front``), placed on the avatar's
+    head (``placer``), resampled to ``--vertices`` per strand."""
     from ..adapters.strands import read_strands
 
     turn = None
@@ -107,70 +156,92 @@ def _user_groom(a, avatar_cloud=None):
 
         turn = frame_rotation(a.groom_up or "+y", a.groom_front)
     g = read_strands(a.groom, scale=a.groom_scale, up=None if turn is not None else a.groom_up, transform=turn)
-    if a.fit_groom:
-        from ..adapters.avatar import fit_groom_to_head
-        from ..motion import DEFAULT_PIVOT
-
-        fit = fit_groom_to_head(g, avatar_cloud, pivot=DEFAULT_PIVOT)  # both in the project frame
-        moved = float(np.linalg.norm(fit.groom.roots - g.roots, axis=1).mean())
-        print(f"fitted {a.groom} to the head: roots moved {moved:.3f} m on average, mean root |SDF| "
-              f"{fit.root_sdf_before * 1e3:.1f} -> {fit.root_sdf_after * 1e3:.1f} mm")
-        g = fit.groom
-    return g.resample(a.vertices)
+    return placer.place(g, a.groom).resample(a.vertices)
 
 
-def _xpbd_layer(a, collider, avatar_cloud):
-    """``--model xpbd``: the physics layer on ``--groom`` (or the toy ``--style`` groom, fitted to the
-    head of an ``--avatar``) colliding with the avatar's voxelized body (the toy body's collider without one)."""
+def _checkpoint_groom(coarse, name: str):
+    """The training groom stored in a coarse checkpoint (canonical guides [S, V, 3])."""
+    import numpy as np
+
+    from ..groom import Groom
+    from ..models.checkpoint import load_checkpoint
+
+    return Groom.from_points(np.asarray(load_checkpoint(coarse, "coarse")["meta"]["canonical"], np.float32), name=name)
+
+
+def _xpbd_layer(a, placer: _GroomPlacer):
+    """``--model xpbd``: the physics layer on ``--groom`` (or the toy ``--style`` groom), placed on
+    the head, colliding with the avatar's voxelized body (the toy body's collider without one)."""
     from ..physics_layer import PhysicsHairLayer
     from ..toy import make_groom
     from ._inputs import toy_collider
 
     if a.groom:
-        groom, what = _user_groom(a, avatar_cloud), f"groom {a.groom}"
+        groom, what = _user_groom(a, placer), f"groom {a.groom}"
     else:
         groom, what = make_groom(a.style, num_strands=a.strands or 1000, num_vertices=a.vertices, seed=a.seed), f"toy {a.style} groom"
-        if a.avatar:  # the toy groom's roots are the toy head's: put them on this avatar's scalp
-            from ..adapters.avatar import fit_groom_to_head
-            from ..motion import DEFAULT_PIVOT
-
-            groom = fit_groom_to_head(groom, avatar_cloud, pivot=DEFAULT_PIVOT).groom
-    layer = PhysicsHairLayer.from_groom(groom, collider if collider is not None else toy_collider(), max_guides=a.guides)
+        groom = placer.place(groom, f"the {what}")
+    col = placer.collider
+    layer = PhysicsHairLayer.from_groom(groom, col if col is not None else toy_collider(), max_guides=a.guides)
     return layer, f"xpbd ({len(layer.guides)} simulated guides, {layer.num_strands} rendered strands, {what})"
 
 
-def _hair_layer_from_args(a, body=None, avatar_cloud=None):
-    """The hair layer from the command line (``body``: the collider; ``avatar_cloud``: the body
-    Gaussians, which ``--fit-groom`` fits the groom to)."""
+def _hair_layer_from_args(a, placer: _GroomPlacer):
+    """The hair layer from the command line; every groom goes through ``placer`` (fitted to the
+    avatar's head unless ``--no-fit-groom``), and the layers collide with ``placer.collider``."""
     from ..layer import HairLayer, RigidHairLayer
-    from ..pretrained import load_hair_layer
+    from ..pretrained import checkpoint_paths, load_hair_layer
 
-    if a.fit_groom and not a.groom:
-        raise ValueError("--fit-groom places a --groom strand file on the head; give --groom")
     if getattr(a, "hair", None):
+        if a.fit_groom:
+            raise ValueError("--hair DIR holds a groom already fitted to its avatar; drop --fit-groom")
         layer = load_hair_layer(a.hair, model=a.model, projection=a.projection)
         return layer, f"{a.model if a.model != 'auto' else 'learned'} (dgh fit folder {a.hair})"
+    if a.fit_groom and not a.groom and not a.avatar:
+        raise ValueError("--fit-groom without --avatar places a --groom strand file on the toy head; give --groom "
+                         "(with --avatar every groom is fitted by default)")
     if a.model == "xpbd":
-        return _xpbd_layer(a, body, avatar_cloud)
+        return _xpbd_layer(a, placer)
     if a.model == "coarse":
         raise ValueError("--model coarse needs --hair DIR (a dgh fit folder); with shipped checkpoints use --no-use-fine")
     if getattr(a, "coarse", None):
-        groom = _user_groom(a, avatar_cloud).points if a.groom else None
-        return HairLayer.from_checkpoints(a.coarse, a.fine, a.appearance, groom=groom, body=body,
-                                          projection=a.projection), "learned (given checkpoints)"
+        groom = _user_groom(a, placer) if a.groom else placer.place(_checkpoint_groom(a.coarse, "given"), "the checkpoint's groom")
+        return HairLayer.from_checkpoints(a.coarse, a.fine, a.appearance, groom=groom.points if (a.groom or placer.enabled) else None,
+                                          body=placer.collider, projection=a.projection), "learned (given checkpoints)"
     if a.groom and a.model == "rigid":
-        return RigidHairLayer(_user_groom(a, avatar_cloud)), "rigid"
+        return RigidHairLayer(_user_groom(a, placer)), "rigid"
     if a.groom:
-        from ..pretrained import checkpoint_paths
-
         paths = checkpoint_paths(a.style)
-        groom = _user_groom(a, avatar_cloud).points
-        return HairLayer.from_checkpoints(paths.coarse, paths.fine if a.use_fine else None, paths.appearance, groom=groom, body=body,
-                                          projection=a.projection), f"learned (shipped {a.style} checkpoints, your groom)"
-    layer = load_hair_layer(a.style, model=a.model, render_strands=a.strands, body=body, projection=a.projection,
+        groom = _user_groom(a, placer).points
+        return HairLayer.from_checkpoints(paths.coarse, paths.fine if a.use_fine else None, paths.appearance, groom=groom,
+                                          body=placer.collider, projection=a.projection), f"learned (shipped {a.style} checkpoints, your groom)"
+    if placer.enabled:  # the shipped groom, placed on this avatar's head
+        return _shipped_on_avatar(a, placer)
+    layer = load_hair_layer(a.style, model=a.model, render_strands=a.strands, body=placer.collider, projection=a.projection,
                             fine=a.use_fine, seed=a.seed)
     kind = "learned" if isinstance(layer, HairLayer) else "rigid"
     return layer, f"{kind} (shipped {a.style} checkpoints)" if kind == "learned" else "rigid (canonical groom attached to the head)"
+
+
+def _shipped_on_avatar(a, placer: _GroomPlacer):
+    """The shipped ``--style`` layer (learned, or rigid without checkpoints) with its training
+    groom placed on the avatar's head; ``--strands`` rendered as :func:`load_hair_layer` does."""
+    from ..layer import HairLayer, RigidHairLayer
+    from ..pretrained import _render_groom, available, checkpoint_paths, load_hair_layer
+
+    learned = a.model == "learned" or (a.model == "auto" and a.style in available())
+    if not learned:
+        rigid = load_hair_layer(a.style, model="rigid", render_strands=a.strands, seed=a.seed)
+        return RigidHairLayer(placer.place(rigid.groom, f"the shipped {a.style} groom")), \
+            "rigid (canonical groom attached to the head)"
+    paths = checkpoint_paths(a.style)
+    guides = placer.place(_checkpoint_groom(paths.coarse, a.style), f"the shipped {a.style} groom").points
+    layer = HairLayer.from_checkpoints(paths.coarse, paths.fine if a.use_fine else None, paths.appearance, groom=guides,
+                                       body=placer.collider, projection=a.projection)
+    dense = _render_groom(layer.dynamics.canonical, a.strands, a.seed)
+    if dense is not None:
+        layer = HairLayer(layer.dynamics, layer.appearance, render_groom=dense)
+    return layer, f"learned (shipped {a.style} checkpoints, groom fitted to the avatar)"
 
 
 def _parse_vec(s: str | None):
@@ -183,7 +254,8 @@ def _parse_vec(s: str | None):
 
 
 def _avatar_body(a):
-    """Body Gaussians (+ collision proxy): the toy avatar or a 3DGS PLY."""
+    """Body Gaussians, collision proxy, report info and the PreparedAvatar (None for the toy
+    avatar and a --hair folder): the toy avatar, a dgh fit folder's or a 3DGS PLY."""
     from ..toy import toy_body_gaussians
 
     if getattr(a, "hair", None):
@@ -192,16 +264,16 @@ def _avatar_body(a):
         from ..pretrained import load_hair_model
 
         m = load_hair_model(a.hair)
-        return m.body_cloud(), m.collider, {"avatar": m.manifest.get("sources", {}).get("avatar"), "hair_folder": str(a.hair)}
+        return m.body_cloud(), m.collider, {"avatar": m.manifest.get("sources", {}).get("avatar"), "hair_folder": str(a.hair)}, None
     if not a.avatar:
-        return toy_body_gaussians(count=a.body_gaussians, seed=a.seed), None, {"avatar": "toy"}
+        return toy_body_gaussians(count=a.body_gaussians, seed=a.seed), None, {"avatar": "toy"}, None
     from ._inputs import prepare_avatar_cli
 
     # into the project frame with the head pivot moved onto the toy avatar's (the shipped models'
     # head-centric grid); the collider is voxelized from the Gaussians themselves
     prep = prepare_avatar_cli(a.avatar, up=a.up, front=a.front, scale=a.scale, pivot=_parse_vec(a.pivot),
                               drop_nonfinite=a.drop_nonfinite)
-    return prep.cloud, prep.collider, {"avatar": str(a.avatar), "prepare": prep.report}
+    return prep.cloud, prep.collider, {"avatar": str(a.avatar), "prepare": prep.report}, prep
 
 
 def run_animate(a) -> int:
@@ -225,8 +297,12 @@ def run_animate(a) -> int:
             return 1
     with Stage("dgh animate", "reading the motion, preparing the avatar and the hair model"):
         motion = load_motion(a.motion, a.frames, a.fps, a.seed)
-        body, collider, info = _avatar_body(a)
-        hair, kind = _hair_layer_from_args(a, body=collider, avatar_cloud=body)
+        body, collider, info, prep = _avatar_body(a)
+        placer = _GroomPlacer(a, body, collider, prep)
+        hair, kind = _hair_layer_from_args(a, placer)
+        body, collider = placer.cloud, placer.collider  # a baked-hair removal changed them
+        if placer.report is not None:
+            info["groom_fit"] = placer.report
     avatar = LayeredAvatar(body, {"hair": hair})
     learned = hasattr(hair, "dynamics")
     body_sdf = collider if collider is not None else (getattr(hair, "collider", None) or (None if learned else toy_collider()))
