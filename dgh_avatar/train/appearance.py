@@ -114,8 +114,9 @@ class AppearanceTrainResult:
 
 def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 0, resume: bool = True,
                      progress: bool = True, log=None, samples=None, stop_after: int | None = None,
-                     plot: bool = True, message=print) -> AppearanceTrainResult:
-    """Train (or continue) a Stage II model of ``cfg.method`` on the appearance dataset at ``data_root``."""
+                     plot: bool = True, message=print, on_step=None) -> AppearanceTrainResult:
+    """Train (or continue) a Stage II model of ``cfg.method`` on the appearance dataset at ``data_root``.
+    ``on_step``: called as ``on_step(step, step_seconds, model, optimizer)`` after every step."""
     from ..data.appearance import AppearanceDataset
     from ..metrics import lpips, lpips_available, ssim_loss
     from ..models.volumes import head_grid
@@ -253,6 +254,8 @@ def train_appearance(data_root, cfg: AppearanceModelConfig, out, *, seed: int = 
             step += 1
             mse = float((img.detach() - gt).pow(2).mean())
             m.update(loss=float(loss.detach()), psnr_box=10 * math.log10(1 / max(mse, 1e-12)), step_s=time.perf_counter() - t0)
+            if on_step is not None:
+                on_step(step, m["step_s"], model, opt)
             for k, v in m.items():
                 acc.setdefault(k, []).append(v)
             if step % cfg.log_every == 0 or step == cfg.steps:

@@ -98,7 +98,7 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
                  seed: int = 0, resume: bool = True, progress: bool = True, log: str | os.PathLike | None = None,
                  plot: str | os.PathLike | None = None, stop_after: int | None = None,
                  coarse_checkpoint: str | os.PathLike | None = None,
-                 init_from: str | os.PathLike | None = None) -> TrainResult:
+                 init_from: str | os.PathLike | None = None, on_step=None) -> TrainResult:
     """Train (or continue training) a Stage I model; the checkpoint is written to ``out``.
 
     ``resume``: continue from ``out`` when it exists (its architecture must match ``cfg`` and its
@@ -111,7 +111,9 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
     groom and layer shapes; fine-tuning, e.g. a fine model with another ``flow_base``). Its scale buffers are
     recomputed for ``cfg``; when the fine stage's ``flow_base`` differs, the MLP's output layer is
     zeroed, so the new model starts from its base flow alone (for ``"previous"``: constant
-    velocity). Ignored when ``out`` is resumed."""
+    velocity). Ignored when ``out`` is resumed.
+    ``on_step``: called as ``on_step(step, step_seconds, model, optimizer)`` after every step (rank 0;
+    ``dgh train`` announces the checkpoint's size and the time from the first steps)."""
     if kind not in ("coarse", "fine"):
         raise ValueError(f"kind must be 'coarse' or 'fine', got {kind!r}")
     if cfg.kind != kind:
@@ -285,6 +287,8 @@ def train_stage1(kind: Kind, data: Stage1Data, cfg: CoarseConfig | FineConfig, o
             step += 1
             m["data_s"] = t_data
             m["step_s"] = time.perf_counter() - t0
+            if on_step is not None and rank == 0:
+                on_step(step, m["step_s"], model, opt)
             for k, v in m.items():
                 acc.setdefault(k, []).append(v)
             # rows at multiples of log_every and at the very end, so that a resumed run writes the
