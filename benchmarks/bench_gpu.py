@@ -51,7 +51,7 @@ def run(quick: bool = False) -> list[dict]:
     paths = checkpoint_paths("straight")
     ck = fast_checkpoint_for(paths.coarse)
     body = default_body()
-    guides = FastHairDynamics.from_checkpoint(ck, body=body).canonical
+    guides = FastHairDynamics.from_checkpoint(ck, collider=body).canonical
     gpu = torch.cuda.get_device_name(0)
     rows = []
     motion = random_motion(12 if quick else 32, 30.0, seed=3)
@@ -60,7 +60,7 @@ def run(quick: bool = False) -> list[dict]:
         strands = strands_for(guides, n)
         secs = {}
         for dev in ("cpu", "cuda"):
-            dyn = FastHairDynamics.from_checkpoint(ck, groom=strands, body=body, device=dev, return_tensor=True)
+            dyn = FastHairDynamics.from_checkpoint(ck, groom=strands, collider=body, device=dev, return_tensor=True)
             secs[dev] = _time(dyn.step, motion, torch.cuda.synchronize)
         params = {"strands": n, "vertices": int(strands.shape[1]), "gpu": gpu, "projection": "output"}
         rows.append({"name": f"cpu_stage1_fast_{label}", "params": params, "seconds": secs["cpu"],

@@ -98,7 +98,7 @@ def run(quick: bool = False) -> list[dict]:
     body = default_body()
     col, _ = _collider()
     fast_ck = fast_checkpoint_for(paths.coarse)
-    guides = FastHairDynamics.from_checkpoint(fast_ck, body=body).canonical
+    guides = FastHairDynamics.from_checkpoint(fast_ck, collider=body).canonical
     l2 = heldout_l2()
     threads = describe()
     rows = []
@@ -113,7 +113,7 @@ def run(quick: bool = False) -> list[dict]:
                   "numba_threads": threads.get("numba_threads"), "load_average": round(os.getloadavg()[0], 2)}
         rows.append({"name": xname, "params": dict(common, frames_timed=xf, cpu_seconds=round(xcpu, 4), substeps=16),
                      "seconds": xs, "per_second": 1.0 / xs, "baseline": None, "ratio": None})
-        fast = FastHairDynamics.from_checkpoint(fast_ck, groom=strands, body=body, projection="output")
+        fast = FastHairDynamics.from_checkpoint(fast_ck, groom=strands, collider=body, projection="output")
         ff = 30 if n <= 10_000 else 10
         fs, fsplit = time_dynamics(fast, random_motion(ff + 2, 30.0, seed=3))
         rows.append({"name": f"stage1_fast_{label}",
@@ -126,7 +126,7 @@ def run(quick: bool = False) -> list[dict]:
             continue
         rf = (4 if n <= 1000 else 2) if n <= 10_000 else 1
         for name, fine in (("full", paths.fine), ("coarse", None)):
-            dyn = HairDynamics.from_checkpoints(paths.coarse, fine, groom=strands, body=body, projection="output")
+            dyn = HairDynamics.from_checkpoints(paths.coarse, fine, groom=strands, collider=body, projection="output")
             secs, split = time_dynamics(dyn, random_motion(rf + 2, 30.0, seed=3))
             rows.append({"name": f"stage1_{name}_{label}",
                          "params": dict(common, model=f"reference networks ({'coarse + fine' if fine else 'coarse'}), projection output",

@@ -71,8 +71,7 @@ def _hair_layer(avatar: LayeredAvatar):
 
 
 def _body_sdf(layer):
-    dyn = getattr(layer, "dynamics", None)
-    return None if dyn is None else dyn.body
+    return None if layer is None else layer.collider
 
 
 def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path, *, video: bool = True,
@@ -84,7 +83,7 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
     """Animate ``avatar`` over ``motion`` into ``out`` (see the module docstring) -> the report dict.
 
     ``body_sdf``: object with ``sdf(points, pose)`` for the penetration metric (default: the hair
-    layer's collision body when it has one, e.g. a learned :class:`~dgh_avatar.layer.HairLayer`).
+    layer's ``collider`` when it has one (:class:`~dgh_avatar.layer.Layer`: the learned and the physics layer).
     ``sh_degree``: the PLY frames' SH degree (default: the merged scene's, the highest of its layers).
     ``compress``: write the layered compact sequence instead of frame_*.ply (the body once, the hair per
     frame, SuperSplat compressed PLY; :func:`dgh_avatar.adapters.compressed_ply.export_layered_sequence`).
@@ -113,9 +112,7 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
     vcam = video_camera or cams["video"]
     hair = _hair_layer(avatar)
     sdf_body = body_sdf if body_sdf is not None else _body_sdf(hair)
-    canonical = getattr(hair, "canonical", None)
-    if canonical is None and hair is not None and hasattr(hair, "groom"):
-        canonical = hair.groom.points
+    canonical = None if hair is None else hair.canonical
     rest_len = None if canonical is None else np.linalg.norm(np.diff(np.asarray(canonical, np.float64), axis=1), axis=-1)
     diag = None
     if canonical is not None:
@@ -135,7 +132,7 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         pose = motion[i]
         for k, v in avatar.timings.items():
             timing[f"step_{k}"] = timing.get(f"step_{k}", 0.0) + float(v)
-        for k, v in (getattr(hair, "timings", None) or {}).items():
+        for k, v in (hair.timings if hair is not None else {}).items():
             hair_parts[k] = hair_parts.get(k, 0.0) + float(v)
         t0 = time.perf_counter()
         f = frames.get("hair")

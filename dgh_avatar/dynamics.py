@@ -3,11 +3,16 @@
 Convention:
     :class:`HairDynamics` holds a coarse model, optionally a fine model, the canonical groom
     (settled, head frame, ``[S, V, 3]``, any strand count: the models are implicit functions of
-    position) and the body. ``reset()`` starts a sequence; ``step(pose)`` returns the hair of the
+    position) and the collider. ``reset()`` starts a sequence; ``step(pose)`` returns the hair of the
     next frame ``[S, V, 3]`` float32 (world, metres). As the paper (section 3.3): at t = 0 the
     coarse model alone; at t = 1 the fine model with V^{t-2} = V^{t-1} (self-attention over the
     t = 0 result) and previous flow 0; after that the fine model recurrently on its own outputs.
     Without a fine model every frame is the coarse model's (the "coarse only" ablation).
+
+    ``collider``: the body the hair sees and collides with, anything with ``sdf(points [N, 3], pose)
+    -> [N]`` (negative inside; :class:`~dgh_avatar.sim.BodyCollider`, or a callable with that
+    signature). Its posed SDF volume is built once per frame and shared by the coarse and the fine
+    stage (the fine model anchored on the coarse one runs both at the same pose).
 
     ``projection`` (optional, off by default, reported separately in the evaluation): after the
     network, pin the roots to the head, push points out of the body along the SDF gradient and
@@ -32,12 +37,15 @@ from typing import Literal
 import numpy as np
 import torch
 
+from .deprecation import renamed_keyword
 from .errors import DGHError
 from .groom import Groom
 from .motion import HeadMotion, HeadPose
 from .models.fine import head_motion
 from .models.mlp import pose_vector
 from .models.volumes import BodyLike, body_sdf, body_sdf_volume, hair_distance_volume
+
+_COLLIDER_HINT = " (the same object: anything with sdf(points, pose))"
 
 Projection = Literal["none", "output", "state"]
 
@@ -62,7 +70,10 @@ def default_body():
 
 
 class HairDynamics:
-    def __init__(self, coarse, fine=None, canonical: np.ndarray | Groom | None = None, body: BodyLike | None = None,
+    """Stage I networks streamed frame by frame (see the module docstring)."""
+
+    @renamed_keyword("body", "collider", hint=_COLLIDER_HINT)
+    def __init__(self, coarse, fine=None, canonical: np.ndarray | Groom | None = None, collider: BodyLike | None = None,
                  meta: dict | None = None, projection: Projection = "none", chunk: int = 65536,
                  resample: bool = False, device: str | torch.device = "cpu"):
         self.coarse = coarse.eval()
@@ -74,7 +85,7 @@ class HairDynamics:
             self.fine.to(self.device)
             if not np.allclose(self.fine.grid.min, self.coarse.grid.min) or not np.allclose(self.fine.grid.max, self.coarse.grid.max):
                 raise DynamicsError("coarse and fine checkpoints use different head-centric grids (trained on different data)")
-        self.body = body if body is not None else default_body()
+        self.collider = collider if collider is not None else default_body()
         self.chunk = int(chunk)
         if projection not in ("none", "output", "state"):
             raise DynamicsError(f"projection must be 'none', 'output' or 'state', got {projection!r}")
@@ -92,9 +103,12 @@ class HairDynamics:
 
     # ------------------------------------------------------------------ construction
     @classmethod
+    @renamed_keyword("body", "collider", hint=_COLLIDER_HINT)
     def from_checkpoints(cls, coarse_ckpt: str | os.PathLike, fine_ckpt: str | os.PathLike | None = None,
-                         groom: np.ndarray | Groom | None = None, body: BodyLike | None = None, **kw) -> "HairDynamics":
-        """Load the coarse (and fine) checkpoints; ``groom`` defaults to the training groom stored in the coarse checkpoint."""
+                         groom: np.ndarray | Groom | None = None, collider: BodyLike | None = None,
+                         **kw) -> "HairDynamics":
+        """Load the coarse (and fine) checkpoints; ``groom`` defaults to the training groom stored in the
+        coarse checkpoint; ``collider`` as in the module docstring (default: :func:`default_body`)."""
         from .models.checkpoint import build_model, load_checkpoint
 
         ck = load_checkpoint(coarse_ckpt, "coarse")
@@ -106,7 +120,7 @@ class HairDynamics:
                 raise DynamicsError(f"{fine_ckpt} was trained on groom {fk['meta'].get('groom_hash')}, {coarse_ckpt} on "
                                     f"{ck['meta'].get('groom_hash')}: use checkpoints of the same training data")
             fine = build_model(fk)
-        return cls(coarse, fine, groom, body, meta=ck["meta"], **kw)
+        return cls(coarse, fine, groom, collider, meta=ck["meta"], **kw)
 
     def set_groom(self, groom: np.ndarray | Groom, resample: bool = False) -> None:
         """The canonical (settled, head-frame) groom to animate; any number of strands."""
@@ -139,6 +153,11 @@ class HairDynamics:
     def num_strands(self) -> int:
         return int(self.canonical.shape[0])
 
+    @property
+    def body(self) -> BodyLike:
+        """The former name of :attr:`collider` (kept so that older code reads on)."""
+        return self.collider
+
     # ------------------------------------------------------------------ streaming
     def reset(self) -> None:
         self.t = 0
@@ -163,11 +182,13 @@ class HairDynamics:
         return torch.from_numpy(head_motion(rv, tr, len(rv) - 1, frames))[None].to(self.device)
 
     @torch.no_grad()
-    def _coarse(self, pose: HeadPose, tm: dict) -> np.ndarray:
+    def _coarse(self, pose: HeadPose, tm: dict, body_volume: np.ndarray | None = None) -> np.ndarray:
+        """The coarse model at ``pose`` -> [N, 3]; ``body_volume``: the posed body SDF volume at this
+        pose when the caller built it already (the fine stage), else built here."""
         rigid = pose.apply(self.canonical).reshape(-1, 3).astype(np.float32)
         t0 = time.perf_counter()
         hv = hair_distance_volume(rigid, self.grid, self.truncation)
-        bv = body_sdf_volume(self.body, self.grid, pose)
+        bv = body_volume if body_volume is not None else body_sdf_volume(self.collider, self.grid, pose)
         tm["volumes"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         f = lambda a: torch.from_numpy(a)[None].to(self.device)  # noqa: E731
@@ -194,21 +215,23 @@ class HairDynamics:
         t0 = time.perf_counter()
         hv1 = hair_distance_volume(p1, self.grid, self.truncation)
         hv2 = hv1 if p2 is None else hair_distance_volume(p2, self.grid, self.truncation)
-        bv = body_sdf_volume(self.body, self.grid, pose) if self.fine.e_pose is not None else None
+        mode = self.fine.cfg.anchor
+        # one posed body volume per frame: the pose features and the coarse anchor see the same pose
+        need_body = self.fine.e_pose is not None or mode == "coarse"
+        bv = body_sdf_volume(self.collider, self.grid, pose) if need_body else None
         tm["volumes"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         f = lambda a: None if a is None else torch.from_numpy(a)[None].to(self.device)  # noqa: E731
-        vflow, vpose = self.fine.encode(f(hv2), f(hv1), f(bv))
+        vflow, vpose = self.fine.encode(f(hv2), f(hv1), f(bv) if self.fine.e_pose is not None else None)
         tm["encode"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         pv = pose_vector(pose.rotvec, pose.translation)[None].to(self.device)
         anchor = None
-        mode = self.fine.cfg.anchor
         if mode == "rigid":
             anchor = pose.apply(self.canonical).reshape(-1, 3).astype(np.float32) - p1
         tm["points"] += time.perf_counter() - t0
         if mode == "coarse":
-            c = self._coarse(pose, tm)
+            c = self._coarse(pose, tm, body_volume=bv)
             self._coarse_hist = (self._coarse_hist + [c])[-2:]
             anchor = c - p1
         t0 = time.perf_counter()
@@ -272,23 +295,23 @@ class HairDynamics:
         for _ in range(rounds):
             x[:, 0] = roots
             flat = x[:, 1:].reshape(-1, 3)  # roots sit on the scalp and stay there
-            d = body_sdf(self.body, flat, pose).astype(np.float64)
+            d = body_sdf(self.collider, flat, pose).astype(np.float64)
             inside = d < margin
             if inside.any():
-                n = _sdf_gradient(self.body, flat[inside], pose)
+                n = _sdf_gradient(self.collider, flat[inside], pose)
                 flat[inside] += (margin - d[inside])[:, None] * n
                 x[:, 1:] = flat.reshape(x.shape[0], -1, 3)
             x = restore_lengths(x, self.rest_len)
         return x.astype(np.float32)
 
 
-def _sdf_gradient(body: BodyLike, points: np.ndarray, pose: HeadPose, h: float = 1e-3) -> np.ndarray:
-    """Unit SDF gradient by central differences (works for any body with an sdf)."""
+def _sdf_gradient(collider: BodyLike, points: np.ndarray, pose: HeadPose, h: float = 1e-3) -> np.ndarray:
+    """Unit SDF gradient by central differences (works for any collider with an sdf)."""
     g = np.zeros_like(points)
     for a in range(3):
         e = np.zeros(3)
         e[a] = h
-        g[:, a] = body_sdf(body, points + e, pose) - body_sdf(body, points - e, pose)
+        g[:, a] = body_sdf(collider, points + e, pose) - body_sdf(collider, points - e, pose)
     n = np.linalg.norm(g, axis=1, keepdims=True)
     return g / np.maximum(n, 1e-12)
 

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .deprecation import renamed_keyword
 from .dynamics import DynamicsError, Projection, default_body
 from .groom import Groom
 from .motion import HeadMotion, HeadPose
@@ -58,7 +59,8 @@ def load_fast_checkpoint(path: str | os.PathLike) -> dict:
 
 
 class FastHairDynamics:
-    def __init__(self, model: FastStage1, groom: np.ndarray | Groom | None = None, body=None,
+    @renamed_keyword("body", "collider", hint=" (the same object: anything with sdf(points, pose))")
+    def __init__(self, model: FastStage1, groom: np.ndarray | Groom | None = None, collider=None,
                  projection: Projection = "output", device: str | torch.device = "cpu", interpolation_k: int = 4,
                  meta: dict | None = None, return_tensor: bool = False, resample: bool = False):
         if projection not in ("none", "output", "state"):
@@ -66,7 +68,7 @@ class FastHairDynamics:
         self.device = torch.device(device)
         self.model = model.to(self.device) if model.device != self.device else model
         self.meta = dict(meta or {})
-        self.body = body if body is not None else default_body()
+        self.collider = collider if collider is not None else default_body()
         self.projection: Projection = projection  # "state" = "output" here: the model has no recurrent state
         self.interpolation_k = int(interpolation_k)
         self.return_tensor = bool(return_tensor)
@@ -77,10 +79,16 @@ class FastHairDynamics:
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, groom=None, body=None, **kw) -> "FastHairDynamics":
+    @renamed_keyword("body", "collider", hint=" (the same object: anything with sdf(points, pose))")
+    def from_checkpoint(cls, path: str | os.PathLike, groom=None, collider=None, **kw) -> "FastHairDynamics":
         ck = load_fast_checkpoint(path)
         dev = kw.get("device", "cpu")
-        return cls(FastStage1.from_state(ck["state"], device=dev), groom, body, meta=ck.get("meta", {}), **kw)
+        return cls(FastStage1.from_state(ck["state"], device=dev), groom, collider, meta=ck.get("meta", {}), **kw)
+
+    @property
+    def body(self):
+        """The former name of :attr:`collider` (kept so that older code reads on)."""
+        return self.collider
 
     # ------------------------------------------------------------------ groom
     def set_groom(self, groom: np.ndarray | Groom, resample: bool = False) -> None:
@@ -192,12 +200,12 @@ class FastHairDynamics:
         from .sim import BodyCollider
 
         if self.device.type == "cpu":
-            return torch.from_numpy(project_strands(pts.numpy(), roots.numpy(), self.rest_len, self.body, pose))
-        if not isinstance(self.body, BodyCollider):
+            return torch.from_numpy(project_strands(pts.numpy(), roots.numpy(), self.rest_len, self.collider, pose))
+        if not isinstance(self.collider, BodyCollider):
             raise DynamicsError("the projection on a GPU needs a BodyCollider body (SDF grids); pass projection='none' "
                                 "or a collider (dgh_avatar.sim.BodyCollider.from_body / BodyCollider.load)")
         if self._torch_collider is None:
-            self._torch_collider = TorchCollider(self.body, self.device)
+            self._torch_collider = TorchCollider(self.collider, self.device)
         return project_strands_torch(pts, roots, self._rest_t, self._torch_collider, pose)
 
     def run(self, motion: HeadMotion, progress: bool = False) -> np.ndarray:
@@ -218,4 +226,4 @@ class FastHairDynamics:
         from .projection import project_strands
 
         roots = pose.apply(self.canonical[:, 0].astype(np.float64)).astype(np.float32)
-        return project_strands(points, roots, self.rest_len, self.body, pose)
+        return project_strands(points, roots, self.rest_len, self.collider, pose)

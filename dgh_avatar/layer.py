@@ -1,9 +1,10 @@
 """The SDK surface: hair layers driven by head poses, and avatars made of layers.
 
 Convention:
-    A layer is anything with ``reset()`` and ``step(pose: HeadPose) -> LayerFrame``; it keeps
-    its own temporal state (a learned hair layer's recurrent state lives inside it), so frames
-    must be stepped in order. :class:`LayeredAvatar` merges the body and every layer into one
+    A layer is a :class:`Layer`: ``reset()``, ``step(pose: HeadPose) -> LayerFrame`` and the
+    attributes callers read (``num_strands``, ``canonical``, ``collider``, ``view_origin``,
+    ``timings``). It keeps its own temporal state (a learned hair layer's recurrent state lives
+    inside it), so frames must be stepped in order. :class:`LayeredAvatar` merges the body and every layer into one
     :class:`~dgh_avatar.gaussians.GaussianCloud` per frame with an int32 ``extras["layer"]``
     (ids in the order body = 0, then the layers as given).
 """
@@ -14,12 +15,13 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Literal, Mapping, NamedTuple, Protocol
+from typing import Any, Callable, Literal, Mapping, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from .deprecation import renamed_keyword
 from .gaussians import LAYER_KEY, GaussianCloud, merge_layers
 from .groom import Groom
 from .motion import HeadMotion, HeadPose
@@ -36,7 +38,31 @@ class LayerFrame(NamedTuple):
     gaussians: GaussianCloud
 
 
+@runtime_checkable
 class Layer(Protocol):
+    """What :class:`LayeredAvatar`, ``dgh animate``, ``dgh demo`` and the viewer use of a layer.
+
+    ``num_strands``: strands rendered per frame (0 for a layer without strands).
+    ``canonical``: the canonical rendered strands ``[num_strands, V, 3]`` (head frame, metres) that
+        ``step`` moves, or None for a layer without strands; the reference for rigid motion, segment
+        lengths and the groom's size in reports.
+    ``collider``: the body the layer's strands collide with (anything with ``sdf(points [N, 3], pose)
+        -> [N]``, e.g. :class:`~dgh_avatar.sim.BodyCollider`), or None when the layer does not collide
+        (the rigid layer); reports measure penetration against it.
+    ``view_origin``: world ``[3]`` camera centre a view-dependent appearance is evaluated from, or None
+        (the appearance model's default); a viewer sets it every frame, layers without view-dependent
+        appearance keep it and ignore it.
+    ``timings``: seconds of the last ``step`` by part (names are the layer's own).
+
+    ``isinstance(obj, Layer)`` checks that these names exist (not their types).
+    """
+
+    num_strands: int
+    canonical: np.ndarray | None  # [S, V, 3]
+    collider: Any
+    view_origin: np.ndarray | None  # [3]
+    timings: dict[str, float]
+
     def reset(self) -> None: ...
 
     def step(self, pose: HeadPose) -> LayerFrame: ...
@@ -44,7 +70,10 @@ class Layer(Protocol):
 
 class RigidHairLayer:
     """The canonical groom rigidly attached to the head: the paper's lower-bound baseline, and
-    the hair layer to use before a learned model is available."""
+    the hair layer to use before a learned model is available.
+
+    It does not collide (``collider`` is None) and its Gaussians are geometric, so ``view_origin`` is
+    kept for the :class:`Layer` protocol but not used. ``timings``: ``appearance`` (the Gaussians)."""
 
     def __init__(self, groom: Groom, radius: float = 2.5e-4, length_rule: LengthRule = "half",
                  opacity: float = 0.9, sh_degree: int = 0):
@@ -54,13 +83,28 @@ class RigidHairLayer:
         self._canonical = groom.points.astype(np.float32)
         self._kw = dict(radius=radius, length_rule=length_rule, opacity=opacity, sh_degree=sh_degree)
         self._colors = torch.from_numpy(groom.colors)
+        self.collider = None
+        self.view_origin: np.ndarray | None = None
+        self.timings: dict[str, float] = {}
+
+    @property
+    def num_strands(self) -> int:
+        return int(self._canonical.shape[0])
+
+    @property
+    def canonical(self) -> np.ndarray:
+        """Canonical strands [S, V, 3] (head frame)."""
+        return self._canonical
 
     def reset(self) -> None:  # stateless
         pass
 
     def step(self, pose: HeadPose) -> LayerFrame:
         pts = pose.apply(self._canonical).astype(np.float32)
-        return LayerFrame(pts, strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw))
+        t0 = time.perf_counter()
+        cloud = strands_to_gaussians(torch.from_numpy(pts), self._colors, **self._kw)
+        self.timings = {"appearance": time.perf_counter() - t0}
+        return LayerFrame(pts, cloud)
 
 
 class HairLayer:
@@ -84,6 +128,7 @@ class HairLayer:
 
     ``view_origin`` (world ``[3]``) is the camera centre the appearance model evaluates the view
     direction from; a viewer updates it every frame. ``None`` uses the appearance model's default.
+    ``collider`` is the dynamics' (the body the Stage I models see and project out of).
     ``timings`` holds the seconds of the last step: the dynamics' parts, ``interpolate`` and ``appearance``.
     """
 
@@ -123,15 +168,16 @@ class HairLayer:
         self.timings: dict[str, float] = {}
 
     @classmethod
+    @renamed_keyword("body", "collider", hint=" (the same object: anything with sdf(points, pose))")
     def from_checkpoints(cls, coarse: str | os.PathLike, fine: str | os.PathLike | None = None,
                          appearance: str | os.PathLike | None = None, groom: np.ndarray | Groom | None = None,
-                         body=None, projection: str = "output", resample: bool = False, device: str = "cpu",
+                         collider=None, projection: str = "output", resample: bool = False, device: str = "cpu",
                          fast: bool | Literal["auto"] = "auto", **kw) -> "HairLayer":
         """Stage I checkpoints (coarse, optionally fine) + optional Stage II checkpoint.
 
         ``groom`` is the canonical guide groom (default: the training groom stored in the coarse
         checkpoint); ``resample=True`` resamples its strands to the checkpoints' vertex count (a
-        groom read from a file usually has strands of different lengths); ``body`` anything with
+        groom read from a file usually has strands of different lengths); ``collider`` anything with
         ``sdf(points, pose)`` (default: the toy avatar's body, which the shipped checkpoints were
         trained with). ``projection`` as in :class:`~dgh_avatar.dynamics.HairDynamics`; the default
         ``"output"`` is the SDK's (:func:`~dgh_avatar.pretrained.load_hair_layer`): the returned
@@ -143,7 +189,7 @@ class HairLayer:
         per-groom displacement basis, 10-100x faster than the networks, held-out L2 in
         results/stage1_fast.json) instead of the networks (:class:`~dgh_avatar.dynamics.HairDynamics`,
         the reference: coarse, and the fine stage when ``fine`` is given). ``"auto"`` (default): the
-        distilled model when its file is there and ``body`` is None (it was distilled with the default
+        distilled model when its file is there and ``collider`` is None (it was distilled with the default
         body; the networks see another body through their pose volume), else the networks; ``True``:
         the distilled model (error if missing); ``False``: the networks."""
         from .dynamics import DynamicsError, HairDynamics
@@ -152,7 +198,7 @@ class HairLayer:
         if fast not in (True, False, "auto"):
             raise ValueError(f"fast must be True, False or 'auto', got {fast!r}")
         fpath = fast_checkpoint_for(coarse)
-        use_fast = fast is True or (fast == "auto" and body is None and fpath.exists())
+        use_fast = fast is True or (fast == "auto" and collider is None and fpath.exists())
         if use_fast:
             import hashlib
 
@@ -160,11 +206,11 @@ class HairLayer:
             if teacher is not None and teacher != hashlib.sha256(Path(coarse).read_bytes()).hexdigest():
                 raise DynamicsError(f"{fpath} was distilled from another coarse model than {coarse}: distil it again "
                                     "(scripts/distill_stage1.py) or pass fast=False")
-            dyn = FastHairDynamics.from_checkpoint(fpath, groom=groom, body=body, projection=projection, device=device,
-                                                   resample=resample)
+            dyn = FastHairDynamics.from_checkpoint(fpath, groom=groom, collider=collider, projection=projection,
+                                                   device=device, resample=resample)
         else:
-            dyn = HairDynamics.from_checkpoints(coarse, fine, groom=groom, body=body, projection=projection, device=device,
-                                                resample=resample)
+            dyn = HairDynamics.from_checkpoints(coarse, fine, groom=groom, collider=collider, projection=projection,
+                                                device=device, resample=resample)
         app = None
         if appearance is not None:
             from .appearance import HairAppearance
@@ -185,6 +231,11 @@ class HairLayer:
     def canonical(self) -> np.ndarray:
         """Canonical rendered strands [S, V, 3] (head frame)."""
         return self.interp.dense if self.interp is not None else self.dynamics.canonical
+
+    @property
+    def collider(self):
+        """The body the dynamics see and project out of (``sdf(points, pose)``)."""
+        return self.dynamics.collider
 
     def reset(self) -> None:
         self.dynamics.reset()

@@ -9,7 +9,7 @@ Files live in ``dgh_avatar/checkpoints/`` (made by committed scripts; see ``stag
 
 ``<groom>`` is the toy groom style they were trained on (``straight``, ``ponytail``). They were
 trained on the toy avatar's body (:func:`dgh_avatar.toy.toy_body`) in the canonical frame of
-DESIGN.md section 4; for another avatar the body proxy changes (pass ``body=``) but the groom and
+DESIGN.md section 4; for another avatar the body proxy changes (pass ``collider=``) but the groom and
 head placement must stay close to the training groom's.
 """
 from __future__ import annotations
@@ -20,6 +20,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from .deprecation import renamed_keyword
 from .errors import DGHError
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -147,7 +148,7 @@ def hair_layer_from_folder(root: str | os.PathLike, model: Literal["auto", "lear
     if model not in ("auto", "learned", "coarse"):
         raise ValueError(f"model must be 'auto', 'learned', 'coarse', 'xpbd' or 'rigid', got {model!r}")
     fine = None if model == "coarse" or m.manifest.get("default_model") == "coarse" else m.fine
-    layer = HairLayer.from_checkpoints(m.coarse, fine, m.appearance if appearance else None, body=m.collider,
+    layer = HairLayer.from_checkpoints(m.coarse, fine, m.appearance if appearance else None, collider=m.collider,
                                        projection=projection, device=device)
     layer = HairLayer(layer.dynamics, layer.appearance, render_groom=m.settled, colors=m.colors)
     if projection != "none":  # the rendered strands too, not only the guides the network moves
@@ -157,8 +158,9 @@ def hair_layer_from_folder(root: str | os.PathLike, model: Literal["auto", "lear
     return layer
 
 
+@renamed_keyword("body", "collider", hint=" (the same object: anything with sdf(points, pose))")
 def load_hair_layer(style: str = "straight", model: Model = "auto", render_strands: int | None = None,
-                    appearance: bool = True, body=None, projection: str = "output", fine: bool = True,
+                    appearance: bool = True, collider=None, projection: str = "output", fine: bool = True,
                     seed: int = 0, device: str = "cpu"):
     """A hair layer for a toy groom style, or for a ``dgh fit`` model folder (``style`` = its path:
     see :func:`hair_layer_from_folder`; ``model`` ``"rigid"`` or ``"xpbd"`` there too).
@@ -168,6 +170,8 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     ``render_strands``: rendered strand count (default: the guides). Fewer than the guides renders a
     random subset of them (the dynamics still run on all guides, the model's input); more
     interpolates a denser groom from the guides (:func:`dgh_avatar.guides.densify_guides`).
+    ``collider``: the body the learned model sees and projects out of (``sdf(points, pose)``; default:
+    the toy avatar's body, which the shipped checkpoints were trained with).
     ``projection`` defaults to ``"output"``: the returned strands are pushed out of the body and
     their segment lengths restored (:meth:`HairDynamics.project`); the network's own output, which
     the recurrence keeps using, is unchanged. In results/deformation.md it takes the share of hair
@@ -189,7 +193,7 @@ def load_hair_layer(style: str = "straight", model: Model = "auto", render_stran
     if model == "learned" or (model == "auto" and style in found):
         paths = checkpoint_paths(style)
         layer = HairLayer.from_checkpoints(paths.coarse, paths.fine if fine else None, paths.appearance if appearance else None,
-                                           body=body, projection=projection, device=device)
+                                           collider=collider, projection=projection, device=device)
         guides = layer.dynamics.canonical
         dense = _render_groom(guides, render_strands, seed)
         if dense is not None:

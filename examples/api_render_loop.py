@@ -51,15 +51,14 @@ def main() -> None:
           flush=True)
     avatar = load_demo_avatar(a.style, strands=a.strands, model=a.model, body_gaussians=15000)
     hair = avatar.layers["hair"]
-    print(f"hair layer: {type(hair).__name__}, {hair.num_strands if hasattr(hair, 'num_strands') else hair.groom.num_strands} strands"
+    print(f"hair layer: {type(hair).__name__}, {hair.num_strands} strands"
           f" (set-up took {format_seconds(time.perf_counter() - t_start)})", flush=True)
     written = []
     avatar.reset()  # frames must come in order: the learned layer is recurrent
     t_loop = time.perf_counter()
     for i, pose in enumerate(random_motion(a.frames, fps=30, seed=2)):
         camera = Camera.orbit([0, 1.45, 0], 1.4, azimuth_deg=20 + i, elevation_deg=10, width=320, height=320)
-        if hasattr(hair, "view_origin"):
-            hair.view_origin = camera.position.numpy()
+        hair.view_origin = camera.position.numpy()  # every layer has one (dgh_avatar.layer.Layer)
         cloud = avatar.frame(pose)  # the per-frame call a pipeline makes
         if i % 10 == 0:
             write_ply(out / f"frame_{i:04d}.ply", cloud)

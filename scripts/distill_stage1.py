@@ -51,7 +51,7 @@ def main(argv=None) -> int:
 
     set_threads(a.threads)
     paths = checkpoint_paths(a.groom)
-    dyn = HairDynamics.from_checkpoints(paths.coarse, None, body=default_body(), projection="none")
+    dyn = HairDynamics.from_checkpoints(paths.coarse, None, collider=default_body(), projection="none")
     if a.from_teacher_data:
         parts = [dict(np.load(p)) for p in a.from_teacher_data]
         frames = {k: np.concatenate([p[k] for p in parts]) for k in ("rotvecs", "translations", "motion", "displacement")}

@@ -52,12 +52,12 @@ def evaluate(style: str, data, reference: bool, chamfer_every: int = 5) -> dict:
     paths = checkpoint_paths(style)
     diag = data.bbox_diagonal()
     runs = {"rigid": None,
-            "fast": FastHairDynamics.from_checkpoint(fast_checkpoint_for(paths.coarse), body=data.body, projection="output"),
-            "fast_raw": FastHairDynamics.from_checkpoint(fast_checkpoint_for(paths.coarse), body=data.body, projection="none")}
+            "fast": FastHairDynamics.from_checkpoint(fast_checkpoint_for(paths.coarse), collider=data.collider, projection="output"),
+            "fast_raw": FastHairDynamics.from_checkpoint(fast_checkpoint_for(paths.coarse), collider=data.collider, projection="none")}
     if reference:
-        runs["coarse_projected"] = HairDynamics.from_checkpoints(paths.coarse, None, groom=data.canonical, body=data.body,
+        runs["coarse_projected"] = HairDynamics.from_checkpoints(paths.coarse, None, groom=data.canonical, collider=data.collider,
                                                                  projection="output")
-        runs["full_projected"] = HairDynamics.from_checkpoints(paths.coarse, paths.fine, groom=data.canonical, body=data.body,
+        runs["full_projected"] = HairDynamics.from_checkpoints(paths.coarse, paths.fine, groom=data.canonical, collider=data.collider,
                                                                projection="output")
     out, preds = {}, {}
     for name, dyn in runs.items():

@@ -84,7 +84,7 @@ def test_guide_interpolation_rigid_motion_is_exact_and_guides_follow_themselves(
 
 # ---------------------------------------------------------------- HairLayer
 def test_hair_layer_streams_strands_and_gaussians(ckpts, data):
-    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], body=data.body)
+    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], collider=data.collider)
     S, V = data.canonical.shape[:2]
     motion = data.sequences[0].motion()
     frames = []
@@ -99,7 +99,7 @@ def test_hair_layer_streams_strands_and_gaussians(ckpts, data):
     again = [layer.step(motion[t]).strands for t in range(4)]
     np.testing.assert_allclose(np.stack(again), np.stack(frames), atol=1e-6)
     # the first frame is the coarse model alone: same as a layer without the fine checkpoint
-    coarse_only = HairLayer.from_checkpoints(ckpts["coarse"], body=data.body)
+    coarse_only = HairLayer.from_checkpoints(ckpts["coarse"], collider=data.collider)
     np.testing.assert_allclose(coarse_only.step(motion[0]).strands, frames[0], atol=1e-6)
 
 
@@ -110,15 +110,15 @@ def test_hair_layer_from_checkpoints_takes_a_groom_of_uneven_strands_with_resamp
     canon = data.canonical
     uneven = Groom([s if i % 2 else s[:-3] for i, s in enumerate(canon)])  # as read from a strand file
     with pytest.raises(DynamicsError, match="resample=True"):
-        HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], groom=uneven, body=data.body)
-    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], groom=uneven, body=data.body, resample=True)
+        HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], groom=uneven, collider=data.collider)
+    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], groom=uneven, collider=data.collider, resample=True)
     assert layer.dynamics.projection == "output"  # the SDK default, as load_hair_layer's
     f = layer.step(data.sequences[0].motion()[0])
     assert f.strands.shape == canon.shape and np.isfinite(f.strands).all()
 
 
 def test_hair_layer_render_groom_and_errors(ckpts, data):
-    base = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], body=data.body)
+    base = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], collider=data.collider)
     dense = densify_guides(base.dynamics.canonical, 150, seed=0)
     layer = HairLayer(base.dynamics, render_groom=dense)
     assert layer.num_strands == 150
@@ -142,7 +142,7 @@ def test_hair_layer_render_groom_and_errors(ckpts, data):
 def test_layered_avatar_with_learned_hair_exports_strands(tmp_path, ckpts, data):
     from dgh_avatar.toy import toy_body_gaussians
 
-    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], body=data.body)
+    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], collider=data.collider)
     avatar = LayeredAvatar(toy_body_gaussians(count=500, seed=0), {"hair": layer})
     motion = random_motion(3, seed=1)
     seen = []
@@ -163,11 +163,11 @@ def test_pretrained_lookup_and_fallbacks(monkeypatch, ckpts, data):
     monkeypatch.setenv("DGH_CHECKPOINTS", str(ckpts["ship"]))
     found = pretrained.available()
     assert list(found) == ["tiny"] and found["tiny"].fine is not None and found["tiny"].appearance is None
-    layer = pretrained.load_hair_layer("tiny", model="learned", body=data.body)
+    layer = pretrained.load_hair_layer("tiny", model="learned", collider=data.collider)
     assert isinstance(layer, HairLayer) and layer.num_strands == data.canonical.shape[0]
     assert layer.dynamics.fine is not None and layer.dynamics.projection == "output"  # the shipped defaults
-    assert pretrained.load_hair_layer("tiny", model="learned", body=data.body, fine=False).dynamics.fine is None
-    fewer = pretrained.load_hair_layer("tiny", model="learned", render_strands=20, body=data.body)
+    assert pretrained.load_hair_layer("tiny", model="learned", collider=data.collider, fine=False).dynamics.fine is None
+    fewer = pretrained.load_hair_layer("tiny", model="learned", render_strands=20, collider=data.collider)
     assert fewer.num_strands == 20 and fewer.dynamics.num_strands == data.canonical.shape[0]
     rigid = pretrained.load_hair_layer("tiny", model="rigid")
     assert isinstance(rigid, RigidHairLayer)
@@ -184,7 +184,7 @@ def test_animate_to_folder_writes_everything(tmp_path, ckpts, data):
     from dgh_avatar.animate import animate_to_folder
     from dgh_avatar.toy import toy_body_gaussians
 
-    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], body=data.body)
+    layer = HairLayer.from_checkpoints(ckpts["coarse"], ckpts["fine"], collider=data.collider)
     avatar = LayeredAvatar(toy_body_gaussians(count=300, seed=0), {"hair": layer})
     motion = random_motion(3, seed=2)
     rep = animate_to_folder(avatar, motion, tmp_path / "out", video=True, preview=True, video_size=64, progress=False)

@@ -54,6 +54,7 @@ def run_demo(a) -> int:
     check_run_folder(out, force=a.force)  # refuse at once, not after a minute of set-up
     with Stage("dgh demo", "loading the shipped checkpoints, building the toy avatar"):
         from ..animate import animate_to_folder, write_report
+        from ..layer import HairLayer
         from ..motion import random_motion
         from ..pretrained import available, load_demo_avatar
         from ._inputs import toy_collider
@@ -62,7 +63,7 @@ def run_demo(a) -> int:
         avatar = load_demo_avatar(a.style, strands=a.strands, model=a.model, body_gaussians=a.body_gaussians,
                                   fine=a.use_fine, seed=a.seed)
     hair = avatar.layers["hair"]
-    learned = hasattr(hair, "dynamics")
+    learned = isinstance(hair, HairLayer)
     motion = random_motion(a.frames, fps=30, seed=a.seed)
     t_build = time.perf_counter() - t0
     motion_path = out / "motion.npz"

@@ -129,7 +129,7 @@ def evaluate_groom(test, checkpoints: Checkpoints, *, methods: Iterable[str] = M
             if trained_on not in (None, test.groom_hash):
                 raise ValueError(f"{c}: trained on groom {trained_on}, the test data ({test.name}) come from groom "
                                  f"{test.groom_hash}: evaluate a checkpoint on the dataset of its own groom")
-            dyn = HairDynamics.from_checkpoints(c, f, groom=test.canonical, body=test.collider, projection=proj)
+            dyn = HairDynamics.from_checkpoints(c, f, groom=test.canonical, collider=test.collider, projection=proj)
         per = []
         frames = 0
         for s in seqs:

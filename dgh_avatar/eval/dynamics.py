@@ -133,7 +133,7 @@ def simulate_methods(style: str, motions: Sequence[str] = tuple(MOTIONS), method
     coarse_ckpt = coarse_ckpt or str(paths.coarse)
     fine_ckpt = fine_ckpt or (str(paths.fine) if paths.fine else None)
     body = default_body()
-    dyn_c = HairDynamics.from_checkpoints(coarse_ckpt, None, body=body)
+    dyn_c = HairDynamics.from_checkpoints(coarse_ckpt, None, collider=body)
     meta = dyn_c.meta if hasattr(dyn_c, "meta") else {}
     S = int(dyn_c.num_strands)
     V = int(np.asarray(dyn_c.canonical).shape[1]) if hasattr(dyn_c, "canonical") else 24
@@ -147,7 +147,7 @@ def simulate_methods(style: str, motions: Sequence[str] = tuple(MOTIONS), method
                          "the tips could not be matched strand by strand")
     strands = farthest_strands(settled)
     diag = float(meta.get("bbox_diagonal") or bbox_diagonal(settled))
-    dyn_f = HairDynamics.from_checkpoints(coarse_ckpt, fine_ckpt, body=body) if ("full" in methods and fine_ckpt) else None
+    dyn_f = HairDynamics.from_checkpoints(coarse_ckpt, fine_ckpt, collider=body) if ("full" in methods and fine_ckpt) else None
     out = {"style": style, "strands": S, "vertices": V, "diag": diag, "tips": strands.tolist(),
            "checkpoints": {"coarse": coarse_ckpt, "fine": fine_ckpt}, "sim_config": sim.config.to_dict(), "motions": {}}
     for mname in motions:

@@ -10,9 +10,9 @@ Convention:
     Hair volume = unsigned distance from each voxel centre to the nearest hair point (the paper's
     hair "SDF", appendix A.1), capped at the network's truncation distance (the U-Nets clamp there
     anyway, and the cap makes the k-d tree query a narrow-band one). Body volume = signed distance
-    to the posed body (negative inside), from any object with ``sdf(points [N, 3], pose) -> [N]``
-    (:class:`dgh_avatar.sim.BodyCollider`, :class:`dgh_avatar.body.BodyModel`) or a callable with
-    that signature.
+    to the posed body (negative inside), from its ``collider``: any object with ``sdf(points [N, 3],
+    pose) -> [N]`` (:class:`dgh_avatar.sim.BodyCollider`, :class:`dgh_avatar.body.BodyModel`) or a
+    callable with that signature.
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from typing import Any, Callable, Protocol, Union
 import numba
 import numpy as np
 
+from ..deprecation import renamed_keyword
 from ..motion import HeadPose
 from ..volume import Grid, points_to_distance_volume
 
@@ -121,23 +122,28 @@ def hair_distance_volume(points: np.ndarray, grid: Grid, truncation: float, band
     return out.astype(np.float32)
 
 
-def body_sdf(body: BodyLike, points: np.ndarray, pose: HeadPose | None) -> np.ndarray:
-    """Posed body SDF at ``points [..., 3]`` -> [...] float32 (negative inside)."""
+@renamed_keyword("body", "collider")
+def body_sdf(collider: BodyLike, points: np.ndarray, pose: HeadPose | None) -> np.ndarray:
+    """Posed body SDF of ``collider`` at ``points [..., 3]`` -> [...] float32 (negative inside)."""
     p = np.asarray(points, np.float64)
     flat = p.reshape(-1, 3)
-    if hasattr(body, "sdf"):
-        d = body.sdf(flat, pose)
-    elif callable(body):
-        d = body(flat, pose)
+    if hasattr(collider, "sdf"):  # a duck-typed input (an object or a plain function), not a layer
+        d = collider.sdf(flat, pose)
+    elif callable(collider):
+        d = collider(flat, pose)
     else:
-        raise TypeError(f"body must have sdf(points, pose) or be a callable, got {type(body).__name__}")
+        raise TypeError(f"collider must have sdf(points, pose) or be a callable, got {type(collider).__name__}")
     return np.asarray(d, np.float32).reshape(p.shape[:-1])
 
 
-def body_sdf_volume(body: BodyLike, grid: Grid, pose: HeadPose | None) -> np.ndarray:
-    """[R, R, R] float32 posed-body SDF at the voxel centres."""
-    return body_sdf(body, grid.points(np.float64), pose)
+@renamed_keyword("body", "collider")
+def body_sdf_volume(collider: BodyLike, grid: Grid, pose: HeadPose | None) -> np.ndarray:
+    """[R, R, R] float32 posed-body SDF of ``collider`` at the voxel centres."""
+    return body_sdf(collider, grid.points(np.float64), pose)
 
 
-def describe_body(body: Any) -> str:
-    return type(body).__name__ if not callable(body) or hasattr(body, "sdf") else getattr(body, "__name__", "sdf function")
+def describe_body(collider: Any) -> str:
+    """A short name of a collider for checkpoint metadata (its class, or a function's name)."""
+    if not callable(collider) or hasattr(collider, "sdf"):
+        return type(collider).__name__
+    return getattr(collider, "__name__", "sdf function")
