@@ -215,7 +215,8 @@ def prepare_avatar(path_or_cloud: CloudOrPath, up: AxisSpec | None = None, front
         _unsure(source, unsure, conf, thresholds, up, front, scale, None if pv_r is None else rot.inverse().apply(pv_r),
                 report.get("preview"), on_unsure, report)
     if pv_r is None:
-        raise AvatarError(f"{source}: find_head_pivot: no neck candidate in the width profile; pass pivot=(x, y, z)")
+        raise AvatarError.naming(f"{source}: find_head_pivot: no neck candidate in the width profile", "pass {pivot}",
+                                 pivot="pivot=(x, y, z)")
     if translate is None:
         translate = np.asarray(DEFAULT_PIVOT, np.float64) - scale * pv_r
         report["estimated"]["translate"] = "pivot -> DEFAULT_PIVOT"

@@ -128,8 +128,9 @@ def check_cloud(cloud: GaussianCloud, what: str = "avatar") -> None:
         raise AvatarError(f"{what}: the cloud is empty (0 Gaussians)")
     bad = cloud.nonfinite_rows()
     if len(bad):
-        raise AvatarError(f"{what}: {len(bad)} of {len(cloud)} Gaussians have NaN/Inf values (first rows "
-                          f"{bad[:10].tolist()}); drop them first (read_ply(..., drop_nonfinite=True))")
+        raise AvatarError.naming(f"{what}: {len(bad)} of {len(cloud)} Gaussians have NaN/Inf values (first rows "
+                                 f"{bad[:10].tolist()})", "drop them first ({drop_nonfinite})",
+                                 drop_nonfinite="read_ply(..., drop_nonfinite=True)")
 
 
 def canonicalize(cloud: GaussianCloud, up: AxisSpec = "+y", front: AxisSpec = "+z", scale: float = 1.0,

@@ -208,8 +208,8 @@ def find_head_pivot(cloud: GaussianCloud, pivot: Sequence[float] | None = None, 
         hint = "" if est.pivot is None else (f"; the best neck candidate is at {np.round(est.pivot, 4).tolist()} "
                                              f"(confidence {est.confidence:.2f}, terms "
                                              + ", ".join(f"{k} {v:.2f}" for k, v in est.info["terms"].items()) + ")")
-        raise AvatarError("find_head_pivot: no head on a neck on shoulders in the width profile" + hint
-                          + "; check up/front or pass pivot=(x, y, z)")
+        raise AvatarError.naming("find_head_pivot: no head on a neck on shoulders in the width profile" + hint,
+                                 "check {up}/{front} or pass {pivot}", up="up", front="front", pivot="pivot=(x, y, z)")
     info = dict(est.info, confidence=est.confidence)
     return (est.pivot, info) if return_info else est.pivot
 

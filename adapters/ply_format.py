@@ -408,8 +408,8 @@ def _cloud_from_columns(h: _Header | Path, means, quats, log_scales, opac, sh, n
             ex = ", ".join(map(str, bad[:NONFINITE_EXAMPLES].tolist()))
             more = ", ..." if len(bad) > NONFINITE_EXAMPLES else ""
             if nonfinite == "raise":
-                raise PlyError(f"{path}: {len(bad)} of {len(means)} Gaussians have NaN/Inf values (rows {ex}{more}); "
-                               f"pass drop_nonfinite=True to drop them")
+                raise PlyError.naming(f"{path}: {len(bad)} of {len(means)} Gaussians have NaN/Inf values (rows {ex}{more})",
+                                      "pass {drop_nonfinite} to drop them", drop_nonfinite="drop_nonfinite=True")
             warnings.warn(f"{path}: dropped {len(bad)} of {len(means)} Gaussians with NaN/Inf values "
                           f"(rows {ex}{more})", RuntimeWarning, stacklevel=3)
             keep = np.ones(len(means), bool)

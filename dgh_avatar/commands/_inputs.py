@@ -18,9 +18,15 @@ def read_motion_file(path, fps: float | None = None):
     return HeadMotion.load(p)
 
 
+AVATAR_OPTIONS = {"pivot": "--pivot=X,Y,Z", "up": "--up", "front": "--front", "drop_nonfinite": "--drop-nonfinite"}
+"""How the avatar commands spell the parameters that :func:`~dgh_avatar.adapters.avatar.prepare_avatar`'s
+errors name (:meth:`dgh_avatar.errors.DGHError.message_for`)."""
+
+
 def prepare_avatar_cli(path, **kw):
     """:func:`dgh_avatar.adapters.avatar.prepare_avatar` for a command line: its errors name the file
-    and give the command's options (``--pivot=X,Y,Z``, ``--up/--front``, ``--drop-nonfinite``)."""
+    and give the command's options (:data:`AVATAR_OPTIONS`: ``--pivot=X,Y,Z``, ``--up/--front``,
+    ``--drop-nonfinite``)."""
     from ..adapters.avatar import AvatarError, prepare_avatar
     from ..adapters.ply import PlyError
 
@@ -31,12 +37,10 @@ def prepare_avatar_cli(path, **kw):
     try:
         return prepare_avatar(path, **kw)
     except (AvatarError, PlyError) as e:
-        msg = str(e)
+        msg = e.message_for(AVATAR_OPTIONS)
         if not msg.startswith(str(path)):
             msg = f"{path}: {msg}"
-        msg = (msg.replace("pass pivot=(x, y, z)", "pass --pivot=X,Y,Z").replace("check up/front", "check --up/--front")
-               .replace("pass drop_nonfinite=True", "pass --drop-nonfinite"))
-        e.args = (msg,)  # the same error (type and attributes, e.g. UnsureEstimateError.flags), reworded
+        e.args = (msg,)  # the same error (type and attributes, e.g. UnsureEstimateError.flags), in the options' words
         raise e from None
 
 
