@@ -56,7 +56,7 @@ def register(sub) -> None:
                         "found and the flags to pass)")
     v.add_argument("--seed", type=int, default=0, help="random seed (subsampling in the estimates; default 0)")
     v.add_argument("--json", metavar="FILE", help="also write the report as JSON")
-    v.set_defaults(func=run_voxelize)
+    v.set_defaults(func=run_voxelize, announce=True)  # announce: cli.main prints a stage line before torch loads
 
 
 def run_info(a) -> int:
@@ -95,6 +95,9 @@ def run_voxelize(a) -> int:
               "grid_resolution": np.asarray(pa.grid.shape, np.int64), "voxel_size": np.float64(pa.grid.size.min()),
               "pivot": pa.pivot, "transform": pa.transform.matrix(), "source": np.asarray(str(a.input))}
     arrays.update(pa.collider.to_arrays())
+    from ..announce import announce, npz_bytes  # the exact size, before writing (issue 30)
+
+    announce("dgh avatar voxelize", a.out, npz_bytes(arrays), exact=True, detail=f"SDF {list(pa.grid.shape)} float32 + collider")
     with atomic_write(a.out) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)

@@ -45,7 +45,7 @@ def register(sub) -> None:
     g.add_argument("--quiet", action="store_true", help="no progress bars")
     g.add_argument("--seed", type=int, default=0, help="seed of the motions, split and toy groom (default 0)")
     g.add_argument("--json", metavar="FILE", help="also write the summary (timings, counts) as JSON")
-    g.set_defaults(func=run_geometry)
+    g.set_defaults(func=run_geometry, announce=True)  # announce: cli.main prints a stage line before torch loads
     add_appearance_parser(ds)
 
 
@@ -79,13 +79,48 @@ def add_appearance_parser(dataset_subparsers) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace a dataset made from other inputs")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--json", metavar="FILE", help="also write the reported numbers as JSON")
-    p.set_defaults(func=run_appearance)
+    p.set_defaults(func=run_appearance, announce=True)
+
+
+def _geometry_plan(a, cfg):
+    """What ``dgh dataset geometry`` will write: (sequences still to simulate, bytes of one shard
+    (exact but for the motion-kind string), per-frame seconds of a previous run in this folder or None)."""
+    import dataclasses
+
+    from ..announce import npz_bytes
+    from ..data.geometry import shard_name
+    from .simulate import sequence_arrays
+
+    root = Path(a.out)
+    old = None
+    if a.resume and (root / "manifest.json").is_file() and (root / "canonical.npz").is_file():
+        try:
+            old = json.loads((root / "manifest.json").read_text())
+        except (OSError, ValueError):
+            old = None
+        if not isinstance(old, dict) or old.get("config") != json.loads(json.dumps(cfg.to_dict())):
+            old = None  # other settings: the writer refuses the folder (or --no-resume starts over)
+    S, V = (old or {}).get("groom", {}).get("num_strands", cfg.num_strands), cfg.num_vertices
+    cfg_json = json.dumps(dataclasses.replace(cfg.sim, fps=float(cfg.fps)).to_dict())
+    shard = sequence_arrays(cfg.frames, S, V, cfg_json, canonical=False)
+    shard.update(seq_id=((), "i8"), seed=((), "i8"), split=((), "<U5"), motion_kind=((), "<U6"))
+    todo = cfg.num_sequences if old is None else sum(not (root / shard_name(i)).is_file() for i in cfg.sequence_ids)
+    frame_s = None
+    settle = (old or {}).get("settle") or {}
+    if settle.get("frames") and settle.get("seconds"):
+        frame_s = float(settle["seconds"]) / int(settle["frames"])
+    return todo, npz_bytes(shard), frame_s, S, V
 
 
 def run_geometry(a) -> int:
-    from ..data.geometry import preset_config, write_geometry_dataset
-    from ..io_utils import write_json
-    from ._inputs import sim_config
+    from ..progress import Stage
+
+    with Stage("dgh dataset geometry", "loading the simulator"):
+        from ..announce import announce, env_workers, npz_bytes, say
+        from ..data.geometry import preset_config, write_geometry_dataset
+        from ..io_utils import write_json
+        from ..run_folder import format_bytes
+        from ._inputs import sim_config
 
     mix = None
     if a.motion_mix:
@@ -101,7 +136,24 @@ def run_geometry(a) -> int:
                         body_path=str(Path(a.body).resolve()) if a.body else None)
     cfg.sim = sim_config(a, cfg.sim)
     cfg.sim.validate()
-    summary = write_geometry_dataset(a.out, cfg, workers=a.workers, resume=a.resume, progress=not a.quiet)
+    todo, shard_bytes, old_frame_s, S, V = _geometry_plan(a, cfg)
+    parallel = max(1, min(a.workers, todo, env_workers()))
+    what = (f"{todo} of {cfg.num_sequences} sequences x {cfg.frames} frames x {S:,} strands x {V} vertices, "
+            f"float32, {format_bytes(shard_bytes)} each")
+
+    def on_settled(frame_s: float, canonical: dict) -> None:  # after settling, before the first file
+        announce("dgh dataset geometry", a.out, todo * shard_bytes + npz_bytes(canonical),
+                 detail=f"{what}, plus canonical.npz and manifest.json", units=todo * max(cfg.frames - 1, 0),
+                 unit="frame", unit_seconds=frame_s, parallel=parallel, measured="measured while settling the groom")
+
+    if old_frame_s is not None:  # resumed: nothing is settled, the previous run's settling on this machine times it
+        announce("dgh dataset geometry", a.out, todo * shard_bytes, detail=f"{what}; resuming, canonical.npz is kept",
+                 units=todo * max(cfg.frames - 1, 0), unit="frame", unit_seconds=old_frame_s, parallel=parallel,
+                 measured="measured while this folder's groom was settled")
+    else:
+        say(f"dgh dataset geometry: voxelizing the body and settling the groom for {a.out} (size and time follow) ...")
+    summary = write_geometry_dataset(a.out, cfg, workers=a.workers, resume=a.resume, progress=not a.quiet,
+                                     on_settled=on_settled)
     print(f"{a.out}: {summary['sequences']} sequences ({summary['written']} simulated now, {summary['skipped']} "
           f"kept) of {summary['frames']} frames x {summary['strands']} strands x {summary['vertices']} vertices "
           f"in {summary['seconds']:.1f} s")
@@ -109,9 +161,57 @@ def run_geometry(a) -> int:
     return 0
 
 
+def _appearance_images(cfg, train_frames: int, test_frames: int) -> int:
+    """Images ``write_appearance_dataset`` renders for sequences of these lengths at ``cfg``."""
+    n_tr = train_frames if cfg.train_frames <= 0 else min(train_frames, cfg.train_frames)
+    n_te = test_frames if cfg.test_frames <= 0 else min(test_frames, cfg.test_frames)
+    return n_tr * (cfg.ring_views + cfg.random_views) + n_te * max(1, cfg.test_views_per_frame)
+
+
+def _announce_appearance(a, cfg, tr, te, colors, body, m_tr, m_te, info) -> None:
+    """Render 2 and 4 sample images the way the dataset does (into a temporary folder) and announce
+    the images still to render x the measured bytes and seconds per image."""
+    import dataclasses
+
+    from ..announce import announce, npz_bytes, sample_cost
+    from ..data.appearance import write_appearance_dataset
+    from ..progress import Stage
+
+    total = _appearance_images(cfg, len(tr), len(te))
+    root = Path(a.out)
+    have = 0 if a.overwrite else sum(len(list((root / s / "rgb").glob("*.png"))) for s in ("train", "test")
+                                     if (root / s / "rgb").is_dir())
+    todo = max(total - have, 0)
+
+    def sample(path: Path, n: int) -> None:  # n - 1 training views of the first frame + 1 test image
+        small = dataclasses.replace(cfg, train_frames=1, test_frames=1, ring_views=n - 1, random_views=0)
+        write_appearance_dataset(path, tr[:1], te[:1], colors=colors, body=body,
+                                 train_motion=None if m_tr is None else m_tr.slice(0, 1),
+                                 test_motion=None if m_te is None else m_te.slice(0, 1), config=small,
+                                 progress=False, info=info)
+
+    with Stage("dgh dataset appearance", "rendering 2 + 4 sample images to measure the cost of one"):
+        cost = sample_cost(sample, ".d", todo, 2, 4)
+    seq_bytes = 0
+    for pts, motion, wanted in ((tr, m_tr, cfg.train_frames), (te, m_te, cfg.test_frames)):
+        n = len(pts) if wanted <= 0 else min(len(pts), wanted)
+        arrays = {"points": ((n,) + tuple(pts.shape[1:]), "f4"), "colors": ((pts.shape[1], 3), "f4"),
+                  "source_frames": ((n,), "i8")}
+        if motion is not None:
+            arrays.update(rotvecs=((n, 3), "f8"), translations=((n, 3), "f8"), pivot=((3,), "f8"), fps=((), "f8"))
+        seq_bytes += npz_bytes(arrays) if not (root / ("train" if pts is tr else "test") / "sequence.npz").is_file() else 0
+    announce("dgh dataset appearance", a.out, int(cost.bytes_per_unit * todo) + seq_bytes,
+             detail=f"{todo} of {total} images at {cfg.resolution}^2 x {cfg.supersample}^2 samples, "
+                    f"{cost.bytes_per_unit / 1e3:.1f} kB of PNGs each (measured), and the sequences",
+             units=todo, unit="image", unit_seconds=cost.seconds_per_unit, measured="measured on 2 sample images")
+
+
 def run_appearance(a) -> int:
-    from ..data.appearance import (_from_geometry, _generate_sequences, _load_sequence, _toy_body, preset_config,
-                                   write_appearance_dataset)
+    from ..progress import Stage
+
+    with Stage("dgh dataset appearance", "loading the strand renderer"):
+        from ..data.appearance import (_from_geometry, _generate_sequences, _load_sequence, _toy_body, preset_config,
+                                       write_appearance_dataset)
 
     cfg = preset_config(a.preset, resolution=a.resolution, train_frames=a.frames, test_frames=a.test_frames,
                         supersample=a.supersample, seed=a.seed, body_mode=a.body_mode)
@@ -152,8 +252,13 @@ def run_appearance(a) -> int:
         colors = groom.colors
         n_train = max(cfg.train_frames, 1) * max(1, a.frame_stride)
         n_test = max(cfg.test_frames, 1) * max(1, a.frame_stride)
+        from ..announce import say
+
+        say(f"dgh dataset appearance: {'simulating' if a.source == 'sim' else 'posing'} {n_train} training + {n_test} "
+            f"test frames of {groom.num_strands:,} strands ({a.source}; the bars show the rate) ...")
         tr, te, m_tr, m_te = _generate_sequences(groom, body, n_train, n_test, a.seed, a.source, progress=True)
         info.update(groom=a.groom or f"toy:{a.style}", source=a.source, frame_stride=a.frame_stride)
+    _announce_appearance(a, cfg, tr, te, colors, body, m_tr, m_te, info)
     t0 = time.perf_counter()
     mpath = write_appearance_dataset(a.out, tr, te, colors=colors, body=body, train_motion=m_tr, test_motion=m_te,
                                      config=cfg, progress=True, overwrite=a.overwrite, info=info)

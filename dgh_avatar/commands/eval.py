@@ -39,7 +39,7 @@ def register(sub) -> None:
                    help="frames of head motion the second linear reference sees (default 16)")
     d.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
     add_run_options(d)
-    d.set_defaults(func=run_deformation)
+    d.set_defaults(func=run_deformation, announce=True)  # announce: cli.main prints a stage line before torch loads
 
     p = whats.add_parser("appearance", help="Stage II: PSNR / SSIM / LPIPS on unseen motion and views (Tables 1 and 3)",
                          description="Evaluate appearance checkpoints on an appearance dataset's test split.")
@@ -56,7 +56,7 @@ def register(sub) -> None:
     p.add_argument("--threads", type=positive_int, default=None, help="torch / numba threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--command-note", default=None, help=argparse.SUPPRESS)
-    p.set_defaults(func=run_appearance)
+    p.set_defaults(func=run_appearance, announce=True)
 
     y = whats.add_parser("dynamics", help="tip overshoot and settling time after the head stops (XPBD vs rigid, coarse, full)",
                          description="For the nod_stop, shake_stop and slow_turn motions: overshoot (mm) and settling "
@@ -74,7 +74,7 @@ def register(sub) -> None:
     y.add_argument("--seed", type=int, default=0, help="random seed, for the common interface: the motions and the simulator draw no random numbers (default 0)")
     y.add_argument("--threads", type=positive_int, default=None, help="torch / numba threads (default: all cores)")
     y.add_argument("--quiet", action="store_true", help="no progress bar")
-    y.set_defaults(func=run_dynamics)
+    y.set_defaults(func=run_dynamics, announce=True)
 
 
 # spelled out so that `dgh --help` does not import the evaluation (tests/test_eval_dynamics.py checks them)
@@ -82,9 +82,30 @@ DYN_MOTIONS = ("nod_stop", "shake_stop", "slow_turn")
 DYN_METHODS = ("xpbd", "rigid", "coarse", "full")
 
 
+def announce_reports(command: str, out, write) -> None:
+    """Write the reports once into a temporary folder (``write(folder)``), then announce their exact
+    sizes and the measured time before they are written to ``out``."""
+    import tempfile
+    import time
+
+    from ..announce import announce
+
+    with tempfile.TemporaryDirectory(prefix="dgh-estimate-") as tmp:
+        t0 = time.perf_counter()
+        write(Path(tmp))
+        seconds = time.perf_counter() - t0
+        files = sorted(f for f in Path(tmp).rglob("*") if f.is_file())
+        sizes = {f.name: f.stat().st_size for f in files}
+    announce(command, out, sum(sizes.values()), exact=True, detail=", ".join(sizes), units=1, unit="set of reports",
+             unit_seconds=seconds, measured="written once into a temporary folder")
+
+
 def run_dynamics(a) -> int:
-    from ..eval.dynamics import dynamics_report, markdown_table, write_dynamics_report
-    from ..pretrained import available
+    from ..progress import Stage
+
+    with Stage("dgh eval dynamics", "loading the evaluation"):
+        from ..eval.dynamics import dynamics_report, markdown_table, write_dynamics_report
+        from ..pretrained import available
 
     def _list(text, allowed, what):
         items = [x.strip() for x in text.split(",") if x.strip()]
@@ -108,8 +129,14 @@ def run_dynamics(a) -> int:
 
         torch.set_num_threads(a.threads)
         numba.set_num_threads(min(a.threads, numba.config.NUMBA_NUM_THREADS))
+    from ..announce import say
+
+    say(f"dgh eval dynamics: {len(grooms)} groom(s) x {len(motions)} motion(s) x {len(methods)} method(s) (the bar "
+        f"shows the rate; the reports' size follows before they are written) ...")
     report = dynamics_report(grooms, motions, methods, progress=not a.quiet)
     report["command"] = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:])
+    announce_reports("dgh eval dynamics", Path(a.json).parent,
+                     lambda d: write_dynamics_report(report, d / Path(a.json).name))
     paths = write_dynamics_report(report, a.json)
     print(markdown_table(report), end="")
     print(f"wrote {', '.join(paths.values())}")
@@ -124,9 +151,12 @@ def _linear_train_data(a, spec: str, extra: list[str]):
 
 
 def run_deformation(a) -> int:
-    from ..eval.deformation import Checkpoints, evaluate_deformation, write_reports
-    from ..threads import set_threads
-    from ._inputs import stage1_data
+    from ..progress import Stage
+
+    with Stage("dgh eval deformation", "loading the evaluation"):
+        from ..eval.deformation import Checkpoints, evaluate_deformation, write_reports
+        from ..threads import set_threads
+        from ._inputs import stage1_data
 
     set_threads(a.threads)
     if a.linear_motion_history < 1:
@@ -147,10 +177,18 @@ def run_deformation(a) -> int:
         test = stage1_data(a.data, a.split, a.seed, a.test_sequences, a.limit_sequences, a.style)
         runs[a.name or test.name] = (test, Checkpoints(a.coarse, a.fine, a.coarse_no_sdf, a.fine_no_attention, a.fine_no_sdf),
                                      _linear_train_data(a, a.data, []))
+    from ..announce import say
+
+    n_seq = sum(len(r[0].sequences) if a.max_sequences is None else min(a.max_sequences, len(r[0].sequences))
+                for r in runs.values())
+    say(f"dgh eval deformation: evaluating {n_seq} held-out sequence(s) per method (the bar shows the rate; the "
+        f"reports' size follows before they are written) ...")
     report = evaluate_deformation(runs, chamfer_every=a.chamfer_every, max_sequences=a.max_sequences,
                                   max_frames=a.max_frames, progress=not a.quiet,
                                   linear_motion_history=a.linear_motion_history)
     command = "dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("dgh") else None
+    announce_reports("dgh eval deformation", a.out,
+                     lambda d: write_reports(report, d, command=command or a.command_note))
     paths = write_reports(report, a.out, command=command or a.command_note, json_path=a.json)
 
     def f(x, fmt):  # n/a: not measured (flow needs 2 frames)
@@ -166,8 +204,11 @@ def run_deformation(a) -> int:
 
 
 def run_appearance(a) -> int:
-    from ..eval.appearance import _fmt, evaluate_appearance, write_reports
-    from ..threads import set_threads
+    from ..progress import Stage
+
+    with Stage("dgh eval appearance", "loading the evaluation"):
+        from ..eval.appearance import _fmt, evaluate_appearance, write_reports
+        from ..threads import set_threads
 
     set_threads(a.threads)
     if a.spec:
@@ -179,12 +220,17 @@ def run_appearance(a) -> int:
             return 2
         cks = {m: getattr(a, m) for m in APPEARANCE_METHODS if getattr(a, m)}
         runs = {a.name or Path(a.data).resolve().name: {"data": a.data, "checkpoints": cks}}
+    from ..announce import say
+
+    say(f"dgh eval appearance: evaluating {len(runs)} groom(s) on the {a.split} split (the bar shows the rate; the "
+        f"reports' size follows before they are written) ...")
     try:
         report, strips = evaluate_appearance(runs, a.split, a.max_images, progress=not a.quiet)
     except ValueError as e:
         print(f"dgh eval appearance: {e}", file=sys.stderr)
         return 2
     command = a.command_note or ("dgh " + " ".join(shlex.quote(x) for x in sys.argv[1:]))
+    announce_reports("dgh eval appearance", a.out, lambda d: write_reports(dict(report), strips, d, command=command))
     paths = write_reports(report, strips, a.out, command=command, json_path=a.json)
     for k, v in report["methods"].items():
         print(f"{k:17s} PSNR {_fmt(v['psnr'])}  SSIM {_fmt(v['ssim'], 4)}  LPIPS {_fmt(v['lpips'], 4)}  PSNR(mask) {_fmt(v['psnr_mask'])}")

@@ -15,7 +15,7 @@ def register(sub) -> None:
     gm.add_argument("--vertices", type=positive_int, default=24, help="vertices per strand (default 24)")
     gm.add_argument("--length", type=float, default=None, help="strand length in metres (default: the style's)")
     gm.add_argument("--out", required=True, help=".npz .hair .data .bin .ply or .usda")
-    gm.set_defaults(func=run_make)
+    gm.set_defaults(func=run_make, announce=True)  # announce: cli.main prints a stage line before torch loads
     gc = add_common(gs.add_parser("convert", help="convert between strand formats (by extension)"))
     gc.add_argument("input", help="strand file to read: .hair .data .bin .ply (strand PLY) .npz .usd(a/c) .abc")
     gc.add_argument("output", help="strand file to write, format by extension: .hair .data .bin .ply .npz .usda .abc")
@@ -27,29 +27,57 @@ def register(sub) -> None:
                          "records them, and an .abc input is always read back to metres)")
     gc.add_argument("--abc-up", default="Y", choices=("Y", "Z"),
                     help="up axis of an .abc output (default Y: Unreal's default groom import; Z: Blender's)")
-    gc.set_defaults(func=run_convert)
+    gc.set_defaults(func=run_convert, announce=True)
     gi = add_common(gs.add_parser("info", help="statistics of a strand file"), json_out=True)
     gi.add_argument("input", help="strand file (.hair .data .bin .ply .npz ...)")
     gi.set_defaults(func=run_info)
 
 
-def run_make(a) -> int:
-    from ..adapters.strands import write_strands
-    from ..toy import make_groom
+def announce_groom_write(command: str, out: str, g, write) -> None:
+    """Say what writing groom ``g`` to ``out`` will take: ``write(path, groom)`` of its first 20 and
+    80 strands into a temporary folder, measured, extrapolated to all strands (format overheads fitted)."""
+    from pathlib import Path
 
-    g = make_groom(a.style, num_strands=a.strands, num_vertices=a.vertices, length=a.length, seed=a.seed)
+    import numpy as np
+
+    from ..announce import announce, sample_cost
+    from ..progress import Stage
+
+    S = g.num_strands
+    suffix = Path(out).suffix or ".npz"
+    with Stage(command, f"writing 20 + 80 sample strands as {suffix} to measure the cost of one"):
+        cost = sample_cost(lambda p, n: write(p, g.select(np.arange(n))), suffix, S, 20, 80)
+    announce(command, out, cost.nbytes, detail=f"{S:,} strands, {g.num_points:,} points, "
+             f"{cost.bytes_per_unit:,.0f} bytes a strand, from sample files", units=S, unit="strand",
+             unit_seconds=cost.seconds_per_unit, measured="from the samples")
+
+
+def run_make(a) -> int:
+    from ..progress import Stage
+
+    with Stage("dgh groom make", "loading the groom tools"):
+        from ..adapters.strands import write_strands
+        from ..toy import make_groom
+
+    with Stage("dgh groom make", f"growing {a.strands:,} {a.style} strands"):
+        g = make_groom(a.style, num_strands=a.strands, num_vertices=a.vertices, length=a.length, seed=a.seed)
+    announce_groom_write("dgh groom make", a.out, g, write_strands)
     write_strands(a.out, g)
     print(f"wrote {a.out}: {g.num_strands} strands x {a.vertices} vertices ({a.style})")
     return 0
 
 
 def run_convert(a) -> int:
-    import numpy as np
+    from ..progress import Stage
 
-    from ..adapters.strands import read_strands_with_info, write_strands
-    from ..groom import DEFAULT_THICKNESS
+    with Stage("dgh groom convert", "loading the strand readers and writers"):
+        import numpy as np
 
-    g, info = read_strands_with_info(a.input, scale=a.scale, up=a.up)
+        from ..adapters.strands import read_strands_with_info, write_strands
+        from ..groom import DEFAULT_THICKNESS
+
+    with Stage("dgh groom convert", f"reading {a.input}"):
+        g, info = read_strands_with_info(a.input, scale=a.scale, up=a.up)
     if a.resample:
         g = g.resample(a.resample)
     lo, hi = g.bounds()
@@ -66,6 +94,8 @@ def run_convert(a) -> int:
         from ..adapters.alembic import AlembicUnavailable, write_groom_abc
 
         try:
+            announce_groom_write("dgh groom convert", a.output, g,
+                                 lambda p, gg: write_groom_abc(p, gg, units=a.abc_units, up=a.abc_up))
             write_groom_abc(a.output, g, units=a.abc_units, up=a.abc_up)
         except AlembicUnavailable as e:
             print(f"dgh groom: error: {e}", file=sys.stderr)
@@ -73,6 +103,7 @@ def run_convert(a) -> int:
         print(f"wrote {a.output}: {g.num_strands} strands, {g.num_points} points (Alembic groom, {a.abc_units}, "
               f"{a.abc_up} up)")
         return 0
+    announce_groom_write("dgh groom convert", a.output, g, write_strands)
     write_strands(a.output, g)
     print(f"wrote {a.output}: {g.num_strands} strands, {g.num_points} points")
     return 0

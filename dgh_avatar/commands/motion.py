@@ -12,7 +12,7 @@ def register(sub) -> None:
     mm.add_argument("--fps", type=float, default=30.0, help="frames per second (default 30)")
     mm.add_argument("--amplitude", type=float, default=1.0, help="scale of the key rotation ranges (default 1)")
     mm.add_argument("--out", required=True, metavar="NPZ", help="motion file to write (.npz)")
-    mm.set_defaults(func=run_make)
+    mm.set_defaults(func=run_make, announce=True)  # announce: cli.main prints a stage line before torch loads
     mb = add_common(ms.add_parser("from-bvh", help="head/neck rotation of a BVH file -> npz"), json_out=True)
     mb.add_argument("input", help="BVH motion capture file")
     mb.add_argument("--out", required=True, metavar="NPZ", help="motion file to write (.npz)")
@@ -26,7 +26,7 @@ def register(sub) -> None:
                     help="metres per BVH unit for --root-motion (default: estimated from the skeleton's hips-to-crown "
                          "length, about 0.7 m on an adult: centimetres for Mixamo, 1/0.45 inch for CMU; a warning "
                          "when no common unit fits)")
-    mb.set_defaults(func=run_from_bvh)
+    mb.set_defaults(func=run_from_bvh, announce=True)
 
 
 def motion_summary(m) -> dict:
@@ -38,11 +38,31 @@ def motion_summary(m) -> dict:
             "max_translation_m": float(np.linalg.norm(m.translations, axis=1).max())}
 
 
+def announce_motion(command: str, out: str, m) -> None:
+    """Exact size of ``m.save(out)`` and the time of writing it once into memory (measured)."""
+    import io
+    import time
+
+    import numpy as np
+
+    from ..announce import announce, npz_bytes
+
+    arrays = {"rotvecs": m.rotvecs, "translations": m.translations, "pivot": m.pivot, "fps": np.float64(m.fps)}
+    t0 = time.perf_counter()
+    np.savez(io.BytesIO(), **arrays)
+    announce(command, out, npz_bytes(arrays), exact=True, detail=f"{len(m)} frames at {m.fps:g} fps",
+             units=1, unit="file", unit_seconds=time.perf_counter() - t0, measured="written once into memory")
+
+
 def run_make(a) -> int:
-    from ..io_utils import write_json
-    from ..motion import random_motion
+    from ..progress import Stage
+
+    with Stage("dgh motion make", "loading the motion tools"):
+        from ..io_utils import write_json
+        from ..motion import random_motion
 
     m = random_motion(a.frames, fps=a.fps, seed=a.seed, amplitude=a.amplitude)
+    announce_motion("dgh motion make", a.out, m)
     m.save(a.out)
     info = motion_summary(m)
     print(f"wrote {a.out}: " + ", ".join(f"{k} {v:.4g}" for k, v in info.items()))
@@ -51,11 +71,16 @@ def run_make(a) -> int:
 
 
 def run_from_bvh(a) -> int:
-    from ..adapters.bvh import bvh_units, read_bvh_head_motion
-    from ..io_utils import write_json
+    from ..progress import Stage
 
-    m = read_bvh_head_motion(a.input, joint=a.joint, fps=a.fps, include_neck=not a.head_only,
-                             root_motion=a.root_motion, unit_scale=a.unit_scale)
+    with Stage("dgh motion from-bvh", "loading the BVH reader"):
+        from ..adapters.bvh import bvh_units, read_bvh_head_motion
+        from ..io_utils import write_json
+
+    with Stage("dgh motion from-bvh", f"reading {a.input}"):
+        m = read_bvh_head_motion(a.input, joint=a.joint, fps=a.fps, include_neck=not a.head_only,
+                                 root_motion=a.root_motion, unit_scale=a.unit_scale)
+    announce_motion("dgh motion from-bvh", a.out, m)
     m.save(a.out)
     info = {**motion_summary(m), "source": str(a.input), "root_motion": bool(a.root_motion)}
     units = ""

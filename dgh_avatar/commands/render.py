@@ -58,7 +58,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-frames", type=int, default=None, help="render at most this many sequence frames (default: all)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0; rendering is deterministic)")
     p.add_argument("--json", metavar="FILE", help="also write timings and outputs as JSON")
-    p.set_defaults(func=run_render)
+    p.set_defaults(func=run_render, announce=True)  # announce: cli.main prints a stage line before torch loads
 
 
 def _frames_of(path: Path) -> tuple[list[Path], float | None]:
@@ -138,13 +138,44 @@ def _clip(cam, cloud, a, fixed: bool):
     return cam.with_clip(near, far)
 
 
-def run_render(a) -> int:
-    import numpy as np
-    import torch
+def _output_bytes(out: Path, image, count: int, video: bool, fps: float) -> tuple[int, str]:
+    """Bytes ``count`` images like ``image`` take in ``out`` (PNGs, or a video): the first image really
+    encoded (PNG in memory; a one-frame video in a temporary file, a key frame: later frames of an
+    MP4 are smaller, so this bounds it from above) times ``count``; and how it was found."""
+    import io
 
-    from ..camera import Camera, frame_points
-    from ..render.diagnose import EMPTY_ALPHA, explain_empty_render, is_empty
-    from ..render.rasterize import render_cloud, to_uint8
+    if not video:
+        from PIL import Image
+
+        b = io.BytesIO()
+        Image.fromarray(image).save(b, format="PNG")
+        return len(b.getvalue()) * count, f"{len(b.getvalue()) / 1e3:.1f} kB a PNG, the first one encoded"
+    import tempfile
+
+    import imageio.v2 as imageio
+
+    with tempfile.TemporaryDirectory(prefix="dgh-estimate-") as tmp:
+        p = Path(tmp) / ("one" + out.suffix.lower())
+        if out.suffix.lower() == ".gif":
+            imageio.mimsave(p, [image], duration=1.0 / fps)
+        else:
+            imageio.mimsave(p, [image], fps=fps, macro_block_size=1)
+        one = p.stat().st_size
+    return one * count, (f"at most: {one / 1e3:.1f} kB a frame, the first one encoded as a key frame"
+                         if out.suffix.lower() != ".gif" else f"{one / 1e3:.1f} kB a frame, the first one encoded")
+
+
+def run_render(a) -> int:
+    from ..progress import Stage
+
+    with Stage("dgh render", "loading the rasterizer"):
+        import numpy as np
+        import torch
+
+        from ..announce import announce
+        from ..camera import Camera, frame_points
+        from ..render.diagnose import EMPTY_ALPHA, explain_empty_render, is_empty
+        from ..render.rasterize import render_cloud, to_uint8
 
     gl = None
     if a.backend == "gl":
@@ -213,6 +244,7 @@ def run_render(a) -> int:
 
         it = tqdm(jobs, desc="render", unit="img")
     for path, cam in it:
+        t_item = time.perf_counter()  # reading (a sequence reads a PLY per image) + rendering
         cloud = cache.get(path)
         if cloud is None:
             cache.clear()
@@ -230,6 +262,14 @@ def run_render(a) -> int:
             images.append(to_uint8(o.rgb))
             alpha = o.alpha
         render_s += time.perf_counter() - t1
+        if len(images) == min(2, len(jobs)):  # before anything is written: what the whole run writes and takes
+            # the second image times the others (the first one also compiles the rasterizer's kernels)
+            per = time.perf_counter() - t_item
+            nbytes, how = _output_bytes(out, images[0], len(jobs), video, float(a.fps or seq_fps or 30.0))
+            announce("dgh render", out, nbytes, detail=f"{len(jobs)} image(s) at {W}x{H}, {how}",
+                     units=len(jobs) - len(images), unit="image", unit_seconds=per, unit_word="more",
+                     measured=("image 2, measured" if len(images) == 2 else "measured")
+                     + (", reading its PLY included" if len(files) > 1 else ""))
         if len(cloud) and is_empty(torch.as_tensor(alpha)):
             empty.append((len(images) - 1, explain_empty_render(cloud.means, cam, cloud.opacities())))
     outputs = []

@@ -25,7 +25,7 @@ def register(sub) -> None:
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.add_argument("--seed", type=int, default=0, help="random seed (motion, toy groom; default 0)")
     s.add_argument("--json", metavar="FILE", help="also write the reported numbers as JSON")
-    s.set_defaults(func=run_simulate)
+    s.set_defaults(func=run_simulate, announce=True)  # announce: cli.main prints a stage line before torch loads
 
 
 def _groom(a):
@@ -62,31 +62,74 @@ def _motion(a):
     return random_motion(a.frames, fps=a.fps, seed=a.seed, amplitude=a.amplitude)
 
 
+def sequence_arrays(frames: int, strands: int, vertices: int, sim_config_json: str, canonical: bool = True) -> dict:
+    """``(shape, dtype)`` of every array ``dgh simulate`` writes (``SimResult.to_arrays``, and
+    ``canonical`` unless ``canonical=False``: a dataset shard), for
+    :func:`dgh_avatar.announce.npz_bytes` before the simulation runs."""
+    from ..sim.simulator import SEQUENCE_FORMAT
+
+    pts = (strands, vertices, 3)
+    return {"format": ((), f"<U{len(SEQUENCE_FORMAT)}"), "positions": ((frames,) + pts, "f4"), "rotvecs": ((frames, 3), "f8"),
+            "translations": ((frames, 3), "f8"), "pivot": ((3,), "f8"), "fps": ((), "f8"),
+            "head_matrices": ((frames, 4, 4), "f4"), "torso_matrices": ((frames, 4, 4), "f4"),
+            "sim_config": ((), f"<U{len(sim_config_json)}"), "seconds": ((), "f8"), "settled": (pts, "f4"),
+            **({"canonical": (pts, "f4")} if canonical else {})}
+
+
+def time_one_step(sim, pose) -> float:
+    """Seconds of one XPBD frame of ``sim`` at ``pose``, measured (the second of two steps: the first
+    may compile numba kernels). The simulator's state is reset afterwards by ``settle``/``simulate``."""
+    import time
+
+    sim.step(pose)
+    t0 = time.perf_counter()
+    sim.step(pose)
+    return time.perf_counter() - t0
+
+
 def run_simulate(a) -> int:
     import time
 
-    import numpy as np
+    from ..progress import Stage
 
-    from ..io_utils import atomic_write, write_json
-    from ..sim.collider import BodyCollider
-    from ..sim.simulator import HairSimulator
-    from ._inputs import sim_config
+    with Stage("dgh simulate", "loading the simulator"):
+        import numpy as np
+
+        from ..announce import announce, npz_bytes
+        from ..io_utils import atomic_write, write_json
+        from ..sim.collider import BodyCollider
+        from ..sim.simulator import HairSimulator
+        from ._inputs import sim_config
 
     t0 = time.perf_counter()
-    groom = _groom(a)
-    body = _body(a.body)
-    motion = _motion(a)
-    collider = BodyCollider.from_body(body, voxel_size=a.voxel_size)
+    with Stage("dgh simulate", "reading the groom, body and motion; voxelizing the body"):
+        groom = _groom(a)
+        body = _body(a.body)
+        motion = _motion(a)
+        collider = BodyCollider.from_body(body, voxel_size=a.voxel_size)
     t_col = time.perf_counter() - t0
     sim = HairSimulator(groom, collider, sim_config(a))
     progress = not a.quiet
+    out = Path(a.out)
+    settle_max = 0 if a.no_settle else (sim.config.settle_frames if a.settle_frames is None else int(a.settle_frames))
+    T, (S, V) = len(motion), groom.points.shape[:2]
+    step_s = time_one_step(sim, motion[0])
+    import dataclasses
+    import json
+
+    cfg_json = json.dumps(dataclasses.replace(sim.config, fps=float(motion.fps)).to_dict())  # as SimResult stores it
+    nbytes = npz_bytes(sequence_arrays(T, S, V, cfg_json))
+    announce("dgh simulate", out, nbytes,
+             exact=True, detail=f"{T} frames x {S:,} strands x {V} vertices, float32" + (", plus the preview" if a.preview else ""),
+             units=settle_max + T - 1, unit="frame", unit_seconds=step_s, at_most=settle_max > 0,
+             measured=f"measured; settling: at most {settle_max} frames, it stops when the hair is still" if settle_max
+             else "measured")
     t1 = time.perf_counter()
     settled = None
     if not a.no_settle:
         settled = sim.settle(frames=a.settle_frames, progress=progress)
     t_settle = time.perf_counter() - t1
     res = sim.simulate(motion, progress=progress, settled=settled if settled is not None else groom.points)
-    out = Path(a.out)
     arrays = res.to_arrays()
     arrays["canonical"] = groom.points.astype(np.float32)
     with atomic_write(out) as tmp:

@@ -83,7 +83,7 @@ def _stage1_parser(sub, stage: str, help_: str) -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="JSONL", help="metrics log (default: next to --out)")
     p.add_argument("--plot", metavar="PNG", help="loss curve (default: next to --out)")
     add_run_options(p)
-    p.set_defaults(func=run_stage1, stage=stage)
+    p.set_defaults(func=run_stage1, stage=stage, announce=True)  # announce: cli.main prints a stage line before torch loads
     return p
 
 
@@ -120,7 +120,7 @@ def _appearance_parser(sub) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the reported numbers as JSON")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=run_appearance)
+    p.set_defaults(func=run_appearance, announce=True)
 
 
 def _stage1_config(kind: str, a):
@@ -148,21 +148,47 @@ def _stage1_config(kind: str, a):
     return preset(a.preset, kind, **over)
 
 
+def checkpoint_announcer(command: str, out: str, steps: int, save_every: int):
+    """The ``on_step`` callback of ``dgh train``: after step 2 (step 1 when every step saves) it says
+    how big the checkpoint is (the model's and the optimiser's state serialized into memory: the file
+    adds the metadata) and how long the remaining steps take at step 2's time."""
+    from ..announce import AfterFirst
+
+    def size(model, opt):
+        import io
+
+        import torch
+
+        b = io.BytesIO()
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict()}, b)
+        n = sum(p.numel() for p in model.parameters())
+        return len(b.getvalue()), False, (f"one checkpoint of {n:,} parameters with their Adam state, rewritten every "
+                                          f"{save_every} steps, plus the metrics log and plots")
+
+    return AfterFirst(command, out, steps, "step", size, at=1 if save_every == 1 else 2, end=True)
+
+
 def run_stage1(a) -> int:
-    from ..io_utils import write_json
-    from ..threads import set_threads
-    from ..train.checkpoint import CheckpointError
-    from ..train.stage1 import DataError, train_stage1
-    from ._inputs import stage1_train_split
+    from ..progress import Stage
+
+    kind = a.stage
+    with Stage(f"dgh train {kind}", "loading the trainer"):
+        from ..io_utils import write_json
+        from ..threads import set_threads
+        from ..train.checkpoint import CheckpointError
+        from ..train.stage1 import DataError, train_stage1
+        from ._inputs import stage1_train_split
 
     set_threads(a.threads)
-    kind = a.stage
     try:
         cfg = _stage1_config(kind, a)
-        data = stage1_train_split(a, a.data, a.extra_data or [], a.limit_sequences)
+        with Stage(f"dgh train {kind}", f"reading the training data ({a.data})"):
+            data = stage1_train_split(a, a.data, a.extra_data or [], a.limit_sequences)
+        say_train_start(f"dgh train {kind}", a.out, cfg.steps)
         res = train_stage1(kind, data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet,
                            log=a.log, plot=a.plot, coarse_checkpoint=getattr(a, "coarse", None),
-                           init_from=a.init_from)
+                           init_from=a.init_from,
+                           on_step=checkpoint_announcer(f"dgh train {kind}", a.out, cfg.steps, cfg.save_every))
     except (CheckpointError, DataError, ValueError) as e:
         print(f"dgh train {kind}: {e}", file=sys.stderr)
         return 2
@@ -190,13 +216,24 @@ def _exit_distributed_worker(rc: int) -> None:
     os._exit(rc)
 
 
-def run_appearance(a) -> int:
-    import json
+def say_train_start(command: str, out: str, steps: int) -> None:
+    """The line before the model is built: what is written, and that size and time follow step 2."""
+    from ..announce import say
 
-    from ..io_utils import atomic_write
-    from ..models.appearance import AppearanceConfigError, appearance_preset
-    from ..threads import set_threads
-    from ..train.appearance import AppearanceCheckpointError, export_appearance, train_appearance
+    say(f"{command}: building the model; training up to step {steps:,} into {out} (its size and the time follow the "
+        f"second step) ...")
+
+
+def run_appearance(a) -> int:
+    from ..progress import Stage
+
+    with Stage("dgh train appearance", "loading the trainer"):
+        import json
+
+        from ..io_utils import atomic_write
+        from ..models.appearance import AppearanceConfigError, appearance_preset
+        from ..threads import set_threads
+        from ..train.appearance import AppearanceCheckpointError, export_appearance, train_appearance
 
     set_threads(a.threads)
     try:
@@ -206,8 +243,10 @@ def run_appearance(a) -> int:
                                 lr_decay_start=a.lr_decay_start, lr_per_gaussian=a.lr_per_gaussian)
         if a.no_lpips:
             cfg = cfg.replace(lambda_lpips=0.0)
+        say_train_start("dgh train appearance", a.out, cfg.steps)
         res = train_appearance(a.data, cfg, a.out, seed=a.seed, resume=not a.fresh, progress=not a.quiet, log=a.log,
-                               samples=a.samples)
+                               samples=a.samples,
+                               on_step=checkpoint_announcer("dgh train appearance", a.out, cfg.steps, cfg.save_every))
     except (AppearanceCheckpointError, AppearanceConfigError, ValueError) as e:
         print(f"dgh train appearance: {e}", file=sys.stderr)
         return 2
