@@ -43,6 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     if missing is not None:  # answered before any heavy import: a typo costs no torch start-up
         print(f"dgh {args.command}: error: {missing}: no such file or folder", file=sys.stderr)
         return 1
+    early = getattr(args, "early_check", None)
+    if early is not None:  # cheap checks a command answers before torch loads (e.g. an interrupted run's file)
+        try:
+            early(args)
+        except (ValueError, OSError) as e:
+            print(f"dgh {args.command}: error: {e}", file=sys.stderr)
+            return 1
     from . import threads
 
     if threads._configured is None:  # the thread policy on torch and numba (``--threads N`` narrows it later)
