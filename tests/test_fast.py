@@ -91,7 +91,7 @@ def test_projection_matches_reference_on_an_sdf_callable():
     x = pose.apply(can).astype(np.float32)
     x[:, 2:] -= np.array([0.0, 0.12, 0.0], np.float32)  # drive the lower points into the sphere
     dyn = HairDynamics.__new__(HairDynamics)  # the reference project() needs only these three fields
-    dyn.canonical, dyn.body = can, _Sphere()
+    dyn.canonical, dyn.collider = can, _Sphere()
     dyn.rest_len = np.linalg.norm(np.diff(can.astype(np.float64), axis=1), axis=-1)
     ref = dyn.project(x, pose)
     roots = pose.apply(can[:, 0].astype(np.float64)).astype(np.float32)
@@ -117,7 +117,7 @@ def test_projection_with_a_collider_matches_reference():
     centre = pose.apply(np.array([0.0, 1.62, 0.0])).astype(np.float32)
     x[:, 4:] = 0.9 * x[:, 4:] + 0.1 * centre  # pull the strands a little into the head
     dyn = HairDynamics.__new__(HairDynamics)
-    dyn.canonical, dyn.body = can, body
+    dyn.canonical, dyn.collider = can, body
     dyn.rest_len = np.linalg.norm(np.diff(can.astype(np.float64), axis=1), axis=-1)
     d0 = body.sdf(x[:, 1:].reshape(-1, 3), pose)
     assert (d0 < 0).mean() > 0.1 and d0.min() > -0.009  # a real case, of the depth asserted
@@ -151,8 +151,8 @@ def test_fast_path_matches_reference_coarse_model():
 
     p = _shipped("ponytail")
     body = default_body()
-    ref = HairDynamics.from_checkpoints(p.coarse, None, body=body, projection="none")
-    fast = FastHairDynamics.from_checkpoint(fast_checkpoint_for(p.coarse), body=body, projection="none")
+    ref = HairDynamics.from_checkpoints(p.coarse, None, collider=body, projection="none")
+    fast = FastHairDynamics.from_checkpoint(fast_checkpoint_for(p.coarse), collider=body, projection="none")
     motion = random_motion(60, 30.0, seed=987654)  # turns the head by 35 degrees, back, then 70 degrees
     frames = teacher_frames(ref, [motion], every=12, seed=0)  # the reference at 5 frames, with their exact history
     c = ref.canonical.reshape(-1, 3)
