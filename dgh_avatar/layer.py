@@ -135,12 +135,12 @@ class HairLayer:
     def __init__(self, dynamics, appearance=None, render_groom: np.ndarray | Groom | None = None,
                  colors: np.ndarray | None = None, view_origin: np.ndarray | None = None,
                  interpolation_k: int = 4, radius: float = 2.5e-4, length_rule: LengthRule = "half",
-                 opacity: float = 0.9):
+                 opacity: float = 0.9, fast_appearance: bool = True):
         from .fast import FastHairDynamics
         from .guides import GuideInterpolation
 
         self.dynamics = dynamics
-        self.appearance = appearance
+        self.appearance = getattr(appearance, "reference", appearance)  # a fast path is rebuilt for this groom
         self.interp = None
         self.device = torch.device(getattr(dynamics, "device", "cpu"))
         if render_groom is not None:
@@ -166,6 +166,10 @@ class HairLayer:
         self._kw = dict(radius=radius, length_rule=length_rule, opacity=opacity, sh_degree=0)
         self.view_origin = None if view_origin is None else np.asarray(view_origin, np.float32)
         self.timings: dict[str, float] = {}
+        if fast_appearance and self.appearance is not None and self.device.type == "cpu":
+            from .fast_appearance import fast_appearance_for
+
+            self.appearance = fast_appearance_for(self.appearance, self.canonical)  # the reference when it cannot
 
     @classmethod
     @renamed_keyword("body", "collider", hint=" (the same object: anything with sdf(points, pose))")

@@ -117,3 +117,31 @@ def strands_to_gaussians(
 def groom_to_gaussians(groom, **kw) -> GaussianCloud:
     """Hair Gaussians of a :class:`~dgh_avatar.groom.Groom` (must have a fixed vertex count)."""
     return strands_to_gaussians(torch.from_numpy(groom.points), torch.from_numpy(groom.colors), **kw)
+
+
+def segment_geometry(points) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Midpoints, unit tangents, lengths and quaternions of every segment in one fused CPU pass.
+
+    The same numbers as :func:`segment_frames` + :func:`tangent_rotations` +
+    :func:`~dgh_avatar.rotation.matrix_to_quat` (same zero-length rule, reference axis and
+    quaternion sign ``w >= 0``; computed in float64, returned float32), without the intermediate
+    3x3 matrices: the per-frame geometry of the fast appearance path. Not differentiable.
+
+    points: Tensor or array  # [S, V, 3]
+    returns: (mid [S, V-1, 3], tangent [S, V-1, 3], length [S, V-1], quats [S * (V-1), 4])
+    """
+    import numpy as np
+
+    from ._strand_kernels import segment_geometry_kernel
+
+    p = points.detach().cpu().numpy() if isinstance(points, Tensor) else np.asarray(points)
+    if p.ndim != 3 or p.shape[-1] != 3 or p.shape[1] < 2:
+        raise ValueError(f"points must be [S, V>=2, 3], got {list(p.shape)}")
+    S, V = p.shape[:2]
+    mid = np.empty((S, V - 1, 3), np.float32)
+    tan = np.empty((S, V - 1, 3), np.float32)
+    length = np.empty((S, V - 1), np.float32)
+    quats = np.empty((S, V - 1, 4), np.float32)
+    segment_geometry_kernel(np.ascontiguousarray(p, np.float32), mid, tan, length, quats)
+    return (torch.from_numpy(mid), torch.from_numpy(tan), torch.from_numpy(length),
+            torch.from_numpy(quats.reshape(S * (V - 1), 4)))

@@ -1,9 +1,10 @@
 """Headless (EGL) or windowed OpenGL Gaussian splatting with moderngl.
 
-One instanced screen-space quad per Gaussian. The per-Gaussian work is done on the CPU with torch,
-with the same code path as the software rasterizer (:func:`dgh_avatar.render.reference.project_gaussians`
-and :func:`dgh_avatar.render.reference.gaussian_colors`), so both renderers agree on everything except
-the compositing order granularity:
+One instanced screen-space quad per Gaussian. The per-Gaussian work is done on the CPU, by default in
+one fused numba pass (:mod:`dgh_avatar.viewer.gl_prepare`); ``prepare_backend="torch"`` runs the
+software rasterizer's own functions (:func:`dgh_avatar.render.reference.project_gaussians`
+and :func:`dgh_avatar.render.reference.gaussian_colors`), the reference. Both follow the same rules, so
+the GL and software renderers agree on everything except the compositing order granularity:
 
 Convention (as :mod:`dgh_avatar.render.rasterize`):
     - Camera: OpenCV (x right, y down, z forward), ``viewmat`` world -> camera, ``K`` pixel
@@ -205,8 +206,14 @@ class GLSplatRenderer:
     created and owned (released by :meth:`release`).
     """
 
-    def __init__(self, ctx=None, eps2d: float = EPS2D):
+    def __init__(self, ctx=None, eps2d: float = EPS2D, prepare_backend: str = "numba"):
         import moderngl
+
+        if prepare_backend not in ("numba", "torch"):
+            raise ValueError(f"prepare_backend must be 'numba' or 'torch', got {prepare_backend!r}")
+        # "numba": the fused pass of dgh_avatar.viewer.gl_prepare (default); "torch": the reference
+        # rasterizer's projection and colour functions (same rules, float32 tensors)
+        self.prepare_backend = prepare_backend
 
         self._moderngl = moderngl
         self._owns_ctx = ctx is None
@@ -312,6 +319,10 @@ class GLSplatRenderer:
     def _prepare(self, cloud, camera: Camera, sh_degree, colors) -> np.ndarray:
         if len(cloud) == 0:
             return np.zeros((0, _INSTANCE_FLOATS), np.float32)
+        if self.prepare_backend == "numba":
+            from .gl_prepare import prepare_rows
+
+            return prepare_rows(cloud, camera, sh_degree, colors, self.eps2d, self.timings)
         means = cloud.means.detach().float().cpu()
         viewmat = camera.viewmat.float()
         K = camera.K.float()
