@@ -53,7 +53,8 @@ def plan_line(command: str, out, nbytes: int | None, *, exact: bool = False, det
     timed; ``at_most``: ``units`` is an upper bound (e.g. settling stops early); ``unit_word``: a word
     before the unit in the total ("more": units left after those measured)."""
     size = "size unknown" if nbytes is None else ("" if exact else "about ") + format_bytes(nbytes)
-    extra = f" ({'exact; ' if exact and nbytes is not None else ''}{detail})" if detail else (" (exact)" if exact else "")
+    exact_text = f"exactly {nbytes:,} bytes" if exact and nbytes is not None else ""
+    extra = f" ({'; '.join(t for t in (exact_text, detail) if t)})" if exact_text or detail else ""
     text = f"{command}: will write {out}: {size}{extra}"
     how = f" ({measured})" if measured else ""
     if unit_seconds is not None and units == 1 and not unit_word:

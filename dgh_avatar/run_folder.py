@@ -156,14 +156,18 @@ def incomplete_marker(folder: str | os.PathLike) -> dict | None:
 
 
 def check_complete(folder: str | os.PathLike) -> None:
-    """Raise :class:`IncompleteRunError` (one line: what, when, what to do) if ``folder`` holds an unfinished run."""
-    info = incomplete_marker(folder)
+    """Raise :class:`IncompleteRunError` (one line: what, when, what to do) if ``folder`` holds an
+    unfinished run; for a file (one PLY of a sequence), if the folder it lies in does."""
+    path = Path(folder)
+    where = path.parent if path.is_file() else path
+    info = incomplete_marker(where)
     if info is None:
         return
     by = f" by `{info['command']}`" if info.get("command") else ""
     when = f" started {info['started']}" if info.get("started") else ""
-    raise IncompleteRunError(f"{folder}: an interrupted run ({MARKER} marker{by}{when}): its frames are partial; "
-                             f"rerun the command, or delete {Path(folder) / MARKER} to read what is there")
+    what = f"{folder}: a file of an interrupted run in {where}" if where is not path else f"{folder}: an interrupted run"
+    raise IncompleteRunError(f"{what} ({MARKER} marker{by}{when}): its frames are partial; "
+                             f"rerun the command, or delete {where / MARKER} to read what is there")
 
 
 # ---------------------------------------------------------------- what a run writes

@@ -121,6 +121,29 @@ def test_killed_animate_leaves_marker_that_view_and_render_refuse(tmp_path, sig)
     assert _frames(out) == ["frame_00000.ply", "frame_00001.ply"] and not (out / MARKER).exists()
 
 
+def test_view_and_render_refuse_one_ply_of_an_interrupted_run(tmp_path, capsys):
+    """One PLY of a folder whose run did not finish is refused like the folder: one line, exit 1,
+    before torch loads (cli early_check); without the marker the same file renders."""
+    from dgh_avatar.adapters.ply import write_ply
+    from dgh_avatar.toy import toy_body_gaussians
+
+    out = tmp_path / "run"
+    start_run(out, "dgh animate --frames 9")
+    ply = out / "frame_00000.ply"
+    write_ply(ply, toy_body_gaussians(count=300, seed=0))  # a whole file, but of a partial run
+    capsys.readouterr()
+    for cmd in (["view", str(ply), "--headless", "--screenshot", str(tmp_path / "s.png")],
+                ["render", str(ply), "--resolution", "32", "--out", str(tmp_path / "r.png")]):
+        assert main(cmd) == 1, cmd
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(lines) == 1, lines
+        assert lines[0].startswith(f"dgh {cmd[0]}: error: {ply}: a file of an interrupted run in {out}"), lines
+        assert MARKER in lines[0] and "dgh animate --frames 9" in lines[0]
+    (out / MARKER).unlink()
+    assert main(["render", str(ply), "--resolution", "32", "--out", str(tmp_path / "r.png")]) == 0
+    assert (tmp_path / "r.png").stat().st_size > 0
+
+
 def test_ctrl_c_message_names_the_interrupt(capsys):
     from types import SimpleNamespace
 

@@ -58,17 +58,28 @@ def register(subparsers) -> None:
     p.add_argument("--max-frames", type=int, default=None, help="render at most this many sequence frames (default: all)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0; rendering is deterministic)")
     p.add_argument("--json", metavar="FILE", help="also write timings and outputs as JSON")
-    p.set_defaults(func=run_render, announce=True)  # announce: cli.main prints a stage line before torch loads
+    # announce: cli.main prints a stage line before torch loads, after early_check refused an interrupted run
+    p.set_defaults(func=run_render, announce=True, early_check=refuse_interrupted)
+
+
+def refuse_interrupted(a) -> None:
+    """``input`` (a folder, or one PLY of a folder) of an interrupted run: :class:`IncompleteRunError`
+    (one line, before any heavy import; ``dgh view`` uses it too)."""
+    if a.input and Path(a.input).exists():
+        from ..run_folder import check_complete
+
+        check_complete(a.input)
 
 
 def _frames_of(path: Path) -> tuple[list[Path], float | None]:
+    from ..run_folder import check_complete
+
+    if path.exists():
+        check_complete(path)  # an interrupted run (INCOMPLETE marker), or one PLY of it: refuse, its frames are partial
     if path.is_file():
         return [path], None
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such file or folder")
-    from ..run_folder import check_complete
-
-    check_complete(path)  # an interrupted run (INCOMPLETE marker): refuse, its frames are partial
     fps = None
     man = path / "manifest.json"
     if man.exists():

@@ -47,7 +47,13 @@ def register(subparsers) -> None:
     p.add_argument("--screenshot-dir", default=".", help="folder for P screenshots (default: current folder)")
     p.add_argument("--seed", type=int, default=0, help="random seed (toy avatar; default 0)")
     p.add_argument("--json", metavar="FILE", help="write frame count, timings and the GL renderer as JSON")
-    p.set_defaults(func=run_view)
+    p.set_defaults(func=run_view, early_check=_refuse_interrupted)
+
+
+def _refuse_interrupted(a) -> None:
+    from .render import refuse_interrupted
+
+    refuse_interrupted(a)  # a folder, or one PLY of a folder, of an interrupted run: one line, before torch loads
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -107,6 +113,7 @@ def run_view(a) -> int:
             motion = read_motion_file(a.motion) if a.motion else None
             source = open_source(avatar=live_avatar(a.hair or a.style, a.strands, a.model, a.seed), motion=motion)
         else:
+            _refuse_interrupted(a)  # also for main(argv) callers that skip cli's early_check
             source = open_source(a.input)
     except (OSError, ValueError, RuntimeError) as e:  # unreadable input: 1, as the other commands (2: usage)
         print(f"dgh view: error: {e}", file=sys.stderr)
