@@ -147,7 +147,7 @@ def check_weights(where, model: torch.nn.Module, error: type[Exception]) -> None
         raise error(f"{where}: checkpoint weights hold NaN or Inf ({len(bad)} tensors, first {bad[0]!r})")
 
 
-_BUILD_ERRORS = (ValueError, TypeError, KeyError, AttributeError, IndexError, RuntimeError, OverflowError)
+_BUILD_ERRORS = (ValueError, TypeError, KeyError, AttributeError, IndexError, RuntimeError, ArithmeticError)
 """What a damaged grid/pivot/colour/canonical value raises while a model is built from a checkpoint."""
 
 
@@ -177,7 +177,8 @@ def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[st
         raise CheckpointError(f"{path}: this is a {ck['kind']!r} checkpoint, expected a {kind!r} one")
     try:
         config_from_dict(ck["config"])
-    except (ConfigError, TypeError, ValueError, AttributeError, OverflowError) as e:  # damaged values
+    except (ConfigError, TypeError, ValueError, AttributeError, ArithmeticError) as e:  # damaged values
+        # (ArithmeticError: unet_levels -1e308 made 2 ** levels 0.0 and ``r % 0.0`` ZeroDivisionError, fuzz case 4061)
         raise CheckpointError(f"{path}: checkpoint config is invalid: {e}") from e
     ck["path"] = str(path)
     return ck
@@ -235,7 +236,7 @@ def load_appearance_checkpoint(path) -> dict[str, Any]:
     check_fields(path, ck, AppearanceCheckpointError, ("config", "model", "meta"), APPEARANCE_VERSION)
     try:
         AppearanceModelConfig.from_dict(ck["config"])
-    except (AppearanceConfigError, TypeError, ValueError, AttributeError, RuntimeError, OverflowError) as e:
+    except (AppearanceConfigError, TypeError, ValueError, AttributeError, RuntimeError, ArithmeticError) as e:
         raise AppearanceCheckpointError(f"{path}: checkpoint config is invalid: {e}") from e
     ck["path"] = str(path)
     return ck
