@@ -11,6 +11,6 @@ g=$1; steps=$2; lr=$3; D=${4:-runs/s14/cmore}; P10=${P10:-runs/stage1_p10}
 mkdir -p "$D"
 if [ "$g" = ponytail ]; then data=(--data runs/stage1_pony/data_ponytail --extra-data runs/stage1_pony/data_ponytail_more)
 else data=(--data runs/stage1_cpu/data_straight); fi
-OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train coarse --out "$D/${g}_coarse.pt" --init-from "$P10/${g}_coarse.pt" \
+OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.cli train coarse --out "$D/${g}_coarse.pt" --init-from "$P10/${g}_coarse.pt" \
   "${data[@]}" --feature-pool 2000 --frames 64 --points 8192 --steps "$steps" --lr "$lr" --lr-final-ratio 0.1 --lr-decay-start 0 \
   --preset cpu --seed 0 --threads 1 --quiet --json "$D/${g}_coarse.json" --motion-history 16

@@ -23,7 +23,7 @@ for v in fine fine_noatt; do
   src=$D/${g}_zc_src.pt; extra=()
   if [ "$v" = fine_noatt ]; then src=$D/${g}_zc_src_noatt.pt; extra=(--no-attention); fi
   init=(); [ -f "$D/${g}_$v.pt" ] || init=(--init-from "$src")
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train fine --out "$D/${g}_$v.pt" "${init[@]}" --steps "$steps" --preset cpu \
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.cli train fine --out "$D/${g}_$v.pt" "${init[@]}" --steps "$steps" --preset cpu \
     --seed 0 --threads 1 --quiet --json "$D/${g}_$v.json" "${data[@]}" --coarse "$P10/${g}_coarse.pt" \
     --rollout-probability 0.75 --rollout-length 40 --input-noise 3 --motion-history 16 --lr 1e-4 "${extra[@]}"
   cp "$D/${g}_$v.pt" "$D/${g}_${v}_at$steps.pt"

@@ -142,7 +142,7 @@ cont() {  # from-folder to-folder groom variant kind steps flags...: copy a run 
     cp "$src/${g}_${v}.pt" "$dst/${g}_${v}.pt"
     cp "$src/${g}_${v}.metrics.jsonl" "$dst/${g}_${v}.metrics.jsonl"
   fi
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train "$kind" --out "$dst/${g}_${v}.pt" --steps "$steps" --preset cpu \
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.cli train "$kind" --out "$dst/${g}_${v}.pt" --steps "$steps" --preset cpu \
     --seed 0 --threads 1 --quiet --json "$dst/${g}_${v}.json" "$@"
 }
 work_of() { if [ "$1" = ponytail ]; then echo runs/stage1_pony; else echo runs/stage1_cpu; fi; }
@@ -254,7 +254,7 @@ final_of() {  # the folder of a groom's last coarse phase (the same choice as th
 motion_run() {  # groom variant flags...: a new fine run with head motion, from the shipped phase's weights
   local g=$1 v=$2 src; src="$(final_of "$1")"; shift 2
   if finished "$P7/${g}_${v}.json" "$P7_FINE_STEPS"; then echo "done: $P7/${g}_${v}.pt"; return; fi
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train fine --out "$P7/${g}_${v}.pt" --init-from "$src/${g}_${v}.pt" \
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.cli train fine --out "$P7/${g}_${v}.pt" --init-from "$src/${g}_${v}.pt" \
     --coarse "$src/${g}_coarse.pt" --motion-history "$P7_MOTION" "${CHAINS[@]}" --steps "$P7_FINE_STEPS" --lr 1e-4 \
     --lr-final-ratio 0.1 --preset cpu --seed 0 --threads 1 --quiet --json "$P7/${g}_${v}.json" "$@"
 }
@@ -284,7 +284,7 @@ fine_continue() {  # from-folder to-folder groom more-steps: both fine models co
 decoder_run() {  # groom variant flags...: a new decoder-stage coarse run from the shipped coarse weights
   local g=$1 v=$2 src; src="$(final_of "$1")"; shift 2
   if finished "$P8/${g}_${v}.json" "$P8_COARSE_STEPS"; then echo "done: $P8/${g}_${v}.pt"; return; fi
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train coarse --out "$P8/${g}_${v}.pt" --init-from "$src/${g}_${v}.pt" \
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.cli train coarse --out "$P8/${g}_${v}.pt" --init-from "$src/${g}_${v}.pt" \
     --feature-pool "$P8_POOL" --frames "$P8_FRAMES" --points 8192 --steps "$P8_COARSE_STEPS" --lr 1e-4 --preset cpu \
     --seed 0 --threads 1 --quiet --json "$P8/${g}_${v}.json" "$@"
 }
@@ -337,7 +337,7 @@ p10_coarse() {  # groom variant flags...: a decoder-stage run from the phase-9 c
   local g=$1 v=$2; shift 2
   if finished "$P10/${g}_${v}.json" "$P10_COARSE_STEPS"; then echo "done: $P10/${g}_${v}.pt"; return; fi
   data_of "$g"
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train coarse --out "$P10/${g}_${v}.pt" --init-from "$P10/from/${g}_coarse.pt" \
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.cli train coarse --out "$P10/${g}_${v}.pt" --init-from "$P10/from/${g}_coarse.pt" \
     "${data[@]}" --feature-pool "$P8_POOL" --frames "$P8_FRAMES" --points 8192 --steps "$P10_COARSE_STEPS" --lr 1e-3 \
     --lr-final-ratio 0.1 --lr-decay-start 0 --preset cpu --seed 0 --threads 1 --quiet --json "$P10/${g}_${v}.json" \
     --motion-history "$P10_MOTION" "$@"
@@ -357,7 +357,7 @@ p10_fine() {  # groom variant flags...: the phase-9 fine export (fine_noatt: wit
   fi
   case " $P7_GROOMS " in *" $g "*) motion=(--motion-history "$P7_MOTION");; esac  # the phase-7 fine input
   data_of "$g"
-  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.train.cli train fine --out "$P10/${g}_${v}.pt" --steps $((done_steps + P10_FINE_STEPS)) \
+  OMP_NUM_THREADS=1 "$PY" -m dgh_avatar.cli train fine --out "$P10/${g}_${v}.pt" --steps $((done_steps + P10_FINE_STEPS)) \
     --preset cpu --seed 0 --threads 1 --quiet --json "$P10/${g}_${v}.json" "${data[@]}" --coarse "$P10/${g}_coarse.pt" \
     "${CHAINS[@]}" "${motion[@]}" --lr 1e-4 --lr-final-ratio 0.1 --lr-decay-start "$done_steps" "$@"
 }
@@ -471,7 +471,7 @@ write_json(path, rec, indent=1)
 print("exported the shipped coarse and fine models and updated", path)
 write_json("results/deformation_spec.json", spec, indent=1)
 PYEOF
-OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec results/deformation_spec.json \
+OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.cli eval deformation --spec results/deformation_spec.json \
   --max-sequences "$EVAL_SEQUENCES" --max-frames "$EVAL_FRAMES" --out results --json results/deformation.json --seed 0 \
   --linear-baseline \
   --command-note "scripts/ship_stage1.sh (EVAL_SEQUENCES=$EVAL_SEQUENCES EVAL_FRAMES=$EVAL_FRAMES)"

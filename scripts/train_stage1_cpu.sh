@@ -36,7 +36,7 @@ else
 fi
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1   # two jobs side by side, one core each
 mkdir -p "$WORK" "$SHIP" "$RESULTS"
-train() { "$PY" -m dgh_avatar.train.cli train "$@" --preset cpu --seed "$SEED" --threads 1 --quiet; }
+train() { "$PY" -m dgh_avatar.cli train "$@" --preset cpu --seed "$SEED" --threads 1 --quiet; }
 
 spec="{\"grooms\": {"
 sep=""
@@ -77,7 +77,7 @@ echo "$spec" > "$RESULTS/deformation_spec_$(echo $GROOMS | tr ' ' '_').json"
 if [ "$EVAL" = 1 ]; then
   echo "== evaluation"
   cp "$RESULTS/deformation_spec_$(echo $GROOMS | tr ' ' '_').json" "$RESULTS/deformation_spec.json"
-  OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.train.cli eval deformation --spec "$RESULTS/deformation_spec.json" \
+  OMP_NUM_THREADS=2 NUMBA_NUM_THREADS=2 "$PY" -m dgh_avatar.cli eval deformation --spec "$RESULTS/deformation_spec.json" \
     --max-sequences "$EVAL_SEQUENCES" ${EVAL_FRAMES:+--max-frames "$EVAL_FRAMES"} \
     --out "$RESULTS" --json "$RESULTS/deformation.json" --seed "$SEED" \
     --command-note "scripts/train_stage1_cpu.sh (GROOMS='$GROOMS' SEQUENCES=$SEQUENCES FRAMES=$FRAMES STRANDS=$STRANDS STEPS_COARSE=$STEPS_COARSE STEPS_FINE=$STEPS_FINE SEED=$SEED)"

@@ -124,7 +124,7 @@ def test_checkpoint_round_trip_inference_api_and_errors(data, tmp_path):
 
 
 def test_eval_writes_tables_json_and_strip_via_cli(data, tmp_path):
-    from dgh_avatar.train.cli import main
+    from dgh_avatar.cli import main
 
     cks = {}
     for m in ("full", "gs3d", "haircut"):

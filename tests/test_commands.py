@@ -44,13 +44,10 @@ def test_choices_spelled_out_in_the_parsers_match_the_library():
 
 
 def test_old_import_paths_still_work():
-    """``python -m dgh_avatar.train.cli`` (torchrun lines in scripts/) and the older imports."""
-    from dgh_avatar.commands import dataset, render, train
+    """The older imports (the train/cli and render/cli shims are gone: torchrun lines use ``-m dgh_avatar.cli``)."""
+    from dgh_avatar.commands import dataset
     from dgh_avatar.data.appearance import add_appearance_parser
-    from dgh_avatar.render.cli import register
-    from dgh_avatar.train.cli import main
 
-    assert main is train.module_main and register is render.register
     assert add_appearance_parser is dataset.add_appearance_parser
     with pytest.raises(AttributeError):
         from dgh_avatar.data import appearance

@@ -527,7 +527,7 @@ def test_render_cli_writes_png_and_json(tmp_path):
 
     pytest.importorskip("dgh_avatar.adapters.ply")
     from dgh_avatar.adapters.ply import write_ply
-    from dgh_avatar.render.cli import register
+    from dgh_avatar.commands.render import register
 
     means, quats, scales, op, sh = random_scene(200, seed=13, degree=1)
     cloud = GaussianCloud(means, quats, torch.log(scales), torch.logit(op.clamp(1e-4, 1 - 1e-4)), sh)
@@ -556,7 +556,7 @@ def test_render_cli_sequence_folder_to_video(tmp_path):
     pytest.importorskip("dgh_avatar.adapters.ply")
     pytest.importorskip("imageio_ffmpeg")
     from dgh_avatar.adapters.ply import write_ply
-    from dgh_avatar.render.cli import register
+    from dgh_avatar.commands.render import register
 
     seq = tmp_path / "seq"
     seq.mkdir()

@@ -211,7 +211,7 @@ def test_evaluation_report(tmp_path, trained):
 
 
 def test_cli_train_and_eval(tmp_path):
-    from dgh_avatar.train.cli import main
+    from dgh_avatar.cli import main
 
     out = tmp_path / "c.pt"
     rc = main(["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "3", "--points", "256",
@@ -239,7 +239,7 @@ def test_torchrun_ddp_two_processes_stay_in_sync(tmp_path):
     # the run finished), its stderr below shows the Python threads alive at that moment
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO), "PYTHONFAULTHANDLER": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "dgh_avatar.train.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "4",
+           "-m", "dgh_avatar.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "4",
            "--points", "512", "--out", str(tmp_path / "ddp.pt"), "--json", str(tmp_path / "ddp.json"), "--quiet"]
     r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -401,7 +401,7 @@ def test_extra_data_adds_training_sequences_of_the_same_groom(tmp_path):
     """`--extra-data`: a second folder (``first_sequence``) adds training sequences; a continued
     run records which data each stretch of steps saw; other grooms and overlaps are refused."""
     from dgh_avatar.data.geometry import preset_config, write_geometry_dataset
-    from dgh_avatar.train.cli import main
+    from dgh_avatar.cli import main
     from dgh_avatar.train.stage1 import load_geometry_data, merge_data
 
     kw = dict(num_strands=30, num_vertices=8, frames=6, voxel_size=0.012)
@@ -602,7 +602,7 @@ def test_a_dataset_with_two_head_pivots_is_refused(data):
 
 
 def test_cli_trains_and_evaluates_a_coarse_model_with_the_head_frame_input(tmp_path):
-    from dgh_avatar.train.cli import main
+    from dgh_avatar.cli import main
 
     out = tmp_path / "hf.pt"
     assert main(["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "2", "--points", "256",
@@ -669,7 +669,7 @@ def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_
 
 
 def test_cli_trains_a_coarse_model_with_head_motion(tmp_path):
-    from dgh_avatar.train.cli import main
+    from dgh_avatar.cli import main
 
     out = tmp_path / "hm.pt"
     assert main(["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", "2", "--points", "256",
@@ -736,7 +736,7 @@ def test_a_run_stopped_by_sigterm_saves_between_steps_and_resumes_bitwise(tmp_pa
     import signal
     import time
 
-    cmd = [sys.executable, "-m", "dgh_avatar.train.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy",
+    cmd = [sys.executable, "-m", "dgh_avatar.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy",
            "--steps", "160", "--points", "256", "--seed", "3", "--threads", "1", "--quiet"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run(cmd + ["--out", str(tmp_path / "ref.pt")], check=True, env=env, capture_output=True)

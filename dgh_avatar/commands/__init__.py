@@ -9,7 +9,7 @@
     simulate.py  dgh simulate
     dataset.py   dgh dataset geometry|appearance
     render.py    dgh render
-    train.py     dgh train coarse|fine|appearance (and the ``python -m dgh_avatar.train.cli`` entry point)
+    train.py     dgh train coarse|fine|appearance (torchrun: ``torchrun ... -m dgh_avatar.cli train coarse ...``)
     eval.py      dgh eval deformation|appearance
     view.py      dgh view
     _args.py     argument types and the options several commands share
