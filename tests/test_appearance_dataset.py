@@ -169,7 +169,7 @@ def test_cli_from_sequence_files(tmp_path):
 
 
 def test_cli_from_a_geometry_dataset(tmp_path):
-    geometry = pytest.importorskip("dgh_avatar.data.geometry")
+    from dgh_avatar.data import geometry
     cfg = geometry.preset_config("toy", num_strands=30, num_vertices=6, num_sequences=3, frames=4, test_fraction=0.34)
     geometry.write_geometry_dataset(tmp_path / "geo", cfg, workers=1, progress=False)
     parser = argparse.ArgumentParser()

@@ -16,8 +16,6 @@ from dgh_avatar.data.geometry import (
 )
 from dgh_avatar.sim import SimConfig
 
-pytest.importorskip("dgh_avatar.toy")
-
 
 def _tiny(**kw):
     base = dict(style="short", num_strands=40, num_vertices=8, num_sequences=3, frames=6, voxel_size=0.012,

@@ -14,8 +14,6 @@ from dgh_avatar.data.geometry import (
 from dgh_avatar.motion import motion_of_kind, random_motion
 from dgh_avatar.sim import SimConfig
 
-pytest.importorskip("dgh_avatar.toy")
-
 MIX = {"spline": 0.2, "stop_and_go": 0.2, "shake_stop": 0.2, "nod_stop": 0.2, "slow_turn": 0.2}
 
 

@@ -525,7 +525,6 @@ def test_render_cli_writes_png_and_json(tmp_path):
     import argparse
     import json
 
-    pytest.importorskip("dgh_avatar.adapters.ply")
     from dgh_avatar.adapters.ply import write_ply
     from dgh_avatar.commands.render import register
 
@@ -553,7 +552,6 @@ def test_render_cli_sequence_folder_to_video(tmp_path):
     import argparse
     import json
 
-    pytest.importorskip("dgh_avatar.adapters.ply")
     pytest.importorskip("imageio_ffmpeg")
     from dgh_avatar.adapters.ply import write_ply
     from dgh_avatar.commands.render import register

@@ -239,7 +239,7 @@ def test_collider_matches_the_analytic_sdf(collider, tmp_path):
 
 
 def test_collider_from_the_toy_body_agrees_with_body_sdf():
-    toy = pytest.importorskip("dgh_avatar.toy")
+    import dgh_avatar.toy as toy
     body = toy.toy_body()
     col = BodyCollider.from_body(body, voxel_size=0.012)
     rng = np.random.default_rng(10)
