@@ -149,46 +149,92 @@ def bench_size(n: int, size: tuple[int, int], repeat: int, software: bool = True
     return rows
 
 
-def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: tuple[int, int] = (640, 360),
-                       frames: int = 10) -> dict:
-    """``viewer_live_learned_<S>k_<W>x<H>``: live mode with the shipped learned hair (the SDK default:
-    the fast Stage I path, the Stage II appearance model) at ``strands`` rendered strands on the toy
-    avatar's ``body_gaussians``: the **mean** frame time over ``frames`` frames after a warm-up (not the
-    best: a frame rate is what a user sees), with the split of the hair step."""
-    from dgh_avatar.pretrained import load_demo_avatar
+def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_backend: str = "numba") -> dict:
+    """Mean frame time (and CPU seconds) of ``frames`` live frames after a warm-up; ``mode``
+    ``"live"`` (the head driver turns the head every frame: hair step + render) or ``"render_only"``
+    (the still cloud of the first frame, the view turning a little each frame)."""
+    import os
+
+    from dgh_avatar.motion import HeadPose
     from dgh_avatar.viewer.app import offscreen_app
     from dgh_avatar.viewer.sources import LiveSource
 
-    avatar = load_demo_avatar("straight", strands=strands, body_gaussians=body_gaussians)
     hair = avatar.layers["hair"]
-    live = offscreen_app(LiveSource(avatar), size)
-    live.sync_timings = True
+    if mode == "live":
+        app = offscreen_app(LiveSource(avatar), size)
+    else:
+        with torch.no_grad():
+            cloud, _ = avatar.step(HeadPose.identity())
+        app = offscreen_app(_Still(cloud, {int(v): k for k, v in avatar.layer_ids.items()}), size)
+    app.sync_timings = True
+    app.renderer.prepare_backend = prepare_backend
     state = {"yaw": 0.0}
     parts: dict[str, float] = {}
 
     def frame():
-        state["yaw"] = (state["yaw"] + 3.0) % 60.0 - 30.0
-        live.controls.set_head(state["yaw"], 0.0)
-        live.render_frame(1 / 30)
+        if mode == "live":
+            state["yaw"] = (state["yaw"] + 3.0) % 60.0 - 30.0
+            app.controls.set_head(state["yaw"], 0.0)
+        else:
+            app.controls.view.azimuth += 0.5  # a new view: no cached splat pass
+        app.render_frame(1 / 30)
 
     frame()
-    t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
+    c0, t0 = time.process_time(), time.perf_counter()
     for _ in range(frames):
         frame()
-        for k, v in list(live.timings.items()) + [("hair_" + k, v) for k, v in getattr(hair, "timings", {}).items()]:
+        extra = [("avatar_" + k, v) for k, v in avatar.timings.items()] if mode == "live" else []
+        extra += [("hair_" + k, v) for k, v in getattr(hair, "timings", {}).items()] if mode == "live" else []
+        extra += [("appearance_" + k, v) for k, v in getattr(hair.appearance, "timings", {}).items()] if mode == "live" else []
+        for k, v in list(app.timings.items()) + extra:
             parts[k] = parts.get(k, 0.0) + float(v)
     secs = (time.perf_counter() - t0) / frames
-    live.release()
+    cpu = (time.process_time() - c0) / frames
+    app.release()
     W, H = size
-    import os
-
-    return {"name": f"viewer_live_learned_{strands // 1000}k_{W}x{H}",
-            "params": {"strands": strands, "body_gaussians": body_gaussians, "resolution": [W, H], "frames_timed": frames,
+    return {"name": name,
+            "params": {"strands": hair.num_strands, "resolution": [W, H], "frames_timed": frames, "mode": mode,
                        "stage1": type(getattr(hair, "dynamics", hair)).__name__,
-                       "appearance": getattr(hair, "appearance", None) is not None,
-                       "load_average": round(os.getloadavg()[0], 2), "target_per_second": 10,
+                       "appearance": type(hair.appearance).__name__ if hair.appearance is not None else None,
+                       "gl_prepare": app.renderer.prepare_backend, "cpu_seconds": round(cpu, 4),
+                       "load_average": [round(load0, 2), round(os.getloadavg()[0], 2)], "target_per_second": 10,
                        **{f"{k}_seconds": round(v / frames, 4) for k, v in parts.items()}},
             "seconds": secs, "per_second": 1.0 / secs, "baseline": None, "ratio": None}
+
+
+def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: tuple[int, int] = (640, 360),
+                       frames: int = 10) -> list[dict]:
+    """Live mode with the shipped learned hair at ``strands`` rendered strands on the toy avatar's
+    ``body_gaussians``; the **mean** frame time over ``frames`` frames after a warm-up (not the
+    best: a frame rate is what a user sees), ``cpu_seconds`` per frame (all threads) and the load
+    average before / after, with the split of the frame. Three rows, same scene, same run:
+
+        viewer_live_learned_<S>k_<W>x<H>            the SDK default: fast Stage I, fast Stage II
+                                                    (:class:`~dgh_avatar.fast_appearance.FastHairAppearance`),
+                                                    numba GL prepare. Baseline: the reference row.
+        viewer_live_learned_reference_<S>k_<W>x<H>  the same with the reference Stage II (the paper-sized
+                                                    model every frame) and the torch GL prepare
+                                                    (``frames // 2`` frames: it is slow)
+        viewer_render_learned_<S>k_<W>x<H>          render only (a still frame of the same scene, default prepare)
+    """
+    from dgh_avatar.pretrained import load_demo_avatar
+
+    W, H = size
+    tag = f"{strands // 1000}k_{W}x{H}"
+    avatar = load_demo_avatar("straight", strands=strands, body_gaussians=body_gaussians)
+    hair = avatar.layers["hair"]
+    fast = _live_learned_row(avatar, size, frames, f"viewer_live_learned_{tag}", "live")
+    render = _live_learned_row(avatar, size, frames, f"viewer_render_learned_{tag}", "render_only")
+    fast_app = hair.appearance
+    hair.appearance = getattr(fast_app, "reference", fast_app)  # the opt-out: the reference path
+    try:
+        ref = _live_learned_row(avatar, size, max(2, frames // 2), f"viewer_live_learned_reference_{tag}", "live",
+                                prepare_backend="torch")
+    finally:
+        hair.appearance = fast_app
+    fast["baseline"], fast["ratio"] = ref["name"], ref["seconds"] / fast["seconds"]
+    return [fast, ref, render]
 
 
 def run(quick: bool = False, repeat: int = 3) -> list[dict]:
@@ -197,8 +243,10 @@ def run(quick: bool = False, repeat: int = 3) -> list[dict]:
         jobs = [(20_000, (640, 360)), (50_000, (640, 360))]
     else:
         jobs = [(100_000, (1280, 720)), (500_000, (1280, 720))]
-    rows = [bench_live_learned(frames=5 if quick else 10)]
-    print(f"{rows[0]['name']:36s} {rows[0]['seconds'] * 1000:8.1f} ms  ({rows[0]['per_second']:5.2f} fps)", file=sys.stderr)
+    rows = bench_live_learned(frames=5 if quick else 10)
+    for r in rows:
+        print(f"{r['name']:44s} {r['seconds'] * 1000:8.1f} ms  ({r['per_second']:5.2f} fps, "
+              f"{r['params']['cpu_seconds'] * 1000:.0f} CPU ms)", file=sys.stderr)
     for n, size in jobs:
         rows += bench_size(n, size, repeat)
     return rows

@@ -200,8 +200,7 @@ class GaussianCloud:
         clouds = list(clouds)
         if not clouds:
             raise ValueError("concat needs at least one GaussianCloud")
-        deg = max(c.sh_degree for c in clouds)
-        clouds = [c.with_sh_degree(deg) for c in clouds]
+        bands = num_sh_bases(max(c.sh_degree for c in clouds))
         names: list[str] = []
         for c in clouds:
             names += [k for k in c.extras if k not in names]
@@ -216,10 +215,16 @@ class GaussianCloud:
         normals = None
         if all(c.normals is not None for c in clouds):
             normals = torch.cat([c.normals for c in clouds])
+        # one zero-filled SH block, each cloud copied into its rows and bands (no padded copy per cloud)
+        sh = clouds[0].sh.new_zeros(sum(len(c) for c in clouds), bands, 3)
+        row = 0
+        for c in clouds:
+            sh[row:row + len(c), : c.sh.shape[1]] = c.sh
+            row += len(c)
         return GaussianCloud(
             torch.cat([c.means for c in clouds]), torch.cat([c.quats for c in clouds]),
             torch.cat([c.log_scales for c in clouds]), torch.cat([c.logit_opacities for c in clouds]),
-            torch.cat([c.sh for c in clouds]), extras, normals,
+            sh, extras, normals,
         )
 
     def transform(self, R, t=None, scale: float = 1.0, pivot=None) -> "GaussianCloud":
