@@ -462,7 +462,12 @@ def _from_geometry(root: str, train_frames: int, test_frames: int):
     m_test = HeadMotion(seq.rotvecs[idx], seq.translations[idx], seq.pivot, seq.fps)
     info = {"geometry_dataset": str(root), "train_frames_from": picked[: len(train_pts)],
             "test_sequence": int(test_ids[0]), "test_frames_from": idx.tolist()}
-    return train_pts, seq.positions[idx], m_train, m_test, gd.groom().colors, gd.body(), info
+    body = gd.body()
+    if not hasattr(body, "vertices"):  # a voxelized avatar's collider: render against a mesh of it
+        from .appearance_body import collider_body_mesh
+
+        body = collider_body_mesh(body)
+    return train_pts, seq.positions[idx], m_train, m_test, gd.groom().colors, body, info
 
 
 def _toy_body():
