@@ -18,6 +18,8 @@ _SPIN = "|/-\\"
 
 def format_seconds(s: float) -> str:
     """``75`` -> ``'1 min 15 s'``; ``4.2`` -> ``'4.2 s'``; ``0.012`` -> ``'12 ms'``."""
+    if s <= 0:
+        return "0 s"
     if s < 0.1:
         return f"{s * 1000:.0f} ms" if s >= 0.001 else f"{s * 1000:.2f} ms"
     if s < 10:

@@ -4,10 +4,16 @@
 
 The CT2Hair example groom is in millimetres with its strands running along -x, so ``--scale
 0.001 --up +x`` gives metres, hanging along -y as dgh-avatar's frame expects.
+
+Time: about 10 s for the 100-strand example (3 CPU-seconds; session 30, 2 cores at load average 13),
+nearly all of it importing torch and dgh_avatar; ``dgh groom convert`` does the same and says the
+output's size first.
 """
 import argparse
 
-from dgh_avatar.adapters import read_strands, strands_info, write_strands
+print("loading dgh_avatar ...", flush=True)  # the import below takes seconds on a busy machine
+
+from dgh_avatar.adapters import read_strands, strands_info, write_strands  # noqa: E402
 
 
 def main() -> None:
@@ -21,6 +27,7 @@ def main() -> None:
     groom = read_strands(a.input, scale=a.scale, up=a.up)
     if a.resample:
         groom = groom.resample(a.resample)
+    print(f"writing {groom.num_strands:,} strands ({groom.num_points:,} points) to {a.output} ...", flush=True)
     write_strands(a.output, groom)
     info = strands_info(a.output)
     print(f"{a.output}: {info['strands']} strands, {info['points']} points, mean length {info['mean_length']:.4f}")

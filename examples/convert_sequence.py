@@ -7,16 +7,24 @@ Typical uses: hand a sequence to a tool that expects a y-down capture frame (``-
 180 degrees about x, SH bands rotated with it), drop SH bands for a lighter web viewer
 (``--sh-degree 0``), change units (``--scale``), or keep one layer only (``--layer hair``). Every
 output is an Inria-layout PLY written atomically, with extra properties (the layer id) kept.
+
+Time: about 11 s for a 3-frame sequence of 2,050 Gaussians (3 CPU-seconds; session 30, 2 cores at load
+average 13), nearly all of it importing torch and dgh_avatar; before writing the first frame it prints
+the size and time of the whole conversion.
 """
 import argparse
 import json
+import time
 from pathlib import Path
 
-import numpy as np
+print("loading dgh_avatar ...", flush=True)  # the imports below take seconds (10 s at load 13 on 2 cores)
 
-from dgh_avatar.adapters import read_ply, write_ply
-from dgh_avatar.io_utils import write_json
-from dgh_avatar.run_folder import check_complete, finish_run, start_run
+import numpy as np  # noqa: E402
+
+from dgh_avatar.adapters import read_ply, write_ply  # noqa: E402
+from dgh_avatar.io_utils import write_json  # noqa: E402
+from dgh_avatar.progress import format_seconds  # noqa: E402
+from dgh_avatar.run_folder import check_complete, finish_run, format_bytes, ply_bytes_per_gaussian, start_run  # noqa: E402
 
 
 def main() -> None:
@@ -46,14 +54,21 @@ def main() -> None:
         layer_id = layers[a.layer]
     R = np.diag([1.0, -1.0, -1.0]) if a.y_down else np.eye(3)
     for i, f in enumerate(files):
-        if i % 10 == 0:
-            print(f"frame {i + 1}/{len(files)} ...", flush=True)
+        t0 = time.perf_counter()
         cloud = read_ply(f)
         if layer_id is not None:
             cloud = cloud.select(cloud.extras["layer"] == layer_id)
         cloud = cloud.transform(R, None, scale=a.scale)
         if a.sh_degree is not None:
             cloud = cloud.with_sh_degree(a.sh_degree)
+        if i == 0:  # before writing: the Inria layout's bytes per Gaussian x Gaussians x frames, the first frame's time
+            per = ply_bytes_per_gaussian(cloud.sh_degree, extras=len(cloud.extras))
+            took = time.perf_counter() - t0
+            print(f"writing {len(files)} frames of {len(cloud):,} Gaussians into {dst}: about "
+                  f"{format_bytes(per * len(cloud) * len(files))} ({per} bytes a Gaussian); reading and converting the "
+                  f"first took {format_seconds(took)}, so about {format_seconds(took * len(files))} in all", flush=True)
+        elif i % 10 == 0:
+            print(f"frame {i + 1}/{len(files)} ...", flush=True)
         write_ply(dst / f.name, cloud)
     manifest = {"format": "3DGS PLY (Inria layout), one file per frame", **manifest,
                 "frames": [f.name for f in files], "converted_from": str(src),
