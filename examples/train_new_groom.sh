@@ -17,6 +17,8 @@
 #                machine should need about 1.5-3 min (estimated from the CPU time, not measured idle)
 #   load 16-25:  1256 s = 21 min (data 2.3 min, coarse 4.9 min at 0.81 s/step, fine 10 min at 1.9 s/step,
 #                evaluation 1.5 min, animation 0.5 min)
+#   load 12-14:  1031 s = 17 min (re-measured later, nice -n 15: data 35 s, coarse 0.45 s/step, fine 1.25 s/step,
+#                animation set-up 2 min); 140 CPU-seconds (user 130 + sys 10)
 # Both runs gave the same models. At these settings the coarse model beats rigid hair (held-out L2 0.64x
 # rigid) but the full model does not (1.19x): 300 fine steps are too few; raise STEPS (and the data) for a
 # model worth animating (the second command line above is the shipped checkpoints' scale: hours).
