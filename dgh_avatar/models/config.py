@@ -125,6 +125,8 @@ class _Stage1Base:
 
     def validate(self) -> None:
         r = self.volume.resolution
+        if not 1 <= self.unet_levels <= 16:  # before 2 ** levels: 1e30 levels would compute for ever
+            raise ConfigError(f"unet_levels must be in [1, 16], got {self.unet_levels!r}")
         if r % (2 ** self.unet_levels):
             raise ConfigError(f"volume resolution {r} must be divisible by 2**unet_levels = {2 ** self.unet_levels}")
         if not 0 <= self.unet_output_level < self.unet_levels:

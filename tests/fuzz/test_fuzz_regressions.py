@@ -227,6 +227,8 @@ def test_damaged_stage1_checkpoints_name_the_file(checkpoints, tmp_path):
         "tensor_in_volume": lambda ck: ck["config"]["volume"].__setitem__("resolution", torch.tensor(16)),
         # fuzz case checkpoint_stage1:4061: 2 ** -1e308 == 0.0, ZeroDivisionError "float modulo" in validate()
         "levels_tiny": lambda ck: ck["config"].__setitem__("unet_levels", -1e308),
+        # fuzz case checkpoint_stage1:7166 (a timeout): 2 ** 10**30 in validate() computes for ever
+        "levels_huge": lambda ck: ck["config"].__setitem__("unet_levels", 10**30),
     }
     for name, edit in edits.items():
         p = _edited(src, tmp_path / f"{name}.pt", edit)
