@@ -223,6 +223,15 @@ def test_motion_make_announces_the_exact_size(tmp_path):
     assert exact_bytes(line) == out.stat().st_size
 
 
+def test_motion_from_bvh_announces_the_exact_size(tmp_path):
+    bvh = Path("/work/shared/data/bvh_mixamo_rig_test_freebvh.bvh")
+    if not bvh.is_file():
+        pytest.skip(f"{bvh}: the shared test data is not here (see /work/shared/data/SOURCES.md)")
+    out = tmp_path / "m.npz"
+    rc, lines = record(["motion", "from-bvh", str(bvh), "--fps", "10", "--out", str(out)], out)
+    assert exact_bytes(check_announced(rc, lines, out, "motion from-bvh")) == out.stat().st_size
+
+
 @pytest.fixture(scope="module")
 def coarse(geometry, tmp_path_factory):
     out = tmp_path_factory.mktemp("ck") / "coarse.pt"
@@ -308,6 +317,7 @@ WRITERS = [
     (["groom", "make", "--out", "g.npz"], "dgh groom"),
     (["groom", "convert", "IN", "g.hair"], "dgh groom"),
     (["motion", "make", "--out", "m.npz"], "dgh motion"),
+    (["motion", "from-bvh", "IN", "--out", "m.npz"], "dgh motion"),
     (["train", "coarse", "--data", "synthetic", "--out", "c.pt"], "dgh train"),
     (["train", "appearance", "--data", "d", "--out", "a.pt"], "dgh train"),
     (["eval", "deformation", "--data", "synthetic", "--coarse", "c.pt"], "dgh eval"),
