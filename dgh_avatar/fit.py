@@ -6,6 +6,8 @@ Stages (in order; each writes its outputs atomically, then a done-marker ``work/
     groom            read the groom, fit its roots to the avatar's scalp, pick the guide strands,
                      remove the avatar's baked hair where the new groom goes
     dataset          settle the guides on the voxelized body and simulate the training motions (XPBD)
+    fast             the fast Stage I model fitted to the simulated motions in closed form (a low-rank
+                     displacement basis, ridge regression on the pose and the last frames of head motion)
     coarse, fine     Stage I training (dgh_avatar.train.stage1)
     appearance_data  multi-view renders of the simulated guides in the groom's own colours
     appearance       Stage II training (dgh_avatar.train.appearance)
@@ -38,7 +40,7 @@ from .errors import DGHError
 from .io_utils import atomic_write, write_json
 
 MODEL_FORMAT = "dgh-hair-model/1"
-STAGES = ("avatar", "groom", "dataset", "coarse", "fine", "appearance_data", "appearance", "eval", "export")
+STAGES = ("avatar", "groom", "dataset", "fast", "coarse", "fine", "appearance_data", "appearance", "eval", "export")
 PresetName = Literal["quick", "cpu", "paper", "tiny"]
 
 
@@ -66,11 +68,14 @@ class FitPreset:
     voxel_size: float = 0.006  # body SDF voxel (metres)
     eval_frames: int = 0  # frames per held-out motion evaluated (0: all)
     settle_frames: int = 200
+    fast_rank: int = 64  # displacement basis columns of the fast model
+    fast_ridge: float = 1e-3  # its ridge weight (per frame, on standardised features)
+    fast_history: int = 16  # frames of head motion it sees
 
 
 FIT_PRESETS: dict[str, FitPreset] = {
     # tests: seconds per stage
-    "tiny": FitPreset("tiny", 24, 8, 3, 12, 0.34, "toy", 6, 4, 0, "toy", 3, (2, 2), 0.01, 0, 30),
+    "tiny": FitPreset("tiny", 24, 8, 3, 12, 0.34, "toy", 6, 4, 0, "toy", 3, (2, 2), 0.01, 0, 30, fast_rank=8, fast_history=4),
     # a first model within half an hour on 2 CPU cores. Measured with 600 coarse steps and 8 frames of
     # motion (toy avatar, curly groom): 237 CPU seconds in all, held-out L2 0.86x rigid; 500 steps with
     # 16 frames of motion reached 0.84x (250: 0.92x), so the coarse stage gets 3000 steps (~6 CPU
@@ -85,7 +90,7 @@ FIT_PRESETS: dict[str, FitPreset] = {
 # seconds per unit on an unloaded 2-core machine: the CPU seconds the quick preset took per unit
 # (toy avatar, curly groom; the process's CPU time, all threads: an upper bound of the wall time on
 # 2 free cores); the plan scales them by the sizes, the progress lines by the stages measured so far
-_COST = {"avatar": 1.5e-4, "groom": 2e-4, "sim": 6.0e-6, "coarse": 0.12, "fine": 0.23, "render": 0.02,
+_COST = {"avatar": 1.5e-4, "groom": 2e-4, "sim": 6.0e-6, "fast": 1.2e-6, "coarse": 0.12, "fine": 0.23, "render": 0.02,
          "appearance": 0.08, "eval": 2.0e-5}
 
 
@@ -107,6 +112,7 @@ class FitConfig:
     groom_scale: float = 1.0
     groom_up: str | None = None
     keep_baked_hair: bool = False
+    nproc: int = 1  # torchrun workers for the coarse and fine stages (gloo, CPU); 1: in this process
     overrides: dict = field(default_factory=dict)  # FitPreset fields to change (e.g. {"coarse_steps": 50})
 
     def sizes(self) -> FitPreset:
@@ -187,12 +193,14 @@ class FitRun:
             "groom": ("fit the groom to the scalp, pick guides, remove baked hair", 5.0),
             "dataset": (f"settle + simulate {z.sequences} motions x {z.frames} frames of {z.guides} guides x {z.vertices}",
                         _COST["sim"] * pts * (z.settle_frames + z.sequences * z.frames) * 16 / 16),
+            "fast": (f"fit the fast model (rank {z.fast_rank}, {z.fast_history} frames of motion) to the simulated frames",
+                     2 + _COST["fast"] * pts * z.sequences * z.frames),
             "coarse": (f"train coarse ({z.stage1} model) {z.coarse_steps} steps", z.coarse_steps * _COST["coarse"] * s1(4096)),
             "fine": (f"train fine {z.fine_steps} steps", z.fine_steps * _COST["fine"] * s1(4096)),
             "appearance_data": (f"render {train_img + test_img} images at {rp.resolution} px", (train_img + test_img) * _COST["render"]
                                 * (rp.resolution / 64) ** 2),
             "appearance": (f"train appearance ({z.appearance}) {z.appearance_steps} steps", z.appearance_steps * _COST["appearance"]),
-            "eval": (f"{n_test} held-out motions, {ev_frames} frames: rigid + 4 learned", 10 + ev_frames * pts * _COST["eval"] * 4),
+            "eval": (f"{n_test} held-out motions, {ev_frames} frames: rigid + 6 learned", 10 + ev_frames * pts * _COST["eval"] * 4),
             "export": ("write the model folder", 2.0),
         }
 
@@ -212,6 +220,43 @@ class FitRun:
         write_json(self.work / "plan.json", {"fingerprint": self.fingerprint, "config": dataclasses.asdict(self.cfg),
                                              "sizes": dataclasses.asdict(self.sizes), "stages": list(STAGES),
                                              "estimated_seconds": {s: v[1] for s, v in est.items()}})
+
+
+def _cpu_seconds() -> float:
+    """CPU seconds of this process (all threads) and of its finished children (torchrun workers)."""
+    import resource
+
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + ch.ru_utime + ch.ru_stime
+
+
+def _run_distributed(run: FitRun, stage: str, stop_after: int | None = None) -> dict | None:
+    """``stage`` under ``torch.distributed.run`` with ``nproc`` gloo workers (:mod:`dgh_avatar.fit_worker`);
+    returns the info rank 0 wrote, or None when ``stop_after`` stopped it early (tests)."""
+    import os
+    import subprocess
+    import sys
+
+    from .fit_worker import worker_result_path
+
+    res = worker_result_path(run.work, stage)
+    res.unlink(missing_ok=True)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={run.cfg.nproc}",
+           "-m", "dgh_avatar.fit_worker", str(run.out), stage]
+    if stop_after is not None:
+        cmd += ["--stop-after", str(stop_after)]
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    run.message(f"  {stage}: {run.cfg.nproc} torchrun workers (gloo): {' '.join(cmd[1:])}")
+    rc = subprocess.run(cmd, env=env).returncode
+    if rc != 0:
+        raise FitError(f"{run.out}: the {stage} stage's {run.cfg.nproc} torchrun workers failed (exit {rc}); rerun the "
+                       f"same command to continue from its last checkpoint")
+    try:
+        info = json.loads(res.read_text())["info"]
+    except (OSError, ValueError, KeyError) as e:
+        raise FitError(f"{res}: the {stage} workers finished without their result ({e})") from e
+    res.unlink()
+    return info
 
 
 def _fmt(seconds: float) -> str:
@@ -250,11 +295,14 @@ def run_fit(cfg: FitConfig, *, message: Callable[[str], None] = print, progress:
             factor = (measured + 60.0) / (predicted + 60.0)
             message(f"[{i + 1}/{len(STAGES)}] {stage}: {est[stage][0]} (~{_fmt(est[stage][1] * factor)}; "
                     f"all left ~{_fmt(left * factor)})")
-            t0, c0 = time.perf_counter(), time.process_time()
-            info = STAGE_FUNCTIONS[stage](run, **hooks.get(stage, {}))
+            t0, c0 = time.perf_counter(), _cpu_seconds()
+            if cfg.nproc > 1 and stage in ("coarse", "fine"):
+                info = _run_distributed(run, stage, **hooks.get(stage, {}))
+            else:
+                info = STAGE_FUNCTIONS[stage](run, **hooks.get(stage, {}))
             if info is None:  # interrupted on purpose (stage_hooks): no marker
                 return {"stopped_in": stage}
-            sec, cpu = time.perf_counter() - t0, time.process_time() - c0
+            sec, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
             run.seconds[stage] = sec
             run.cpu_seconds[stage] = cpu
             measured += sec

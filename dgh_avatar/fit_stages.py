@@ -133,7 +133,24 @@ def stage_dataset(run: FitRun) -> dict:
                               "max_length_error")}
 
 
-# ---------------------------------------------------------------------- 4-5. Stage I
+# ---------------------------------------------------------------------- 4. the fast model
+def stage_fast(run: FitRun) -> dict:
+    """:func:`~dgh_avatar.train.distill.fit_fast_model` on the XPBD training frames themselves (the
+    quick preset's measurement: held-out L2 below the networks', from a fit of seconds)."""
+    from .train.distill import fit_fast_model, save_fast_checkpoint, simulation_frames
+    from .train.stage1 import load_geometry_data
+
+    z = run.sizes
+    data = load_geometry_data(run.work / "data", "train")
+    model, rep = fit_fast_model(data.canonical, simulation_frames(data, z.fast_history), rank=z.fast_rank,
+                                ridge=z.fast_ridge, motion_history=z.fast_history)
+    meta = {"groom_hash": data.groom_hash, "num_vertices": int(data.canonical.shape[1]), "fit": rep,
+            "made_by": "dgh fit (fast stage: fitted to the XPBD training motions)", "body": "the fit's voxelized avatar"}
+    save_fast_checkpoint(run.work / "fast.pt", model, meta)
+    return {k: rep[k] for k in ("frames", "rank", "explained_variance", "rms_displacement_m", "rms_fit_residual_m")}
+
+
+# ---------------------------------------------------------------------- 5-6. Stage I
 def _train(run: FitRun, kind: str, stop_after: int | None = None) -> dict | None:
     from .train.stage1 import default_config, load_geometry_data, train_stage1
 
@@ -207,7 +224,26 @@ def stage_appearance(run: FitRun, stop_after: int | None = None) -> dict | None:
 
 
 # ---------------------------------------------------------------------- 8. eval
-EVAL_METHODS = ("rigid", "coarse", "full", "coarse_projected", "full_projected")
+EVAL_METHODS = ("rigid", "coarse", "full", "coarse_projected", "full_projected", "fast", "fast_projected")
+
+
+def _eval_fast(path: Path, test, max_frames: int | None) -> dict:
+    """The fast model on the held-out motions, measured as evaluate_groom measures the networks."""
+    import time
+
+    from .eval.deformation import _sequence_metrics
+    from .fast import FastHairDynamics
+
+    seqs = [s.slice(0, max_frames) if max_frames else s for s in test.sequences]
+    diag = test.bbox_diagonal()
+    out = {}
+    for name, proj in (("fast", "none"), ("fast_projected", "output")):
+        dyn = FastHairDynamics.from_checkpoint(path, collider=test.collider, projection=proj)
+        t0 = time.perf_counter()
+        per = [_sequence_metrics(np.asarray(dyn.run(s.motion()), np.float32), s, test, diag, 10) for s in seqs]
+        out[name] = {k: float(np.mean([p[k].mean() for p in per if p[k].size])) for k in ("l2", "chamfer", "flow", "penetration")}
+        out[name]["seconds_per_frame"] = (time.perf_counter() - t0) / max(sum(len(s) for s in seqs), 1)
+    return out
 
 
 def stage_eval(run: FitRun) -> dict:
@@ -219,8 +255,9 @@ def stage_eval(run: FitRun) -> dict:
         test = load_geometry_data(run.work / "data", "test")
     except ValueError as e:
         raise FitError(f"{run.work / 'data'}: no held-out motions to evaluate ({e}); use a preset with test motions") from e
-    rep = evaluate_groom(test, Checkpoints(str(run.work / "coarse.pt"), str(run.work / "fine.pt")), methods=EVAL_METHODS,
+    rep = evaluate_groom(test, Checkpoints(str(run.work / "coarse.pt"), str(run.work / "fine.pt")), methods=EVAL_METHODS[:5],
                          chamfer_every=10, max_frames=z.eval_frames or None, progress=run.progress)
+    rep["methods"].update(_eval_fast(run.work / "fast.pt", test, z.eval_frames or None))
     write_json(run.work / "eval.json", rep)
     m = rep["methods"]
     rigid = m["rigid"]["l2"]
@@ -245,6 +282,7 @@ def stage_export(run: FitRun) -> dict:
     export_for_inference(run.work / "coarse.pt", out / "coarse.pt")
     export_for_inference(run.work / "fine.pt", out / "fine.pt", keep_canonical=False)
     export_appearance(run.work / "appearance.pt", out / "appearance.pt")
+    copy_atomic(run.work / "fast.pt", out / "fast.pt")
     full, arrays = _read_groom(run.work / "groom.npz")
     guide_idx = arrays["guides"]
     with np.load(run.work / "data" / "canonical.npz", allow_pickle=False) as zc:
@@ -259,15 +297,15 @@ def stage_export(run: FitRun) -> dict:
     copy_atomic(run.work / "collider.npz", out / "collider.npz")
     ev = run.done_info("eval")["summary"]
     write_json(out / "eval.json", json.loads((run.work / "eval.json").read_text()))
-    learned = "coarse" if ev["best"].startswith("coarse") else "full"
+    learned = ev["best"].split("_")[0]  # coarse, full or fast (each used with the projection)
     z = run.sizes
     manifest = {
         "format": MODEL_FORMAT,
         "preset": z.name,
         "sources": {"avatar": str(run.cfg.avatar), "groom": str(run.cfg.groom)},
         "files": {"coarse": "coarse.pt", "fine": "fine.pt", "appearance": "appearance.pt", "groom": "groom.npz",
-                  "body": "body.ply", "collider": "collider.npz", "eval": "eval.json"},
-        "default_model": learned,  # coarse only or coarse + fine: whichever was better held out
+                  "fast": "fast.pt", "body": "body.ply", "collider": "collider.npz", "eval": "eval.json"},
+        "default_model": learned,  # fast, coarse only or coarse + fine: whichever was best held out
         "pivot": np.asarray(pivot).tolist(),
         "fps": 30.0,
         "strands": int(full.num_strands), "guides": int(len(guide_idx)), "vertices": int(full.points.shape[1]),
@@ -280,6 +318,7 @@ def stage_export(run: FitRun) -> dict:
     return {"files": sorted(manifest["files"].values()), "default_model": learned}
 
 
-STAGE_FUNCTIONS = {"avatar": stage_avatar, "groom": stage_groom, "dataset": stage_dataset, "coarse": stage_coarse,
+STAGE_FUNCTIONS = {"avatar": stage_avatar, "groom": stage_groom, "dataset": stage_dataset, "fast": stage_fast,
+                   "coarse": stage_coarse,
                    "fine": stage_fine, "appearance_data": stage_appearance_data, "appearance": stage_appearance,
                    "eval": stage_eval, "export": stage_export}

@@ -128,10 +128,11 @@ def load_hair_model(root: str | os.PathLike) -> HairModel:
                      BodyCollider.load(files["collider"]), files["body"], np.asarray(man["pivot"], np.float64))
 
 
-def hair_layer_from_folder(root: str | os.PathLike, model: Literal["auto", "learned", "coarse", "xpbd", "rigid"] = "auto",
+def hair_layer_from_folder(root: str | os.PathLike, model: Literal["auto", "learned", "coarse", "fast", "xpbd", "rigid"] = "auto",
                            appearance: bool = True, projection: str = "output", device: str = "cpu", sim_config=None):
     """The hair layer of a ``dgh fit`` folder: ``"auto"``/``"learned"`` the learned model the fit found best
-    held out (``manifest["default_model"]``: coarse only, or coarse + fine), ``"coarse"`` coarse only,
+    held out (``manifest["default_model"]``: the fast model, coarse only, or coarse + fine), ``"coarse"``
+    coarse only, ``"fast"`` the fast model fitted to the fit's simulated motions,
     ``"xpbd"`` the physics layer on the same groom and voxelized body, ``"rigid"`` the settled groom
     attached to the head. All render the folder's whole groom (the guides drive it)."""
     from .groom import Groom
@@ -145,8 +146,19 @@ def hair_layer_from_folder(root: str | os.PathLike, model: Literal["auto", "lear
                                 settled=m.settled_guides, sim_config=sim_config)
     if model == "rigid":
         return RigidHairLayer(Groom.from_points(m.settled, colors=m.colors))
-    if model not in ("auto", "learned", "coarse"):
-        raise ValueError(f"model must be 'auto', 'learned', 'coarse', 'xpbd' or 'rigid', got {model!r}")
+    if model not in ("auto", "learned", "coarse", "fast"):
+        raise ValueError(f"model must be 'auto', 'learned', 'coarse', 'fast', 'xpbd' or 'rigid', got {model!r}")
+    if model == "fast" or (model != "coarse" and m.manifest.get("default_model") == "fast"):
+        # the fast model fitted to the fit's XPBD motions (it interpolates and projects the rendered groom itself)
+        from .appearance import HairAppearance
+        from .fast import FastHairDynamics
+
+        if "fast" not in m.manifest.get("files", {}):
+            raise PretrainedError(f"{root}: no fast model in this folder (made by an older dgh fit)")
+        dyn = FastHairDynamics.from_checkpoint(Path(root) / m.manifest["files"]["fast"], collider=m.collider,
+                                               projection=projection, device=device)
+        app = HairAppearance.from_checkpoint(m.appearance, device=device) if appearance and m.appearance else None
+        return HairLayer(dyn, app, render_groom=m.settled, colors=m.colors)
     fine = None if model == "coarse" or m.manifest.get("default_model") == "coarse" else m.fine
     layer = HairLayer.from_checkpoints(m.coarse, fine, m.appearance if appearance else None, collider=m.collider,
                                        projection=projection, device=device)

@@ -11,9 +11,9 @@ from ._args import add_common, positive_int
 def register(sub) -> None:
     an = add_common(sub.add_parser("animate", help="hair model + groom + avatar + motion -> merged 3DGS PLY per frame, MP4, report"),
                     json_out=True)
-    an.add_argument("--model", default="auto", choices=("auto", "learned", "coarse", "xpbd", "rigid"),
-                    help="hair model: learned (shipped checkpoints of --style, --coarse/--fine, or --hair DIR), coarse "
-                         "(--hair DIR's coarse stage only), xpbd (the physics layer: the XPBD simulator on the "
+    an.add_argument("--model", default="auto", choices=("auto", "learned", "coarse", "fast", "xpbd", "rigid"),
+                    help="hair model: learned (shipped checkpoints of --style, --coarse/--fine, or --hair DIR's best), coarse "
+                         "(--hair DIR's coarse stage only), fast (--hair DIR's model fitted to its simulated motions), xpbd (the physics layer: the XPBD simulator on the "
                          "avatar's voxelized body, no training; any --groom on any --avatar), rigid, auto = learned when "
                          "available (default auto)")
     an.add_argument("--hair", default=None, metavar="DIR",
@@ -202,22 +202,22 @@ def _hair_layer_from_args(a, placer: _GroomPlacer):
                          "(with --avatar every groom is fitted by default)")
     if a.model == "xpbd":
         return _xpbd_layer(a, placer)
-    if a.model == "coarse":
-        raise ValueError("--model coarse needs --hair DIR (a dgh fit folder); with shipped checkpoints use --no-use-fine")
+    if a.model in ("coarse", "fast"):
+        raise ValueError(f"--model {a.model} needs --hair DIR (a dgh fit folder); with shipped checkpoints use --no-use-fine")
     if getattr(a, "coarse", None):
         groom = _user_groom(a, placer) if a.groom else placer.place(_checkpoint_groom(a.coarse, "given"), "the checkpoint's groom")
         return HairLayer.from_checkpoints(a.coarse, a.fine, a.appearance, groom=groom.points if (a.groom or placer.enabled) else None,
-                                          body=placer.collider, projection=a.projection), "learned (given checkpoints)"
+                                          collider=placer.collider, projection=a.projection), "learned (given checkpoints)"
     if a.groom and a.model == "rigid":
         return RigidHairLayer(_user_groom(a, placer)), "rigid"
     if a.groom:
         paths = checkpoint_paths(a.style)
         groom = _user_groom(a, placer).points
         return HairLayer.from_checkpoints(paths.coarse, paths.fine if a.use_fine else None, paths.appearance, groom=groom,
-                                          body=placer.collider, projection=a.projection), f"learned (shipped {a.style} checkpoints, your groom)"
+                                          collider=placer.collider, projection=a.projection), f"learned (shipped {a.style} checkpoints, your groom)"
     if placer.enabled:  # the shipped groom, placed on this avatar's head
         return _shipped_on_avatar(a, placer)
-    layer = load_hair_layer(a.style, model=a.model, render_strands=a.strands, body=placer.collider, projection=a.projection,
+    layer = load_hair_layer(a.style, model=a.model, render_strands=a.strands, collider=placer.collider, projection=a.projection,
                             fine=a.use_fine, seed=a.seed)
     kind = "learned" if isinstance(layer, HairLayer) else "rigid"
     return layer, f"{kind} (shipped {a.style} checkpoints)" if kind == "learned" else "rigid (canonical groom attached to the head)"
@@ -237,7 +237,7 @@ def _shipped_on_avatar(a, placer: _GroomPlacer):
     paths = checkpoint_paths(a.style)
     guides = placer.place(_checkpoint_groom(paths.coarse, a.style), f"the shipped {a.style} groom").points
     layer = HairLayer.from_checkpoints(paths.coarse, paths.fine if a.use_fine else None, paths.appearance, groom=guides,
-                                       body=placer.collider, projection=a.projection)
+                                       collider=placer.collider, projection=a.projection)
     dense = _render_groom(layer.dynamics.canonical, a.strands, a.seed)
     if dense is not None:
         layer = HairLayer(layer.dynamics, layer.appearance, render_groom=dense)

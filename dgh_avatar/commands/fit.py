@@ -1,7 +1,7 @@
 """``dgh fit``: avatar PLY + groom file -> a trained hair-layer folder (every stage resumable)."""
 from __future__ import annotations
 
-from ._args import add_run_options, triple
+from ._args import add_run_options, positive_int, triple
 
 
 def register(sub) -> None:
@@ -24,6 +24,10 @@ def register(sub) -> None:
     p.add_argument("--groom-up", default=None, help="the groom file's up axis: +x -x +y -y +z -z (default +y)")
     p.add_argument("--keep-baked-hair", action="store_true",
                    help="keep the avatar's own hair Gaussians where the new groom goes (default: removed)")
+    p.add_argument("--nproc", type=positive_int, default=1,
+                   help="processes for the coarse and fine training stages, started with torch.distributed.run "
+                        "(gloo, CPU; one thread each); part of the fit's settings: a resume takes the same count "
+                        "(default 1: in this process)")
     p.add_argument("--plan", action="store_true", help="print the plan (stages, sizes, estimated time) and stop (default: run)")
     p.set_defaults(func=run_fit_command)
 
@@ -38,7 +42,7 @@ def run_fit_command(a) -> int:
         set_threads(a.threads)
     cfg = FitConfig(a.avatar, a.groom, a.out, preset=a.preset, seed=a.seed, up=a.up, front=a.front, scale=a.scale,
                     pivot=None if a.pivot is None else tuple(a.pivot), groom_scale=a.groom_scale, groom_up=a.groom_up,
-                    keep_baked_hair=a.keep_baked_hair)
+                    keep_baked_hair=a.keep_baked_hair, nproc=a.nproc)
     if a.plan:
         run = FitRun(cfg)
         run.check_folder()

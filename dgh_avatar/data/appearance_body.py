@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import DGHError
 
-class ColliderMeshError(ValueError):
+
+class ColliderMeshError(ValueError, DGHError):
     """The collider has no surface to mesh (an empty or all-outside part)."""
 
 

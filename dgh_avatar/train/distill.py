@@ -7,6 +7,9 @@ features and the position encodings all follow from them), so it can be tabulate
 drawn from the same generator as the training data (:func:`dgh_avatar.motion.random_motion`) and
 fitted by a model whose cost per frame does not grow with the network's width:
 
+The same fit also takes the simulator's own frames instead of a teacher's (:func:`simulation_frames`:
+``dgh fit`` fits the model to its XPBD training motions directly, no network in between).
+
 1. :func:`teacher_frames` runs the teacher on every ``every``-th frame of random motions (the frames of
    one motion are far enough apart to be different samples; the motion history is exact since the
    teacher's state is only the pose list) and returns the world displacements ``[F, S * V * 3]``.
@@ -72,6 +75,41 @@ def _stack(parts: dict[str, list], seconds: float) -> dict[str, np.ndarray]:
     res = {k: np.stack(v) if v else np.zeros((0,)) for k, v in parts.items()}
     res["seconds"] = np.float64(seconds)
     return res
+
+
+def simulation_frames(data, motion_history: int = 16) -> dict[str, np.ndarray]:
+    """Every frame of simulated sequences (:class:`~dgh_avatar.train.stage1.Stage1Data`) in the format
+    of :func:`teacher_frames`: ``displacement [F, S*V*3]`` = XPBD positions - the settled groom
+    rigidly posed, with the pose and the head motion of the last ``motion_history`` frames."""
+    from ..eval.pose_space import motion_features
+
+    out: dict[str, list] = {"rotvecs": [], "translations": [], "motion": [], "displacement": []}
+    t0 = time.perf_counter()
+    canon = np.asarray(data.canonical, np.float64)
+    for s in data.sequences:
+        out["motion"].extend(motion_features(s.rotvecs, s.translations, motion_history))
+        for t in range(len(s)):
+            out["rotvecs"].append(s.rotvecs[t])
+            out["translations"].append(s.translations[t])
+            out["displacement"].append((s.positions[t] - s.pose(t).apply(canon)).reshape(-1).astype(np.float32))
+    res = _stack(out, time.perf_counter() - t0)
+    if not motion_history:
+        res["motion"] = np.zeros((len(res["rotvecs"]), 0))
+    return res
+
+
+def save_fast_checkpoint(path, model, meta: dict) -> None:
+    """Write a fitted :class:`~dgh_avatar.models.fast.FastStage1` as the file
+    :func:`dgh_avatar.fast.load_fast_checkpoint` reads (atomically)."""
+    import torch
+
+    from ..io_utils import atomic_write
+    from ..models.fast import FORMAT
+
+    state = {k: (v.cpu() if isinstance(v, torch.Tensor) else (torch.from_numpy(v) if isinstance(v, np.ndarray) else v))
+             for k, v in model.state().items()}
+    with atomic_write(path) as tmp:
+        torch.save({"format": FORMAT, "state": state, "meta": meta}, tmp)
 
 
 def fit_fast_model(canonical: np.ndarray, frames: dict[str, np.ndarray], rank: int = 64, ridge: float = 1e-3,
