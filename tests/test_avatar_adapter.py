@@ -464,8 +464,9 @@ def test_cli_voxelize_nonfinite_rows_refused_with_the_flag_to_drop_them(tmp_path
     err = capsys.readouterr().err
     assert rc == 0 and out.exists()
     # the dropped rows are reported on one line of the command's own, not as a Python warning with source
-    assert err.strip().splitlines() == [f"dgh avatar: warning: {ply}: dropped 1 of {len(cloud)} Gaussians with NaN/Inf "
-                                        "values (rows 5)"]
+    progress = (" ...", ": done (", ": will write ")  # the stage and size lines every writing command prints
+    assert [ln for ln in err.strip().splitlines() if not any(p in ln for p in progress)] == [
+        f"dgh avatar: warning: {ply}: dropped 1 of {len(cloud)} Gaussians with NaN/Inf values (rows 5)"]
 
 
 def test_cli_voxelize_refuses_a_guess_with_preview_and_flags(tmp_path, toy, capsys):

@@ -51,7 +51,8 @@ def test_render_warns_in_one_line_when_the_image_is_blank(plys, tmp_path, capsys
     # the planes of before (near 0.01, far 100) on a scene 1000 units across
     assert main(["render", str(plys[1000.0]), "--out", str(tmp_path / "k.png"), "--resolution", "48",
                  "--near", "0.01", "--far", "100", "--json", str(j)]) == 0
-    err = capsys.readouterr().err.strip().splitlines()
+    progress = (" ...", ": done (", ": will write ")  # the stage and size lines every writing command prints
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if not any(p in ln for p in progress)]
     assert len(err) == 1 and err[0].startswith("dgh render: warning: 1 of 1 image(s) came out empty"), err
     assert "600 beyond far=100" in err[0] and "--near/--far" in err[0]
     res = json.loads(j.read_text())
