@@ -11,13 +11,20 @@ from typing import Iterator
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_write(path: str | os.PathLike, fsync: bool = True) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success rename it over ``path``.
 
     Readers never see a half-written file, and a crash leaves the previous version intact.
     The temporary keeps the target's suffix so that libraries choosing a format by extension work.
     The result gets the permissions of a normally created file (``0666 & ~umask``), not the 0600 of
     ``mkstemp``: frames, scenes and reports are meant to be read by other users and tools.
+
+    With ``fsync`` (the default) the temporary's data reach the disk before the rename, and the
+    folder's entry after it (where the OS can sync a folder: not on Windows), so that a power loss
+    leaves the old file or the whole new one, never an empty or partial file under the final name
+    (a rename alone orders nothing on ext4/XFS with delayed allocation). An error that only the
+    sync reveals (a full disk on a network or delayed-allocation file system, EIO) is reported as a
+    failed write, and the previous file is kept.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -27,6 +34,8 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp_path
         make_shareable(tmp_path)
+        if fsync and tmp_path.is_file():
+            _fsync_file(tmp_path)
         os.replace(tmp_path, path)
     except OSError as e:
         with contextlib.suppress(FileNotFoundError):
@@ -36,6 +45,46 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+    if fsync:
+        try:
+            fsync_dir(path.parent)
+        except OSError as e:  # the new file is in place, but its entry may not survive a power loss
+            raise OSError(e.errno, f"{path}: written, but syncing its folder failed ({e.strerror or e}); "
+                          "the new file may not survive a power loss") from e
+
+
+_NO_SYNC_ERRNOS = {errno.EINVAL, errno.EBADF, errno.EACCES, errno.EPERM, errno.EISDIR,
+                   getattr(errno, "ENOTSUP", errno.EINVAL), getattr(errno, "EOPNOTSUPP", errno.EINVAL)}
+"""What opening or syncing a folder raises where the OS or file system cannot sync one (not a failure)."""
+
+
+def _fsync_file(path: Path) -> None:
+    # read-write: Windows' fsync (_commit) needs a handle with write access; POSIX accepts either
+    fd = os.open(path, os.O_RDWR | getattr(os, "O_BINARY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """Sync a folder's entries (after a rename or a new file in it), where the OS supports it:
+    a no-op on Windows and on file systems that refuse to open or sync a folder."""
+    if os.name == "nt" or not hasattr(os, "O_DIRECTORY"):
+        return
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError as e:
+        if e.errno in _NO_SYNC_ERRNOS:
+            return
+        raise
+    try:
+        os.fsync(fd)
+    except OSError as e:
+        if e.errno not in _NO_SYNC_ERRNOS:
+            raise
+    finally:
+        os.close(fd)
 
 
 _FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
