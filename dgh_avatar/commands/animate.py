@@ -304,8 +304,8 @@ def run_animate(a) -> int:
         if placer.report is not None:
             info["groom_fit"] = placer.report
     avatar = LayeredAvatar(body, {"hair": hair})
-    learned = hasattr(hair, "dynamics")
-    body_sdf = collider if collider is not None else (getattr(hair, "collider", None) or (None if learned else toy_collider()))
+    # the avatar's collider, else the layer's (dgh_avatar.layer.Layer; the rigid layer has none: the toy body's)
+    body_sdf = collider if collider is not None else (hair.collider if hair.collider is not None else toy_collider())
     rep = animate_to_folder(avatar, motion, a.out, video=not a.no_video, preview=not a.no_preview, usd=a.usd,
                             body_sdf=body_sdf, sh_degree=a.sh_degree, compress=a.compress, abc=a.abc,
                             force=a.force, finish=False, command="dgh animate",
