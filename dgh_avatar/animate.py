@@ -48,7 +48,7 @@ import torch
 
 from .camera import Camera
 from .io_utils import atomic_write, write_json
-from .layer import LayeredAvatar
+from .layer import HairLayer, LayeredAvatar
 from .motion import HeadMotion
 from .run_folder import abort_run, estimate_sequence_size, finish_run, format_bytes, start_run
 
@@ -303,7 +303,7 @@ def _plausibility(hair, plaus: dict, rest_len) -> tuple[dict, list[str]]:
     """The report's ``plausibility`` block and its warnings (module docstring)."""
     warnings: list[str] = []
     info: dict = {"rms_displacement_from_rigid_m": [round(v, 5) for v in plaus["rms_m"]]}
-    scale, source = _training_rms(getattr(hair, "dynamics", None))
+    scale, source = _training_rms(hair.dynamics if isinstance(hair, HairLayer) else None)  # learned layers only
     if scale is not None and plaus["rms_m"]:
         train = float(scale)
         ratio = np.asarray(plaus["rms_m"]) / train
