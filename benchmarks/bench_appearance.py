@@ -9,7 +9,11 @@ Gaussians) seen by the front camera of an appearance rig. The model is the shipp
 ``ratio`` of a render row is relative to the inference-only row (inference share of a frame);
 ``params["cpu_seconds"]`` is the process CPU time of the best run (less sensitive to a shared machine).
 
-    python benchmarks/bench_appearance.py [--quick] [--json FILE] [--repeat N]
+``appearance_fast_infer_2k_strands``: the fast path (:mod:`dgh_avatar.fast_appearance`), baseline the
+reference inference row. ``--fast-accuracy`` adds ``appearance_fast_accuracy_stride<k>`` rows: the
+fast path's PSNR against the reference on held-out poses and views (:func:`fast_accuracy`).
+
+    python benchmarks/bench_appearance.py [--quick] [--json FILE] [--repeat N] [--fast-accuracy]
 """
 from __future__ import annotations
 
@@ -76,6 +80,15 @@ def run(quick: bool = False, repeat: int = 3) -> list[dict]:
     rows.append({"name": base, "params": dict(params, cpu_seconds=cpu), "seconds": sec, "per_second": 1.0 / sec,
                  "baseline": None, "ratio": None})
     print(f"{base:42s} {sec * 1000:9.1f} ms", file=sys.stderr)
+    from dgh_avatar.fast_appearance import FastHairAppearance
+
+    fast = FastHairAppearance(app, pts)
+    fs, fcpu = best_of(lambda: fast.gaussians(pts, view_origin=origin), repeat)
+    rows.append({"name": "appearance_fast_infer_2k_strands",
+                 "params": dict(params, cpu_seconds=fcpu, features=fast.config.features,
+                                segment_stride=fast.config.segment_stride, precision=fast.precision),
+                 "seconds": fs, "per_second": 1.0 / fs, "baseline": base, "ratio": sec / fs})
+    print(f"{'appearance_fast_infer_2k_strands':42s} {fs * 1000:9.1f} ms  (x{sec / fs:.1f})", file=sys.stderr)
     for res in ([256] if quick else [256, 512]):
         cam = Camera.orbit(centre, dist, 30.0, 10.0, width=res, height=res, fov_y_deg=30.0)
 
@@ -92,15 +105,70 @@ def run(quick: bool = False, repeat: int = 3) -> list[dict]:
     return rows
 
 
+def fast_accuracy(strands: int = 2000, frames: int = 6, size: int = 160, strides=(1, 2, 3, 4),
+                  seed: int = 123) -> list[dict]:
+    """Accuracy of :class:`~dgh_avatar.fast_appearance.FastHairAppearance` against the reference path:
+    the shipped straight hair layer on a held-out random motion (``seed``; every 4th of ``4 frames``
+    frames), each frame seen from another camera of an orbit (-40..40 deg), software-rendered at
+    ``size``^2. PSNR (dB) of the fast path's image vs the reference's, the scene (toy body + hair)
+    and the hair alone; ``seconds`` is the fast path's mean CPU time per frame in this run."""
+    from dgh_avatar.fast_appearance import FastAppearanceConfig, FastHairAppearance
+    from dgh_avatar.gaussians import merge_layers
+    from dgh_avatar.layer import skin_head
+    from dgh_avatar.motion import random_motion
+    from dgh_avatar.pretrained import load_demo_avatar
+    from dgh_avatar.render.rasterize import render_cloud
+
+    avatar = load_demo_avatar("straight", strands=strands, body_gaussians=20000)
+    hair = avatar.layers["hair"]
+    ref = getattr(hair.appearance, "reference", hair.appearance)
+    motion = random_motion(4 * frames, fps=30, seed=seed)
+    avatar.reset()
+    seq = [(t, hair.dynamics.step(motion[t])) for t in range(len(motion))][3::4]
+    fasts = {k: FastHairAppearance(ref, hair.canonical, FastAppearanceConfig(segment_stride=k)) for k in strides}
+
+    def img(c, cam):
+        return render_cloud(c, cam, backend="fast", return_depth=False).rgb.numpy()
+
+    def psnr(a, b):
+        return float(-10 * np.log10(max(float(np.mean((a - b) ** 2)), 1e-12)))
+
+    scene = {k: [] for k in strides}
+    alone = {k: [] for k in strides}
+    cpu = {k: 0.0 for k in strides}
+    for j, (t, pts) in enumerate(seq):
+        cam = Camera.orbit([0.0, 1.5, 0.0], 1.2, -40 + 80 * j / max(1, len(seq) - 1), 10.0, width=size, height=size,
+                           fov_y_deg=40)
+        o = cam.position.numpy()
+        body = skin_head(avatar.body, motion[t])
+        rc = ref.gaussians(pts, view_origin=o, pose=motion[t])
+        ir, ih = img(merge_layers([("body", body), ("hair", rc)])[0], cam), img(rc, cam)
+        for k, f in fasts.items():
+            f.gaussians(pts, view_origin=o)  # warm (numba compile on the first call)
+            c0 = time.process_time()
+            fc = f.gaussians(pts, view_origin=o)
+            cpu[k] += time.process_time() - c0
+            scene[k].append(psnr(img(merge_layers([("body", body), ("hair", fc)])[0], cam), ir))
+            alone[k].append(psnr(img(fc, cam), ih))
+    return [{"name": f"appearance_fast_accuracy_stride{k}", "params": {
+        "strands": strands, "frames": len(seq), "resolution": size, "segment_stride": k, "precision": fasts[k].precision,
+        "features": fasts[k].config.features, "psnr_scene_min": round(min(scene[k]), 2),
+        "psnr_scene_mean": round(float(np.mean(scene[k])), 2), "psnr_hair_min": round(min(alone[k]), 2),
+        "psnr_hair_mean": round(float(np.mean(alone[k])), 2), "motion_seed": seed},
+        "seconds": cpu[k] / len(seq), "per_second": len(seq) / cpu[k], "baseline": None, "ratio": None} for k in strides]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="only 256^2")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fast-accuracy", action="store_true",
+                    help="also measure the fast path's PSNR against the reference (held-out poses and views; minutes)")
     a = ap.parse_args(argv)
     torch.manual_seed(a.seed)
-    res = {"rows": run(a.quick, a.repeat)}
+    res = {"rows": run(a.quick, a.repeat) + (fast_accuracy() if a.fast_accuracy else [])}
     text = json.dumps(res, indent=2)
     print(text)
     if a.json:

@@ -27,9 +27,24 @@ What the fast path does, and what of it is exact:
 - Geometry of every segment (midpoints, tangents, lengths, quaternions) in one numba pass
   (:func:`~dgh_avatar.strand_gaussians.segment_geometry`; exact to float32 rounding).
 
-Accuracy (``benchmarks/bench_appearance_fast.py``; ``tests/test_fast_appearance.py`` asserts it on
-a held-out motion and orbit of views): PSNR of software-rendered images of the fast path against
-the reference path, hair and body in view.
+Accuracy (``python benchmarks/bench_appearance.py --quick --fast-accuracy``, ``results/bench_appearance_fast.json``):
+PSNR of software-rendered images (160 x 160) of the fast path against the reference path, shipped
+straight model, 2k strands, 6 frames of a held-out motion each seen from another camera of an
+orbit (-40..40 deg), bf16 hidden layers; min / mean dB, the scene (toy body + hair) and the hair alone:
+
+    segment_stride   scene          hair alone     CPU s / frame (load 12-13)
+    1                53.7 / 56.0    52.4 / 55.0    0.152
+    2 (default)      51.5 / 52.3    50.5 / 51.6    0.124
+    3                46.8 / 47.5    46.3 / 47.2    0.096
+    4                42.9 / 43.9    42.7 / 43.7    0.092
+
+With ``features="canonical"`` the price of dropping the per-frame U-Net is small (stride 1: 56 dB);
+bf16 vs float32 changes the stride-2 scene PSNR by 0.01 dB. ``tests/test_fast_appearance.py`` asserts
+>= 45 dB on another held-out motion. Speed (same run): 0.103 CPU s per frame against 0.587 for the
+reference (``appearance_fast_infer_2k_strands``: 5.8x wall).
+
+The fast path runs on the CPU (numba kernels, torch matrix products); a CUDA hair layer keeps the
+reference path (:class:`~dgh_avatar.layer.HairLayer` chooses).
 """
 from __future__ import annotations
 

@@ -5,8 +5,8 @@ reference computation reorganised (first layer split into a per-groom and a per-
 kernels), so its Gaussians equal the reference's to float32 rounding. Accuracy of the default
 (canonical features, every 2nd segment, bf16 where native): PSNR of rendered images against the
 reference path on a held-out motion and orbit of views with the shipped model; measured 50.5 dB
-(hair alone) / 51.5 dB (scene) minimum at 2k strands, 160 x 160 (benchmarks/bench_appearance.py
---fast); asserted >= 45 dB.
+(hair alone) / 51.5 dB (scene) minimum at 2k strands, 160 x 160 (python benchmarks/bench_appearance.py
+--quick --fast-accuracy); asserted here >= 45 dB on another motion (600 strands, 96 x 96, hair alone).
 """
 from __future__ import annotations
 
