@@ -76,10 +76,9 @@ class FitPreset:
 FIT_PRESETS: dict[str, FitPreset] = {
     # tests: seconds per stage
     "tiny": FitPreset("tiny", 24, 8, 3, 12, 0.34, "toy", 6, 4, 0, "toy", 3, (2, 2), 0.01, 0, 30, fast_rank=8, fast_history=4),
-    # a first model within half an hour on 2 CPU cores. Measured with 600 coarse steps and 8 frames of
-    # motion (toy avatar, curly groom): 237 CPU seconds in all, held-out L2 0.86x rigid; 500 steps with
-    # 16 frames of motion reached 0.84x (250: 0.92x), so the coarse stage gets 3000 steps (~6 CPU
-    # minutes more; this setting is not measured yet)
+    # a first model within half an hour on 2 CPU cores. Measured (toy avatar, 1000-strand curly groom,
+    # runs/h26): 491 CPU seconds in all (coarse 337, eval 59 + 2, dataset 53, fine 23, fast 5); held-out
+    # L2 (3 motions) 0.554x rigid with the fast model (projected), coarse 0.67x, coarse + fine 0.78x
     "quick": FitPreset("quick", 300, 16, 24, 60, 0.125, "toy", 3000, 150, 16, "toy", 150, (8, 4)),
     # the shipped checkpoints' sizes (DESIGN.md presets): hours on 2 cores
     "cpu": FitPreset("cpu", 2000, 24, 100, 100, 0.1, "cpu", 3000, 1200, 16, "cpu", 500, (60, 40), 0.004),
@@ -193,7 +192,7 @@ class FitRun:
             "groom": ("fit the groom to the scalp, pick guides, remove baked hair", 5.0),
             "dataset": (f"settle + simulate {z.sequences} motions x {z.frames} frames of {z.guides} guides x {z.vertices}",
                         _COST["sim"] * pts * (z.settle_frames + z.sequences * z.frames) * 16 / 16),
-            "fast": (f"fit the fast model (rank {z.fast_rank}, {z.fast_history} frames of motion) to the simulated frames",
+            "fast": (f"fit the fast model (rank {z.fast_rank}, {z.fast_history} motion frames) in closed form",
                      2 + _COST["fast"] * pts * z.sequences * z.frames),
             "coarse": (f"train coarse ({z.stage1} model) {z.coarse_steps} steps", z.coarse_steps * _COST["coarse"] * s1(4096)),
             "fine": (f"train fine {z.fine_steps} steps", z.fine_steps * _COST["fine"] * s1(4096)),

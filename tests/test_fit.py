@@ -76,7 +76,7 @@ def test_the_folder_loads_as_every_layer(reference):
     np.testing.assert_array_equal(m.canonical[m.guides][:, 0], m.settled_guides[:, 0])  # roots do not move
     body = m.body_cloud()
     pose = HeadPose.from_euler(yaw=15.0, pivot=m.pivot)
-    for model in ("auto", "coarse", "xpbd", "rigid"):
+    for model in ("auto", "coarse", "fast", "xpbd", "rigid"):
         layer = load_hair_layer(str(out), model=model)
         av = LayeredAvatar(body, {"hair": layer})
         av.reset()
