@@ -5,10 +5,12 @@ Checked every frame: no NaN/Inf in the strands or the hair Gaussians; segment le
 points inside the body (SDF < 0) stays under ``PENETRATION_MAX``; resident memory stays flat (growth
 after the warm-up frames under ``RSS_GROWTH_MB``).
 
-Short versions run in the suite (the physics layer for a few hundred frames; the learned layer, whose
-shipped models run 2000 guides through 64^3 U-Nets, 1-10 s a frame on a busy 2-core machine, for
-``LEARNED_FRAMES`` frames). The penetration bound holds from frame 0; frame 0 is also reported apart
-(``first_frame_penetration``). The long versions
+Short versions run in the suite (the physics layer for a few hundred frames; the learned layer for
+``LEARNED_FRAMES`` frames: its default is the distilled model, 100 rendered strands with appearance,
+22-26 ms a frame at load 12 on 2 shared cores; the 64^3 U-Net reference takes 1-10 s a frame). The
+penetration bound holds from frame 0; frame 0 is also reported apart (``first_frame_penetration``).
+The worst frame of an earlier learned soak (2.29% inside, seed-7 random motion of 1000 frames, frame
+583) is checked on its own in tests/test_projection_crevice.py. The long versions
 (10,000 frames) are marked slow and run with ``DGH_SOAK_LONG=1``, or as a script with a JSON report:
 
     .venv/bin/python tests/test_soak.py --layer physics --frames 10000 --json soak_physics.json
