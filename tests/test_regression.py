@@ -49,6 +49,8 @@ def _chain():
     avatar = load_demo_avatar("straight", strands=200, model="learned", body_gaussians=2000, seed=SEED)
     cam = Camera.orbit([0.0, 1.45, 0.0], 1.3, 30.0, 8.0, width=96, height=96, fov_y_deg=40)
     hair = avatar.layers["hair"]
+    # the reference Stage II path (the fast default is tested against it: tests/test_fast_appearance.py)
+    hair.appearance = getattr(hair.appearance, "reference", hair.appearance)
     hair.view_origin = cam.position.numpy()
     motion = random_motion(max(FRAMES) + 1, fps=30, seed=SEED)
     avatar.reset()
