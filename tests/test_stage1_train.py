@@ -20,38 +20,68 @@ from dgh_avatar.train.stage1 import (DataError, Stage1Data, split_data, syntheti
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
-FAST = dict(points_per_step=1024, log_every=10, save_every=1000)
+# The models of these tests: the toy preset on a 16^3 grid with a three-level U-Net and a narrower MLP
+# (about 8x fewer voxels than toy's 32^3), so that a training step takes milliseconds. The toy preset
+# itself trains in test_end_to_end_toy_preset_learns_coarse_and_fine (marked slow) and in the CLI tests.
+TINY = dict(volume=dict(resolution=16), unet_levels=3, mlp_hidden=(32, 32, 32, 16), pe_freqs=4)
+FAST = dict(points_per_step=512, log_every=10, save_every=1000)
+
+
+def tiny(kind: str = "coarse", **overrides):
+    """The tests' config of stage ``kind``: the toy preset with :data:`TINY` and :data:`FAST`, then ``overrides``."""
+    return preset("toy", kind, **{**TINY, **FAST, **overrides})
+
+
+def _data(num_sequences: int = 7, frames: int = 24, num_strands: int = 60, seed: int = 2):
+    return synthetic_data(num_sequences=num_sequences, frames=frames, num_strands=num_strands, num_vertices=12, seed=seed)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_numba_thread():
+    """numba's parallel kernels (the hair distance volumes) on one thread beside torch's one: with
+    torch imported before dgh_avatar (as here) the thread policy's passive wait comes too late, and
+    numba's idle workers spinning beside each training step took 289 instead of 22 ms of CPU per
+    step (toy preset at 16^3, measured under load). Restored after this module."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
 def data():
-    return synthetic_data(num_sequences=7, frames=24, num_strands=120, num_vertices=12, seed=2)
+    return _data()
+
+
+def _train_three(d: Path, train, make=tiny, coarse_steps: int = 150, fine_steps: int = 120):
+    coarse = train_stage1("coarse", train, make("coarse", steps=coarse_steps), d / "coarse.pt", progress=False)
+    fine = train_stage1("fine", train, make("fine", steps=fine_steps), d / "fine.pt", progress=False,
+                        coarse_checkpoint=d / "coarse.pt")
+    fine_na = train_stage1("fine", train, make("fine", steps=10, use_attention=False), d / "fine_na.pt",
+                           progress=False, coarse_checkpoint=d / "coarse.pt")
+    return {"dir": d, "train": train, "coarse": coarse, "fine": fine, "fine_na": fine_na}
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, data):
-    """A toy coarse model (150 steps), a fine model (120 steps) and one without attention (10 steps)."""
-    d = tmp_path_factory.mktemp("stage1")
+    """A tiny coarse model (150 steps), a fine model (120 steps) and one without attention (10 steps)."""
     train, test = split_data(data, 2)
-    coarse = train_stage1("coarse", train, preset("toy", "coarse", steps=150, **FAST), d / "coarse.pt", progress=False)
-    fine = train_stage1("fine", train, preset("toy", "fine", steps=120, **FAST), d / "fine.pt", progress=False,
-                        coarse_checkpoint=d / "coarse.pt")
-    fine_na = train_stage1("fine", train, preset("toy", "fine", steps=10, use_attention=False, **FAST), d / "fine_na.pt",
-                           progress=False, coarse_checkpoint=d / "coarse.pt")
-    return {"dir": d, "train": train, "test": test, "coarse": coarse, "fine": fine, "fine_na": fine_na}
+    return {**_train_three(tmp_path_factory.mktemp("stage1"), train), "test": test}
 
 
 def _log(path):
     return [json.loads(x) for x in Path(path).read_text().splitlines()]
 
 
-def test_coarse_loss_falls_and_beats_rigid_on_training_data(trained):
-    rows = _log(trained["coarse"].log)  # one frame per step: compare with the rigid error of the same batches
+def _check_coarse_learns(result, train) -> None:
+    """The coarse loss falls below the rigid error of the same batches, and the model beats rigid on training frames."""
+    rows = _log(result.log)  # one frame per step: compare with the rigid error of the same batches
     ratio = [r["point"] / r["rigid_point"] for r in rows]
     assert np.mean(ratio[-3:]) < 0.7 and np.mean(ratio[-3:]) < ratio[0]
-    assert Path(trained["coarse"].plot).stat().st_size > 1000  # loss curve PNG
-    train = trained["train"]
-    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, body=train.body)
+    assert Path(result.plot).stat().st_size > 1000  # loss curve PNG
+    dyn = HairDynamics.from_checkpoints(result.checkpoint, collider=train.collider)
     diag = train.bbox_diagonal()
     err_model, err_rigid = [], []
     for i, s in enumerate(train.sequences[:3]):
@@ -62,42 +92,69 @@ def test_coarse_loss_falls_and_beats_rigid_on_training_data(trained):
     assert np.mean(err_model) < 0.85 * np.mean(err_rigid)
 
 
-def test_fine_loss_below_trivial_baselines(trained):
-    rows = _log(trained["fine"].log)
+def _check_fine_learns(result) -> None:
+    rows = _log(result.log)
     # the default fine model corrects the coarse anchor: it must improve on "jump to the coarse
     # prediction" on its own (noisy) training samples, and more so as it trains
     ratio = [r["flow"] / r["anchor_only"] for r in rows]
     assert np.mean(ratio[-3:]) < 0.8 and np.mean(ratio[-3:]) < ratio[0]
 
 
+def test_coarse_loss_falls_and_beats_rigid_on_training_data(trained):
+    _check_coarse_learns(trained["coarse"], trained["train"])
+
+
+def test_fine_loss_below_trivial_baselines(trained):
+    _check_fine_learns(trained["fine"])
+
+
+@pytest.mark.slow
+def test_end_to_end_toy_preset_learns_coarse_and_fine(tmp_path):
+    """The toy preset itself (32^3 volumes, four-level U-Nets) on the data size these tests used before
+    the tiny configs: the coarse and the fine model learn, and the evaluation report has every method."""
+    from dgh_avatar.eval.deformation import Checkpoints, evaluate_deformation
+
+    train, test = split_data(_data(num_sequences=7, frames=24, num_strands=120), 2)
+    toy = lambda kind, **kw: preset("toy", kind, **{**FAST, "points_per_step": 1024, **kw})  # noqa: E731
+    t = _train_three(tmp_path, train, make=toy)
+    _check_coarse_learns(t["coarse"], train)
+    _check_fine_learns(t["fine"])
+    d = t["dir"]
+    ck = Checkpoints(str(d / "coarse.pt"), str(d / "fine.pt"), str(d / "coarse.pt"), str(d / "fine_na.pt"))
+    rep = evaluate_deformation({"straight": (test, ck)}, chamfer_every=8, max_sequences=1, progress=False)
+    for m in ("rigid", "coarse", "full", "no_attention", "no_sdf", "xpbd", "full_projected"):
+        assert set(rep["methods"][m]) >= {"l2", "chamfer", "flow", "penetration"}, m
+    assert rep["methods"]["xpbd"]["l2"] == 0.0 and rep["methods"]["rigid"]["l2"] > 0
+
+
 def test_streaming_any_strand_count_and_projection(trained, data):
     c, f = trained["coarse"].checkpoint, trained["fine"].checkpoint
     test = trained["test"]
     s = test.sequences[0]
-    dyn = HairDynamics.from_checkpoints(c, f, body=data.body)
+    dyn = HairDynamics.from_checkpoints(c, f, collider=data.collider)
     assert dyn.num_strands == data.canonical.shape[0]  # the training groom travels in the checkpoint
     out = dyn.run(s.motion())
     assert out.shape == s.positions.shape and np.isfinite(out).all()
     assert set(dyn.timings) == {"volumes", "encode", "points", "projection"}
     # fewer and more strands than in training (implicit model): a subset, and a jittered copy
-    sub = HairDynamics.from_checkpoints(c, f, groom=data.canonical[:17], body=data.body)
+    sub = HairDynamics.from_checkpoints(c, f, groom=data.canonical[:17], collider=data.collider)
     assert sub.run(s.motion()).shape == (len(s), 17, 12, 3)
     more = np.concatenate([data.canonical, data.canonical + 1e-3])
-    dense = HairDynamics.from_checkpoints(c, f, groom=more, body=data.body)
+    dense = HairDynamics.from_checkpoints(c, f, groom=more, collider=data.collider)
     assert dense.step(s.pose(0)).shape == (more.shape[0], 12, 3)
     # projection: exact rest lengths, roots on the head, fewer points inside the body
-    proj = HairDynamics.from_checkpoints(c, f, body=data.body, projection="output")
+    proj = HairDynamics.from_checkpoints(c, f, collider=data.collider, projection="output")
     pp = proj.run(s.motion())
     seg = np.linalg.norm(np.diff(pp, axis=2), axis=-1)
     np.testing.assert_allclose(seg, np.broadcast_to(proj.rest_len, seg.shape), rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(pp[5][:, 0], s.pose(5).apply(data.canonical[:, 0]), atol=1e-5)
-    inside = lambda x, t: float((data.body.sdf(x[t].reshape(-1, 3), s.pose(t)) < 0).mean())  # noqa: E731
+    inside = lambda x, t: float((data.collider.sdf(x[t].reshape(-1, 3), s.pose(t)) < 0).mean())  # noqa: E731
     assert np.mean([inside(pp, t) for t in range(len(s))]) <= np.mean([inside(out, t) for t in range(len(s))]) + 1e-9
 
 
 def test_dynamics_bad_input(trained, data):
     c, f = trained["coarse"].checkpoint, trained["fine"].checkpoint
-    dyn = HairDynamics.from_checkpoints(c, f, body=data.body)
+    dyn = HairDynamics.from_checkpoints(c, f, collider=data.collider)
     with pytest.raises(DynamicsError, match="HeadPose"):
         dyn.step(np.zeros(3))
     pose = HeadPose.identity()
@@ -105,12 +162,12 @@ def test_dynamics_bad_input(trained, data):
     with pytest.raises(DynamicsError, match="NaN"):
         dyn.step(pose)
     with pytest.raises(DynamicsError, match="12 vertices"):
-        HairDynamics.from_checkpoints(c, f, groom=data.canonical[:, :8], body=data.body)
-    assert HairDynamics.from_checkpoints(c, f, groom=data.canonical[:, :8], body=data.body, resample=True).canonical.shape[1] == 12
+        HairDynamics.from_checkpoints(c, f, groom=data.canonical[:, :8], collider=data.collider)
+    assert HairDynamics.from_checkpoints(c, f, groom=data.canonical[:, :8], collider=data.collider, resample=True).canonical.shape[1] == 12
     with pytest.raises(DynamicsError, match="outside"):
-        HairDynamics.from_checkpoints(c, f, groom=data.canonical + 5.0, body=data.body)
+        HairDynamics.from_checkpoints(c, f, groom=data.canonical + 5.0, collider=data.collider)
     with pytest.raises(CheckpointError, match="'fine' checkpoint"):
-        HairDynamics.from_checkpoints(f, None, body=data.body)
+        HairDynamics.from_checkpoints(f, None, collider=data.collider)
 
 
 def test_restore_lengths():
@@ -121,7 +178,7 @@ def test_restore_lengths():
 
 
 def test_resume_continues_the_same_run(tmp_path, data):
-    cfg = preset("toy", "coarse", steps=12, points_per_step=512, log_every=3, save_every=100)
+    cfg = tiny("coarse", steps=12, points_per_step=512, log_every=3, save_every=100)
     a = train_stage1("coarse", data, cfg, tmp_path / "a.pt", progress=False, seed=5)
     train_stage1("coarse", data, cfg, tmp_path / "b.pt", progress=False, seed=5, stop_after=7)  # "killed" at step 7
     assert load_checkpoint(tmp_path / "b.pt")["step"] == 7
@@ -152,7 +209,7 @@ def test_checkpoint_errors(tmp_path, trained, data):
         train_stage1("coarse", trained["train"], preset("cpu", "coarse", steps=1), c, progress=False)
     other = synthetic_data(num_sequences=3, frames=10, num_strands=50, num_vertices=12, seed=9)
     with pytest.raises(CheckpointError, match="another groom"):
-        train_stage1("coarse", other, preset("toy", "coarse", steps=300, **FAST), c, progress=False)
+        train_stage1("coarse", other, tiny("coarse", steps=300), c, progress=False)
     with pytest.raises(CheckpointError, match="expected a 'fine'"):
         load_checkpoint(c, "fine")
     bad = tmp_path / "bad.pt"
@@ -176,7 +233,7 @@ def test_geometry_dataset_reader_and_training(tmp_path):
     train, test = load_geometry_data(root, "train"), load_geometry_data(root, "test")
     assert len(train.sequences) == 2 and len(test.sequences) == 1 and train.groom_hash == test.groom_hash
     np.testing.assert_allclose(train.sequences[0].positions[0], train.rigid(0, 0), atol=1e-5)  # starts settled, at rest
-    r = train_stage1("coarse", train, preset("toy", "coarse", steps=2, points_per_step=256), tmp_path / "c.pt", progress=False)
+    r = train_stage1("coarse", train, tiny("coarse", steps=2, points_per_step=256), tmp_path / "c.pt", progress=False)
     assert r.steps == 2 and load_checkpoint(r.checkpoint)["meta"]["data"]["dataset_preset"] == "toy"
     with pytest.raises(DataError, match="no manifest"):
         load_geometry_data(tmp_path / "nothing", "train")
@@ -184,11 +241,11 @@ def test_geometry_dataset_reader_and_training(tmp_path):
 
 def test_data_errors(data):
     with pytest.raises(DataError, match="no sequences"):
-        Stage1Data(data.canonical, [], data.body)
+        Stage1Data(data.canonical, [], data.collider)
     s = data.sequences[0]
     bad = type(s)(s.positions[:, :10], s.rotvecs, s.translations, s.pivot)
     with pytest.raises(DataError, match="another groom"):
-        Stage1Data(data.canonical, [bad], data.body)
+        Stage1Data(data.canonical, [bad], data.collider)
     with pytest.raises(DataError, match="NaN"):
         type(s)(s.positions, np.full_like(s.rotvecs, np.nan), s.translations, s.pivot)
 
@@ -224,7 +281,7 @@ def test_cli_train_and_eval(tmp_path):
     assert rc == 0
     rc = main(["eval", "deformation", "--data", "synthetic", "--coarse", str(out), "--fine", str(tmp_path / "f.pt"),
                "--out", str(tmp_path / "res"), "--json", str(tmp_path / "e.json"), "--quiet", "--seed", "1",
-               "--max-sequences", "1", "--chamfer-every", "20"])
+               "--max-sequences", "1", "--max-frames", "4", "--chamfer-every", "2", "--threads", "1"])
     assert rc == 0
     rep = json.loads((tmp_path / "e.json").read_text())
     assert {"rigid", "coarse", "full", "xpbd"} <= set(rep["methods"])
@@ -258,13 +315,13 @@ def test_rollout_chains_run_the_model_as_inference_does(trained):
     train = trained["train"]
     coarse = build_model(load_checkpoint(trained["coarse"].checkpoint))
     fine = build_model(load_checkpoint(trained["fine"].checkpoint))
-    vm = VolumeMaker(fine.grid, train.body, fine.cfg.volume.truncation_voxels)
+    vm = VolumeMaker(fine.grid, train.collider, fine.cfg.volume.truncation_voxels)
     chains = RolloutChains(1, length=5, gt_start=0.0)  # always the inference start
     rng = np.random.default_rng(0)
     c = chains.take(0, train, vm, coarse, rng)
     i = c["seq"]
     s = train.sequences[i]
-    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, trained["fine"].checkpoint, body=train.body,
+    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, trained["fine"].checkpoint, collider=train.collider,
                                         projection="none")
     dyn.reset()
     ref = [dyn.step(s.pose(t)).reshape(-1, 3) for t in range(6)]
@@ -281,7 +338,7 @@ def test_rollout_chains_run_the_model_as_inference_does(trained):
 
 def test_fine_training_with_rollout_chains_resumes_exactly(tmp_path, trained):
     train = trained["train"]
-    cfg = preset("toy", "fine", steps=6, points_per_step=512, log_every=2, save_every=100, rollout_probability=1.0,
+    cfg = tiny("fine", steps=6, points_per_step=512, log_every=2, save_every=100, rollout_probability=1.0,
                  rollout_length=4)
     kw = dict(progress=False, seed=3, coarse_checkpoint=trained["coarse"].checkpoint)
     a = train_stage1("fine", train, cfg, tmp_path / "a.pt", **kw)
@@ -300,7 +357,7 @@ def test_fine_training_with_rollout_chains_resumes_exactly(tmp_path, trained):
 def test_init_from_another_flow_base_starts_at_constant_velocity(tmp_path, trained):
     train = trained["train"]
     src = trained["fine"].checkpoint  # flow_base "anchor"
-    cfg = preset("toy", "fine", steps=0, flow_base="previous", **FAST)
+    cfg = tiny("fine", steps=0, flow_base="previous")
     r = train_stage1("fine", train, cfg, tmp_path / "prev.pt", progress=False, init_from=src,
                      coarse_checkpoint=trained["coarse"].checkpoint)
     ck = load_checkpoint(r.checkpoint)
@@ -317,7 +374,7 @@ def test_init_from_another_flow_base_starts_at_constant_velocity(tmp_path, train
     torch.testing.assert_close(flow, prev)  # D* = 0: the previous flow carried on
     other = synthetic_data(num_sequences=3, frames=10, num_strands=50, num_vertices=12, seed=9)
     with pytest.raises(CheckpointError, match="groom"):
-        train_stage1("fine", other, preset("toy", "fine", steps=0, anchor="none", flow_base="zero", **FAST),
+        train_stage1("fine", other, tiny("fine", steps=0, anchor="none", flow_base="zero"),
                      tmp_path / "x.pt", progress=False, init_from=src)
 
 
@@ -331,9 +388,10 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, data):
             "from dgh_avatar.models.config import preset\n"
             "from dgh_avatar.train.stage1 import synthetic_data, train_stage1\n"
             "d = synthetic_data(num_sequences=3, frames=10, num_strands=60, num_vertices=12, seed=2)\n"
-            "train_stage1('coarse', d, preset('toy', 'coarse', steps=100000, points_per_step=256, log_every=1,"
+            f"train_stage1('coarse', d, preset('toy', 'coarse', **{TINY!r}, steps=100000, points_per_step=256, log_every=1,"
             " save_every=100000), sys.argv[1], progress=False)\n")
-    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], cwd=REPO)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], cwd=REPO, env=env)
     log = out.with_suffix(".metrics.jsonl")
     deadline = time.time() + 300
     while time.time() < deadline and not (log.exists() and len(log.read_text().splitlines()) >= 3):
@@ -343,16 +401,16 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path, data):
     step = load_checkpoint(out)["step"]
     assert step >= 3  # the steps done before the signal were saved (no save_every checkpoint was due)
     d = synthetic_data(num_sequences=3, frames=10, num_strands=60, num_vertices=12, seed=2)
-    r = train_stage1("coarse", d, preset("toy", "coarse", steps=step + 2, points_per_step=256, log_every=1,
+    r = train_stage1("coarse", d, tiny("coarse", steps=step + 2, points_per_step=256, log_every=1,
                                          save_every=100000), out, progress=False)
     assert r.start_step == step and r.steps == step + 2
 
 
 def test_coarse_history_fine_model_depends_on_the_last_three_poses_only(tmp_path, trained):
     train = trained["train"]
-    cfg = preset("toy", "fine", steps=5, history="coarse", **FAST)
+    cfg = tiny("fine", steps=5, history="coarse")
     r = train_stage1("fine", train, cfg, tmp_path / "h.pt", progress=False, coarse_checkpoint=trained["coarse"].checkpoint)
-    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, r.checkpoint, body=train.body, projection="none")
+    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, r.checkpoint, collider=train.collider, projection="none")
     a, b = train.sequences[0], train.sequences[1]
     poses_a = [a.pose(t) for t in range(6)]
     poses_b = [b.pose(t) for t in range(3)] + poses_a[3:]  # another past, the same last three poses
@@ -363,7 +421,7 @@ def test_coarse_history_fine_model_depends_on_the_last_three_poses_only(tmp_path
     out_a, out_b = roll(dyn, poses_a), roll(dyn, poses_b)
     np.testing.assert_allclose(out_a[5], out_b[5], atol=1e-5)
     assert np.abs(out_a[2] - out_b[2]).max() > 1e-3  # (the earlier frames do differ)
-    own = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, trained["fine"].checkpoint, body=train.body,
+    own = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, trained["fine"].checkpoint, collider=train.collider,
                                         projection="none")
     assert np.abs(roll(own, poses_a)[5] - roll(own, poses_b)[5]).max() > 1e-4  # the recurrence remembers
     with pytest.raises(ValueError, match="rollout"):
@@ -383,7 +441,7 @@ def test_learning_rate_decay_schedule_and_a_continued_run_decaying_over_its_new_
     with pytest.raises(ConfigError, match="lr_final_ratio"):
         preset("toy", "coarse", lr_final_ratio=0.0)
     # a run trained at a constant rate, then continued with a decay over its new steps only
-    base = preset("toy", "coarse", steps=6, points_per_step=512, log_every=2, save_every=100, lr=1e-3)
+    base = tiny("coarse", steps=6, points_per_step=512, log_every=2, save_every=100, lr=1e-3)
     train_stage1("coarse", data, base, tmp_path / "c.pt", progress=False, seed=1)
     more = base.replace(steps=12, lr_final_ratio=0.01, lr_decay_start=6)
     train_stage1("coarse", data, more, tmp_path / "c.pt", progress=False, seed=1)
@@ -436,7 +494,7 @@ def test_init_from_keeps_the_source_grid_on_other_data(tmp_path, trained):
 
     train = trained["train"]
     fewer, _ = split_data(train, 2)  # the same groom, fewer sequences: a grid of its own would differ
-    cfg = preset("toy", "coarse", steps=0, **FAST)
+    cfg = tiny("coarse", steps=0)
     assert data_grid(fewer, cfg.volume.resolution, cfg.volume.padding).to_dict() != build_model(
         load_checkpoint(trained["coarse"].checkpoint)).grid.to_dict()
     r = train_stage1("coarse", fewer, cfg, tmp_path / "c.pt", progress=False, init_from=trained["coarse"].checkpoint)
@@ -465,10 +523,10 @@ def test_fine_model_with_head_motion_starts_from_its_source_and_trains_and_strea
     train = trained["train"]
     s = train.sequences[0]
     src = trained["fine"].checkpoint
-    cfg = preset("toy", "fine", steps=0, motion_history=3, **FAST)
+    cfg = tiny("fine", steps=0, motion_history=3)
     r = train_stage1("fine", train, cfg, tmp_path / "m0.pt", progress=False, init_from=src,
                      coarse_checkpoint=trained["coarse"].checkpoint)
-    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, body=train.body,  # noqa: E731
+    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, collider=train.collider,  # noqa: E731
                                                   projection="none").run(s.motion())
     np.testing.assert_allclose(run(r.checkpoint), run(src), atol=1e-6)  # the new inputs start at zero weight
     r = train_stage1("fine", train, cfg.replace(steps=30), tmp_path / "m.pt", progress=False, init_from=src,
@@ -480,11 +538,11 @@ def test_fine_model_with_head_motion_starts_from_its_source_and_trains_and_strea
     # training's one-step path (rollout chains) and streaming inference see the same head motion
     coarse = build_model(load_checkpoint(trained["coarse"].checkpoint))
     fine = build_model(ck)
-    vm = VolumeMaker(fine.grid, train.body, fine.cfg.volume.truncation_voxels)
+    vm = VolumeMaker(fine.grid, train.collider, fine.cfg.volume.truncation_voxels)
     chains = RolloutChains(1, length=8, gt_start=0.0)
     c = chains.take(0, train, vm, coarse, np.random.default_rng(0))
     seq = train.sequences[c["seq"]]
-    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, r.checkpoint, body=train.body, projection="none")
+    dyn = HairDynamics.from_checkpoints(trained["coarse"].checkpoint, r.checkpoint, collider=train.collider, projection="none")
     dyn.reset()
     ref = [dyn.step(seq.pose(t)).reshape(-1, 3) for t in range(6)]
     for t in range(1, 6):
@@ -502,7 +560,7 @@ def test_decoder_stage_freezes_the_encoders_caches_exact_features_and_improves_t
     train = trained["train"]
     src = load_checkpoint(trained["coarse"].checkpoint)
     model = build_model(src)
-    vm = VolumeMaker(model.grid, train.body, model.cfg.volume.truncation_voxels)
+    vm = VolumeMaker(model.grid, train.collider, model.cfg.volume.truncation_voxels)
     pool = FeaturePool(model, train, vm, 6, seed=3)
     assert len(pool) == 6 and len(set(pool.frames)) == 6
     i, t = pool.frames[2]
@@ -514,7 +572,7 @@ def test_decoder_stage_freezes_the_encoders_caches_exact_features_and_improves_t
     assert torch.allclose(pool.body[2].float(), torch.from_numpy(body), atol=1e-3)
     assert FeaturePool(model, train, vm, 6, seed=3).frames == pool.frames  # a resume rebuilds the same pool
 
-    cfg = preset("toy", "coarse", steps=120, feature_pool=40, frames_per_step=16, points_per_step=1024, log_every=10,
+    cfg = tiny("coarse", steps=120, feature_pool=40, frames_per_step=16, points_per_step=1024, log_every=10,
                  save_every=1000)
     r = train_stage1("coarse", train, cfg, tmp_path / "dec.pt", progress=False, init_from=trained["coarse"].checkpoint)
     new = load_checkpoint(r.checkpoint)["model"]
@@ -571,9 +629,9 @@ def test_coarse_model_with_head_frame_input_starts_from_its_source_and_trains(tm
     train = trained["train"]
     s = train.sequences[0]
     src = trained["coarse"].checkpoint
-    cfg = preset("toy", "coarse", steps=0, pe_head_frame=True, **FAST)
+    cfg = tiny("coarse", steps=0, pe_head_frame=True)
     r = train_stage1("coarse", train, cfg, tmp_path / "h0.pt", progress=False, init_from=src)
-    run = lambda c: HairDynamics.from_checkpoints(c, body=train.body, projection="none").run(s.motion())  # noqa: E731
+    run = lambda c: HairDynamics.from_checkpoints(c, collider=train.collider, projection="none").run(s.motion())  # noqa: E731
     np.testing.assert_allclose(run(r.checkpoint), run(src), atol=1e-6)  # the new inputs start at zero weight
     ck = load_checkpoint(r.checkpoint)
     np.testing.assert_allclose(build_model(ck).head_pivot.numpy(), s.pivot)  # from the meta
@@ -586,9 +644,9 @@ def test_coarse_model_with_head_frame_input_starts_from_its_source_and_trains(tm
     assert pe == 3 + 2 * 3 * cfg.pe_freqs and ck["model"]["mlp.layers.0.weight"][:, -pe:].abs().max() > 0
     # a checkpoint with the input does not load under a config without it, and the reverse
     with pytest.raises(CheckpointError, match="pe_head_frame"):
-        train_stage1("coarse", train, preset("toy", "coarse", steps=25, **FAST), tmp_path / "h.pt", progress=False)
+        train_stage1("coarse", train, tiny("coarse", steps=25), tmp_path / "h.pt", progress=False)
     with pytest.raises(CheckpointError, match="do not fit"):
-        train_stage1("coarse", train, preset("toy", "coarse", steps=0, **FAST), tmp_path / "back.pt", progress=False,
+        train_stage1("coarse", train, tiny("coarse", steps=0), tmp_path / "back.pt", progress=False,
                      init_from=r.checkpoint)
 
 
@@ -598,7 +656,7 @@ def test_a_dataset_with_two_head_pivots_is_refused(data):
     s = data.sequences[0]
     moved = Sequence(s.positions, s.rotvecs, s.translations, s.pivot + [0.0, 0.01, 0.0], s.fps, "moved")
     with pytest.raises(DataError, match="one head pivot"):
-        Stage1Data(data.canonical, [s, moved], data.body)
+        Stage1Data(data.canonical, [s, moved], data.collider)
 
 
 def test_cli_trains_and_evaluates_a_coarse_model_with_the_head_frame_input(tmp_path):
@@ -610,7 +668,7 @@ def test_cli_trains_and_evaluates_a_coarse_model_with_the_head_frame_input(tmp_p
     assert json.loads((tmp_path / "hf.json").read_text())["config"]["pe_head_frame"] is True
     assert main(["eval", "deformation", "--data", "synthetic", "--coarse", str(out), "--out", str(tmp_path / "res"),
                  "--json", str(tmp_path / "e.json"), "--quiet", "--seed", "1", "--max-sequences", "1",
-                 "--chamfer-every", "20"]) == 0
+                 "--max-frames", "4", "--chamfer-every", "2", "--threads", "1"]) == 0
     rep = json.loads((tmp_path / "e.json").read_text())
     assert np.isfinite(rep["methods"]["coarse"]["l2"])
 
@@ -621,9 +679,9 @@ def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_
     train = trained["train"]
     s = train.sequences[0]
     src = trained["coarse"].checkpoint
-    cfg = preset("toy", "coarse", steps=0, motion_history=3, **FAST)
+    cfg = tiny("coarse", steps=0, motion_history=3)
     r0 = train_stage1("coarse", train, cfg, tmp_path / "m0.pt", progress=False, init_from=src)
-    run = lambda c, f=None: HairDynamics.from_checkpoints(c, f, body=train.body, projection="none").run(s.motion())  # noqa: E731
+    run = lambda c, f=None: HairDynamics.from_checkpoints(c, f, collider=train.collider, projection="none").run(s.motion())  # noqa: E731
     np.testing.assert_allclose(run(r0.checkpoint), run(src), atol=1e-6)  # the new inputs start at zero weight
     r = train_stage1("coarse", train, cfg.replace(steps=20), tmp_path / "m.pt", progress=False, init_from=src)
     ck = load_checkpoint(r.checkpoint)
@@ -631,7 +689,7 @@ def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_
     assert ck["model"]["mlp.layers.0.weight"][:, -18:].abs().max() > 0  # the motion columns were trained
     coarse = build_model(ck)
     # streaming inference (coarse only) gives what training's coarse_predict gives with the sequence's head motion
-    vm = VolumeMaker(coarse.grid, train.body, coarse.cfg.volume.truncation_voxels)
+    vm = VolumeMaker(coarse.grid, train.collider, coarse.cfg.volume.truncation_voxels)
     streamed = run(r.checkpoint)
     for t in (0, 1, 4, 9):
         pose = s.pose(t)
@@ -643,13 +701,13 @@ def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_
     with pytest.raises(ValueError, match="head motion of the last 3 frames"):
         coarse_predict(coarse, vm, train.rigid(0, 1).reshape(-1, 3), vm.body_sdf(s.pose(1)), s.pose(1))
     # a fine model anchored on it: its training chains see the coarse model's motion input as streaming does
-    fr = train_stage1("fine", train, preset("toy", "fine", steps=0, **FAST), tmp_path / "f.pt", progress=False,
+    fr = train_stage1("fine", train, tiny("fine", steps=0), tmp_path / "f.pt", progress=False,
                       init_from=trained["fine"].checkpoint, coarse_checkpoint=r.checkpoint)
     fine = build_model(load_checkpoint(fr.checkpoint))
     chains = RolloutChains(1, length=8, gt_start=0.0)
     c = chains.take(0, train, vm, coarse, np.random.default_rng(0))
     seq = train.sequences[c["seq"]]
-    dyn = HairDynamics.from_checkpoints(r.checkpoint, fr.checkpoint, body=train.body, projection="none")
+    dyn = HairDynamics.from_checkpoints(r.checkpoint, fr.checkpoint, collider=train.collider, projection="none")
     dyn.reset()
     ref = [dyn.step(seq.pose(t)).reshape(-1, 3) for t in range(6)]
     np.testing.assert_allclose(c["p1"], ref[0], atol=1e-5)
@@ -657,7 +715,7 @@ def test_coarse_model_with_head_motion_starts_from_its_source_and_training_sees_
         chains.advance(0, fine, coarse, vm, train)
         np.testing.assert_allclose(chains.chains[0]["p1"], ref[t], atol=1e-4)
     # the decoder stage gives M the pooled frames' head motion
-    dec = preset("toy", "coarse", steps=6, motion_history=3, feature_pool=8, frames_per_step=4, points_per_step=512,
+    dec = tiny("coarse", steps=6, motion_history=3, feature_pool=8, frames_per_step=4, points_per_step=512,
                  log_every=2, save_every=1000)
     rd = train_stage1("coarse", train, dec, tmp_path / "dec.pt", progress=False, init_from=r.checkpoint)
     dk = load_checkpoint(rd.checkpoint)["model"]
@@ -693,12 +751,12 @@ def test_removing_a_fine_models_attention_keeps_everything_else_and_it_can_conti
     parent = load_checkpoint(src)
     zeroed = {k: (torch.zeros_like(v) if k.startswith("attention.out.") else v) for k, v in parent["model"].items()}
     torch.save({**parent, "model": zeroed}, tmp_path / "zeroed.pt")
-    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, body=train.body,  # noqa: E731
+    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, collider=train.collider,  # noqa: E731
                                                   projection="none").run(s.motion())
     np.testing.assert_allclose(run(dst), run(tmp_path / "zeroed.pt"), atol=1e-6)
     assert np.abs(run(dst) - run(src)).max() > 0  # the attention did contribute
     # it continues as a no-attention run (resumed: the step goes on)
-    cfg = preset("toy", "fine", steps=ck["step"] + 5, use_attention=False, **FAST)
+    cfg = tiny("fine", steps=ck["step"] + 5, use_attention=False)
     r = train_stage1("fine", train, cfg, dst, progress=False, coarse_checkpoint=trained["coarse"].checkpoint)
     assert load_checkpoint(r.checkpoint)["step"] == ck["step"] + 5
     with pytest.raises(CheckpointError, match="no attention"):
@@ -716,12 +774,12 @@ def test_a_fine_model_without_its_correction_returns_its_anchor_and_can_continue
     dst = without_correction(src, tmp_path / "zero.pt")
     ck = load_checkpoint(dst)
     assert not ck["model"]["mlp.last.weight"].any() and ck["meta"]["correction_zeroed_from"]["step"] == parent["step"]
-    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, body=train.body,  # noqa: E731
+    run = lambda f: HairDynamics.from_checkpoints(trained["coarse"].checkpoint, f, collider=train.collider,  # noqa: E731
                                                   projection="none").run(s.motion())
     out, full, expected = run(dst), run(src), run(None)  # every frame is the coarse model's prediction
     np.testing.assert_allclose(out, expected, atol=1e-5)
     assert np.abs(full - expected).max() > 1e-4  # the source did correct its anchor
-    cfg = preset("toy", "fine", steps=ck["step"] + 5, **FAST)  # it resumes, and the correction starts to learn
+    cfg = tiny("fine", steps=ck["step"] + 5)  # it resumes, and the correction starts to learn
     r = train_stage1("fine", train, cfg, dst, progress=False, coarse_checkpoint=trained["coarse"].checkpoint)
     assert load_checkpoint(r.checkpoint)["model"]["mlp.last.weight"].abs().max() > 0
     bad = {**parent, "config": {**parent["config"], "flow_base": "zero"}}
@@ -732,29 +790,34 @@ def test_a_fine_model_without_its_correction_returns_its_anchor_and_can_continue
 
 def test_a_run_stopped_by_sigterm_saves_between_steps_and_resumes_bitwise(tmp_path):
     """`kill` (SIGTERM) mid-run: the step in flight finishes, the checkpoint is saved, the command
-    exits 130 with one line; rerunning it ends with the weights of an uninterrupted run."""
+    exits 130 with one line; rerunning it ends with the weights of an uninterrupted run. The killed
+    run is a process of its own; the uninterrupted run and the rerun are the same command in this one."""
     import signal
     import time
 
-    cmd = [sys.executable, "-m", "dgh_avatar.cli", "train", "coarse", "--data", "synthetic", "--preset", "toy",
-           "--steps", "160", "--points", "256", "--seed", "3", "--threads", "1", "--quiet"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run(cmd + ["--out", str(tmp_path / "ref.pt")], check=True, env=env, capture_output=True)
+    from dgh_avatar.cli import main
+
+    steps = 60
+    args = ["train", "coarse", "--data", "synthetic", "--preset", "toy", "--steps", str(steps), "--points", "256",
+            "--seed", "3", "--threads", "1", "--quiet"]
+    assert main(args + ["--out", str(tmp_path / "ref.pt")]) == 0
     out = tmp_path / "run.pt"
-    proc = subprocess.Popen(cmd + ["--out", str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "dgh_avatar.cli", *args, "--out", str(out)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = out.with_suffix(".metrics.jsonl")
     t0 = time.time()
-    while not (log.exists() and log.read_text().strip()) and time.time() - t0 < 120:  # a few steps done
-        time.sleep(0.05)
+    while not (log.exists() and log.read_text().strip()) and time.time() - t0 < 300:  # a first log row (10 steps) done
+        time.sleep(0.02)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]
     stopped = load_checkpoint(out)["step"]
-    assert 0 < stopped < 160 and f"dgh train coarse: stopped at step {stopped}; {out} saved" in err
+    assert 0 < stopped < steps and f"dgh train coarse: stopped at step {stopped}; {out} saved" in err
     assert "Traceback" not in err
-    subprocess.run(cmd + ["--out", str(out)], check=True, env=env, capture_output=True)
+    assert main(args + ["--out", str(out)]) == 0
     a, b = load_checkpoint(tmp_path / "ref.pt"), load_checkpoint(out)
-    assert b["step"] == 160
+    assert b["step"] == steps
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
 
