@@ -1,7 +1,7 @@
 """``dgh train coarse|fine|appearance``: training, resumable, torchrun-compatible.
 
-torchrun starts the workers with ``python -m``; ``python -m dgh_avatar.cli train coarse ...`` (or the
-older ``python -m dgh_avatar.train.cli``, which runs :func:`module_main`) is the same command::
+torchrun starts the workers with ``python -m``; ``python -m dgh_avatar.cli train coarse ...`` is the
+same command (the older ``python -m dgh_avatar.train.cli`` is gone)::
 
     torchrun --nproc_per_node=2 -m dgh_avatar.cli train coarse --data DATA --preset cpu --out c.pt
 """
@@ -265,11 +265,11 @@ def run_appearance(a) -> int:
 
 
 def module_main(argv: list[str] | None = None) -> int:
-    """``python -m dgh_avatar.train.cli train|eval ...``: the ``train`` and ``eval`` groups alone
-    (the entry point of the torchrun command lines in scripts/)."""
+    """``train|eval ...``: the ``train`` and ``eval`` groups alone, in a parser of their own (the torchrun
+    command lines run the whole ``python -m dgh_avatar.cli``)."""
     from . import eval as eval_commands
 
-    p = argparse.ArgumentParser(prog="python -m dgh_avatar.train.cli",
+    p = argparse.ArgumentParser(prog="dgh",
                                 description="``dgh train coarse|fine`` and ``dgh eval deformation``.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     register(sub)
