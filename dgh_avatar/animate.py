@@ -158,11 +158,17 @@ def animate_to_folder(avatar: LayeredAvatar, motion: HeadMotion, out: str | Path
         if i == mid:
             mid_cloud["cloud"] = cloud
         timing["render_video"] += time.perf_counter() - t0
-        if i == 0 and progress:
+        if progress and i == 0:
             _announce(command, out, cloud, frames, len(motion), sh_degree, usd=usd, compress=compress,
                       body_gaussians=len(avatar.body), video=video, video_size=video_size,
                       first_seconds=time.perf_counter() - t_all)
+            marks["frame0"] = time.perf_counter()
+        elif progress and i == 1 and len(motion) > 2:
+            # frame 1 alone (JIT warm-up, no file written yet) under-estimated a default demo 3.8x: the time
+            # from frame 1's callback to frame 2's covers a whole frame, its PLY writing included
+            _announce_rate(command, time.perf_counter() - marks["frame0"], len(motion) - 2)
 
+    marks: dict[str, float] = {}
     t_all = time.perf_counter()
     try:
         if compress:
@@ -277,13 +283,27 @@ def _announce(command: str, out: Path, cloud, frames: dict, n: int, sh_degree, *
     from tqdm import tqdm  # its write() keeps the progress bar below the text
 
     say = lambda text: tqdm.write(text, file=sys.stderr)  # noqa: E731
+    rate = ("" if n <= 2 else "; the time of a whole frame, writing included, follows after frame 2") if n > 1 else ""
     say(f"{command}: will write {n} frames x {len(cloud):,} Gaussians at SH degree {sh} into {out}: about "
-          f"{format_bytes(est.total)} ({parts}); the first frame took {format_seconds(first_seconds)}, so about "
-          f"{format_seconds(first_seconds * n)} for all {n} (the bar shows the rate)")
+        f"{format_bytes(est.total)} ({parts}); the first frame took {format_seconds(first_seconds)} "
+        f"(set-up and compilation included){rate}")
     free = shutil.disk_usage(out).free
     if est.total > free:
         say(f"{command}: warning: {out} has {format_bytes(free)} free, less than the {format_bytes(est.total)} "
             f"this run writes (--sh-degree 0 or --compress write less)")
+
+
+def _announce_rate(command: str, frame_seconds: float, left: int) -> None:
+    """Say how long the rest takes, from the time of one whole frame (step, metrics, video frame, PLY write)."""
+    import sys
+
+    from tqdm import tqdm
+
+    from .progress import format_seconds
+
+    tqdm.write(f"{command}: a frame takes {format_seconds(frame_seconds)} here (frame 2, writing included), so "
+               f"about {format_seconds(frame_seconds * left)} for the {left} left (the bar shows the rate)",
+               file=sys.stderr)
 
 
 def _training_rms(dynamics) -> tuple[float | None, str | None]:

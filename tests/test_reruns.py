@@ -171,6 +171,9 @@ def test_size_estimate_matches_the_written_files(tmp_path, capsys):
     est = estimate_sequence_size(3, n, 1, points, video=False)
     assert est.parts["ply"] == 3 * n * 108 and est.parts["strands_npz"] == 3 * points * 12
     assert f"will write 3 frames x {n:,} Gaussians at SH degree 1" in err and "the first frame took" in err
+    # the time estimate comes from a whole frame (frame 2, frame 1's PLY write included), after the size line
+    assert "a frame takes" in err and "for the 1 left" in err
+    assert err.index("will write 3 frames") < err.index("a frame takes")
 
 
 def test_plausibility_of_rigid_hair_is_clean(tmp_path):
