@@ -87,8 +87,9 @@ def _part_sdf(vol, lo, inv, R, moving, x0, x1, x2, cutoff):
 
 
 @numba.njit(cache=True, inline="always")
-def _push_two_parts(x, s, i, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, margin):
-    """Move point ``x[s, i]`` out of both collider parts to ``margin`` -> whether it moved.
+def _push_two_parts(x, s, i, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, margin, trigger):
+    """Move point ``x[s, i]`` out of both collider parts to ``margin`` if it is below ``trigger``
+    (<= ``margin``) in either -> whether it moved.
 
     The body is min(head, torso). Where the posed head meets the torso (a head turned and bowed
     towards the shoulder) the two grids overlap, and the gradient of the min is the gradient of one
@@ -103,7 +104,7 @@ def _push_two_parts(x, s, i, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, t
         dh, hx, hy, hz, eh = _part_sdf(hvol, hlo, hinv, R, True, x0 - T[0], x1 - T[1], x2 - T[2], margin)
     if has_torso:
         dt, tx, ty, tz, et = _part_sdf(tvol, tlo, tinv, R, False, x0, x1, x2, margin)
-    if not (dh < margin or dt < margin):
+    if not (dh < trigger or dt < trigger):
         return False
     if has_head and not eh:  # the first push may reach the part skipped above
         dh, hx, hy, hz, eh = _part_sdf(hvol, hlo, hinv, R, True, x0 - T[0], x1 - T[1], x2 - T[2], 2 * margin - dt)
@@ -145,11 +146,15 @@ def _project_collider(x, roots, rest_len, R, T, has_head, hvol, hlo, hinv, has_t
         for r in range(max(rounds, max_rounds)):
             x[s, 0, 0], x[s, 0, 1], x[s, 0, 2] = roots[s, 0], roots[s, 1], roots[s, 2]
             pushed = False
+            # past ``rounds`` only points below half the margin are pushed (still to the margin): points
+            # that follow-the-leader left a hair under the margin would otherwise cost rounds for nothing
+            trigger = margin if r < rounds else 0.5 * margin
             for i in range(1, V):
-                if _push_two_parts(x, s, i, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, margin):
+                if _push_two_parts(x, s, i, R, T, has_head, hvol, hlo, hinv, has_torso, tvol, tlo, tinv, margin,
+                                   trigger):
                     pushed = True
             if r >= rounds and not pushed:
-                break  # x is the last follow-the-leader output and nothing is below the margin
+                break  # x is the last follow-the-leader output and nothing is below half the margin
             _ftl_strand(x, s, rest_len)
 
 
@@ -259,13 +264,15 @@ class TorchCollider:
             normal = torch.where(take[:, None], n, normal)
         return best, normal
 
-    def push(self, points: torch.Tensor, pose: HeadPose, margin: float) -> torch.Tensor:
-        """The displacement ``[N, 3]`` that moves ``points`` out of every part to ``margin``: for two
-        parts the shortest one satisfying both linearised SDFs (as the CPU kernel's ``_push_two_parts``)."""
+    def push(self, points: torch.Tensor, pose: HeadPose, margin: float, trigger: float | None = None) -> torch.Tensor:
+        """The displacement ``[N, 3]`` that moves ``points`` below ``trigger`` (default ``margin``) in a part
+        out of every part to ``margin``: for two parts the shortest one satisfying both linearised SDFs
+        (as the CPU kernel's ``_push_two_parts``); zero for the other points."""
         parts = self.parts(points, pose)
         c = [margin - d for d, _ in parts]  # push each part asks along its normal (<= 0: satisfied)
+        need = margin - (margin if trigger is None else trigger)  # a point moves if some c_k > need
         if len(parts) == 1:
-            return torch.clamp(c[0], min=0)[:, None] * parts[0][1]
+            return torch.where((c[0] > need)[:, None], c[0][:, None] * parts[0][1], torch.zeros_like(points))
         (n1, n2), (c1, c2) = (parts[0][1], parts[1][1]), c
         g = (n1 * n2).sum(-1)
         first = c1 >= c2  # the deeper part's plain push, where it also satisfies the other part
@@ -276,7 +283,7 @@ class TorchCollider:
         solve = both & (det > 1e-3)  # both active: a n1 + b n2 with n_k . delta = c_k
         a = torch.where(solve, (c1 - g * c2) / det.clamp_min(1e-3), a)
         b = torch.where(solve, (c2 - g * c1) / det.clamp_min(1e-3), b)
-        inside = torch.maximum(c1, c2) > 0
+        inside = torch.maximum(c1, c2) > need
         return torch.where(inside[:, None], a[:, None] * n1 + b[:, None] * n2, torch.zeros_like(points))
 
 
@@ -291,7 +298,7 @@ def project_strands_torch(points: torch.Tensor, roots: torch.Tensor, rest_len: t
     for r in range(max(rounds, max_rounds)):
         x[:, 0] = roots
         flat = x[:, 1:].reshape(-1, 3)
-        push = collider.push(flat, pose, margin)
+        push = collider.push(flat, pose, margin, margin if r < rounds else 0.5 * margin)  # as on the CPU
         if r >= rounds and not bool((push != 0).any()):
             break
         x[:, 1:] = (flat + push).view(S, V - 1, 3)

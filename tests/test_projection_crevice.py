@@ -47,7 +47,7 @@ def test_a_point_inside_both_parts_is_pushed_out_of_both_by_the_shortest_move():
     single = p + c[0] * n1
     assert single @ n2 - 0.01 < 0
     x = p.astype(np.float32)[None, None].copy()
-    assert _push_two_parts(x, 0, 0, np.eye(3), np.zeros(3), *coll.kernel_args(), MARGIN)  # identity pose
+    assert _push_two_parts(x, 0, 0, np.eye(3), np.zeros(3), *coll.kernel_args(), MARGIN, MARGIN)  # identity pose
     np.testing.assert_allclose(x[0, 0], want, atol=2e-6)
     np.testing.assert_allclose([x[0, 0] @ n1 - 0.01, x[0, 0] @ n2 - 0.01], [MARGIN, MARGIN], atol=2e-6)
 
@@ -56,10 +56,10 @@ def test_a_point_near_one_part_only_gets_the_plain_push():
     coll, n1, n2 = _two_planes()
     p = np.array([0.04, 0.005, 0.0])  # head SDF -0.015; torso 27 mm outside, 19 mm after the push
     x = p.astype(np.float32)[None, None].copy()
-    assert _push_two_parts(x, 0, 0, np.eye(3), np.zeros(3), *coll.kernel_args(), MARGIN)
+    assert _push_two_parts(x, 0, 0, np.eye(3), np.zeros(3), *coll.kernel_args(), MARGIN, MARGIN)
     np.testing.assert_allclose(x[0, 0], p + (MARGIN - (p @ n1 - 0.01)) * n1, atol=2e-6)
     y = np.array([[[0.04, -0.02, 0.0]]], np.float32)  # 10 and 15 mm outside: untouched
-    assert not _push_two_parts(y, 0, 0, np.eye(3), np.zeros(3), *coll.kernel_args(), MARGIN)
+    assert not _push_two_parts(y, 0, 0, np.eye(3), np.zeros(3), *coll.kernel_args(), MARGIN, MARGIN)
     np.testing.assert_array_equal(y[0, 0], np.float32([0.04, -0.02, 0.0]))
 
 
