@@ -155,8 +155,12 @@ class HairDynamics:
 
     @property
     def body(self) -> BodyLike:
-        """The former name of :attr:`collider` (kept so that older code reads on)."""
+        """The former name of :attr:`collider` (kept so that older code reads and sets it)."""
         return self.collider
+
+    @body.setter
+    def body(self, value) -> None:
+        self.collider = value
 
     # ------------------------------------------------------------------ streaming
     def reset(self) -> None:

@@ -87,8 +87,12 @@ class FastHairDynamics:
 
     @property
     def body(self):
-        """The former name of :attr:`collider` (kept so that older code reads on)."""
+        """The former name of :attr:`collider` (kept so that older code reads and sets it)."""
         return self.collider
+
+    @body.setter
+    def body(self, value) -> None:
+        self.collider = value
 
     # ------------------------------------------------------------------ groom
     def set_groom(self, groom: np.ndarray | Groom, resample: bool = False) -> None:
