@@ -270,14 +270,14 @@ def run_fit(cfg: FitConfig, *, message: Callable[[str], None] = print, progress:
     ``stage_hooks``: ``{stage: kwargs}`` passed to that stage (tests: ``{"coarse": {"stop_after": 3}}``
     interrupts training as a kill would, leaving its checkpoint to resume from)."""
     from .fit_stages import STAGE_FUNCTIONS
+    from .io_utils import remove_stale_temporaries
 
     if stop_after_stage is not None and stop_after_stage not in STAGES:
         raise FitError(f"stop_after_stage must be one of {', '.join(STAGES)}")
     run = FitRun(cfg, message, progress)
     run.check_folder()
     run.work.mkdir(parents=True, exist_ok=True)
-    for stale in list(run.work.glob(".*.tmp*")) + list(run.out.glob(".*.tmp*")):
-        stale.unlink()  # atomic_write temporaries of a killed run
+    remove_stale_temporaries(run.out)  # a killed run's atomic_write temporaries, at any depth (image folders too)
     message(run.plan_text())
     run.write_plan()
     est = run.estimates()

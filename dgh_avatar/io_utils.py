@@ -58,6 +58,21 @@ _NO_SYNC_ERRNOS = {errno.EINVAL, errno.EBADF, errno.EACCES, errno.EPERM, errno.E
 """What opening or syncing a folder raises where the OS or file system cannot sync one (not a failure)."""
 
 
+def remove_stale_temporaries(folder: str | os.PathLike) -> int:
+    """Delete the temporaries :func:`atomic_write` leaves when its process is killed (``.NAME.XXXX.tmp.SUFFIX``,
+    at any depth under ``folder``), so that a resumed run neither lists nor ships them; returns how many.
+    Only for a folder one run owns: a concurrent writer's live temporary would go too."""
+    n = 0
+    root = Path(folder)
+    if not root.is_dir():
+        return 0
+    for p in root.rglob(".*.tmp*"):
+        if p.is_file() and ".tmp" in p.name[1:] and p.name.startswith("."):
+            p.unlink()
+            n += 1
+    return n
+
+
 def _fsync_file(path: Path) -> None:
     # read-write: Windows' fsync (_commit) needs a handle with write access; POSIX accepts either
     fd = os.open(path, os.O_RDWR | getattr(os, "O_BINARY", 0))

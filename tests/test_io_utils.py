@@ -49,3 +49,18 @@ def test_write_ply_output_is_readable_by_others(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "a.ply").stat().st_mode) == 0o644
+
+
+def test_remove_stale_temporaries_finds_a_killed_writers_files_at_any_depth(tmp_path):
+    from dgh_avatar.io_utils import atomic_write, remove_stale_temporaries
+
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    open_writes = [atomic_write(folder / "img.png") for folder in (tmp_path, tmp_path / "a" / "b")]
+    for cm in open_writes:  # kept referenced: a collected generator would clean up as a killed process cannot
+        cm.__enter__().write_bytes(b"partial")
+    (tmp_path / "a" / "keep.png").write_bytes(b"x")
+    (tmp_path / "a" / ".hidden").write_bytes(b"y")
+    assert remove_stale_temporaries(tmp_path) == 2
+    left = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file())
+    assert left == ["a/.hidden", "a/keep.png"]
+    assert remove_stale_temporaries(tmp_path / "missing") == 0

@@ -197,8 +197,15 @@ def test_plausibility_flags_hair_beyond_training_and_physics():
     class Dyn:
         coarse = Coarse()
 
-    class Hair:
-        dynamics = Dyn()
+    from dgh_avatar.layer import HairLayer
+
+    def learned(dynamics):  # a learned layer (the check reads only its dynamics' training scale), no weights loaded
+        h = HairLayer.__new__(HairLayer)
+        h.dynamics = dynamics
+        return h
+
+    def Hair():
+        return learned(Dyn())
 
     rest = np.array([[0.1, 0.1]])
     info, warn = _plausibility(Hair(), {"rms_m": [0.01, 0.05], "impossible": [0.0, 1 / 3]}, rest)
@@ -211,8 +218,8 @@ def test_plausibility_flags_hair_beyond_training_and_physics():
     class Fast:  # a distilled model: the scale is in its meta
         meta = {"fit": {"rms_displacement_m": 0.02}}
 
-    class FastHair:
-        dynamics = Fast()
+    def FastHair():
+        return learned(Fast())
 
     info, warn = _plausibility(FastHair(), {"rms_m": [0.04, 0.06], "impossible": [0.0, 0.0]}, rest)
     assert info["training_range"]["frames_beyond"] == [1] and "distilled" in info["training_range"]["source"]

@@ -353,6 +353,8 @@ def _ckpt(data: bytes, rng: random.Random) -> bytes:
     tensors = [(p, k) for p, k in nodes if isinstance(p[k], torch.Tensor)]
     for _ in range(rng.randint(1, 2)):
         parent, k = rng.choice(tensors) if tensors and rng.random() < 0.5 else rng.choice(nodes)
+        if (k not in parent) if isinstance(parent, dict) else (k >= len(parent)):
+            continue  # the first change deleted it (or shortened its list): nothing left to change there
         v = parent[k]
         if isinstance(v, torch.Tensor):
             op = rng.randrange(6)
