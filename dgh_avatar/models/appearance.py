@@ -172,6 +172,8 @@ class AppearanceModelConfig:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise AppearanceConfigError(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
+        if not 1 <= self.unet_levels <= 16:  # before 2 ** levels: 1e30 levels would compute for ever
+            raise AppearanceConfigError(f"unet_levels must be in [1, 16], got {self.unet_levels!r}")
         if self.volume_resolution % (2 ** self.unet_levels):
             raise AppearanceConfigError(f"volume_resolution {self.volume_resolution} must be divisible by "
                                         f"2**unet_levels = {2 ** self.unet_levels}")

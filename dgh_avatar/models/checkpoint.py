@@ -66,7 +66,11 @@ def read_torch_file(path: Path, error: type[Exception]) -> Any:
     containers (which weights-only loading refuses; such a file is not one of ours)."""
     if path.stat().st_size == 0:
         raise error(f"{path}: empty file, not a checkpoint")
-    if not zipfile.is_zipfile(path):
+    try:
+        is_zip = zipfile.is_zipfile(path)
+    except zipfile.BadZipFile:  # is_zipfile itself raises on some damaged end records ("span multiple disks")
+        is_zip = False
+    if not is_zip:
         raise error(f"{path}: not a checkpoint (not a torch zip file: truncated, corrupt or another format)")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)

@@ -245,10 +245,30 @@ def test_damaged_appearance_checkpoints_name_the_file(checkpoints, tmp_path):
         "grid_ragged": lambda ck: ck["meta"]["grid"].__setitem__("min", [[1, 2], 3, 4]),
         "res_inf": lambda ck: ck["meta"]["grid"].__setitem__("resolution", float("inf")),  # OverflowError
         "tensor_in_config": lambda ck: ck["config"].__setitem__(next(iter(ck["config"])), torch.zeros(2)),
+        # fuzz cases checkpoint_appearance:2252 / 1616 (timeouts): 2 ** unet_levels in validate() for ever
+        "levels_huge": lambda ck: ck["config"].__setitem__("unet_levels", 10**30),
+        "levels_2_63": lambda ck: ck["config"].__setitem__("unet_levels", 2**63),
     }
     for name, edit in edits.items():
         p = _edited(src, tmp_path / f"{name}.pt", edit)
         _raises(AppearanceCheckpointError, p, lambda q: build_appearance_from_checkpoint(load_appearance_checkpoint(q)))
+
+
+def test_checkpoint_whose_zip_end_record_claims_several_disks(checkpoints, tmp_path):
+    """Fuzz case checkpoint_appearance:5906: zipfile.is_zipfile itself raised BadZipFile ("zipfiles that span
+    multiple disks are not supported") on a ZIP64 end-of-directory locator naming 2 disks."""
+    import struct
+
+    from dgh_avatar.models.checkpoint import (AppearanceCheckpointError, CheckpointError, load_appearance_checkpoint,
+                                              load_checkpoint)
+
+    data = Path(checkpoints["checkpoint_appearance"][0]).read_bytes()
+    assert data[-22:-18] == b"PK\x05\x06"  # the end-of-central-directory record, no comment
+    locator = struct.pack("<4sIQI", b"PK\x06\x07", 0, 0, 2)  # ZIP64 locator: 2 disks
+    p = tmp_path / "disks.pt"
+    p.write_bytes(data[:-22] + locator + data[-22:])
+    _raises(AppearanceCheckpointError, p, load_appearance_checkpoint)
+    _raises(CheckpointError, p, load_checkpoint)
 
 
 # ---------------------------------------------------------------------- dataset folders
