@@ -29,14 +29,16 @@ import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from .progress import format_seconds
+from .progress import format_seconds, is_rank_zero
 from .run_folder import format_bytes
 
 __all__ = ["announce", "npz_bytes", "sample_cost", "SampleCost", "AfterFirst", "plan_line", "say"]
 
 
 def say(text: str) -> None:
-    """One line to stderr, above a tqdm bar when one is running."""
+    """One line to stderr, above a tqdm bar when one is running; nothing in a torchrun worker of rank > 0."""
+    if not is_rank_zero():
+        return
     tq = sys.modules.get("tqdm")
     if tq is not None:
         tq.tqdm.write(text, file=sys.stderr)

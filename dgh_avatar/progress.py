@@ -2,16 +2,23 @@
 far on a terminal), and per-frame time estimates.
 
 Convention: everything goes to stderr (stdout stays for results), one line per stage when stderr is
-not a terminal (logs, pipes, tests), and nothing at all with ``enabled=False``. Standard library
-only: the command line shows the first stage before torch is imported.
+not a terminal (logs, pipes, tests), and nothing at all with ``enabled=False`` or in a worker other
+than rank 0 of a torchrun launch (``RANK`` set and not 0: N workers would print every line N times).
+Standard library only: the command line shows the first stage before torch is imported.
 """
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
 
-__all__ = ["Stage", "stage", "format_seconds"]
+__all__ = ["Stage", "stage", "format_seconds", "is_rank_zero"]
+
+
+def is_rank_zero() -> bool:
+    """Whether this process should print progress: not a torchrun worker, or its rank 0."""
+    return os.environ.get("RANK", "0").strip() in ("", "0")
 
 _SPIN = "|/-\\"
 
@@ -36,7 +43,7 @@ class Stage:
     (a daemon thread redraws every 0.25 s)."""
 
     def __init__(self, prefix: str, name: str, enabled: bool = True, stream=None):
-        self.prefix, self.name, self.enabled = prefix, name, enabled
+        self.prefix, self.name, self.enabled = prefix, name, enabled and is_rank_zero()
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._stop = threading.Event()

@@ -338,3 +338,21 @@ def test_first_line_comes_before_torch_is_imported(tmp_path, argv, prefix):
     first, torch_loaded = eval(r.stdout.strip().splitlines()[-1])  # noqa: S307 (our own repr)
     assert first.startswith(prefix) and first.endswith("..."), first
     assert not torch_loaded, first
+
+
+def test_progress_lines_only_on_rank_zero_of_a_torchrun_launch(monkeypatch, capsys):
+    from dgh_avatar.announce import say
+    from dgh_avatar.progress import Stage
+
+    for rank, shown in (("0", True), ("1", False), ("3", False)):
+        monkeypatch.setenv("RANK", rank)
+        with Stage("dgh train coarse", "reading the training data"):
+            pass
+        say("dgh train coarse: will write c.pt: about 2 MB")
+        err = capsys.readouterr().err
+        assert ("reading the training data" in err and "will write c.pt" in err) == shown, (rank, err)
+        assert shown or err == ""
+    monkeypatch.delenv("RANK")
+    with Stage("dgh demo", "loading"):
+        pass
+    assert "dgh demo: loading" in capsys.readouterr().err
