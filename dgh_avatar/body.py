@@ -30,15 +30,8 @@ Posed SDF (an approximation, exact away from the neck blend band):
     neck of the torso part stand in for the blended neck. Inside, depth is exact to within the
     overlap half-height of a cap (a few cm in the neck), which collision handling never reaches.
 
-Distance computation:
-    Exact closest points on the triangles, by default from a bounding volume hierarchy searched
-    by a numba kernel, threaded for large batches (``backend="numba"``; ``"open3d"`` uses
-    ``RaycastingScene`` closest points, ``"reference"`` plain numpy against every triangle, for
-    tests). The sign comes from the angle-weighted pseudo-normal of the closest feature (face, edge
-    or vertex; Baerentzen and Aanaes 2005), exact for a closed oriented mesh: one query per point
-    and no ray casting (the ray-parity sign of open3d's ``compute_signed_distance`` flips when a ray
-    grazes an edge, and costs a second query). The gradient of the SDF is
-    ``sign * (x - closest) / |x - closest|``, the pseudo-normal on the surface itself.
+Distance computation: exact closest points on the triangles (BVH + numba by default, open3d or a numpy
+    reference on request), signed by angle-weighted pseudo-normals; see :mod:`dgh_avatar.mesh_sdf`.
 """
 from __future__ import annotations
 

@@ -73,6 +73,25 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> int:
     return n
 
 
+MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, OverflowError)
+"""What a damaged manifest, camera list or array raises while a reader interprets it (a JSON ``null`` where a
+dict belongs, text where a number belongs, a wrong shape); every project error is a ``ValueError`` too."""
+
+
+@contextlib.contextmanager
+def reading(path: Path, what: str, error: type[Exception]) -> Iterator[None]:
+    """Turn a failure while interpreting ``path`` into one ``error`` naming it (an ``error`` that already
+    names the file passes through)."""
+    try:
+        yield
+    except error as e:
+        if str(path) in str(e):
+            raise
+        raise error(f"{path}: {e}") from None
+    except MALFORMED as e:
+        raise error(f"{path}: malformed {what} ({type(e).__name__}: {e})") from None
+
+
 def _fsync_file(path: Path) -> None:
     # read-write: Windows' fsync (_commit) needs a handle with write access; POSIX accepts either
     fd = os.open(path, os.O_RDWR | getattr(os, "O_BINARY", 0))

@@ -385,7 +385,7 @@ def _remove_images(root: Path) -> None:
 
 
 # the reader lives in appearance_read; its names stay importable from here
-from .appearance_read import _MALFORMED, AppearanceDataset, AppearanceSample, _reading  # noqa: E402
+from .appearance_read import AppearanceDataset, AppearanceSample, _reading  # noqa: E402
 
 
 # ---------------------------------------------------------------------- CLI

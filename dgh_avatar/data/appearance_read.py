@@ -2,15 +2,14 @@
 :class:`AppearanceDataset` and its :class:`AppearanceSample`."""
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
-from ..io_utils import read_npz
+from ..io_utils import read_npz, reading
 
 
 class AppearanceSample(NamedTuple):
@@ -23,22 +22,9 @@ class AppearanceSample(NamedTuple):
     body_mask: np.ndarray | None  # [H, W] float32 or None
 
 
-_MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, OverflowError)
-"""What a damaged manifest, camera list or array raises while it is interpreted (``null`` where a dict
-belongs, text where a number belongs, a wrong shape); every project error is a ``ValueError`` too."""
-
-
-@contextlib.contextmanager
-def _reading(path: Path, what: str) -> Iterator[None]:
-    """Turn a failure while interpreting ``path`` into one :class:`AppearanceDatasetError` naming it."""
-    try:
-        yield
-    except AppearanceDatasetError as e:
-        if str(path) in str(e):
-            raise
-        raise AppearanceDatasetError(f"{path}: {e}") from None
-    except _MALFORMED as e:
-        raise AppearanceDatasetError(f"{path}: malformed {what} ({type(e).__name__}: {e})") from None
+def _reading(path: Path, what: str):
+    """:func:`dgh_avatar.io_utils.reading` with this reader's error type."""
+    return reading(path, what, AppearanceDatasetError)
 
 
 class AppearanceDataset:

@@ -488,7 +488,7 @@ def write_geometry_dataset(out: str | os.PathLike, config: GeometryDatasetConfig
 
 
 # the reader lives in geometry_read; its names stay importable from here
-from .geometry_read import _MALFORMED, GeometryDataset, GeometrySequence, _reading  # noqa: E402
+from .geometry_read import GeometryDataset, GeometrySequence, _reading  # noqa: E402
 
 __all__ = [
     "FORMAT",

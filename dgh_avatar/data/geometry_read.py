@@ -2,7 +2,6 @@
 and its :class:`GeometrySequence`."""
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from pathlib import Path
@@ -11,7 +10,7 @@ from typing import Iterator, Literal, NamedTuple
 import numpy as np
 
 from ..groom import Groom
-from ..io_utils import read_npz
+from ..io_utils import read_npz, reading
 from ..motion import HeadMotion
 
 
@@ -31,22 +30,9 @@ class GeometrySequence(NamedTuple):
         return HeadMotion(self.rotvecs, self.translations, self.pivot, self.fps)
 
 
-_MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, OverflowError)
-"""What a damaged manifest or array raises while it is interpreted (a JSON ``null`` where a dict belongs, text
-where a number belongs, a wrong shape); every project error is a ``ValueError`` too."""
-
-
-@contextlib.contextmanager
-def _reading(path: Path, what: str) -> Iterator[None]:
-    """Turn a failure while interpreting ``path`` into one :class:`GeometryDatasetError` naming it."""
-    try:
-        yield
-    except GeometryDatasetError as e:
-        if str(path) in str(e):
-            raise
-        raise GeometryDatasetError(f"{path}: {e}") from None
-    except _MALFORMED as e:
-        raise GeometryDatasetError(f"{path}: malformed {what} ({type(e).__name__}: {e})") from None
+def _reading(path: Path, what: str):
+    """:func:`dgh_avatar.io_utils.reading` with this reader's error type."""
+    return reading(path, what, GeometryDatasetError)
 
 
 class GeometryDataset:
