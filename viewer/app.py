@@ -42,6 +42,10 @@ from .sources import gaussian_segments, layer_ids
 DEFAULT_BACKGROUND = (0.08, 0.08, 0.1)
 HAIR_LINE_COLOR = (0.85, 0.6, 0.3)
 RATE_REFRESH_S = 0.5  # the overlay's fps / step numbers change at most this often (no text re-raster per frame)
+# hair level of detail of the viewer (GLSplatRenderer.lod_pixels): segment pairs whose projected means are at
+# most this many pixels apart are one splat; 0 draws every Gaussian. Measured against 0 on the learned
+# 2k-strand avatar, 18 views and poses at 640x360: PSNR >= 47 dB (tests/test_viewer_lod.py)
+DEFAULT_LOD_PIXELS = 6.0
 
 
 class FpsMeter:
@@ -67,13 +71,14 @@ class ViewerApp:
     """Draws a source into ``target`` (a moderngl framebuffer; default ``ctx.screen``).
 
     ``size`` is the drawable size in pixels; ``background`` the RGB behind the splats; ``near`` /
-    ``far`` fix the clip planes (scene units; default: from each frame's bounds).
+    ``far`` fix the clip planes (scene units; default: from each frame's bounds); ``lod_pixels``
+    the hair level of detail (:data:`DEFAULT_LOD_PIXELS`; 0: every Gaussian, as ``dgh render --backend gl``).
     """
 
     def __init__(self, source, ctx, size: tuple[int, int], target=None, background=DEFAULT_BACKGROUND,
                  sh_degree: int | None = None, fov: float = 40.0, screenshot_dir: str | Path = ".",
                  elevation: float = 10.0, azimuth: float = 0.0, near: float | None = None,
-                 far: float | None = None):
+                 far: float | None = None, lod_pixels: float = DEFAULT_LOD_PIXELS):
         self.source = source
         self.near, self.far = near, far  # fixed clip planes (scene units); None: from the frame's bounds
         self.ctx = ctx
@@ -89,7 +94,7 @@ class ViewerApp:
         self.controls.view.azimuth = self.controls.home.azimuth = azimuth
         # `with ctx` blocks must not nest: leaving one makes no context current (EGL), so the
         # renderer (which enters the context itself) is built outside ours
-        self.renderer = GLSplatRenderer(ctx=ctx)
+        self.renderer = GLSplatRenderer(ctx=ctx, lod_pixels=lod_pixels)
         with ctx:
             self.overlay = Overlay(ctx)
         self.meter = FpsMeter()

@@ -62,8 +62,10 @@ void main() {
     vec2 e1 = abs(B) > 1e-12 * (abs(A) + abs(C)) ? normalize(vec2(B, mu1 - A)) : (A >= C ? vec2(1.0, 0.0) : vec2(0.0, 1.0));
     vec2 e2 = vec2(-e1.y, e1.x);
     float level = 2.0 * log(max(in_opacity / u_alpha_min, 1.0));  // 2 sigma at the alpha cutoff
-    float t1 = min(sqrt(level / mu1) * 1.01 + 0.5, 1.415 * in_radius);  // half extents (px) along e1, e2
-    float t2 = min(sqrt(level / mu2) * 1.01 + 0.5, 1.415 * in_radius);
+    // half extents (px) along e1, e2; fragments are pixel centres inside the quad, so the ellipse itself
+    // (1 % wider against rounding) is enough: no half-pixel pad (a quarter of the fragments at 2k strands)
+    float t1 = min(sqrt(level / mu1) * 1.01, 1.415 * in_radius);
+    float t2 = min(sqrt(level / mu2) * 1.01, 1.415 * in_radius);
     vec2 d = (t1 * t2 < in_radius * in_radius) ? in_corner.x * t1 * e1 + in_corner.y * t2 * e2
                                                : in_corner * in_radius;
     vec2 p = in_mean + d;
@@ -98,6 +100,33 @@ void main() {
 """
 
 _INSTANCE_FLOATS = 10  # mean 2, conic 3, colour 3, opacity 1, radius 1
+DRAW_CHUNKS = 4  # flushed draws per splat pass (GLSplatRenderer.splat)
+MIN_CHUNK_ROWS = 8192  # fewer rows per draw do not pay for a flush
+
+
+_GL_FLUSH = []
+
+
+def gl_flush() -> None:
+    """``glFlush`` on the current context (moderngl has none): through GLVND's ``libOpenGL`` / ``libGL``,
+    which dispatch to the context made current by EGL or a window; a no-op where neither loads."""
+    if not _GL_FLUSH:
+        import ctypes
+        import ctypes.util
+
+        fn = None
+        for name in ("libOpenGL.so.0", "libGL.so.1", ctypes.util.find_library("OpenGL"), ctypes.util.find_library("GL")):
+            if not name:
+                continue
+            try:
+                fn = ctypes.CDLL(name).glFlush
+                fn.restype, fn.argtypes = None, []
+                break
+            except (OSError, AttributeError):
+                fn = None
+        _GL_FLUSH.append(fn)
+    if _GL_FLUSH[0] is not None:
+        _GL_FLUSH[0]()
 
 # Strand lines: world points through the OpenCV camera (see :func:`gl_projection`).
 _LINE_VERTEX_SHADER = """
@@ -206,7 +235,8 @@ class GLSplatRenderer:
     created and owned (released by :meth:`release`).
     """
 
-    def __init__(self, ctx=None, eps2d: float = EPS2D, prepare_backend: str = "numba"):
+    def __init__(self, ctx=None, eps2d: float = EPS2D, prepare_backend: str = "numba", lod_pixels: float = 0.0,
+                 draw_chunks: int = DRAW_CHUNKS):
         import moderngl
 
         if prepare_backend not in ("numba", "torch"):
@@ -214,6 +244,10 @@ class GLSplatRenderer:
         # "numba": the fused pass of dgh_avatar.viewer.gl_prepare (default); "torch": the reference
         # rasterizer's projection and colour functions (same rules, float32 tensors)
         self.prepare_backend = prepare_backend
+        # hair level of detail (numba prepare only): segment pairs at most this many pixels apart are
+        # drawn as one splat (dgh_avatar.viewer.gl_lod); 0 draws every Gaussian (the exact path)
+        self.lod_pixels = float(lod_pixels)
+        self.draw_chunks = int(draw_chunks)  # the splat pass in this many flushed draws (:meth:`splat`)
 
         self._moderngl = moderngl
         self._owns_ctx = ctx is None
@@ -228,7 +262,7 @@ class GLSplatRenderer:
         self.prog["u_alpha_min"].value = ALPHA_MIN
         corners = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]], np.float32)
         self._quad = self.ctx.buffer(corners.tobytes())
-        self._inst = None  # instance buffer, grown as needed
+        self._chunks: list[list] = []  # [instance buffer, its vertex array, capacity in rows] per draw chunk
         self._line_prog = None  # strand lines and the display pass are built on first use
         self._line_buf = None
         self._line_vao = None
@@ -237,8 +271,6 @@ class GLSplatRenderer:
         self._comp_vao = None
         # seconds of the last prepare (of which sort: the depth sort and reorder) / upload / draw (see ``sync``)
         self.timings: dict[str, float] = {}
-        self._inst_capacity = 0
-        self._vao = None
         self._fbo = None
         self._fbo_size = None
 
@@ -259,14 +291,16 @@ class GLSplatRenderer:
         self.ctx = None
 
     def _release_gl(self) -> None:
-        for obj in (self._vao, self._inst, self._line_vao, self._line_buf, self._line_prog, self._comp_vao,
-                    self._comp_prog, self._quad, self._fbo, self.prog):
+        for obj in [o for buf, vao, _ in self._chunks for o in (vao, buf)] + [
+                self._line_vao, self._line_buf, self._line_prog, self._comp_vao, self._comp_prog, self._quad, self._fbo,
+                self.prog]:
             if obj is not None:
                 obj.release()
         if self._fbo is not None:
             for att in self._fbo_attachments:
                 att.release()
-        self._vao = self._inst = self._quad = self._fbo = self.prog = None
+        self._chunks = []
+        self._quad = self._fbo = self.prog = None
         self._line_vao = self._line_buf = self._line_prog = self._comp_vao = self._comp_prog = None
 
     def __enter__(self) -> "GLSplatRenderer":
@@ -288,21 +322,25 @@ class GLSplatRenderer:
             self._fbo_size = (width, height)
         return self._fbo
 
-    def _upload(self, data: np.ndarray) -> None:
+    def _chunk_vao(self, i: int, data: np.ndarray):
+        """Chunk ``i``'s vertex array with ``data`` [n, 10] written to its instance buffer (grown as needed)."""
         n = data.shape[0]
-        if n > self._inst_capacity:
-            if self._vao is not None:
-                self._vao.release()
-            if self._inst is not None:
-                self._inst.release()
+        while len(self._chunks) <= i:
+            self._chunks.append([None, None, 0])
+        slot = self._chunks[i]
+        if n > slot[2]:
+            for obj in (slot[1], slot[0]):
+                if obj is not None:
+                    obj.release()
             cap = max(1024, 1 << int(np.ceil(np.log2(n))))
-            self._inst = self.ctx.buffer(reserve=cap * _INSTANCE_FLOATS * 4, dynamic=True)
-            self._inst_capacity = cap
-            self._vao = self.ctx.vertex_array(self.prog, [
+            slot[0] = self.ctx.buffer(reserve=cap * _INSTANCE_FLOATS * 4, dynamic=True)
+            slot[1] = self.ctx.vertex_array(self.prog, [
                 (self._quad, "2f", "in_corner"),
-                (self._inst, "2f 3f 3f 1f 1f/i", "in_mean", "in_conic", "in_color", "in_opacity", "in_radius"),
+                (slot[0], "2f 3f 3f 1f 1f/i", "in_mean", "in_conic", "in_color", "in_opacity", "in_radius"),
             ])
-        self._inst.write(np.ascontiguousarray(data, np.float32).tobytes())
+            slot[2] = cap
+        slot[0].write(np.ascontiguousarray(data, np.float32))
+        return slot[1]
 
     # ------------------------------------------------------------------ per-Gaussian CPU work
     @torch.no_grad()
@@ -322,7 +360,7 @@ class GLSplatRenderer:
         if self.prepare_backend == "numba":
             from .gl_prepare import prepare_rows
 
-            return prepare_rows(cloud, camera, sh_degree, colors, self.eps2d, self.timings)
+            return prepare_rows(cloud, camera, sh_degree, colors, self.eps2d, self.timings, self.lod_pixels)
         means = cloud.means.detach().float().cpu()
         viewmat = camera.viewmat.float()
         K = camera.K.float()
@@ -370,29 +408,40 @@ class GLSplatRenderer:
     def splat(self, data: np.ndarray, W: int, H: int, sync: bool = False):
         """Blend instance rows (from :meth:`prepare`) into the renderer's premultiplied RGBA32F
         framebuffer (cleared first) and return it; call with the context current. ``sync``
-        waits for the GPU so that ``timings["draw"]`` is the real draw time."""
+        waits for the GPU so that ``timings["draw"]`` is the real draw time.
+
+        The rows go out in ``draw_chunks`` draws of consecutive rows (the blend order is unchanged),
+        each flushed as soon as it is issued: a GL that rasterizes in its own threads (Mesa's
+        llvmpipe bins the triangles in the calling thread and rasterizes a flushed batch in its
+        pool) then blends one chunk while this thread shades and bins the next."""
         mgl = self._moderngl
         fbo = self._framebuffer(W, H)
         fbo.use()
         fbo.viewport = (0, 0, W, H)
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         t0 = time.perf_counter()
-        if data.shape[0]:
-            self._upload(data)
-            t1 = time.perf_counter()
+        upload = 0.0
+        n = data.shape[0]
+        if n:
             self.prog["u_size"].value = (float(W), float(H))
             self.ctx.disable(mgl.DEPTH_TEST | mgl.CULL_FACE)
             self.ctx.enable(mgl.BLEND)
             self.ctx.blend_func = (mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA)
             self.ctx.blend_equation = mgl.FUNC_ADD
-            self._vao.render(mgl.TRIANGLE_STRIP, vertices=4, instances=data.shape[0])
+            k = max(1, min(int(self.draw_chunks), -(-n // MIN_CHUNK_ROWS)))
+            bounds = [round(i * n / k) for i in range(k + 1)]
+            for i in range(k):
+                tu = time.perf_counter()
+                vao = self._chunk_vao(i, data[bounds[i]:bounds[i + 1]])
+                upload += time.perf_counter() - tu
+                vao.render(mgl.TRIANGLE_STRIP, vertices=4, instances=bounds[i + 1] - bounds[i])
+                if k > 1:
+                    gl_flush()
             self.ctx.disable(mgl.BLEND)
-        else:
-            t1 = time.perf_counter()
         if sync:
             self.ctx.finish()
-        self.timings["upload"] = t1 - t0
-        self.timings["draw"] = time.perf_counter() - t1
+        self.timings["upload"] = upload
+        self.timings["draw"] = time.perf_counter() - t0 - upload
         return fbo
 
     def draw_lines(self, segments: np.ndarray, colors: np.ndarray, camera: Camera) -> None:

@@ -123,11 +123,19 @@ def depth_order(depth: np.ndarray, index: np.ndarray) -> np.ndarray:
     return (np.sort(key)[::-1] & np.uint64(0xFFFFFFFF)).astype(np.int64)
 
 
+def _int_array(x) -> np.ndarray:
+    return np.ascontiguousarray(x.cpu().numpy() if hasattr(x, "cpu") else x, np.int32).reshape(-1)
+
+
 def prepare_rows(cloud, camera, sh_degree: int | None = None, colors=None, eps2d: float = 0.3,
-                 timings: dict | None = None) -> np.ndarray:
+                 timings: dict | None = None, lod_pixels: float = 0.0) -> np.ndarray:
     """Instance rows ``[M, 10]`` float32 of the visible Gaussians of ``cloud``, back to front
     (module docstring). ``colors [N, 3]`` replaces the SH colour. ``timings["sort"]`` gets the
-    seconds of the sort and reorder."""
+    seconds of the sort and reorder (``timings["lod"]``: of the merge).
+
+    ``lod_pixels > 0``: consecutive segment pairs of a hair strand whose projected means are at most
+    that many pixels apart become one row (:mod:`dgh_avatar.viewer.gl_lod`; needs the cloud's
+    ``extras`` ``"layer"``, ``"strand"`` and ``"segment"``, else nothing is merged); 0 draws every Gaussian."""
     import time
 
     from dgh_avatar.sh import sh_degree_from_bases
@@ -161,6 +169,20 @@ def prepare_rows(cloud, camera, sh_degree: int | None = None, colors=None, eps2d
     _project_kernel(host(cloud.means), host(cloud.quats), host(cloud.log_scales), host(cloud.logit_opacities), sh, col,
                     use_colors, deg, V, Kd, lims, float(camera.width), float(camera.height), float(camera.near),
                     float(camera.far), float(eps2d), _C2, _C3, rows, depth, keep)
+    ex = cloud.extras
+    if lod_pixels > 0 and all(k in ex for k in ("layer", "strand", "segment")):
+        from .gl_lod import merge_strand_pairs
+
+        t = time.perf_counter()
+        rows, depth, _ = merge_strand_pairs(rows, depth, keep, _int_array(ex["layer"]), _int_array(ex["strand"]),
+                                              _int_array(ex["segment"]), lod_pixels)
+        if timings is not None:
+            timings["lod"] = time.perf_counter() - t
+        t = time.perf_counter()
+        out = rows[depth_order(depth, np.arange(len(depth)))]  # positions rise with the cloud index: same ties
+        if timings is not None:
+            timings["sort"] = time.perf_counter() - t
+        return out
     t = time.perf_counter()
     idx = np.flatnonzero(keep)
     out = rows[depth_order(depth[idx], idx)]
