@@ -149,10 +149,18 @@ def bench_size(n: int, size: tuple[int, int], repeat: int, software: bool = True
     return rows
 
 
-def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_backend: str = "numba") -> dict:
+def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_backend: str = "numba",
+                      lod_pixels: float | None = None) -> dict:
     """Mean frame time (and CPU seconds) of ``frames`` live frames after a warm-up; ``mode``
     ``"live"`` (the head driver turns the head every frame: hair step + render) or ``"render_only"``
-    (the still cloud of the first frame, the view turning a little each frame)."""
+    (the still cloud of the first frame, the view turning a little each frame).
+
+    The frame rate is the viewer's as it runs by default: frames pipelined (``sync_timings`` off: the
+    next frame's step runs while the GL rasterizes this one), the GL waited for once after the last
+    frame, inside the timing. The split of the frame (``*_seconds``) comes from a second run of
+    ``frames`` frames with ``sync_timings`` on (each pass waited for, so each number is its own);
+    ``synced_seconds`` is that run's mean frame time. ``lod_pixels``: the viewer's hair level of
+    detail (None: the viewer's default)."""
     import os
 
     from dgh_avatar.motion import HeadPose
@@ -160,13 +168,13 @@ def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_b
     from dgh_avatar.viewer.sources import LiveSource
 
     hair = avatar.layers["hair"]
+    kw = {} if lod_pixels is None else {"lod_pixels": lod_pixels}
     if mode == "live":
-        app = offscreen_app(LiveSource(avatar), size)
+        app = offscreen_app(LiveSource(avatar), size, **kw)
     else:
         with torch.no_grad():
             cloud, _ = avatar.step(HeadPose.identity())
-        app = offscreen_app(_Still(cloud, {int(v): k for k, v in avatar.layer_ids.items()}), size)
-    app.sync_timings = True
+        app = offscreen_app(_Still(cloud, {int(v): k for k, v in avatar.layer_ids.items()}), size, **kw)
     app.renderer.prepare_backend = prepare_backend
     state = {"yaw": 0.0}
     parts: dict[str, float] = {}
@@ -179,9 +187,19 @@ def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_b
             app.controls.view.azimuth += 0.5  # a new view: no cached splat pass
         app.render_frame(1 / 30)
 
+    app.sync_timings = False
+    frame()
     frame()
     load0 = os.getloadavg()[0]
     c0, t0 = time.process_time(), time.perf_counter()
+    for _ in range(frames):
+        frame()
+    with app.ctx:
+        app.ctx.finish()
+    secs = (time.perf_counter() - t0) / frames
+    cpu = (time.process_time() - c0) / frames
+    app.sync_timings = True
+    t1 = time.perf_counter()
     for _ in range(frames):
         frame()
         extra = [("avatar_" + k, v) for k, v in avatar.timings.items()] if mode == "live" else []
@@ -189,15 +207,16 @@ def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_b
         extra += [("appearance_" + k, v) for k, v in getattr(hair.appearance, "timings", {}).items()] if mode == "live" else []
         for k, v in list(app.timings.items()) + extra:
             parts[k] = parts.get(k, 0.0) + float(v)
-    secs = (time.perf_counter() - t0) / frames
-    cpu = (time.process_time() - c0) / frames
+    synced = (time.perf_counter() - t1) / frames
     app.release()
     W, H = size
     return {"name": name,
             "params": {"strands": hair.num_strands, "resolution": [W, H], "frames_timed": frames, "mode": mode,
                        "stage1": type(getattr(hair, "dynamics", hair)).__name__,
                        "appearance": type(hair.appearance).__name__ if hair.appearance is not None else None,
-                       "gl_prepare": app.renderer.prepare_backend, "cpu_seconds": round(cpu, 4),
+                       "gl_prepare": app.renderer.prepare_backend, "lod_pixels": app.renderer.lod_pixels,
+                       "draw_chunks": app.renderer.draw_chunks, "cpu_seconds": round(cpu, 4),
+                       "synced_seconds": round(synced, 4),
                        "load_average": [round(load0, 2), round(os.getloadavg()[0], 2)], "target_per_second": 10,
                        **{f"{k}_seconds": round(v / frames, 4) for k, v in parts.items()}},
             "seconds": secs, "per_second": 1.0 / secs, "baseline": None, "ratio": None}
@@ -208,11 +227,14 @@ def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: t
     """Live mode with the shipped learned hair at ``strands`` rendered strands on the toy avatar's
     ``body_gaussians``; the **mean** frame time over ``frames`` frames after a warm-up (not the
     best: a frame rate is what a user sees), ``cpu_seconds`` per frame (all threads) and the load
-    average before / after, with the split of the frame. Three rows, same scene, same run:
+    average before / after, with the split of the frame (:func:`_live_learned_row`). Four rows, same
+    scene, same run:
 
         viewer_live_learned_<S>k_<W>x<H>            the SDK default: fast Stage I, fast Stage II
                                                     (:class:`~dgh_avatar.fast_appearance.FastHairAppearance`),
                                                     numba GL prepare. Baseline: the reference row.
+        viewer_live_learned_exact_<S>k_<W>x<H>      the same without the hair level of detail (every
+                                                    Gaussian drawn: ``lod_pixels`` 0)
         viewer_live_learned_reference_<S>k_<W>x<H>  the same with the reference Stage II (the paper-sized
                                                     model every frame) and the torch GL prepare
                                                     (``frames // 2`` frames: it is slow)
@@ -225,6 +247,7 @@ def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: t
     avatar = load_demo_avatar("straight", strands=strands, body_gaussians=body_gaussians)
     hair = avatar.layers["hair"]
     fast = _live_learned_row(avatar, size, frames, f"viewer_live_learned_{tag}", "live")
+    exact = _live_learned_row(avatar, size, frames, f"viewer_live_learned_exact_{tag}", "live", lod_pixels=0.0)
     render = _live_learned_row(avatar, size, frames, f"viewer_render_learned_{tag}", "render_only")
     fast_app = hair.appearance
     hair.appearance = getattr(fast_app, "reference", fast_app)  # the opt-out: the reference path
@@ -234,7 +257,8 @@ def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: t
     finally:
         hair.appearance = fast_app
     fast["baseline"], fast["ratio"] = ref["name"], ref["seconds"] / fast["seconds"]
-    return [fast, ref, render]
+    exact["baseline"], exact["ratio"] = ref["name"], ref["seconds"] / exact["seconds"]
+    return [fast, exact, ref, render]
 
 
 def run(quick: bool = False, repeat: int = 3) -> list[dict]:

@@ -22,20 +22,29 @@ says why on the overlay (:attr:`ViewerApp.notice`, :func:`dgh_avatar.render.diag
 Timings (``timings``, seconds of the last frame): ``step`` (the source), ``prepare`` / ``sort`` /
 ``upload`` (CPU), ``draw`` (the splat pass), ``composite`` (the display pass), ``overlay`` (text and
 timeline), ``composite_overlay`` (their sum), ``frame`` (all). GL runs asynchronously, so with
-``sync_timings`` (the default) the app waits for the GPU after each pass and each number is that
-pass's own time; without it the GPU work of a pass is billed to whichever later call waits for it.
+``sync_timings`` the app waits for the GPU after each pass and each number is that pass's own time;
+without it (the default) the GPU work of a pass is billed to whichever later call waits for it.
+
+Pipelining (``sync_timings`` off): a frame's GL work is flushed, not waited for, so the next frame's
+source step (the live hair model, on the CPU) runs while the GL still rasterizes this one (Mesa's
+llvmpipe does in its own threads), and a window loop (:func:`run_window`) presents the previous
+frame after the next step, just before the next draw (``render_frame(dt, before_draw=swap)``). What
+the target holds is unchanged: reading it (``read_pixels``, ``screenshot``) waits for the frame.
+The live step runs with ``step_threads`` threads (:data:`LIVE_STEP_THREADS`), so it fits beside the
+rasterizer's threads.
 """
 from __future__ import annotations
 
 import textwrap
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .controls import MOUSE_LEFT, SLIDER_BAND, ViewerControls, framing
-from .gl import GLSplatRenderer
+from .gl import GLSplatRenderer, gl_flush
 from .overlay import Overlay
 from .sources import gaussian_segments, layer_ids
 
@@ -46,6 +55,28 @@ RATE_REFRESH_S = 0.5  # the overlay's fps / step numbers change at most this oft
 # most this many pixels apart are one splat; 0 draws every Gaussian. Measured against 0 on the learned
 # 2k-strand avatar, 18 views and poses at 640x360: PSNR >= 47 dB (tests/test_viewer_lod.py)
 DEFAULT_LOD_PIXELS = 6.0
+# a live source's step (the hair model) runs single-threaded: pipelined, it shares the CPU with the GL's
+# rasterizer threads, and a thread pool whose workers wait for a busy core to be scheduled stalls each
+# parallel region (measured beside a 2-thread process: the 2k-strand step 341 ms with 2 threads, 85 with 1)
+LIVE_STEP_THREADS = 1
+
+
+@contextmanager
+def step_threads(n: int | None):
+    """torch's and numba's thread counts set to ``n`` inside (None: unchanged), restored after."""
+    if n is None:
+        yield
+        return
+    import numba
+
+    t, nb = torch.get_num_threads(), numba.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    numba.set_num_threads(max(1, min(int(n), nb)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(t)
+        numba.set_num_threads(nb)
 
 
 class FpsMeter:
@@ -104,11 +135,14 @@ class ViewerApp:
         self._last_key = None
         self._frame = None  # the ViewFrame drawn last
         self._segments_cache: tuple | None = None
+        # threads (torch and numba) of a live source's step; None: the process's (module docstring: pipelining)
+        self.step_threads: int | None = LIVE_STEP_THREADS
         first = self._get_frame()
         t, d = framing(first.cloud.means.detach().cpu().numpy(), fov, W / H)
         self.controls.set_home(t, d)
         self.closing = False
-        self.sync_timings = True  # wait for the GPU after each pass, so each timing is its pass's (module docstring)
+        # wait for the GPU after each pass, so each timing is its pass's; off: frames pipeline (module docstring)
+        self.sync_timings = False
         self.overlay_enabled = True  # status line, help, timeline (off: the bare scene, e.g. for comparisons)
         self.notice: str | None = None  # why the current view shows nothing, when it does not
         self._rates: tuple[float, float | None, float] | None = None  # (time, fps, step s) shown on the overlay
@@ -124,7 +158,8 @@ class ViewerApp:
         return None  # the motion file's pose for the current frame
 
     def _get_frame(self):
-        f = self.source.frame(self.controls.frame, self._pose())
+        with step_threads(self.step_threads if self.source.live else None):
+            f = self.source.frame(self.controls.frame, self._pose())
         self._frame = f
         self._frame_index = self.controls.frame
         return f
@@ -232,8 +267,11 @@ class ViewerApp:
                 round(v.elevation, 6), v.fov_y, tuple(sorted(c.visible.items())), c.mode, c.width, c.height)
 
     # ------------------------------------------------------------------ drawing
-    def render_frame(self, dt: float = 0.0) -> None:
-        """Advance the controls by ``dt`` seconds and draw one frame into the target."""
+    def render_frame(self, dt: float = 0.0, before_draw=None) -> None:
+        """Advance the controls by ``dt`` seconds and draw one frame into the target.
+
+        ``before_draw()`` is called after the source step and before any GL call of this frame (a
+        window loop presents the previous frame there, so the step overlaps its rasterization)."""
         t_start = time.perf_counter()
         c = self.controls
         c.update(dt)
@@ -245,6 +283,8 @@ class ViewerApp:
         else:
             frame = self._frame
         t_step = time.perf_counter() - t0
+        if before_draw is not None:
+            before_draw()
         if c.take("frame"):
             sub = self._mode_inputs(frame.cloud, c.camera(), "color")[0]
             c.frame_points(sub.means.detach().cpu().numpy() if len(sub) else frame.cloud.means.detach().cpu().numpy())
@@ -280,6 +320,8 @@ class ViewerApp:
                 self._draw_overlay()
             if sync:
                 self.ctx.finish()
+            else:
+                gl_flush()  # start the rasterization now; the next frame's step runs beside it
             t_end = time.perf_counter()
             self.timings.update(composite=t_over - t_comp, overlay=t_end - t_over, composite_overlay=t_end - t_comp)
         self.timings["step"] = t_step
@@ -456,13 +498,13 @@ def run_window(app: ViewerApp, wnd, frames: int | None = None, screenshot: str |
         dt = 0.0 if n == 0 else (fixed_dt if fixed_dt is not None else now - last)
         last = now
         wnd.use()
-        app.render_frame(dt)
+        # the previous frame is presented after this frame's source step (module docstring: pipelining)
+        app.render_frame(dt, before_draw=wnd.swap_buffers if n > 0 else None)
         n += 1
         if frames is not None and n >= frames:
             if screenshot is not None:
                 app.screenshot(screenshot)
             break
-        wnd.swap_buffers()
     return n
 
 

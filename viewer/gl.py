@@ -262,7 +262,10 @@ class GLSplatRenderer:
         self.prog["u_alpha_min"].value = ALPHA_MIN
         corners = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]], np.float32)
         self._quad = self.ctx.buffer(corners.tobytes())
-        self._chunks: list[list] = []  # [instance buffer, its vertex array, capacity in rows] per draw chunk
+        # [instance buffer, its vertex array, capacity in rows] per draw chunk, two sets used in turn: a pass's
+        # writes never wait for the previous pass, which the GL may still be drawing (pipelined frames)
+        self._chunk_sets: list[list[list]] = [[], []]
+        self._chunk_turn = 0
         self._line_prog = None  # strand lines and the display pass are built on first use
         self._line_buf = None
         self._line_vao = None
@@ -291,7 +294,7 @@ class GLSplatRenderer:
         self.ctx = None
 
     def _release_gl(self) -> None:
-        for obj in [o for buf, vao, _ in self._chunks for o in (vao, buf)] + [
+        for obj in [o for chunks in self._chunk_sets for buf, vao, _ in chunks for o in (vao, buf)] + [
                 self._line_vao, self._line_buf, self._line_prog, self._comp_vao, self._comp_prog, self._quad, self._fbo,
                 self.prog]:
             if obj is not None:
@@ -299,7 +302,7 @@ class GLSplatRenderer:
         if self._fbo is not None:
             for att in self._fbo_attachments:
                 att.release()
-        self._chunks = []
+        self._chunk_sets = [[], []]
         self._quad = self._fbo = self.prog = None
         self._line_vao = self._line_buf = self._line_prog = self._comp_vao = self._comp_prog = None
 
@@ -322,12 +325,12 @@ class GLSplatRenderer:
             self._fbo_size = (width, height)
         return self._fbo
 
-    def _chunk_vao(self, i: int, data: np.ndarray):
+    def _chunk_vao(self, chunks: list, i: int, data: np.ndarray):
         """Chunk ``i``'s vertex array with ``data`` [n, 10] written to its instance buffer (grown as needed)."""
         n = data.shape[0]
-        while len(self._chunks) <= i:
-            self._chunks.append([None, None, 0])
-        slot = self._chunks[i]
+        while len(chunks) <= i:
+            chunks.append([None, None, 0])
+        slot = chunks[i]
         if n > slot[2]:
             for obj in (slot[1], slot[0]):
                 if obj is not None:
@@ -430,9 +433,11 @@ class GLSplatRenderer:
             self.ctx.blend_equation = mgl.FUNC_ADD
             k = max(1, min(int(self.draw_chunks), -(-n // MIN_CHUNK_ROWS)))
             bounds = [round(i * n / k) for i in range(k + 1)]
+            chunks = self._chunk_sets[self._chunk_turn]
+            self._chunk_turn = 1 - self._chunk_turn
             for i in range(k):
                 tu = time.perf_counter()
-                vao = self._chunk_vao(i, data[bounds[i]:bounds[i + 1]])
+                vao = self._chunk_vao(chunks, i, data[bounds[i]:bounds[i + 1]])
                 upload += time.perf_counter() - tu
                 vao.render(mgl.TRIANGLE_STRIP, vertices=4, instances=bounds[i + 1] - bounds[i])
                 if k > 1:

@@ -1,0 +1,94 @@
+"""Pipelined viewer frames (ViewerApp.sync_timings off, the default): the GL work of a frame is flushed,
+not waited for, and a window loop presents the previous frame after the next source step.
+
+- What the target holds after render_frame is the frame just drawn, pipelined or not (reads wait).
+- run_window calls: step 1, draw 1, step 2, swap (frame 1), draw 2, ..., never a swap before the
+  first draw, one swap fewer than frames when it stops at ``frames`` (the last one is read, not shown).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dgh_avatar.viewer.sources import ViewFrame
+from test_viewer_gl import gl, random_cloud  # noqa: F401  (the headless renderer fixture; skips without EGL)
+
+
+class Recording:
+    """A live source of one random cloud that moves every frame and logs its steps."""
+
+    live = True
+    num_frames, fps = 1, 30.0
+    layers = {0: "body"}
+
+    def __init__(self, log):
+        self.log = log
+        self.base = random_cloud(n=3000, seed=1)
+        self.count = 0
+
+    def frame(self, index=0, pose=None):
+        self.count += 1
+        self.log.append(("step", self.count))
+        shift = 0.02 * self.count
+        cloud = self.base.transform(np.eye(3), np.array([shift, 0.0, 0.0]))
+        return ViewFrame(cloud, None, ("rec", self.count))
+
+
+def test_pipelined_target_holds_the_frame_just_drawn(gl):  # noqa: F811
+    from dgh_avatar.viewer.app import offscreen_app
+
+    images = {}
+    for sync in (True, False):
+        app = offscreen_app(Recording([]), (96, 64), ctx=gl.ctx)
+        app.sync_timings = sync
+        app.overlay_enabled = False
+        got = []
+        for _ in range(3):
+            app.render_frame(1 / 30)
+            got.append(app.read_pixels())
+        app.release()
+        images[sync] = got
+    assert not np.array_equal(images[True][0], images[True][2])  # the frames differ
+    for a, b in zip(images[True], images[False]):
+        np.testing.assert_array_equal(a, b)
+
+
+class FakeWindow:
+    def __init__(self, log):
+        self.log = log
+        self.is_closing = False
+        self.swaps = 0
+
+    def use(self):
+        pass
+
+    def swap_buffers(self):
+        self.swaps += 1
+        self.log.append(("swap", self.swaps))
+
+
+@pytest.mark.parametrize("frames", [1, 4])
+def test_window_loop_presents_after_the_next_step(gl, frames):  # noqa: F811
+    from dgh_avatar.viewer.app import offscreen_app, run_window
+
+    log = []
+    app = offscreen_app(Recording(log), (96, 64), ctx=gl.ctx)
+    draw = app.renderer.splat
+
+    def logged_splat(*a, **k):
+        log.append(("draw", app.source.count))
+        return draw(*a, **k)
+
+    app.renderer.splat = logged_splat
+    del log[:]  # the app's first frame (framing) is not part of the loop
+    start = app.source.count
+    n = run_window(app, FakeWindow(log), frames=frames, fixed_dt=1 / 30)
+    app.release()
+    assert n == frames
+    want = []
+    for i in range(1, frames + 1):
+        want.append(("step", start + i))
+        if i > 1:
+            want.append(("swap", i - 1))
+        want.append(("draw", start + i))
+    assert log == want
