@@ -73,6 +73,28 @@ def test_depth_order_is_a_reversed_stable_sort():
     assert np.array_equal(depth_order(r, ix), ix[np.argsort(r, kind="stable")[::-1]])
 
 
+def test_depth_order_any_index_order_and_signs():
+    # the radix path (ascending index) and the uint64-key path (any index) give the same contract
+    rng = np.random.default_rng(2)
+    d = (rng.integers(-30, 30, 4000) * 0.05).astype(np.float32)  # negative depths too, many ties
+    for ix in (np.arange(4000) * 3, rng.permutation(4000), np.arange(4000)[::-1].copy()):
+        want = sorted(zip(d.tolist(), ix.tolist()), reverse=True)  # descending depth, ties descending index
+        assert depth_order(d, ix).tolist() == [i for _, i in want]
+    assert depth_order(np.float32([1.0]), np.array([7])).tolist() == [7]
+    assert depth_order(np.zeros(0, np.float32), np.zeros(0, np.int64)).tolist() == []
+
+
+def test_finite_bounds_skip_nonfinite_rows():
+    from dgh_avatar.viewer.gl_prepare import finite_bounds
+
+    m = np.array([[1.0, -2.0, 3.0], [np.nan, 100.0, 0.0], [-1.0, 5.0, np.inf], [0.5, 4.0, -7.0]], np.float32)
+    lo, hi = finite_bounds(m)
+    np.testing.assert_array_equal(lo, [0.5, -2.0, -7.0])
+    np.testing.assert_array_equal(hi, [1.0, 4.0, 3.0])
+    assert finite_bounds(m[1:3]) is None
+    assert finite_bounds(np.zeros((0, 3), np.float32)) is None
+
+
 def test_gl_images_agree_between_prepare_backends(gl):
     cloud, cam = random_cloud(2000), camera()
     try:

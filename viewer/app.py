@@ -235,11 +235,12 @@ class ViewerApp:
         if f is None:
             return None
         if self._bounds is None or self._bounds[0] != f.key:
-            m = f.cloud.means.detach().cpu().numpy()  # numpy: a few single-threaded passes, no thread-pool wake-ups
-            m = m[np.isfinite(m).all(1)]
+            from .gl_prepare import finite_bounds
+
+            b = finite_bounds(f.cloud.means.detach().cpu().numpy())  # one numba pass, no thread-pool wake-ups
             corners = None
-            if len(m):
-                lo, hi = m.min(0).astype(np.float64), m.max(0).astype(np.float64)
+            if b is not None:
+                lo, hi = b
                 corners = np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
                                     for i in (0, 1) for j in (0, 1) for k in (0, 1)])
             self._bounds = (f.key, corners)

@@ -113,13 +113,70 @@ def _project_kernel(means, quats, log_scales, logit_op, sh, colors, use_colors, 
         keep[g] = True
 
 
+@numba.njit(cache=True)
+def _finite_bounds(m, lo, hi):
+    found = False
+    for i in range(m.shape[0]):
+        x, y, z = m[i, 0], m[i, 1], m[i, 2]
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            continue
+        if not found:
+            lo[0] = hi[0] = x
+            lo[1] = hi[1] = y
+            lo[2] = hi[2] = z
+            found = True
+            continue
+        lo[0], hi[0] = min(lo[0], x), max(hi[0], x)
+        lo[1], hi[1] = min(lo[1], y), max(hi[1], y)
+        lo[2], hi[2] = min(lo[2], z), max(hi[2], z)
+    return found
+
+
+def finite_bounds(means: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(lo [3], hi [3])`` float64 of the rows of ``means [N, 3]`` whose three coordinates are finite, in
+    one pass (no masked copy); None when there is none."""
+    lo, hi = np.zeros(3), np.zeros(3)
+    return (lo, hi) if _finite_bounds(np.ascontiguousarray(means), lo, hi) else None
+
+
+@numba.njit(cache=True)
+def _radix_order(keys):
+    """Stable ascending order ``[n]`` int64 of ``keys [n]`` uint32: an LSD radix sort, 3 passes of 11 bits."""
+    n = keys.shape[0]
+    order = np.arange(n)
+    tmp = np.empty(n, np.int64)
+    k = keys.copy()
+    ktmp = np.empty(n, np.uint32)
+    counts = np.empty(2049, np.int64)
+    for shift in (0, 11, 22):
+        counts[:] = 0
+        for i in range(n):
+            counts[((k[i] >> shift) & 2047) + 1] += 1
+        for b in range(2048):
+            counts[b + 1] += counts[b]
+        for i in range(n):
+            b = (k[i] >> shift) & 2047
+            p = counts[b]
+            counts[b] = p + 1
+            tmp[p] = order[i]
+            ktmp[p] = k[i]
+        order, tmp = tmp, order
+        k, ktmp = ktmp, k
+    return order
+
+
 def depth_order(depth: np.ndarray, index: np.ndarray) -> np.ndarray:
     """``index`` reordered back to front: descending ``depth`` (float32), ties by descending index
-    (the reverse of a stable ascending sort). One ``np.sort`` of uint64 keys (the float32 depth's
-    order-preserving bits, then the index), which is several times faster than a stable argsort."""
+    (the reverse of a stable ascending sort). The float32 depth's order-preserving bits are sorted:
+    with ``index`` ascending (as :func:`prepare_rows` gives it) by a stable radix sort of the positions,
+    whose reverse puts ties in descending index, about 4x faster than ``np.sort``; otherwise one
+    ``np.sort`` of uint64 keys (the depth bits, then the index)."""
     bits = np.ascontiguousarray(depth, np.float32).view(np.uint32)
-    mono = np.where(bits & np.uint32(0x80000000), ~bits, bits | np.uint32(0x80000000)).astype(np.uint64)
-    key = (mono << np.uint64(32)) | index.astype(np.uint64)
+    mono = np.where(bits & np.uint32(0x80000000), ~bits, bits | np.uint32(0x80000000))
+    index = np.asarray(index)
+    if len(index) < 2 or bool((index[1:] > index[:-1]).all()):
+        return index[_radix_order(mono)[::-1]].astype(np.int64)
+    key = (mono.astype(np.uint64) << np.uint64(32)) | index.astype(np.uint64)
     return (np.sort(key)[::-1] & np.uint64(0xFFFFFFFF)).astype(np.int64)
 
 
