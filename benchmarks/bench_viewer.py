@@ -230,9 +230,12 @@ def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: t
     average before / after, with the split of the frame (:func:`_live_learned_row`). Four rows, same
     scene, same run:
 
-        viewer_live_learned_<S>k_<W>x<H>            the SDK default: fast Stage I, fast Stage II
+        viewer_live_learned_<S>k_<W>x<H>            the SDK and viewer defaults: fast Stage I, fast Stage II
                                                     (:class:`~dgh_avatar.fast_appearance.FastHairAppearance`),
-                                                    numba GL prepare. Baseline: the reference row.
+                                                    numba GL prepare, the viewer's hair level of detail
+                                                    (``lod_pixels`` 6, :mod:`dgh_avatar.viewer.gl_lod`),
+                                                    pipelined frames and a single-threaded step
+                                                    (:mod:`dgh_avatar.viewer.app`). Baseline: the reference row.
         viewer_live_learned_exact_<S>k_<W>x<H>      the same without the hair level of detail (every
                                                     Gaussian drawn: ``lod_pixels`` 0)
         viewer_live_learned_reference_<S>k_<W>x<H>  the same with the reference Stage II (the paper-sized

@@ -8,6 +8,7 @@
   same pose and view, four views at 320x180: PSNR >= 42 dB (measured with the shipped learned model:
   52.7 / 49.8 / 49.1 / 44.8 dB; the close-up is the worst, there the merged pairs cover most of the
   hair), and the LOD really draws fewer splats.
+- The viewer's quad extent (alpha >= 4/255 instead of 1/255) drops only faint fringes.
 - Splitting the draw into flushed chunks leaves the image bit for bit unchanged.
 """
 from __future__ import annotations
@@ -131,6 +132,30 @@ def test_viewer_lod_frame_matches_the_full_path(gl):  # noqa: F811
     print("LOD vs full PSNR (dB):", [round(s, 1) for s in scores], "rows full/lod:", rows)
     assert min(scores) >= 42.0
     assert rows[1] < 0.8 * rows[0]  # the framed view really merges (hair is ~40 % of the splats)
+
+
+def test_extent_alpha_drops_only_the_faint_fringe(gl):  # noqa: F811
+    from dgh_avatar.render.reference import ALPHA_MIN
+    from dgh_avatar.viewer.app import DEFAULT_EXTENT_ALPHA
+    from test_viewer_prepare import camera, random_cloud
+
+    cloud = random_cloud(n=4000, seed=5)
+    cam = camera(160, 120)
+    data = gl.prepare(cloud, cam)
+    before = gl.extent_alpha
+    out = {}
+    try:
+        for e in (ALPHA_MIN, DEFAULT_EXTENT_ALPHA, 0.5):
+            gl.extent_alpha = e
+            with gl.ctx:
+                out[e] = gl._draw(data, cam.width, cam.height)[..., :3].copy()
+    finally:
+        gl.extent_alpha = before
+    err = np.abs(out[DEFAULT_EXTENT_ALPHA] - out[ALPHA_MIN])
+    # each pixel loses only the fringes (alpha < 4/255) of the splats over it: measured max 0.025, 50.7 dB on
+    # this cloud of large, overlapping, often faint splats (63 dB and more on the avatar, DEFAULT_EXTENT_ALPHA)
+    assert err.max() < 0.05 and 10 * np.log10(1 / np.mean(err ** 2)) > 45.0
+    assert np.abs(out[0.5] - out[ALPHA_MIN]).max() > 0.1  # a large cutoff visibly changes the image
 
 
 def test_chunked_draw_is_bitwise_the_single_draw(gl):  # noqa: F811

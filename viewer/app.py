@@ -55,6 +55,10 @@ RATE_REFRESH_S = 0.5  # the overlay's fps / step numbers change at most this oft
 # most this many pixels apart are one splat; 0 draws every Gaussian. Measured against 0 on the learned
 # 2k-strand avatar, 18 views and poses at 640x360: PSNR >= 47 dB (tests/test_viewer_lod.py)
 DEFAULT_LOD_PIXELS = 6.0
+# each splat's quad covers where its alpha is >= this (GLSplatRenderer.extent_alpha; 1/255 covers every pixel
+# it can touch): the faintest fringe goes, a quarter of the fragments. Same views, without the LOD: PSNR >= 63 dB
+# against 1/255; with it, min / mean 47.3 / 52.2 dB against the full path (52.6 mean with the LOD alone)
+DEFAULT_EXTENT_ALPHA = 4.0 / 255.0
 # a live source's step (the hair model) runs single-threaded: pipelined, it shares the CPU with the GL's
 # rasterizer threads, and a thread pool whose workers wait for a busy core to be scheduled stalls each
 # parallel region (measured beside a 2-thread process: the 2k-strand step 341 ms with 2 threads, 85 with 1)
@@ -103,13 +107,15 @@ class ViewerApp:
 
     ``size`` is the drawable size in pixels; ``background`` the RGB behind the splats; ``near`` /
     ``far`` fix the clip planes (scene units; default: from each frame's bounds); ``lod_pixels``
-    the hair level of detail (:data:`DEFAULT_LOD_PIXELS`; 0: every Gaussian, as ``dgh render --backend gl``).
+    the hair level of detail (:data:`DEFAULT_LOD_PIXELS`; 0: every Gaussian, as ``dgh render --backend gl``),
+    ``extent_alpha`` the alpha at the edge of each splat's quad (:data:`DEFAULT_EXTENT_ALPHA`; ``1 / 255``: exact).
     """
 
     def __init__(self, source, ctx, size: tuple[int, int], target=None, background=DEFAULT_BACKGROUND,
                  sh_degree: int | None = None, fov: float = 40.0, screenshot_dir: str | Path = ".",
                  elevation: float = 10.0, azimuth: float = 0.0, near: float | None = None,
-                 far: float | None = None, lod_pixels: float = DEFAULT_LOD_PIXELS):
+                 far: float | None = None, lod_pixels: float = DEFAULT_LOD_PIXELS,
+                 extent_alpha: float = DEFAULT_EXTENT_ALPHA):
         self.source = source
         self.near, self.far = near, far  # fixed clip planes (scene units); None: from the frame's bounds
         self.ctx = ctx
@@ -125,7 +131,7 @@ class ViewerApp:
         self.controls.view.azimuth = self.controls.home.azimuth = azimuth
         # `with ctx` blocks must not nest: leaving one makes no context current (EGL), so the
         # renderer (which enters the context itself) is built outside ours
-        self.renderer = GLSplatRenderer(ctx=ctx, lod_pixels=lod_pixels)
+        self.renderer = GLSplatRenderer(ctx=ctx, lod_pixels=lod_pixels, extent_alpha=extent_alpha)
         with ctx:
             self.overlay = Overlay(ctx)
         self.meter = FpsMeter()

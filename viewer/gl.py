@@ -39,6 +39,7 @@ _VERTEX_SHADER = """
 #version 330
 uniform vec2 u_size;          // image width, height in pixels
 uniform float u_alpha_min;
+uniform float u_extent_alpha; // the quad covers where o exp(-sigma) >= this (>= u_alpha_min)
 in vec2 in_corner;            // quad corner in [-1, 1]^2
 in vec2 in_mean;              // projected mean, pixels (OpenCV, y down)
 in vec3 in_conic;             // (A, B, C) of the inverse 2D covariance
@@ -61,7 +62,7 @@ void main() {
     float mu1 = mid + rad, mu2 = max(mid - rad, 1e-12);   // eigenvalues of the conic, mu1 >= mu2
     vec2 e1 = abs(B) > 1e-12 * (abs(A) + abs(C)) ? normalize(vec2(B, mu1 - A)) : (A >= C ? vec2(1.0, 0.0) : vec2(0.0, 1.0));
     vec2 e2 = vec2(-e1.y, e1.x);
-    float level = 2.0 * log(max(in_opacity / u_alpha_min, 1.0));  // 2 sigma at the alpha cutoff
+    float level = 2.0 * log(max(in_opacity / max(u_extent_alpha, u_alpha_min), 1.0));  // 2 sigma at the cutoff
     // half extents (px) along e1, e2; fragments are pixel centres inside the quad, so the ellipse itself
     // (1 % wider against rounding) is enough: no half-pixel pad (a quarter of the fragments at 2k strands)
     float t1 = min(sqrt(level / mu1) * 1.01, 1.415 * in_radius);
@@ -236,7 +237,7 @@ class GLSplatRenderer:
     """
 
     def __init__(self, ctx=None, eps2d: float = EPS2D, prepare_backend: str = "numba", lod_pixels: float = 0.0,
-                 draw_chunks: int = DRAW_CHUNKS):
+                 draw_chunks: int = DRAW_CHUNKS, extent_alpha: float = ALPHA_MIN):
         import moderngl
 
         if prepare_backend not in ("numba", "torch"):
@@ -248,6 +249,9 @@ class GLSplatRenderer:
         # drawn as one splat (dgh_avatar.viewer.gl_lod); 0 draws every Gaussian (the exact path)
         self.lod_pixels = float(lod_pixels)
         self.draw_chunks = int(draw_chunks)  # the splat pass in this many flushed draws (:meth:`splat`)
+        # each quad covers the ellipse where the splat's alpha is >= this; ALPHA_MIN (default): every pixel
+        # that can show it (exact); more drops the faintest fringe and its fragments (the viewer's choice)
+        self.extent_alpha = float(extent_alpha)
 
         self._moderngl = moderngl
         self._owns_ctx = ctx is None
@@ -427,6 +431,7 @@ class GLSplatRenderer:
         n = data.shape[0]
         if n:
             self.prog["u_size"].value = (float(W), float(H))
+            self.prog["u_extent_alpha"].value = max(float(self.extent_alpha), ALPHA_MIN)
             self.ctx.disable(mgl.DEPTH_TEST | mgl.CULL_FACE)
             self.ctx.enable(mgl.BLEND)
             self.ctx.blend_func = (mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA)
