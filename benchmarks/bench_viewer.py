@@ -150,7 +150,7 @@ def bench_size(n: int, size: tuple[int, int], repeat: int, software: bool = True
 
 
 def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_backend: str = "numba",
-                      lod_pixels: float | None = None) -> dict:
+                      exact: bool = False) -> dict:
     """Mean frame time (and CPU seconds) of ``frames`` live frames after a warm-up; ``mode``
     ``"live"`` (the head driver turns the head every frame: hair step + render) or ``"render_only"``
     (the still cloud of the first frame, the view turning a little each frame).
@@ -159,8 +159,8 @@ def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_b
     next frame's step runs while the GL rasterizes this one), the GL waited for once after the last
     frame, inside the timing. The split of the frame (``*_seconds``) comes from a second run of
     ``frames`` frames with ``sync_timings`` on (each pass waited for, so each number is its own);
-    ``synced_seconds`` is that run's mean frame time. ``lod_pixels``: the viewer's hair level of
-    detail (None: the viewer's default)."""
+    ``synced_seconds`` is that run's mean frame time. ``exact``: without the viewer's approximations
+    (hair level of detail off, quads to alpha 1/255), else the viewer's defaults."""
     import os
 
     from dgh_avatar.motion import HeadPose
@@ -168,7 +168,9 @@ def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_b
     from dgh_avatar.viewer.sources import LiveSource
 
     hair = avatar.layers["hair"]
-    kw = {} if lod_pixels is None else {"lod_pixels": lod_pixels}
+    from dgh_avatar.render.reference import ALPHA_MIN
+
+    kw = {"lod_pixels": 0.0, "extent_alpha": ALPHA_MIN} if exact else {}
     if mode == "live":
         app = offscreen_app(LiveSource(avatar), size, **kw)
     else:
@@ -215,6 +217,7 @@ def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_b
                        "stage1": type(getattr(hair, "dynamics", hair)).__name__,
                        "appearance": type(hair.appearance).__name__ if hair.appearance is not None else None,
                        "gl_prepare": app.renderer.prepare_backend, "lod_pixels": app.renderer.lod_pixels,
+                       "extent_alpha": round(app.renderer.extent_alpha, 5),
                        "draw_chunks": app.renderer.draw_chunks, "cpu_seconds": round(cpu, 4),
                        "synced_seconds": round(synced, 4),
                        "load_average": [round(load0, 2), round(os.getloadavg()[0], 2)], "target_per_second": 10,
@@ -236,8 +239,8 @@ def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: t
                                                     (``lod_pixels`` 6, :mod:`dgh_avatar.viewer.gl_lod`),
                                                     pipelined frames and a single-threaded step
                                                     (:mod:`dgh_avatar.viewer.app`). Baseline: the reference row.
-        viewer_live_learned_exact_<S>k_<W>x<H>      the same without the hair level of detail (every
-                                                    Gaussian drawn: ``lod_pixels`` 0)
+        viewer_live_learned_exact_<S>k_<W>x<H>      the same without the viewer's approximations (every
+                                                    Gaussian drawn, ``lod_pixels`` 0; quads to alpha 1/255)
         viewer_live_learned_reference_<S>k_<W>x<H>  the same with the reference Stage II (the paper-sized
                                                     model every frame) and the torch GL prepare
                                                     (``frames // 2`` frames: it is slow)
@@ -250,13 +253,13 @@ def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: t
     avatar = load_demo_avatar("straight", strands=strands, body_gaussians=body_gaussians)
     hair = avatar.layers["hair"]
     fast = _live_learned_row(avatar, size, frames, f"viewer_live_learned_{tag}", "live")
-    exact = _live_learned_row(avatar, size, frames, f"viewer_live_learned_exact_{tag}", "live", lod_pixels=0.0)
+    exact = _live_learned_row(avatar, size, frames, f"viewer_live_learned_exact_{tag}", "live", exact=True)
     render = _live_learned_row(avatar, size, frames, f"viewer_render_learned_{tag}", "render_only")
     fast_app = hair.appearance
     hair.appearance = getattr(fast_app, "reference", fast_app)  # the opt-out: the reference path
     try:
         ref = _live_learned_row(avatar, size, max(2, frames // 2), f"viewer_live_learned_reference_{tag}", "live",
-                                prepare_backend="torch")
+                                prepare_backend="torch", exact=True)
     finally:
         hair.appearance = fast_app
     fast["baseline"], fast["ratio"] = ref["name"], ref["seconds"] / fast["seconds"]
