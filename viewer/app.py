@@ -406,6 +406,11 @@ class ViewerApp:
         self.screenshots.append(path)
         return path
 
+    def finish(self) -> None:
+        """Wait until the GL has drawn every frame issued (frames pipeline: module docstring)."""
+        with self.ctx:
+            self.ctx.finish()
+
     def release(self) -> None:
         with self.ctx:
             self.overlay.release()

@@ -149,6 +149,7 @@ def run_view(a) -> int:
             n += 1
         if a.screenshot:
             app.screenshot(a.screenshot)
+    app.finish()  # frames pipeline: the last one's GL work counts in the time
     seconds = time.perf_counter() - t1
     info = app.renderer.info()
     res = {"input": a.input, "live": bool(a.live), "frames": n, "size": list(size), "load_seconds": load_s,
