@@ -30,7 +30,7 @@ What the fast path does, and what of it is exact:
 Accuracy (``python benchmarks/bench_appearance.py --quick --fast-accuracy``, ``results/bench_appearance_fast.json``):
 PSNR of software-rendered images (160 x 160) of the fast path against the reference path, shipped
 straight model, 2k strands, 6 frames of a held-out motion each seen from another camera of an
-orbit (-40..40 deg), bf16 hidden layers; min / mean dB, the scene (toy body + hair) and the hair alone:
+orbit (-40..40 deg), bf16 hidden layers, float32 first and last layers; min / mean dB, the scene (toy body + hair) and the hair alone:
 
     segment_stride   scene          hair alone     CPU s / frame (load 12-13)
     1                53.7 / 56.0    52.4 / 55.0    0.152
@@ -39,7 +39,10 @@ orbit (-40..40 deg), bf16 hidden layers; min / mean dB, the scene (toy body + ha
     4                42.9 / 43.9    42.7 / 43.7    0.092
 
 With ``features="canonical"`` the price of dropping the per-frame U-Net is small (stride 1: 56 dB);
-bf16 vs float32 changes the stride-2 scene PSNR by 0.01 dB. ``tests/test_fast_appearance.py`` asserts
+bf16 vs float32 changes the stride-2 scene PSNR by 0.01 dB. The table's rows have float32 first and
+last layers; in bf16 too (``outer_layers="precision"``, the default; same protocol, runs/h25/appacc.py):
+stride 2 scene 51.51 / 52.35, hair 50.51 / 51.61 dB against 51.50 / 52.34 and 50.49 / 51.60, and D costs
+25 instead of 41 ms a frame single-threaded (min of 12; ``gaussians()`` 42.5 instead of 59.1 ms). ``tests/test_fast_appearance.py`` asserts
 >= 45 dB on another held-out motion. Speed (same run): 0.103 CPU s per frame against 0.587 for the
 reference (``appearance_fast_infer_2k_strands``: 5.8x wall).
 
@@ -81,19 +84,26 @@ class FastAppearanceConfig:
     features: ``"canonical"`` (E_hair features once per groom) or ``"frame"`` (every frame, as the reference).
     segment_stride: evaluate D on every ``segment_stride``-th segment (and the last), interpolate the rest; >= 1.
     precision: of D's hidden layers after the first (``"bfloat16"``: ~2.5x faster matrix products on CPUs
-        with AVX-512 BF16, 8-bit mantissas; the first and last layers stay float32). ``"auto"``:
-        bfloat16 where the CPU has native bf16 (:func:`cpu_has_bf16`), else float32.
+        with AVX-512 BF16, 8-bit mantissas, float32 accumulation). ``"auto"``: bfloat16 where the CPU has
+        native bf16 (:func:`cpu_has_bf16`), else float32.
+    outer_layers: ``"precision"`` (default: D's first and last layers in ``precision`` too; with bfloat16
+        the per-frame first-layer product's inputs, weights and precomputed term and the last layer's
+        weights and outputs are rounded to bf16, the same PSNR to 0.02 dB, module docstring) or
+        ``"float32"`` (those two layers in float32).
     """
 
     features: FeatureMode = "canonical"
     segment_stride: int = 2
     precision: Precision | Literal["auto"] = "auto"
+    outer_layers: Literal["float32", "precision"] = "precision"
 
     def validate(self) -> None:
         if self.features not in ("canonical", "frame"):
             raise FastAppearanceError(f"features must be 'canonical' or 'frame', got {self.features!r}")
         if int(self.segment_stride) < 1:
             raise FastAppearanceError(f"segment_stride must be >= 1, got {self.segment_stride}")
+        if self.outer_layers not in ("float32", "precision"):
+            raise FastAppearanceError(f"outer_layers must be 'float32' or 'precision', got {self.outer_layers!r}")
         if self.precision not in ("float32", "bfloat16", "auto"):
             raise FastAppearanceError(f"precision must be 'float32' or 'bfloat16', got {self.precision!r}")
 
@@ -184,7 +194,7 @@ class FastHairAppearance:
         self._W_dyn = torch.cat(blocks[: 3 if cfg.use_tangent else 2], 1).T.contiguous()  # [pos+tan+view, H]
         self._W_root = blocks[-1] if cfg.uses_roots else None
         self._bias = first.bias.detach()
-        # hidden layers (transposed for addmm), in the config's precision; the last layer stays float32
+        # hidden layers (transposed for addmm), in the config's precision; the last layer's float32 copy
         prec = self.config.precision
         if prec == "auto":
             prec = "bfloat16" if cpu_has_bf16() else "float32"
@@ -192,6 +202,13 @@ class FastHairAppearance:
         dt = torch.bfloat16 if prec == "bfloat16" else torch.float32
         self._hidden = [(la.weight.detach().T.contiguous().to(dt), la.bias.detach().to(dt)) for la in model.mlp.layers[1:]]
         self._last = (model.mlp.last.weight.detach().T.contiguous(), model.mlp.last.bias.detach())
+        # D's first and last layers in the hidden layers' precision (config.outer_layers); the precomputed
+        # term's low-precision copy is made when it is first needed after a change (_outer_static)
+        self._outer = dt if self.config.outer_layers == "precision" and dt != torch.float32 else None
+        if self._outer is not None:
+            self._W_dyn_lp = self._W_dyn.to(dt)
+            self._last_lp = (self._last[0].to(dt), self._last[1].to(dt))
+        self._static_lp: Tensor | None = None
         self._static_roots: Tensor | None = None
         self._static = self._static_term(P[:, 0])
         self._extras = {"strand": np.repeat(np.arange(S, dtype=np.int32), M),
@@ -232,6 +249,7 @@ class FastHairAppearance:
             fg = self.model.features(self.model.hair_volume(P))
             out += (self._sample_features(fg, means) @ self._W_feat.T).reshape(S, E, -1)
         self._static_roots = roots
+        self._static_lp = None
         return out
 
     # ------------------------------------------------------------------ per frame
@@ -267,7 +285,13 @@ class FastHairAppearance:
         K.dynamic_inputs(mid.numpy(), tan.numpy(), self._eval, origin, self._gmin, self._gmax, cfg.pe_pos,
                          cfg.pe_tangent, cfg.pe_view, cfg.use_tangent, X)
         t1 = time.perf_counter()
-        h = torch.addmm(self._static.reshape(S * E, -1), torch.from_numpy(X).to(self.device), self._W_dyn)
+        Xt = torch.from_numpy(X).to(self.device)
+        if self._outer is not None:
+            if self._static_lp is None:
+                self._static_lp = self._static.reshape(S * E, -1).to(self._outer)
+            h = torch.addmm(self._static_lp, Xt.to(self._outer), self._W_dyn_lp)
+        else:
+            h = torch.addmm(self._static.reshape(S * E, -1), Xt, self._W_dyn)
         if self.config.features == "frame":
             fg = model.features(model.hair_volume(p))
             h += self._sample_features(fg, mid.to(self.device)[:, self._eval_t].reshape(-1, 3)) @ self._W_feat.T
@@ -277,7 +301,11 @@ class FastHairAppearance:
             h = h.to(self._hidden[0][0].dtype)
         for W, b in self._hidden:
             h = F.leaky_relu_(torch.addmm(b, h, W), slope)
-        raw = torch.addmm(self._last[1], h.float(), self._last[0]).reshape(S, E, -1).cpu().numpy()  # [S, E, 50]
+        if self._outer is not None:
+            raw = torch.addmm(self._last_lp[1], h.to(self._outer), self._last_lp[0]).float()
+        else:
+            raw = torch.addmm(self._last[1], h.float(), self._last[0])
+        raw = raw.reshape(S, E, -1).cpu().numpy()  # [S, E, 50]
         t2 = time.perf_counter()
         sh = np.empty((S, M, NUM_SH, 3), np.float32)
         log_scales = np.empty((S, M, 3), np.float32)

@@ -108,12 +108,33 @@ def test_bad_input_and_settings():
     with pytest.raises(ValueError, match="NaN"):
         fast.gaussians(bad)
     for cfg in (FastAppearanceConfig(features="grid"), FastAppearanceConfig(segment_stride=0),
-                FastAppearanceConfig(precision="half")):
+                FastAppearanceConfig(precision="half"), FastAppearanceConfig(outer_layers="bfloat16")):
         with pytest.raises(FastAppearanceError) as e:
             FastHairAppearance(app, canon, cfg)
         assert isinstance(e.value, DGHError)
     base, canon_b = toy_appearance(pe_root=0, method="gs3d")
     assert fast_appearance_for(base, canon_b) is base  # per-Gaussian baselines keep the reference path
+
+
+def test_bf16_outer_layers_stay_close_to_float32_ones():
+    # D's first and last layers in bf16 (outer_layers="precision", the default where bf16 is native) against the
+    # same model with them in float32: the same outputs to bf16 rounding; float32 precision ignores the setting
+    app, canon = toy_appearance()
+    pts = canon + 0.01 * torch.sin(torch.arange(canon.numel(), dtype=torch.float32).reshape(canon.shape))
+    o = np.array([0.3, 1.7, 1.0])
+    out = {}
+    for outer in ("float32", "precision"):
+        for prec in ("float32", "bfloat16"):
+            f = FastHairAppearance(app, canon, FastAppearanceConfig(precision=prec, outer_layers=outer))
+            assert (f._outer is not None) == (outer == "precision" and prec == "bfloat16")
+            out[outer, prec] = f.gaussians(pts, view_origin=o)
+    a, b = out["float32", "bfloat16"], out["precision", "bfloat16"]
+    torch.testing.assert_close(out["float32", "float32"].sh, out["precision", "float32"].sh, rtol=0, atol=0)
+    for name in ("sh", "log_scales", "logit_opacities"):
+        x, y = getattr(a, name), getattr(b, name)
+        err = float((x - y).abs().max())
+        assert 0 < err <= 0.05 * float(x.abs().max()) + 1e-3, (name, err)  # rounded, not equal, and close
+    torch.testing.assert_close(a.means, b.means, rtol=0, atol=0)  # geometry does not go through D
 
 
 def _shipped():
