@@ -33,6 +33,7 @@ from .dynamics import DynamicsError, Projection, default_body
 from .groom import Groom
 from .motion import HeadMotion, HeadPose
 from .models.fast import FORMAT, FastStage1
+from .models.latent import FORMAT as LATENT_FORMAT, KIN_FRAMES, LatentDynamics
 
 
 def fast_checkpoint_for(coarse_ckpt: str | os.PathLike) -> Path:
@@ -53,16 +54,30 @@ def load_fast_checkpoint(path: str | os.PathLike) -> dict:
     except Exception as e:  # truncated, not a torch file, or holding objects weights-only loading refuses
         first = (str(e).strip().splitlines() or [""])[0][:200]
         raise DynamicsError(f"{p}: cannot read the distilled model ({type(e).__name__}: {first})") from None
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise DynamicsError(f"{path}: not a distilled Stage I model (format {FORMAT!r})")
+    if not isinstance(ck, dict) or ck.get("format") not in (FORMAT, LATENT_FORMAT):
+        raise DynamicsError(f"{path}: not a fast Stage I model (format {FORMAT!r} or {LATENT_FORMAT!r})")
     return ck
 
 
+def model_from_checkpoint(ck: dict, device: str | torch.device = "cpu") -> "FastStage1 | LatentDynamics":
+    """The model of a file read by :func:`load_fast_checkpoint`."""
+    try:
+        if ck["format"] == LATENT_FORMAT:
+            return LatentDynamics.from_state(ck["state"], device=device)
+        return FastStage1.from_state(ck["state"], device=device)
+    except (KeyError, ValueError, RuntimeError, TypeError) as e:
+        raise DynamicsError(f"fast Stage I model: its state is incomplete or inconsistent ({type(e).__name__}: {e})") from None
+
+
 class FastHairDynamics:
+    """Streams a fast model: the distilled :class:`~dgh_avatar.models.fast.FastStage1` (no state) or
+    the latent dynamical system :class:`~dgh_avatar.models.latent.LatentDynamics` (quasi-static coarse
+    stage + recurrent fine stage; ``use_fine=False`` runs its coarse stage alone)."""
+
     @renamed_keyword("body", "collider", hint=" (the same object: anything with sdf(points, pose))")
     def __init__(self, model: FastStage1, groom: np.ndarray | Groom | None = None, collider=None,
                  projection: Projection = "output", device: str | torch.device = "cpu", interpolation_k: int = 4,
-                 meta: dict | None = None, return_tensor: bool = False, resample: bool = False):
+                 meta: dict | None = None, return_tensor: bool = False, resample: bool = False, use_fine: bool = True):
         if projection not in ("none", "output", "state"):
             raise DynamicsError(f"projection must be 'none', 'output' or 'state', got {projection!r}")
         self.device = torch.device(device)
@@ -73,7 +88,10 @@ class FastHairDynamics:
         self.interpolation_k = int(interpolation_k)
         self.return_tensor = bool(return_tensor)
         self._torch_collider = None
-        self.fine = None  # the streaming interface of HairDynamics (no fine stage: nothing recurrent)
+        self.recurrent = isinstance(self.model, LatentDynamics)
+        self.use_fine = bool(use_fine)
+        # the streaming interface of HairDynamics: the fine stage, where the model has one
+        self.fine = self.model.flow if self.recurrent and self.use_fine else None
         self.set_groom(self.model.canonical if groom is None else groom, resample=resample)
         self.timings: dict[str, float] = {}
         self.reset()
@@ -83,7 +101,11 @@ class FastHairDynamics:
     def from_checkpoint(cls, path: str | os.PathLike, groom=None, collider=None, **kw) -> "FastHairDynamics":
         ck = load_fast_checkpoint(path)
         dev = kw.get("device", "cpu")
-        return cls(FastStage1.from_state(ck["state"], device=dev), groom, collider, meta=ck.get("meta", {}), **kw)
+        try:
+            model = model_from_checkpoint(ck, dev)
+        except DynamicsError as e:
+            raise DynamicsError(f"{path}: {e}") from None
+        return cls(model, groom, collider, meta=ck.get("meta", {}), **kw)
 
     @property
     def body(self):
@@ -147,11 +169,16 @@ class FastHairDynamics:
     def reset(self) -> None:
         self.t = 0
         self._poses: list[tuple[np.ndarray, np.ndarray]] = []
+        if self.recurrent:
+            self.model.reset()
+
+    def _history(self) -> int:
+        return KIN_FRAMES if self.recurrent else self.model.motion_history
 
     def _head_motion(self) -> np.ndarray | None:
         from .models.fine import head_motion
 
-        K = self.model.motion_history
+        K = self._history()
         if not K:
             return None
         rv, tr = (np.stack(x) for x in zip(*self._poses))
@@ -167,12 +194,17 @@ class FastHairDynamics:
         tm = {"features": 0.0, "points": 0.0, "projection": 0.0}
         t0 = time.perf_counter()
         rv = pose.rotvec
-        self._poses = (self._poses + [(rv, np.asarray(pose.translation, np.float64))])[-(self.model.motion_history + 1):]
-        c = self.model.coefficients(self.model.features(rv, pose.translation, self._head_motion()))
+        self._poses = (self._poses + [(rv, np.asarray(pose.translation, np.float64))])[-(self._history() + 1):]
+        if self.recurrent:
+            c = self.model.step(rv, pose.translation, self._head_motion(), fine=self.use_fine)
+        else:
+            c = self.model.coefficients(self.model.features(rv, pose.translation, self._head_motion()))
         t1 = time.perf_counter()
         tm["features"] = t1 - t0
         M = pose.matrix()  # x -> R x + (pivot + t - R pivot)
         g = self.model.displacement(c, *self._sub)  # [G, V, 3] the guides some strand follows
+        if self.recurrent:  # head-frame displacements -> world
+            g = g @ torch.as_tensor(M[:3, :3].T, dtype=g.dtype, device=g.device)
         if self.device.type == "cpu":  # one fused pass: interpolation + rigid transform
             from .projection import interpolate_posed
 

@@ -206,7 +206,7 @@ def test_fast_checkpoint_errors_name_the_file(tmp_path):
     with pytest.raises(DynamicsError, match="x_fast.pt"):
         load_fast_checkpoint(bad)
     torch.save({"format": "something else"}, bad)
-    with pytest.raises(DynamicsError, match="not a distilled"):
+    with pytest.raises(DynamicsError, match="not a fast Stage I model"):
         load_fast_checkpoint(bad)
 
 

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .basis import GuideBasis
+
 DOWN = (0.0, -1.0, 0.0)
 FORMAT = "dgh-stage1-fast/1"
 
@@ -30,7 +32,7 @@ def pose_feature_count(motion_history: int) -> int:
     return 1 + 9 + 45 + 6 * int(motion_history)
 
 
-class FastStage1:
+class FastStage1(GuideBasis):
     """The distilled model (see the module docstring). Build with :meth:`from_state` (a checkpoint's
     ``state``) or from the fit of :func:`dgh_avatar.train.distill.fit_fast_model`."""
 
@@ -52,14 +54,6 @@ class FastStage1:
         self.motion_mean, self.motion_scale = t(motion_mean), t(motion_scale)
         iu = np.triu_indices(9)
         self._iu = (torch.as_tensor(iu[0], device=self.device), torch.as_tensor(iu[1], device=self.device))
-
-    @property
-    def rank(self) -> int:
-        return int(self.basis.shape[0])
-
-    @property
-    def num_guides(self) -> int:
-        return int(self.canonical.shape[0])
 
     def to(self, device: str | torch.device) -> "FastStage1":
         return FastStage1(**{k: (v.cpu().numpy() if isinstance(v, Tensor) else v) for k, v in self.state().items()},
@@ -86,23 +80,6 @@ class FastStage1:
 
     def coefficients(self, phi: Tensor) -> Tensor:  # [F] -> [K]
         return phi @ self.weights
-
-    def restrict(self, rows: Tensor | None) -> tuple[Tensor, Tensor]:
-        """(mean, basis) of the guides ``rows [G]`` only (``[G*V*3]``, ``[K, G*V*3]``, contiguous
-        copies made once per groom); all guides for None."""
-        if rows is None:
-            return self.mean, self.basis
-        S, V = self.canonical.shape[:2]
-        return (self.mean.view(S, V * 3)[rows].reshape(-1).contiguous(),
-                self.basis.view(-1, S, V * 3)[:, rows].reshape(self.rank, -1).contiguous())
-
-    def displacement(self, coeffs: Tensor, mean: Tensor | None = None, basis: Tensor | None = None) -> Tensor:
-        """Guide displacements ``mean + coeffs @ basis`` -> ``[G, V, 3]`` (default: all guides;
-        pass :meth:`restrict`'s pair for a subset)."""
-        V = self.canonical.shape[1]
-        m = self.mean if mean is None else mean
-        b = self.basis if basis is None else basis
-        return torch.addmv(m, b.T, coeffs).view(-1, V, 3)
 
     # ------------------------------------------------------------------ files
     def state(self) -> dict:
