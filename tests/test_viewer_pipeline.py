@@ -92,3 +92,36 @@ def test_window_loop_presents_after_the_next_step(gl, frames):  # noqa: F811
             want.append(("swap", i - 1))
         want.append(("draw", start + i))
     assert log == want
+
+
+def test_viewer_defaults_and_single_threaded_live_step(gl):  # noqa: F811
+    import numba
+    import torch
+
+    from dgh_avatar.render.reference import ALPHA_MIN
+    from dgh_avatar.viewer.app import DEFAULT_EXTENT_ALPHA, DEFAULT_LOD_PIXELS, LIVE_STEP_THREADS, offscreen_app
+    from dgh_avatar.viewer.gl import GLSplatRenderer
+
+    seen = []
+
+    class Threads(Recording):
+        def frame(self, index=0, pose=None):
+            seen.append((torch.get_num_threads(), numba.get_num_threads()))
+            return super().frame(index, pose)
+
+    before = (torch.get_num_threads(), numba.get_num_threads())
+    app = offscreen_app(Threads([]), (64, 48), ctx=gl.ctx)
+    try:
+        assert not app.sync_timings and app.step_threads == LIVE_STEP_THREADS == 1
+        assert app.renderer.lod_pixels == DEFAULT_LOD_PIXELS > 0 and app.renderer.extent_alpha == DEFAULT_EXTENT_ALPHA
+        app.render_frame(1 / 30)
+        assert seen and all(s == (1, 1) for s in seen)  # the step ran single-threaded
+        assert (torch.get_num_threads(), numba.get_num_threads()) == before  # and the counts came back
+        app.step_threads = None
+        app.render_frame(1 / 30)
+        assert seen[-1] == before
+    finally:
+        app.release()
+    plain = GLSplatRenderer(ctx=gl.ctx)  # the renderer alone (dgh render --backend gl) stays exact
+    assert plain.lod_pixels == 0.0 and plain.extent_alpha == ALPHA_MIN
+    plain.release()
