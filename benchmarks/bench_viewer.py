@@ -26,6 +26,8 @@ says which) with the body and hair Gaussian counts chosen so the merged cloud ha
 software GL on the CPU).
 
     python benchmarks/bench_viewer.py [--quick] [--json FILE] [--repeat N]
+    python benchmarks/bench_viewer.py --lod-accuracy    # PSNR of the viewer's approximations (lod_accuracy)
+    python benchmarks/bench_viewer.py --variants        # each viewer speed setting off in turn (variants)
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -267,6 +270,102 @@ def bench_live_learned(strands: int = 2000, body_gaussians: int = 20000, size: t
     return [fast, exact, ref, render]
 
 
+def lod_accuracy(strands: int = 2000, size: tuple[int, int] = (640, 360)) -> list[dict]:
+    """The viewer's approximations against its exact path, same pose and view: the learned toy avatar,
+    3 head poses (yaw -25, 0, 20 deg) x 6 views (front, 60 deg, back, above-behind, half and twice the
+    framed distance), frames without the overlay. PSNR (dB, 8-bit frames) of the viewer default (hair LOD
+    + quad extent) and of the extent alone, each against ``lod_pixels`` 0 with extent 1/255."""
+    from dgh_avatar.pretrained import load_demo_avatar
+    from dgh_avatar.render.reference import ALPHA_MIN
+    from dgh_avatar.viewer.app import DEFAULT_EXTENT_ALPHA, DEFAULT_LOD_PIXELS, offscreen_app
+    from dgh_avatar.viewer.sources import LiveSource
+
+    avatar = load_demo_avatar("straight", strands=strands, body_gaussians=20000)
+    src = LiveSource(avatar)
+    app = offscreen_app(src, size)
+    app.overlay_enabled = False
+    r = app.renderer
+
+    def image(lod, extent):
+        r.lod_pixels, r.extent_alpha = lod, extent
+        app._last_key = None
+        app.render_frame(0.0)
+        return app.read_pixels().astype(np.float64) / 255.0
+
+    def psnr(a, b):
+        return float(10 * np.log10(1.0 / max(float(np.mean((a - b) ** 2)), 1e-30)))
+
+    cfgs = {"default": (DEFAULT_LOD_PIXELS, DEFAULT_EXTENT_ALPHA), "extent_only": (0.0, DEFAULT_EXTENT_ALPHA)}
+    scores = {k: [] for k in cfgs}
+    step = src.frame
+    for yaw in (-25.0, 0.0, 20.0):
+        src.frame = step
+        app.controls.set_head(yaw, 0.0)
+        app.render_frame(1 / 30)  # steps the hair; then this frame from every view
+        frame = app._frame
+        src.frame = lambda index=0, pose=None, f=frame: f
+        for az, el, zoom in ((0, 10, 1.0), (60, 10, 1.0), (180, 10, 1.0), (-120, 30, 1.0), (0, 10, 0.5), (30, 0, 2.0)):
+            v = app.controls.view
+            v.azimuth, v.elevation, v.distance = az, el, app.controls.home.distance * zoom
+            ref = image(0.0, ALPHA_MIN)
+            for k, c in cfgs.items():
+                scores[k].append(psnr(image(*c), ref))
+    src.frame = step
+    app.release()
+    W, H = size
+    return [{"name": f"viewer_lod_accuracy_{k}_{W}x{H}",
+             "params": {"strands": strands, "resolution": [W, H], "lod_pixels": cfgs[k][0],
+                        "extent_alpha": round(cfgs[k][1], 5), "views": len(v_), "psnr_min": round(min(v_), 2),
+                        "psnr_mean": round(float(np.mean(v_)), 2)},
+             "seconds": None, "per_second": None, "baseline": None, "ratio": None} for k, v_ in scores.items()]
+
+
+def variants(frames: int = 12) -> list[dict]:
+    """Live learned 2k-strand frames under each of the viewer's speed settings turned off one at a time,
+    interleaved in one process (mean of ``frames`` frames, wall and CPU): what each contributes here."""
+    import os
+
+    from dgh_avatar.pretrained import load_demo_avatar
+    from dgh_avatar.render.reference import ALPHA_MIN
+    from dgh_avatar.viewer.app import offscreen_app
+    from dgh_avatar.viewer.sources import LiveSource
+
+    avatar = load_demo_avatar("straight", strands=2000, body_gaussians=20000)
+    cases = [("default", {}), ("process_threads_step", {"step_threads": None}), ("one_draw", {"draw_chunks": 1}),
+             ("synced", {"sync_timings": True}),
+             ("none", {"sync_timings": True, "draw_chunks": 1, "step_threads": None, "lod_pixels": 0.0,
+                       "extent_alpha": ALPHA_MIN})]
+    rows = []
+    for name, c in cases:
+        app = offscreen_app(LiveSource(avatar), (640, 360), **{k: c[k] for k in ("lod_pixels", "extent_alpha") if k in c})
+        app.renderer.draw_chunks = c.get("draw_chunks", app.renderer.draw_chunks)
+        app.sync_timings = c.get("sync_timings", app.sync_timings)
+        app.step_threads = c.get("step_threads", app.step_threads)
+        yaw = [0.0]
+
+        def frame():
+            yaw[0] = (yaw[0] + 3.0) % 60.0 - 30.0
+            app.controls.set_head(yaw[0], 0.0)
+            app.render_frame(1 / 30)
+
+        frame()
+        frame()
+        app.finish()
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(frames):
+            frame()
+        app.finish()
+        secs, cpu = (time.perf_counter() - t0) / frames, (time.process_time() - c0) / frames
+        app.release()
+        rows.append({"name": f"viewer_live_variant_{name}", "params": {"changed": {k: v for k, v in c.items()},
+                     "cpu_seconds": round(cpu, 4), "load_average": round(os.getloadavg()[0], 2), "frames_timed": frames},
+                     "seconds": secs, "per_second": 1.0 / secs, "baseline": "viewer_live_variant_default", "ratio": None})
+        print(f"{rows[-1]['name']:40s} {secs * 1000:7.1f} ms ({1 / secs:5.2f} fps, {cpu * 1000:.0f} CPU ms)", file=sys.stderr)
+    for r in rows:
+        r["ratio"] = rows[0]["seconds"] / r["seconds"]
+    return rows
+
+
 def run(quick: bool = False, repeat: int = 3) -> list[dict]:
     """The rows (``dgh bench`` calls ``run(quick)``)."""
     if quick:
@@ -287,8 +386,15 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="20k and 50k Gaussians at 640x360")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", metavar="FILE", help="also write the JSON here")
+    ap.add_argument("--lod-accuracy", action="store_true",
+                    help="only the PSNR of the viewer's LOD / quad extent against its exact path (lod_accuracy)")
+    ap.add_argument("--variants", action="store_true",
+                    help="only the live frame with each viewer speed setting turned off in turn (variants)")
     a = ap.parse_args(argv)
-    res = {"rows": run(a.quick, a.repeat)}
+    if a.lod_accuracy or a.variants:
+        res = {"rows": (lod_accuracy() if a.lod_accuracy else []) + (variants() if a.variants else [])}
+    else:
+        res = {"rows": run(a.quick, a.repeat)}
     text = json.dumps(res, indent=2)
     print(text)
     if a.json:

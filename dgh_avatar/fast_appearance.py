@@ -40,8 +40,8 @@ orbit (-40..40 deg), bf16 hidden layers, float32 first and last layers; min / me
 
 With ``features="canonical"`` the price of dropping the per-frame U-Net is small (stride 1: 56 dB);
 bf16 vs float32 changes the stride-2 scene PSNR by 0.01 dB. The table's rows have float32 first and
-last layers; in bf16 too (``outer_layers="precision"``, the default; same protocol, runs/h25/appacc.py):
-stride 2 scene 51.51 / 52.35, hair 50.51 / 51.61 dB against 51.50 / 52.34 and 50.49 / 51.60, and D costs
+last layers; in bf16 too (``outer_layers="precision"``, the default; the same protocol, both settings in one
+run): stride 2 scene 51.51 / 52.35, hair 50.51 / 51.61 dB against 51.50 / 52.34 and 50.49 / 51.60, and D costs
 25 instead of 41 ms a frame single-threaded (min of 12; ``gaussians()`` 42.5 instead of 59.1 ms). ``tests/test_fast_appearance.py`` asserts
 >= 45 dB on another held-out motion. Speed (same run): 0.103 CPU s per frame against 0.587 for the
 reference (``appearance_fast_infer_2k_strands``: 5.8x wall).
