@@ -3,9 +3,10 @@
 Rows (``dgh bench`` schema), N in 1k, 10k, 50k strands of 24 vertices:
 
 - ``xpbd_<N>``: one simulated frame of the strands (16 substeps, body collision), the baseline.
-- ``stage1_fast_<N>``: **the SDK default model** (:class:`dgh_avatar.fast.FastHairDynamics`: the
-  coarse model distilled into a per-groom displacement basis, the guides' motion interpolated to the
-  N strands, the output projection), mean seconds per frame. ``ratio`` = XPBD seconds / these seconds
+- ``stage1_fast_<N>``: **the SDK default model** (:class:`dgh_avatar.fast.FastHairDynamics` on the
+  shipped ``stage1_straight_fast.pt``: the latent dynamical system of :mod:`dgh_avatar.models.latent`,
+  or a coarse model distilled into a per-groom displacement basis; the guides' motion interpolated to
+  the N strands, the output projection), mean seconds per frame. ``ratio`` = XPBD seconds / these seconds
   (> 1: the model is faster). ``params.heldout_l2`` is its held-out L2 (results/stage1_fast.json,
   ``scripts/eval_fast_stage1.py``) beside the reference's.
 - ``stage1_full_<N>``, ``stage1_coarse_<N>``: the reference networks (:class:`dgh_avatar.dynamics.HairDynamics`,
@@ -42,8 +43,22 @@ def strands_for(guides: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return densify_guides(guides, n, seed=seed)
 
 
-def heldout_l2() -> dict:
-    """The fast model's and the reference's held-out L2 (both grooms' mean) from results/stage1_fast.json."""
+def heldout_l2(latent: bool = False) -> dict:
+    """The SDK default's held-out L2. A latent model (:mod:`dgh_avatar.models.latent`): its
+    full-protocol figures from results/latent_<groom>.json (``scripts/train_latent_stage1.py``: every
+    held-out sequence x every frame, coarse + fine + projection, against rigid hair); the distilled
+    model: results/stage1_fast.json beside the reference networks'."""
+    if latent:
+        files = sorted(RESULTS.parent.glob("latent_*.json"))
+        if not files:
+            return {"heldout_l2": None, "heldout_note": "results/latent_<groom>.json missing: run scripts/train_latent_stage1.py"}
+        reps = {f.stem[len("latent_"):]: json.loads(f.read_text()) for f in files}
+        rows = {g: r["rows"] for g, r in reps.items()}
+        return {"heldout_l2": round(float(np.mean([r["full_projected"]["l2"] for r in rows.values()])), 5),
+                "heldout_l2_over_rigid": round(float(np.mean([r["full_projected"]["l2_vs_rigid"] for r in rows.values()])), 4),
+                "heldout_l2_grooms": sorted(rows),
+                "heldout_l2_units": "mean point distance / groom bbox diagonal, every held-out sequence x every frame "
+                                    "(10 x 100 per groom), mean over the grooms"}
     if not RESULTS.exists():
         return {"heldout_l2": None, "heldout_note": f"{RESULTS.name} missing: run scripts/eval_fast_stage1.py"}
     rep = json.loads(RESULTS.read_text())
@@ -98,8 +113,11 @@ def run(quick: bool = False) -> list[dict]:
     body = default_body()
     col, _ = _collider()
     fast_ck = fast_checkpoint_for(paths.coarse)
-    guides = FastHairDynamics.from_checkpoint(fast_ck, collider=body).canonical
-    l2 = heldout_l2()
+    probe = FastHairDynamics.from_checkpoint(fast_ck, collider=body)
+    guides = probe.canonical
+    l2 = heldout_l2(latent=probe.recurrent)
+    what = ("latent dynamics (quasi-static coarse + recurrent fine stage)" if probe.recurrent else
+            "distilled coarse model")
     threads = describe()
     rows = []
     sizes = (1000, 10_000) if quick else (1000, 10_000, 50_000)
@@ -117,7 +135,7 @@ def run(quick: bool = False) -> list[dict]:
         ff = 30 if n <= 10_000 else 10
         fs, fsplit = time_dynamics(fast, random_motion(ff + 2, 30.0, seed=3))
         rows.append({"name": f"stage1_fast_{label}",
-                     "params": dict(common, model="fast (SDK default): distilled coarse model, rank "
+                     "params": dict(common, model=f"fast (SDK default): {what}, rank "
                                     f"{fast.model.rank}, {fast.model.num_guides} guides, projection output",
                                     sdk_default=True, frames_timed=ff, **fsplit, **l2),
                      "seconds": fs, "per_second": 1.0 / fs, "baseline": xname, "ratio": xs / fs})

@@ -32,6 +32,12 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=3e-4, help="rollout learning rate (default 3e-4)")
     ap.add_argument("--noise", type=float, default=0.0, help="state noise, x the residual RMS (default 0)")
     ap.add_argument("--eval-only", action="store_true", help="evaluate an existing --out checkpoint")
+    ap.add_argument("--compact", metavar="CKPT", help="instead of training, write a smaller copy of CKPT to --out "
+                    "(--guides-every, --half-basis) and evaluate that")
+    ap.add_argument("--guides-every", type=int, default=1, help="with --compact: keep every n-th strand as a guide (default 1)")
+    ap.add_argument("--half-basis", action="store_true", help="store the basis in float16 (default float32)")
+    ap.add_argument("--basis-from", metavar="CKPT", help="train on the basis of this latent checkpoint (no PCA): e.g. "
+                    "the linear reference (--hidden 0) on the shipped model's basis")
     ap.add_argument("--chamfer-every", type=int, default=10, help="Chamfer on every n-th frame (default 10)")
     a = ap.parse_args(argv)
 
@@ -45,12 +51,32 @@ def main(argv=None) -> int:
     t0 = time.time()
     test = load_geometry_data(a.data, "test")
     report: dict = {"data": a.data, "checkpoint": a.out, "command": " ".join(sys.argv)}
-    if not a.eval_only:
+    if a.compact:
+        import torch
+
+        from dgh_avatar.fast import load_fast_checkpoint, model_from_checkpoint
+
+        ck = load_fast_checkpoint(a.compact)
+        model = model_from_checkpoint(ck)
+        rows = np.arange(0, model.num_guides, max(a.guides_every, 1))
+        small = model.guide_subset(rows)
+        meta = dict(ck.get("meta", {}), compacted_from=a.compact, guides_every=a.guides_every, half_basis=a.half_basis)
+        save_latent_checkpoint(a.out, small, meta, half_basis=a.half_basis)
+        report["compacted_from"] = a.compact
+        print(f"wrote {a.out}: {len(rows)} guides, basis {'float16' if a.half_basis else 'float32'}, "
+              f"{Path(a.out).stat().st_size / 1e6:.1f} MB", flush=True)
+    elif not a.eval_only:
         train = load_geometry_data(a.data, "train")
         print(f"loaded {len(train.sequences)} training / {len(test.sequences)} test sequences in {time.time() - t0:.0f} s", flush=True)
         cfg = LatentTrainConfig(rank=a.rank, hidden=a.hidden, steps=a.steps, lr=a.lr, noise=a.noise)
         every = max(1, cfg.steps // 10)
-        model, fit = fit_latent(train, cfg, test=test, resume=a.out + ".resume.pt",
+        given = None
+        if a.basis_from:
+            from dgh_avatar.fast import load_fast_checkpoint
+
+            bst = load_fast_checkpoint(a.basis_from)["state"]
+            given = (bst["mean"].float().numpy(), bst["basis"].float().numpy())
+        model, fit = fit_latent(train, cfg, test=test, resume=a.out + ".resume.pt", basis=given,
                                 on_step=lambda s, d: print(f"  step {s} loss {d['loss']:.4g}", flush=True) if s % every == 0 else None)
         del train
         diag = test.bbox_diagonal()
@@ -67,7 +93,8 @@ def main(argv=None) -> int:
     runs = {"rigid": rigid}
     for name, fine in (("coarse", False), ("full", True)):
         for proj in ("none", "output"):
-            dyn = FastHairDynamics.from_checkpoint(a.out, collider=test.collider, projection=proj, use_fine=fine)
+            dyn = FastHairDynamics.from_checkpoint(a.out, groom=test.canonical, collider=test.collider, projection=proj,
+                                                   use_fine=fine)
             runs[name + ("_projected" if proj == "output" else "")] = [
                 _sequence_metrics(np.asarray(dyn.run(s.motion())), s, test, diag, a.chamfer_every) for s in test.sequences]
     for name, per in runs.items():

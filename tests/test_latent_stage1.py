@@ -109,3 +109,35 @@ def test_bad_files(tmp_path, fitted):
     trunc.write_bytes(trunc.read_bytes()[:1000])
     with pytest.raises(DynamicsError, match="trunc.pt"):
         FastHairDynamics.from_checkpoint(trunc)
+
+
+def test_compact_copy_moves_its_guides_as_the_full_model(spring, fitted, tmp_path):
+    # a smaller file: every 2nd strand as a guide, the basis in float16; the kept guides move as before
+    train, test = spring
+    model, _ = fitted
+    rows = np.arange(0, model.num_guides, 2)
+    path = tmp_path / "small.pt"
+    save_latent_checkpoint(path, model.guide_subset(rows), {}, half_basis=True)
+    seq = test.sequences[1]
+    full = FastHairDynamics(model, collider=test.collider, projection="none").run(seq.motion())
+    small = FastHairDynamics.from_checkpoint(path, groom=test.canonical, collider=test.collider, projection="none")
+    assert small.model.num_guides == len(rows)
+    out = small.run(seq.motion())
+    scale = np.abs(full[:, rows] - np.stack([seq.pose(t).apply(test.canonical[rows]) for t in range(len(seq))])).max()
+    assert np.abs(out[:, rows] - full[:, rows]).max() <= 2e-3 * scale + 1e-6
+    # the other strands follow their guides: near the full model, far nearer than rigid hair
+    diag = test.bbox_diagonal()
+    assert l2_error(out, full, diag) < 0.5 * l2_error(np.stack([seq.pose(t).apply(test.canonical) for t in range(len(seq))]), full, diag)
+    # the basis is stored in float16, read back as float32
+    assert torch.load(path, weights_only=True)["state"]["basis"].dtype == torch.float16
+    assert small.model.basis.dtype == torch.float32
+
+
+def test_given_basis_skips_the_pca(spring, fitted):
+    train, _ = spring
+    model, _ = fitted
+    cfg = LatentTrainConfig(rank=16, hidden=0, steps=5, batch=4)
+    lin, rep = fit_latent(train, cfg, basis=(model.mean.numpy(), model.basis.numpy()), log=lambda s: None)
+    assert torch.equal(lin.basis, model.basis)
+    with pytest.raises(ValueError, match="expected"):
+        fit_latent(train, LatentTrainConfig(rank=8, steps=1), basis=(model.mean.numpy(), model.basis.numpy()), log=lambda s: None)

@@ -5,8 +5,11 @@ Convention:
     still), ``shake_stop`` (yaw 40 deg at 2 Hz for 2 s, then 1.5 s still), ``slow_turn`` (60 deg yaw in
     2.5 s, then 1.4 s still); :mod:`dgh_avatar.motion` at 30 fps.
     Methods: ``xpbd`` (the default :class:`~dgh_avatar.sim.HairSimulator`, the reference), ``rigid``
-    (XPBD's settled groom attached to the head), ``coarse`` and ``full`` (the learned Stage I models
-    through :class:`~dgh_avatar.dynamics.HairDynamics`, no projection).
+    (XPBD's settled groom attached to the head), ``coarse`` and ``full`` (the learned Stage I models,
+    no projection): with a latent model shipped as ``stage1_<groom>_fast.pt``
+    (:mod:`dgh_avatar.models.latent`, the SDK default), its quasi-static coarse stage alone and coarse
+    + recurrent fine stage through :class:`~dgh_avatar.fast.FastHairDynamics`; otherwise the networks
+    through :class:`~dgh_avatar.dynamics.HairDynamics`. The report's ``model`` says which.
     Tips: the 20 strands whose tips reach farthest from their roots in XPBD's settled groom (the
     same strands for every method), in the head frame (``pose.apply_inverse``), so that the head's
     own motion is removed and only the hair's lag and swing remain.
@@ -120,20 +123,39 @@ def evaluate_motion(sequences: dict[str, np.ndarray], motion: HeadMotion, strand
     return out
 
 
+def shipped_latent(coarse_ckpt) -> str | None:
+    """The latent model shipped beside a coarse checkpoint (``stage1_<groom>_fast.pt`` holding a
+    :mod:`dgh_avatar.models.latent` model), else None."""
+    from ..fast import fast_checkpoint_for, load_fast_checkpoint
+    from ..models.latent import FORMAT
+
+    p = fast_checkpoint_for(coarse_ckpt)
+    return str(p) if p.is_file() and load_fast_checkpoint(p).get("format") == FORMAT else None
+
+
 def simulate_methods(style: str, motions: Sequence[str] = tuple(MOTIONS), methods: Sequence[str] = METHODS,
-                     coarse_ckpt: str | None = None, fine_ckpt: str | None = None, progress: bool = False) -> dict:
+                     coarse_ckpt: str | None = None, fine_ckpt: str | None = None, progress: bool = False,
+                     latent_ckpt: str | None = None) -> dict:
     """Run every method on every motion for a shipped groom ``style`` (checkpoints default to the
-    package's). Returns ``{"style", "strands", "diag", "seconds", "motions": {name: evaluate_motion(...)}}``."""
+    package's: its latent model where one ships, else its networks; ``coarse_ckpt`` chooses the
+    networks, ``latent_ckpt`` a latent model file). Returns ``{"style", "strands", "diag", "model",
+    "seconds", "motions": {name: evaluate_motion(...)}}``."""
     from ..dynamics import HairDynamics, default_body
     from ..pretrained import checkpoint_paths
     from ..sim import HairSimulator, SimConfig, rigid_sequence
     from ..toy import make_groom
 
     paths = checkpoint_paths(style)
+    latent = latent_ckpt if latent_ckpt is not None else (None if coarse_ckpt else shipped_latent(paths.coarse))
     coarse_ckpt = coarse_ckpt or str(paths.coarse)
     fine_ckpt = fine_ckpt or (str(paths.fine) if paths.fine else None)
     body = default_body()
-    dyn_c = HairDynamics.from_checkpoints(coarse_ckpt, None, collider=body)
+    if latent:
+        from ..fast import FastHairDynamics
+
+        dyn_c = FastHairDynamics.from_checkpoint(latent, collider=body, projection="none", use_fine=False)
+    else:
+        dyn_c = HairDynamics.from_checkpoints(coarse_ckpt, None, collider=body)
     meta = dyn_c.meta if hasattr(dyn_c, "meta") else {}
     S = int(dyn_c.num_strands)
     V = int(np.asarray(dyn_c.canonical).shape[1]) if hasattr(dyn_c, "canonical") else 24
@@ -147,9 +169,14 @@ def simulate_methods(style: str, motions: Sequence[str] = tuple(MOTIONS), method
                          "the tips could not be matched strand by strand")
     strands = farthest_strands(settled)
     diag = float(meta.get("bbox_diagonal") or bbox_diagonal(settled))
-    dyn_f = HairDynamics.from_checkpoints(coarse_ckpt, fine_ckpt, collider=body) if ("full" in methods and fine_ckpt) else None
+    if latent:
+        dyn_f = FastHairDynamics.from_checkpoint(latent, collider=body, projection="none") if "full" in methods else None
+        ckpts = {"latent": str(latent)}
+    else:
+        dyn_f = HairDynamics.from_checkpoints(coarse_ckpt, fine_ckpt, collider=body) if ("full" in methods and fine_ckpt) else None
+        ckpts = {"coarse": coarse_ckpt, "fine": fine_ckpt}
     out = {"style": style, "strands": S, "vertices": V, "diag": diag, "tips": strands.tolist(),
-           "checkpoints": {"coarse": coarse_ckpt, "fine": fine_ckpt}, "sim_config": sim.config.to_dict(), "motions": {}}
+           "model": "latent" if latent else "networks", "checkpoints": ckpts, "sim_config": sim.config.to_dict(), "motions": {}}
     for mname in motions:
         motion = MOTIONS[mname](30.0, sim.pivot)
         seqs = {}

@@ -141,12 +141,25 @@ class LatentDynamics(GuideBasis):
         self._e = (e, self._e[0])
         return q0 + e
 
+    def guide_subset(self, rows: np.ndarray) -> "LatentDynamics":
+        """The same model on the guides ``rows [G]`` only (their basis columns; the coefficients and
+        both stages are unchanged, so those guides move exactly as before): for a smaller file, the
+        other strands of a groom then follow their nearest guides (:class:`~dgh_avatar.fast.FastHairDynamics`)."""
+        rows = np.asarray(rows, np.int64)
+        S, V = self.canonical.shape[:2]
+        mean, basis = self.restrict(torch.as_tensor(rows, device=self.device))
+        return LatentDynamics(self.canonical[rows], mean.cpu().numpy(), basis.cpu().numpy(), self.qs_weights.cpu().numpy(),
+                              self.pose_mean, self.pose_scale, self.kin_mean, self.kin_scale, self.flow, device=self.device)
+
     def to(self, device: str | torch.device) -> "LatentDynamics":
         return LatentDynamics.from_state(self.state(), device=device)
 
     # ------------------------------------------------------------------ files
-    def state(self) -> dict:
-        st = {"canonical": torch.from_numpy(self.canonical), "mean": self.mean.cpu(), "basis": self.basis.cpu(),
+    def state(self, half_basis: bool = False) -> dict:
+        """Tensors for a file; ``half_basis`` stores the basis in float16 (half the file; read back as
+        float32: a relative rounding of 2^-11 on each displacement mode)."""
+        basis = self.basis.cpu().half() if half_basis else self.basis.cpu()
+        st = {"canonical": torch.from_numpy(self.canonical), "mean": self.mean.cpu(), "basis": basis,
               "qs_weights": self.qs_weights.cpu(), "pose_mean": torch.from_numpy(self.pose_mean),
               "pose_scale": torch.from_numpy(self.pose_scale), "kin_mean": torch.from_numpy(self.kin_mean),
               "kin_scale": torch.from_numpy(self.kin_scale), "hidden": 0 if self.flow is None else self.flow.hidden,
@@ -158,7 +171,7 @@ class LatentDynamics(GuideBasis):
     @classmethod
     def from_state(cls, state: dict, device: str | torch.device = "cpu") -> "LatentDynamics":
         def a(v):
-            return v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v)
+            return v.detach().cpu().float().numpy() if isinstance(v, Tensor) else np.asarray(v)
 
         basis = a(state["basis"])
         flow = None

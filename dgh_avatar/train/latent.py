@@ -65,12 +65,19 @@ def head_frame_displacements(seq, canonical: np.ndarray) -> np.ndarray:
 
 def fit_basis(data, rank: int, every: int = 2, seed: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
     """(mean [D], basis [r, D], explained share of the variance) of the head-frame displacements."""
-    U = torch.from_numpy(np.concatenate([head_frame_displacements(s, data.canonical)[::max(every, 1)] for s in data.sequences]))
+    every = max(int(every), 1)
+    rows = sum(len(range(0, len(s), every)) for s in data.sequences)
+    U = torch.empty(rows, int(np.prod(data.canonical.shape)))  # filled in place: the frame matrix is most of the memory
+    i = 0
+    for s in data.sequences:
+        u = head_frame_displacements(s, data.canonical)[::every]
+        U[i:i + len(u)] = torch.from_numpy(u)
+        i += len(u)
     if rank >= min(U.shape):
         raise ValueError(f"rank {rank} needs more than {U.shape[0]} frames")
     mean = U.mean(0)
     U -= mean
-    total = float((U.double() ** 2).sum())
+    total = sum(float(torch.sum(b * b, dtype=torch.float64)) for b in U.split(256))
     torch.manual_seed(seed)
     _, S, Vt = torch.svd_lowrank(U, q=min(rank + 16, min(U.shape)), niter=3)
     del U
@@ -143,21 +150,28 @@ def rms_error(pred: np.ndarray, coeffs: np.ndarray, points: int) -> float:
 
 
 def fit_latent(data, config: LatentTrainConfig = LatentTrainConfig(), test=None, resume: str | os.PathLike | None = None,
-               on_step: Callable[[int, dict], None] | None = None, log: Callable[[str], None] = print) -> tuple[LatentDynamics, dict]:
+               on_step: Callable[[int, dict], None] | None = None, log: Callable[[str], None] = print,
+               basis: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[LatentDynamics, dict]:
     """Fit the model to ``data`` (see the module docstring); ``test`` (optional Stage1Data) is only
-    reported on. Returns ``(model, report)``."""
+    reported on; ``basis = (mean, basis)`` skips step 1 (e.g. another model's, to compare flows on
+    the same basis). Returns ``(model, report)``."""
     t_start, c_start = time.perf_counter(), time.process_time()
     fp = _fingerprint(data, config)
     rpath = Path(resume) if resume else None
+    canon = np.asarray(data.canonical, np.float32)
+    points = canon.shape[0] * canon.shape[1]
     st = None
     if rpath is not None and rpath.is_file():
         st = torch.load(rpath, map_location="cpu", weights_only=True)
         if st.get("fingerprint") != fp:
             raise ValueError(f"{rpath}: resume state of another configuration or dataset; delete it or pass another path")
         log(f"latent: resuming from {rpath} at step {int(st['step'])}")
-    canon = np.asarray(data.canonical, np.float32)
-    points = canon.shape[0] * canon.shape[1]
-    if st is None:
+    if st is None and basis is not None:
+        mean, basis = (np.asarray(x, np.float32) for x in basis)
+        if basis.shape != (config.rank, points * 3):
+            raise ValueError(f"the given basis is {list(basis.shape)}, expected [{config.rank}, {points * 3}]")
+        share = float("nan")
+    elif st is None:
         mean, basis, share = fit_basis(data, config.rank, config.pca_every, config.seed)
         log(f"latent: basis of rank {config.rank} explains {share:.4%} of the training displacement variance")
     else:
@@ -239,9 +253,9 @@ def fit_latent(data, config: LatentTrainConfig = LatentTrainConfig(), test=None,
     return model, report
 
 
-def save_latent_checkpoint(path: str | os.PathLike, model: LatentDynamics, meta: dict) -> None:
+def save_latent_checkpoint(path: str | os.PathLike, model: LatentDynamics, meta: dict, half_basis: bool = False) -> None:
     """Write the model as :func:`dgh_avatar.fast.load_fast_checkpoint` reads it (atomically)."""
     from ..io_utils import atomic_write
 
     with atomic_write(Path(path)) as tmp:
-        torch.save({"format": FORMAT, "state": model.state(), "meta": dict(meta)}, tmp)
+        torch.save({"format": FORMAT, "state": model.state(half_basis=half_basis), "meta": dict(meta)}, tmp)
