@@ -5,6 +5,10 @@ Files live in ``dgh_avatar/checkpoints/`` (made by committed scripts; see ``stag
 
     stage1_<groom>_coarse.pt   Stage I coarse model (carries the canonical training groom)
     stage1_<groom>_fine.pt     Stage I fine model
+    stage1_<groom>_fast.pt     the SDK's default Stage I path (:class:`~dgh_avatar.fast.FastHairDynamics`):
+                               since session 17 the latent dynamical system of
+                               :mod:`dgh_avatar.models.latent` (quasi-static coarse + recurrent fine stage,
+                               trained on the v2 simulator's data by ``scripts/train_latent_stage1.py``)
     appearance_<groom>.pt      Stage II appearance model (optional)
 
 ``<groom>`` is the toy groom style they were trained on (``straight``, ``ponytail``). They were

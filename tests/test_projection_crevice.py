@@ -11,11 +11,12 @@ gets more (up to ``MAX_ROUNDS``). Measured at that frame: 2 points inside, 0.6 m
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
-from dgh_avatar.motion import random_motion
 from dgh_avatar.projection import MAX_ROUNDS, TorchCollider, _push_two_parts, project_strands, project_strands_torch
 from dgh_avatar.sim import BodyCollider
 
@@ -65,24 +66,16 @@ def test_a_point_near_one_part_only_gets_the_plain_push():
 
 @pytest.fixture(scope="module")
 def worst_frame():
-    """The straight layer's 100 rendered strands at frame 583 of the soak's seed-7 random motion: the
-    raw (unprojected) output, the roots, rest lengths, collider and pose. The distilled model sees the
-    last ``motion_history`` poses and has no other state, so stepping from frame 563 reproduces it."""
-    from dgh_avatar.pretrained import available, load_hair_layer
+    """A hard frame for the projection: 100 strands of the straight groom at frame 583 of the soak's
+    seed-7 random motion, as the distilled model shipped until session 17 output it, raw (27% of the
+    points inside the body), with roots, rest lengths and pose (tests/reference/crevice_frame.npz, made
+    from that model's file in git history; the collider is the default body)."""
+    from dgh_avatar.dynamics import default_body
+    from dgh_avatar.motion import HeadPose
 
-    if "straight" not in available():
-        pytest.skip("the shipped straight checkpoints are not installed")
-    layer = load_hair_layer("straight", render_strands=100, appearance=False, projection="none")
-    dyn = layer.dynamics
-    if not hasattr(dyn, "model") or dyn.model.motion_history > 20:
-        pytest.skip("the worst frame is reproduced with the distilled model (20 frames of history at most)")
-    motion = random_motion(1000, fps=30.0, seed=7)
-    dyn.reset()
-    for i in range(563, 584):
-        raw = dyn.step(motion[i])
-    pose = motion[583]
-    roots = pose.apply(dyn.canonical[:, 0].astype(np.float64)).astype(np.float32)
-    return raw, roots, dyn.rest_len, dyn.collider, pose
+    z = np.load(Path(__file__).parent / "reference" / "crevice_frame.npz")
+    pose = HeadPose(z["rotation"], z["translation"], z["pivot"])
+    return z["raw"], z["roots"], z["rest"], default_body(), pose
 
 
 def _check(out, w, most_inside):
@@ -97,8 +90,8 @@ def _check(out, w, most_inside):
 
 def test_the_soaks_worst_frame_is_projected_out(worst_frame):
     raw, roots, rest, coll, pose = worst_frame
-    assert float(np.mean(coll.sdf(raw.reshape(-1, 3), pose) < 0)) > 0.2  # the raw output: 24.5% inside
-    # the old projection (2 rounds, the min's gradient) left 2.29% inside here; now 2 of 2400 points
+    assert float(np.mean(coll.sdf(raw.reshape(-1, 3), pose) < 0)) > 0.2  # the raw output: 27% inside
+    # on the soak's own 100 strands the old projection (2 rounds, the min's gradient) left 2.29% inside, the new 2 of 2400 points
     _check(project_strands(raw, roots, rest, coll, pose), worst_frame, 0.0025)
     # more rounds alone are what most of it takes; two rounds with the two-part push leave 43 points (1.8%)
     assert float(np.mean(coll.sdf(project_strands(raw, roots, rest, coll, pose, max_rounds=2).reshape(-1, 3),
