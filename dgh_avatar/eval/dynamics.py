@@ -157,20 +157,30 @@ def simulate_methods(style: str, motions: Sequence[str] = tuple(MOTIONS), method
     else:
         dyn_c = HairDynamics.from_checkpoints(coarse_ckpt, None, collider=body)
     meta = dyn_c.meta if hasattr(dyn_c, "meta") else {}
-    S = int(dyn_c.num_strands)
+    # a compacted latent model keeps every n-th strand of its training groom as a guide: XPBD runs the
+    # whole groom, the model animates it through its guides (the guides' own strands move exactly)
+    every = int(meta.get("guides_every", 1)) if latent else 1
+    S = int(dyn_c.num_strands) * every
     V = int(np.asarray(dyn_c.canonical).shape[1]) if hasattr(dyn_c, "canonical") else 24
     groom = make_groom(style, S, V)
     sim = HairSimulator(groom, body, SimConfig())
     t0 = time.perf_counter()
     settled = sim.settle()
     learned_canon = np.asarray(dyn_c.canonical)
+    if every > 1:
+        guide_roots = settled[::every][:len(learned_canon), 0]
+        if guide_roots.shape != learned_canon[:, 0].shape or np.abs(learned_canon[:, 0] - guide_roots).max() > 1e-4:
+            raise ValueError(f"{latent}: its guides' roots are not every {every}th strand of make_groom({style!r}, {S}, {V})")
+        dyn_c.set_groom(settled)
+        learned_canon = settled
     if learned_canon.shape != settled.shape or np.abs(learned_canon[:, 0] - settled[:, 0]).max() > 1e-4:
         raise ValueError(f"{coarse_ckpt}: its groom's roots differ from make_groom({style!r}, {S}, {V}): "
                          "the tips could not be matched strand by strand")
     strands = farthest_strands(settled)
     diag = float(meta.get("bbox_diagonal") or bbox_diagonal(settled))
     if latent:
-        dyn_f = FastHairDynamics.from_checkpoint(latent, collider=body, projection="none") if "full" in methods else None
+        dyn_f = (FastHairDynamics.from_checkpoint(latent, groom=settled, collider=body, projection="none")
+                 if "full" in methods else None)
         ckpts = {"latent": str(latent)}
     else:
         dyn_f = HairDynamics.from_checkpoints(coarse_ckpt, fine_ckpt, collider=body) if ("full" in methods and fine_ckpt) else None
