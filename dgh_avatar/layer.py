@@ -188,10 +188,12 @@ class HairLayer:
         strands are pushed out of the body and keep their segment lengths, the recurrent state
         stays the network's. Other keywords go to ``HairLayer``.
 
-        ``fast``: Stage I on the distilled model (:class:`~dgh_avatar.fast.FastHairDynamics`,
-        ``stage1_<groom>_fast.pt`` beside the coarse checkpoint: the coarse model distilled into a
-        per-groom displacement basis, 10-100x faster than the networks, held-out L2 in
-        results/stage1_fast.json) instead of the networks (:class:`~dgh_avatar.dynamics.HairDynamics`,
+        ``fast``: Stage I on the fast model (:class:`~dgh_avatar.fast.FastHairDynamics`,
+        ``stage1_<groom>_fast.pt`` beside the coarse checkpoint: since session 17 the latent
+        dynamical system of :mod:`dgh_avatar.models.latent`, quasi-static coarse + recurrent fine
+        stage in a per-groom basis, trained on XPBD frames, 10-30x faster than the simulator,
+        full-protocol L2 in results/latent_<groom>.json; a distilled :class:`~dgh_avatar.models.fast.FastStage1`
+        file works the same way) instead of the networks (:class:`~dgh_avatar.dynamics.HairDynamics`,
         the reference: coarse, and the fine stage when ``fine`` is given). ``"auto"`` (default): the
         distilled model when its file is there and ``collider`` is None (it was distilled with the default
         body; the networks see another body through their pose volume), else the networks; ``True``:

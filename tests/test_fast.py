@@ -145,14 +145,19 @@ def test_fast_path_matches_reference_coarse_model():
     0.8-3.4% per frame, the largest at a 70 degree turn; the fit's RMS residual on its own frames is
     7.5 mm, 1.4%), and the motion is real (the reference's own displacement from rigid is at least
     twice as large). That is a distillation error, not the quality: on the held-out sequences the
-    distilled model's L2 to the ground truth is below the networks' (results/stage1_fast.json)."""
+    distilled model's L2 to the ground truth is below the networks' (results/stage1_fast.json).
+    Since session 17 the package ships latent models as ``stage1_<groom>_fast.pt``; the distilled
+    file of the shipped ponytail coarse model (``scripts/distill_stage1.py``) is kept as test data."""
+    from pathlib import Path
+
     from dgh_avatar.dynamics import default_body
     from dgh_avatar.train.distill import teacher_frames
 
     p = _shipped("ponytail")
     body = default_body()
     ref = HairDynamics.from_checkpoints(p.coarse, None, collider=body, projection="none")
-    fast = FastHairDynamics.from_checkpoint(fast_checkpoint_for(p.coarse), collider=body, projection="none")
+    distilled = Path(__file__).parent / "reference" / "stage1_ponytail_distilled.pt"
+    fast = FastHairDynamics.from_checkpoint(distilled, collider=body, projection="none")
     motion = random_motion(60, 30.0, seed=987654)  # turns the head by 35 degrees, back, then 70 degrees
     frames = teacher_frames(ref, [motion], every=12, seed=0)  # the reference at 5 frames, with their exact history
     c = ref.canonical.reshape(-1, 3)
