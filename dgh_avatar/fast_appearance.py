@@ -13,13 +13,16 @@ What the fast path does, and what of it is exact:
 - **Per groom, once** (exact): D's first layer is linear in its input ``[E_hair(V)(p), E(p), E(t),
   E(d), E(r)]``, so the part from the canonical strand roots ``E(r)`` (the same in every frame)
   and the bias are one precomputed ``[S, E, H]`` term.
-- ``features="canonical"`` (the default; an approximation, measured below): the E_hair feature
+- ``features="canonical"`` (an approximation, measured below; the default until session 17): the E_hair feature
   of each Gaussian is taken once per groom from the **canonical** hair volume (the groom at the
   identity pose) at the Gaussian's canonical position, and enters that precomputed term. This
   removes the per-frame distance volume, U-Net and grid sampling. It assumes the learned
   feature of a Gaussian follows the strand (its neighbourhood in the hair changes little with
   the pose); the tangent, position and view inputs still change every frame.
-  ``features="frame"``: the reference's per-frame volume + U-Net (slower, closer).
+  ``features="frame"`` (the default since session 17): the reference's per-frame volume + U-Net
+  (slower, closer). With the latent Stage I default, whose hair moves further from its canonical
+  shape than the distilled model's did, ``"canonical"`` fell to 44.1 dB worst-case on the held-out
+  check of tests/test_fast_appearance.py (96 px, 600 strands), ``"frame"`` holds 56.0 dB there.
 - ``segment_stride=k`` (an approximation): D is evaluated on segments ``0, k, 2k, ...`` and the
   last of each strand, and its 50 raw outputs are interpolated linearly along the strand for the
   others (then activated and curvature-blended with every segment's own weights, as the
@@ -92,7 +95,7 @@ class FastAppearanceConfig:
         ``"float32"`` (those two layers in float32).
     """
 
-    features: FeatureMode = "canonical"
+    features: FeatureMode = "frame"
     segment_stride: int = 2
     precision: Precision | Literal["auto"] = "auto"
     outer_layers: Literal["float32", "precision"] = "precision"
