@@ -125,3 +125,23 @@ def test_viewer_defaults_and_single_threaded_live_step(gl):  # noqa: F811
     plain = GLSplatRenderer(ctx=gl.ctx)  # the renderer alone (dgh render --backend gl) stays exact
     assert plain.lod_pixels == 0.0 and plain.extent_alpha == ALPHA_MIN
     plain.release()
+
+
+def test_live_source_keeps_canonical_appearance_features():
+    # the live viewer's stated approximation: canonical hair-volume features (the library default is per frame)
+    from dgh_avatar.fast_appearance import FastHairAppearance
+    from dgh_avatar.pretrained import available, load_demo_avatar
+    from dgh_avatar.viewer.sources import LiveSource
+
+    if "straight" not in available():
+        pytest.skip("the shipped straight checkpoints are not installed")
+    avatar = load_demo_avatar("straight", strands=60, body_gaussians=1000, seed=0)
+    apps = [layer.appearance for layer in avatar.layers.values() if isinstance(getattr(layer, "appearance", None), FastHairAppearance)]
+    if not apps:
+        pytest.skip("no fast appearance path on this machine (CUDA keeps the reference)")
+    assert all(a.config.features == "frame" for a in apps)
+    src = LiveSource(avatar)
+    new = [layer.appearance for layer in avatar.layers.values() if isinstance(layer.appearance, FastHairAppearance)]
+    assert new and all(a.config.features == "canonical" for a in new)
+    frame = src.frame(0)
+    assert len(frame.cloud) > 0 and np.isfinite(frame.cloud.means.numpy()).all()

@@ -126,6 +126,29 @@ class SequenceSource:
         return ViewFrame(self.cloud(index), None, ("seq", str(self.folder), index))
 
 
+# The live viewer keeps the canonical hair-volume features of the fast appearance path (one volume per
+# groom, not per frame): about 0.12 s a frame less at 2k strands, for 44.1 dB worst-case against the
+# per-frame features on tests/test_fast_appearance.py's held-out check (the library default is "frame").
+LIVE_APPEARANCE_FEATURES = "canonical"
+
+
+def set_appearance_features(avatar, features: str) -> int:
+    """Rebuild the fast appearance path of every hair layer of ``avatar`` with ``features``
+    (:class:`~dgh_avatar.fast_appearance.FastAppearanceConfig`); returns how many layers changed."""
+    import dataclasses
+
+    from dgh_avatar.fast_appearance import FastHairAppearance
+
+    changed = 0
+    for layer in getattr(avatar, "layers", {}).values():
+        app = getattr(layer, "appearance", None)
+        if isinstance(app, FastHairAppearance) and app.config.features != features:
+            cfg = dataclasses.replace(app.config, features=features)
+            layer.appearance = FastHairAppearance(app.reference, app.canonical.cpu().numpy(), cfg)
+            changed += 1
+    return changed
+
+
 class LiveSource:
     """A :class:`~dgh_avatar.layer.LayeredAvatar` stepped once per displayed frame.
 
@@ -136,8 +159,10 @@ class LiveSource:
 
     live = True
 
-    def __init__(self, avatar, motion=None):
+    def __init__(self, avatar, motion=None, appearance_features: str | None = LIVE_APPEARANCE_FEATURES):
         self.avatar = avatar
+        if appearance_features is not None:
+            set_appearance_features(avatar, appearance_features)
         self.motion = motion
         self.num_frames = len(motion) if motion is not None else 1
         self.fps = float(motion.fps) if motion is not None else 30.0
