@@ -54,7 +54,7 @@ RATE_REFRESH_S = 0.5  # the overlay's fps / step numbers change at most this oft
 # hair level of detail of the viewer (GLSplatRenderer.lod_pixels): segment pairs whose projected means are at
 # most this many pixels apart are one splat; 0 draws every Gaussian. Measured against 0 on the learned
 # 2k-strand avatar, 18 views and poses at 640x360: PSNR >= 47 dB (tests/test_viewer_lod.py)
-DEFAULT_LOD_PIXELS = 6.0
+DEFAULT_LOD_PIXELS = 4.0
 # each splat's quad covers where its alpha is >= this (GLSplatRenderer.extent_alpha; 1/255 covers every pixel
 # it can touch): the faintest fringe goes, a quarter of the fragments. Same views, without the LOD: PSNR >= 63 dB
 # against 1/255; with it, min / mean 47.3 / 52.2 dB against the full path (52.6 mean with the LOD alone)
