@@ -91,7 +91,7 @@ def test_killed_animate_leaves_marker_that_view_and_render_refuse(tmp_path, sig)
     the marker stays, dgh view and dgh render answer one line naming it, and a rerun of the same command
     replaces the partial run."""
     out = tmp_path / "killed"
-    args = [sys.executable, "-m", "dgh_avatar.cli"] + ANIMATE + ["--frames", "400", "--out", str(out)]
+    args = [sys.executable, "-m", "dgh_avatar.cli"] + ANIMATE + ["--frames", "3000", "--out", str(out)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     log = open(tmp_path / "stderr.txt", "w+b")  # a file, not a pipe: tqdm's output cannot fill a buffer and block
     p = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=log)
