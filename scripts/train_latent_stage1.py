@@ -31,6 +31,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=1500, help="rollout training steps (default 1500)")
     ap.add_argument("--lr", type=float, default=3e-4, help="rollout learning rate (default 3e-4)")
     ap.add_argument("--noise", type=float, default=0.0, help="state noise, x the residual RMS (default 0)")
+    ap.add_argument("--states", type=int, default=2, choices=(1, 2), help="past hair states the fine stage sees: 2 (t-1 "
+                    "and t-2, the model) or 1 (t-1 only: the paper's 'w/o attention' ablation) (default 2)")
     ap.add_argument("--eval-only", action="store_true", help="evaluate an existing --out checkpoint")
     ap.add_argument("--compact", metavar="CKPT", help="instead of training, write a smaller copy of CKPT to --out "
                     "(--guides-every, --half-basis) and evaluate that")
@@ -68,7 +70,7 @@ def main(argv=None) -> int:
     elif not a.eval_only:
         train = load_geometry_data(a.data, "train")
         print(f"loaded {len(train.sequences)} training / {len(test.sequences)} test sequences in {time.time() - t0:.0f} s", flush=True)
-        cfg = LatentTrainConfig(rank=a.rank, hidden=a.hidden, steps=a.steps, lr=a.lr, noise=a.noise)
+        cfg = LatentTrainConfig(rank=a.rank, hidden=a.hidden, steps=a.steps, lr=a.lr, noise=a.noise, states=a.states)
         every = max(1, cfg.steps // 10)
         given = None
         if a.basis_from:

@@ -141,3 +141,29 @@ def test_given_basis_skips_the_pca(spring, fitted):
     assert torch.equal(lin.basis, model.basis)
     with pytest.raises(ValueError, match="expected"):
         fit_latent(train, LatentTrainConfig(rank=8, steps=1), basis=(model.mean.numpy(), model.basis.numpy()), log=lambda s: None)
+
+
+def test_one_state_ablation_ignores_the_older_state(spring, fitted, tmp_path):
+    # the paper's "w/o attention" row: the flow sees the hair at t-1 only; its file keeps that
+    train, _ = spring
+    model, _ = fitted
+    cfg = LatentTrainConfig(rank=16, hidden=8, steps=3, batch=4, states=1)
+    one, _ = fit_latent(train, cfg, basis=(model.mean.numpy(), model.basis.numpy()), log=lambda s: None)
+    assert one.flow.states == 1 and one.flow.linear.in_features == 2 * 16 + 18
+    g = torch.Generator().manual_seed(0)
+    e1, e2a, e2b, q0, q1, q2a, q2b = (torch.randn(3, 16, generator=g) for _ in range(7))
+    k = torch.randn(3, 18, generator=g)
+    with torch.no_grad():
+        np.testing.assert_array_equal(one.flow(e1, e2a, q0, q1, q2a, k).numpy(), one.flow(e1, e2b, q0, q1, q2b, k).numpy())
+        # the two-state model does look at t-2
+        assert not torch.equal(model.flow(e1, e2a, q0, q1, q2a, k), model.flow(e1, e2b, q0, q1, q2b, k))
+    path = tmp_path / "one.pt"
+    save_latent_checkpoint(path, one, {})
+    back = LatentDynamics.from_state(torch.load(path, weights_only=True)["state"])
+    assert back.flow.states == 1
+    with torch.no_grad():
+        np.testing.assert_array_equal(back.flow(e1, e2a, q0, q1, q2a, k).numpy(), one.flow(e1, e2a, q0, q1, q2a, k).numpy())
+    with pytest.raises(ValueError, match="states"):
+        from dgh_avatar.models.latent import LatentFlow
+
+        LatentFlow(16, 0, states=3)

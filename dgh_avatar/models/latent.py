@@ -25,6 +25,8 @@ Convention:
     (:func:`dgh_avatar.models.fine.head_motion`, standardised with ``kin_mean / kin_scale``), and
     ``flow`` = a linear map plus an optional 2-hidden-layer GELU MLP. Before the first frame,
     ``e = 0`` and ``q`` repeats the first frame's (the hair starts hanging at rest).
+    ``states = 1`` is the paper's "w/o attention" ablation (its appendix: the flow from the t-1 state
+    only): the flow sees ``[e_{t-1}, q_t - q_{t-1}, k_t]``, nothing of the hair at t-2.
 """
 from __future__ import annotations
 
@@ -41,17 +43,20 @@ POSE_FEATURES = 55
 DOWN = (0.0, -1.0, 0.0)
 
 
-def flow_inputs(rank: int) -> int:
-    return 4 * int(rank) + KIN_DIM
+def flow_inputs(rank: int, states: int = 2) -> int:
+    return 2 * int(states) * int(rank) + KIN_DIM
 
 
 class LatentFlow(nn.Module):
-    """The fine stage's flow: ``[..., 4r + 18] -> [..., r]`` (a linear map + an optional MLP)."""
+    """The fine stage's flow: ``[..., 2 states r + 18] -> [..., r]`` (a linear map + an optional MLP);
+    ``states``: how many past hair states it sees (2: t-1 and t-2, the model; 1: t-1 only, the ablation)."""
 
-    def __init__(self, rank: int, hidden: int = 0):
+    def __init__(self, rank: int, hidden: int = 0, states: int = 2):
         super().__init__()
-        n = flow_inputs(rank)
-        self.rank, self.hidden = int(rank), int(hidden)
+        if states not in (1, 2):
+            raise ValueError(f"LatentFlow: states must be 1 or 2, got {states}")
+        n = flow_inputs(rank, states)
+        self.rank, self.hidden, self.states = int(rank), int(hidden), int(states)
         self.linear = nn.Linear(n, rank)
         nn.init.zeros_(self.linear.weight)
         nn.init.zeros_(self.linear.bias)
@@ -64,7 +69,8 @@ class LatentFlow(nn.Module):
 
     def forward(self, e1: Tensor, e2: Tensor, q0: Tensor, q1: Tensor, q2: Tensor, kin: Tensor) -> Tensor:
         """The next dynamic residual ``e_t`` from ``e_{t-1}, e_{t-2}``, coarse ``q_t, q_{t-1}, q_{t-2}`` and ``k_t``."""
-        z = torch.cat([e1, e2, q0 - q1, q1 - q2, kin], -1)
+        z = (torch.cat([e1, e2, q0 - q1, q1 - q2, kin], -1) if self.states == 2
+             else torch.cat([e1, q0 - q1, kin], -1))
         out = self.linear(z)
         if self.mlp is not None:
             out = out + self.mlp(z)
@@ -163,7 +169,7 @@ class LatentDynamics(GuideBasis):
               "qs_weights": self.qs_weights.cpu(), "pose_mean": torch.from_numpy(self.pose_mean),
               "pose_scale": torch.from_numpy(self.pose_scale), "kin_mean": torch.from_numpy(self.kin_mean),
               "kin_scale": torch.from_numpy(self.kin_scale), "hidden": 0 if self.flow is None else self.flow.hidden,
-              "has_fine": self.flow is not None}
+              "has_fine": self.flow is not None, "states": 2 if self.flow is None else self.flow.states}
         if self.flow is not None:
             st["flow"] = {k: v.detach().cpu() for k, v in self.flow.state_dict().items()}
         return st
@@ -176,7 +182,7 @@ class LatentDynamics(GuideBasis):
         basis = a(state["basis"])
         flow = None
         if bool(state.get("has_fine", "flow" in state)):
-            flow = LatentFlow(basis.shape[0], int(state.get("hidden", 0)))
+            flow = LatentFlow(basis.shape[0], int(state.get("hidden", 0)), int(state.get("states", 2)))
             flow.load_state_dict(state["flow"])
         return cls(a(state["canonical"]), a(state["mean"]), basis, a(state["qs_weights"]), a(state["pose_mean"]),
                    a(state["pose_scale"]), a(state["kin_mean"]), a(state["kin_scale"]), flow, device=device)

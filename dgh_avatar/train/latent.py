@@ -40,6 +40,7 @@ from ..models.latent import FORMAT, KIN_DIM, POSE_FEATURES, LatentDynamics, Late
 class LatentTrainConfig:
     rank: int = 64  # basis size
     hidden: int = 256  # width of the fine stage's MLP (0: linear flow only)
+    states: int = 2  # past hair states the flow sees (1: t-1 only, the paper's "w/o attention" ablation)
     pca_every: int = 2  # every n-th training frame enters the basis
     ridge: float = 1e-6  # coarse ridge, x the number of frames
     flow_ridge: float = 1e-4  # closed-form flow ridge, x the number of frames
@@ -133,7 +134,8 @@ def _closed_form_flow(flow: LatentFlow, c: np.ndarray, q: np.ndarray, k: np.ndar
     e2 = np.concatenate([z0, z0, e[:, :-2]], 1)
     q1 = np.concatenate([q[:, :1], q[:, :-1]], 1)
     q2 = np.concatenate([q[:, :1], q[:, :1], q[:, :-2]], 1)
-    X = np.concatenate([e1, e2, q - q1, q1 - q2, k], -1)[:, 2:].reshape(-1, flow.linear.in_features)
+    parts = [e1, e2, q - q1, q1 - q2, k] if flow.states == 2 else [e1, q - q1, k]
+    X = np.concatenate(parts, -1)[:, 2:].reshape(-1, flow.linear.in_features)
     Y = (e - e1)[:, 2:].reshape(-1, flow.rank)
     X1 = np.concatenate([X, np.ones((len(X), 1))], 1)
     A = X1.T @ X1
@@ -190,7 +192,7 @@ def fit_latent(data, config: LatentTrainConfig = LatentTrainConfig(), test=None,
     qs_w = np.linalg.solve(A, phi.T @ Y)
     q = (phi @ qs_w).reshape(N, T, r)
     k = (tr["kin"] - kin_mean) / kin_scale
-    flow = LatentFlow(r, config.hidden)
+    flow = LatentFlow(r, config.hidden, config.states)
     _closed_form_flow(flow, tr["coeffs"], q, k, config.flow_ridge)
     report = {"config": asdict(config), "rank": r, "explained_variance": share, "train_sequences": N, "frames": T,
               "train_basis_residual_m": float(tr["residual"].mean()),
