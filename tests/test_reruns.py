@@ -94,7 +94,11 @@ def test_killed_animate_leaves_marker_that_view_and_render_refuse(tmp_path, sig)
     args = [sys.executable, "-m", "dgh_avatar.cli"] + ANIMATE + ["--frames", "3000", "--out", str(out)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     log = open(tmp_path / "stderr.txt", "w+b")  # a file, not a pipe: tqdm's output cannot fill a buffer and block
-    p = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=log)
+    # SIGINT at its default in the child: a shell without job control starts background jobs with
+    # SIGINT ignored, Python then keeps it ignored, and the Ctrl-C case would run to the end (seen when
+    # the suite itself ran as `cmd &`)
+    p = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=log,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 600
         while not (out / "frame_00001.ply").exists():
