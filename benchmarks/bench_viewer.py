@@ -199,8 +199,7 @@ def _live_learned_row(avatar, size, frames: int, name: str, mode: str, prepare_b
     c0, t0 = time.process_time(), time.perf_counter()
     for _ in range(frames):
         frame()
-    with app.ctx:
-        app.ctx.finish()
+    app.finish()  # the last frame's display pass and GL work
     secs = (time.perf_counter() - t0) / frames
     cpu = (time.process_time() - c0) / frames
     app.sync_timings = True
@@ -322,7 +321,8 @@ def lod_accuracy(strands: int = 2000, size: tuple[int, int] = (640, 360)) -> lis
 
 def variants(frames: int = 12) -> list[dict]:
     """Live learned 2k-strand frames under each of the viewer's speed settings turned off one at a time,
-    interleaved in one process (mean of ``frames`` frames, wall and CPU): what each contributes here."""
+    and with the opt-in deferred display pass (``ViewerApp.defer_display``) on, in one process (mean
+    of ``frames`` frames, wall and CPU): what each contributes here."""
     import os
 
     from dgh_avatar.pretrained import load_demo_avatar
@@ -332,7 +332,7 @@ def variants(frames: int = 12) -> list[dict]:
 
     avatar = load_demo_avatar("straight", strands=2000, body_gaussians=20000)
     cases = [("default", {}), ("process_threads_step", {"step_threads": None}), ("one_draw", {"draw_chunks": 1}),
-             ("synced", {"sync_timings": True}),
+             ("synced", {"sync_timings": True}), ("deferred_display", {"defer_display": True}),
              ("none", {"sync_timings": True, "draw_chunks": 1, "step_threads": None, "lod_pixels": 0.0,
                        "extent_alpha": ALPHA_MIN})]
     rows = []
@@ -341,6 +341,7 @@ def variants(frames: int = 12) -> list[dict]:
         app.renderer.draw_chunks = c.get("draw_chunks", app.renderer.draw_chunks)
         app.sync_timings = c.get("sync_timings", app.sync_timings)
         app.step_threads = c.get("step_threads", app.step_threads)
+        app.defer_display = c.get("defer_display", app.defer_display)  # opt-in (viewer.app.DEFER_DISPLAY)
         yaw = [0.0]
 
         def frame():

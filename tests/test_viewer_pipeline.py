@@ -3,7 +3,10 @@ not waited for, and a window loop presents the previous frame after the next sou
 
 - What the target holds after render_frame is the frame just drawn, pipelined or not (reads wait).
 - run_window calls: step 1, draw 1, step 2, swap (frame 1), draw 2, ..., never a swap before the
-  first draw, one swap fewer than frames when it stops at ``frames`` (the last one is read, not shown).
+  first draw, one swap fewer than frames when it stops at ``frames`` (the last one is read, not shown);
+  each frame's display pass (composite) right after its draw. With ``defer_display`` a frame's display
+  pass (which makes the GL wait for the splat image) comes after the next frame's step, before the
+  swap; reading the target (or finish) issues a pending one, once; synced frames composite at once.
 """
 from __future__ import annotations
 
@@ -38,19 +41,20 @@ def test_pipelined_target_holds_the_frame_just_drawn(gl):  # noqa: F811
     from dgh_avatar.viewer.app import offscreen_app
 
     images = {}
-    for sync in (True, False):
+    for sync, defer in ((True, False), (False, False), (False, True)):
         app = offscreen_app(Recording([]), (96, 64), ctx=gl.ctx)
-        app.sync_timings = sync
+        app.sync_timings, app.defer_display = sync, defer
         app.overlay_enabled = False
         got = []
         for _ in range(3):
             app.render_frame(1 / 30)
             got.append(app.read_pixels())
         app.release()
-        images[sync] = got
-    assert not np.array_equal(images[True][0], images[True][2])  # the frames differ
-    for a, b in zip(images[True], images[False]):
-        np.testing.assert_array_equal(a, b)
+        images[sync, defer] = got
+    assert not np.array_equal(images[True, False][0], images[True, False][2])  # the frames differ
+    for other in ((False, False), (False, True)):
+        for a, b in zip(images[True, False], images[other]):
+            np.testing.assert_array_equal(a, b)
 
 
 class FakeWindow:
@@ -68,30 +72,50 @@ class FakeWindow:
 
 
 @pytest.mark.parametrize("frames", [1, 4])
-def test_window_loop_presents_after_the_next_step(gl, frames):  # noqa: F811
-    from dgh_avatar.viewer.app import offscreen_app, run_window
+@pytest.mark.parametrize("defer", [False, True])
+def test_window_loop_presents_after_the_next_step(gl, frames, defer):  # noqa: F811
+    from dgh_avatar.viewer.app import DEFER_DISPLAY, offscreen_app, run_window
 
     log = []
     app = offscreen_app(Recording(log), (96, 64), ctx=gl.ctx)
+    assert app.defer_display == DEFER_DISPLAY is False
+    app.defer_display = defer
     draw = app.renderer.splat
 
     def logged_splat(*a, **k):
         log.append(("draw", app.source.count))
         return draw(*a, **k)
 
+    comp = app.renderer.composite
+
+    def logged_composite(*a, **k):
+        log.append(("composite", app.source.count))
+        return comp(*a, **k)
+
     app.renderer.splat = logged_splat
-    del log[:]  # the app's first frame (framing) is not part of the loop
+    app.renderer.composite = logged_composite
+    app.finish()  # the first frame's (framing) display pass
+    del log[:]  # the app's first frame is not part of the loop
     start = app.source.count
     n = run_window(app, FakeWindow(log), frames=frames, fixed_dt=1 / 30)
-    app.release()
     assert n == frames
     want = []
     for i in range(1, frames + 1):
         want.append(("step", start + i))
         if i > 1:
-            want.append(("swap", i - 1))
+            want += [("composite", start + i), ("swap", i - 1)] if defer else [("swap", i - 1)]
         want.append(("draw", start + i))
+        if not defer:
+            want.append(("composite", start + i))
     assert log == want
+    app.finish()  # deferred: the last frame's display pass, on finish (or a read)
+    app.finish()  # once
+    app.sync_timings = True
+    app.render_frame(1 / 30)  # synced: composited at once
+    app.release()
+    last = [("composite", start + frames)] if defer else []
+    assert log[len(want):] == last + [("step", start + frames + 1), ("draw", start + frames + 1),
+                                      ("composite", start + frames + 1)]
 
 
 def test_viewer_defaults_and_single_threaded_live_step(gl):  # noqa: F811

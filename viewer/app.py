@@ -21,15 +21,21 @@ says why on the overlay (:attr:`ViewerApp.notice`, :func:`dgh_avatar.render.diag
 
 Timings (``timings``, seconds of the last frame): ``step`` (the source), ``prepare`` / ``sort`` /
 ``upload`` (CPU), ``draw`` (the splat pass), ``composite`` (the display pass), ``overlay`` (text and
-timeline), ``composite_overlay`` (their sum), ``frame`` (all). GL runs asynchronously, so with
+timeline), ``composite_overlay`` (their sum; with ``defer_display`` the previous frame's), ``wait`` (the same:
+the previous frame's display pass, waiting for its splats), ``frame`` (all). GL runs asynchronously, so with
 ``sync_timings`` the app waits for the GPU after each pass and each number is that pass's own time;
 without it (the default) the GPU work of a pass is billed to whichever later call waits for it.
 
 Pipelining (``sync_timings`` off): a frame's GL work is flushed, not waited for, so the next frame's
-source step (the live hair model, on the CPU) runs while the GL still rasterizes this one (Mesa's
+source step (the live hair model, on the CPU) could run while the GL still rasterizes this one (Mesa's
 llvmpipe does in its own threads), and a window loop (:func:`run_window`) presents the previous
-frame after the next step, just before the next draw (``render_frame(dt, before_draw=swap)``). What
-the target holds is unchanged: reading it (``read_pixels``, ``screenshot``) waits for the frame.
+frame after the next step, just before the next draw (``render_frame(dt, before_draw=swap)``).
+But the display pass (composite + overlay into the target) samples the splat image, and llvmpipe makes
+the issuing thread wait for that image: the step starts only once the frame is rasterized. With
+``defer_display`` (:data:`DEFER_DISPLAY`, off) a frame's display pass is issued only after the next
+frame's step and CPU prepare, so they overlap the rasterization. What the target holds is unchanged:
+reading it (``read_pixels``, ``screenshot``) or :meth:`ViewerApp.finish` issues a pending display pass
+and waits.
 The live step runs with ``step_threads`` threads (:data:`LIVE_STEP_THREADS`), so it fits beside the
 rasterizer's threads.
 """
@@ -63,6 +69,11 @@ DEFAULT_EXTENT_ALPHA = 4.0 / 255.0
 # rasterizer threads, and a thread pool whose workers wait for a busy core to be scheduled stalls each
 # parallel region (measured beside a 2-thread process: the 2k-strand step 341 ms with 2 threads, 85 with 1)
 LIVE_STEP_THREADS = 1
+# ViewerApp.defer_display: off by default. The 2k-strand live frame's main thread stops waiting for the
+# rasterizer (blocked 73-249 ms a frame in the display pass, 3-30 ms deferred), but on the shared 2 cores
+# (load 3-9) frames were 10-15 % slower, with ~8 % more CPU, in 11 interleaved pairs of runs; an idle
+# machine, where the overlap could pay, was not to be had (benchmarks/bench_viewer.py --variants)
+DEFER_DISPLAY = False
 
 
 @contextmanager
@@ -141,6 +152,9 @@ class ViewerApp:
         self._last_key = None
         self._frame = None  # the ViewFrame drawn last
         self._segments_cache: tuple | None = None
+        self._pending: tuple[int, int] | None = None  # (W, H) of a frame whose display pass is not issued yet
+        # pipelined frames only: issue a frame's display pass after the next frame's step (module docstring)
+        self.defer_display = DEFER_DISPLAY
         # threads (torch and numba) of a live source's step; None: the process's (module docstring: pipelining)
         self.step_threads: int | None = LIVE_STEP_THREADS
         first = self._get_frame()
@@ -278,7 +292,9 @@ class ViewerApp:
         """Advance the controls by ``dt`` seconds and draw one frame into the target.
 
         ``before_draw()`` is called after the source step and before any GL call of this frame (a
-        window loop presents the previous frame there, so the step overlaps its rasterization)."""
+        window loop presents the previous frame there, so the step overlaps its rasterization);
+        with :attr:`defer_display`, after this frame's CPU prepare and the previous frame's
+        display pass (module docstring)."""
         t_start = time.perf_counter()
         c = self.controls
         c.update(dt)
@@ -290,7 +306,9 @@ class ViewerApp:
         else:
             frame = self._frame
         t_step = time.perf_counter() - t0
-        if before_draw is not None:
+        sync = self.sync_timings
+        defer = self.defer_display and not sync
+        if before_draw is not None and not defer:
             before_draw()
         if c.take("frame"):
             sub = self._mode_inputs(frame.cloud, c.camera(), "color")[0]
@@ -298,11 +316,18 @@ class ViewerApp:
         cam = self.current_camera()
         key = self._scene_key(frame.key)
         W, H = c.width, c.height
-        sync = self.sync_timings
+        data = None
+        if key != self._last_key:
+            # CPU only (projection, colour, sort); deferred display: still beside the previous frame's rasterization
+            sub, colors, comp, lines = self._mode_inputs(frame.cloud, cam, c.mode)
+            data = self.renderer.prepare(sub, cam, self.sh_degree, colors)
+        t_wait = time.perf_counter()
+        self._show_pending()  # deferred display: the previous frame's display pass (waits for its splat image)
+        t_wait = time.perf_counter() - t_wait
+        if before_draw is not None and defer:
+            before_draw()
         with self.ctx:
-            if key != self._last_key:
-                sub, colors, comp, lines = self._mode_inputs(frame.cloud, cam, c.mode)
-                data = self.renderer.prepare(sub, cam, self.sh_degree, colors)
+            if data is not None:
                 self.renderer.splat(data, W, H, sync=sync)
                 if lines is not None and lines[0] is not None:
                     segs, cols = lines
@@ -317,26 +342,44 @@ class ViewerApp:
                 self.timings.update(self.renderer.timings)
             else:
                 self.timings.update(prepare=0.0, sort=0.0, upload=0.0, draw=0.0)
-            bg = (0.0, 0.0, 0.0) if self._comp_mode == "mask" else self.background
-            t_comp = time.perf_counter()
-            self.renderer.composite(self.target, (0, 0, W, H), bg, self._comp_mode)
-            if sync:
-                self.ctx.finish()
-            t_over = time.perf_counter()
-            if self.overlay_enabled:
-                self._draw_overlay()
-            if sync:
-                self.ctx.finish()
-            else:
+            if defer:
                 gl_flush()  # start the rasterization now; the next frame's step runs beside it
-            t_end = time.perf_counter()
-            self.timings.update(composite=t_over - t_comp, overlay=t_end - t_over, composite_overlay=t_end - t_comp)
+                self._pending = (W, H)
+            else:
+                self._display_pass(W, H, sync=sync)  # pipelined: flushed, not waited for
         self.timings["step"] = t_step
+        self.timings["wait"] = t_wait  # deferred display: the previous frame's display pass, waiting for its splats
         self.timings["frame"] = time.perf_counter() - t_start
         self.frames_drawn += 1
         self.meter.tick()
         if c.take("screenshot"):
             print(f"dgh view: screenshot -> {self.screenshot()}")
+
+    def _display_pass(self, W: int, H: int, sync: bool = False) -> None:
+        """Composite the splat image into the target and draw the overlay (context current)."""
+        bg = (0.0, 0.0, 0.0) if self._comp_mode == "mask" else self.background
+        t_comp = time.perf_counter()
+        self.renderer.composite(self.target, (0, 0, W, H), bg, self._comp_mode)
+        if sync:
+            self.ctx.finish()
+        t_over = time.perf_counter()
+        if self.overlay_enabled:
+            self._draw_overlay()
+        if sync:
+            self.ctx.finish()
+        else:
+            gl_flush()
+        t_end = time.perf_counter()
+        self.timings.update(composite=t_over - t_comp, overlay=t_end - t_over, composite_overlay=t_end - t_comp)
+
+    def _show_pending(self) -> None:
+        """Issue the display pass of the last frame drawn, if it is still pending (pipelined frames)."""
+        if self._pending is None:
+            return
+        W, H = self._pending
+        self._pending = None
+        with self.ctx:
+            self._display_pass(W, H)
 
     def _empty_notice(self, sub, cam, data: np.ndarray, lines) -> str | None:
         """Why nothing is drawn, when Gaussians were given but none survived projection."""
@@ -387,6 +430,7 @@ class ViewerApp:
     def read_pixels(self) -> np.ndarray:
         """``[H, W, 3]`` uint8 of the target as drawn (row 0 on top)."""
         W, H = self.controls.width, self.controls.height
+        self._show_pending()
         with self.ctx:
             raw = self.target.read(viewport=(0, 0, W, H), components=3, alignment=1)
         return np.frombuffer(raw, np.uint8).reshape(H, W, 3)[::-1].copy()
@@ -407,11 +451,13 @@ class ViewerApp:
         return path
 
     def finish(self) -> None:
-        """Wait until the GL has drawn every frame issued (frames pipeline: module docstring)."""
+        """Wait until the GL has drawn every frame issued, display pass included (module docstring)."""
+        self._show_pending()
         with self.ctx:
             self.ctx.finish()
 
     def release(self) -> None:
+        self._pending = None
         with self.ctx:
             self.overlay.release()
         self.renderer.release()  # enters the context itself
