@@ -6,8 +6,10 @@ Stages (in order; each writes its outputs atomically, then a done-marker ``work/
     groom            read the groom, fit its roots to the avatar's scalp, pick the guide strands,
                      remove the avatar's baked hair where the new groom goes
     dataset          settle the guides on the voxelized body and simulate the training motions (XPBD)
-    fast             the fast Stage I model fitted to the simulated motions in closed form (a low-rank
-                     displacement basis, ridge regression on the pose and the last frames of head motion)
+    fast             the fast Stage I model fitted to the simulated motions: by default the latent model
+                     (dgh_avatar.models.latent, the SDK's shipped Stage I model: a per-groom PCA basis, a
+                     quasi-static coarse stage on the current pose, a recurrent fine stage trained on its
+                     own rollouts); ``fast_model="linear"``: the older closed-form pose-space model
     coarse, fine     Stage I training (dgh_avatar.train.stage1)
     appearance_data  multi-view renders of the simulated guides in the groom's own colours
     appearance       Stage II training (dgh_avatar.train.appearance)
@@ -68,18 +70,31 @@ class FitPreset:
     voxel_size: float = 0.006  # body SDF voxel (metres)
     eval_frames: int = 0  # frames per held-out motion evaluated (0: all)
     settle_frames: int = 200
-    fast_rank: int = 64  # displacement basis columns of the fast model
-    fast_ridge: float = 1e-3  # its ridge weight (per frame, on standardised features)
-    fast_history: int = 16  # frames of head motion it sees
+    # the fast stage's model: "latent" (dgh_avatar.models.latent: the SDK's default Stage I model, PCA
+    # basis + quasi-static coarse stage + recurrent fine stage trained on its own rollouts) or "linear"
+    # (dgh_avatar.models.fast.FastStage1: closed-form pose-space regression, the older model)
+    fast_model: Literal["latent", "linear"] = "latent"
+    fast_rank: int = 64  # displacement basis columns (both models)
+    fast_hidden: int = 256  # latent: width of the fine stage's MLP (0: its linear flow only)
+    fast_steps: int = 1000  # latent: rollout training steps
+    fast_batch: int = 30  # latent: training motions per rollout step (at most the training motions)
+    fast_coarse_ridge: float = 1e-6  # latent: the coarse stage's ridge weight (per frame, on standardised pose
+    # features): the shipped recipe's 1e-6 needs thousands of frames for 55 pose features; far fewer overfit
+    fast_ridge: float = 1e-3  # linear: ridge weight (per frame, on standardised features)
+    fast_history: int = 16  # linear: frames of head motion it sees
 
 
 FIT_PRESETS: dict[str, FitPreset] = {
     # tests: seconds per stage
-    "tiny": FitPreset("tiny", 24, 8, 3, 12, 0.34, "toy", 6, 4, 0, "toy", 3, (2, 2), 0.01, 0, 30, fast_rank=8, fast_history=4),
+    "tiny": FitPreset("tiny", 24, 8, 3, 12, 0.34, "toy", 6, 4, 0, "toy", 3, (2, 2), 0.01, 0, 30, fast_rank=8, fast_hidden=16,
+                      fast_steps=20, fast_batch=2, fast_coarse_ridge=1e-3, fast_history=4),
     # a first model within half an hour on 2 CPU cores. Measured (toy avatar, 1000-strand curly groom,
     # runs/h26): 491 CPU seconds in all (coarse 337, eval 59 + 2, dataset 53, fine 23, fast 5); held-out
     # L2 (3 motions) 0.554x rigid with the fast model (projected), coarse 0.67x, coarse + fine 0.78x
-    "quick": FitPreset("quick", 300, 16, 24, 60, 0.125, "toy", 3000, 150, 16, "toy", 150, (8, 4)),
+    # (that fast stage was the linear model; the latent one at these sizes, on runs/lead/quick_final's data:
+    # 41 CPU s, held-out L2 0.678x rigid without projection, where the linear model had 0.58x)
+    "quick": FitPreset("quick", 300, 16, 24, 60, 0.125, "toy", 3000, 150, 16, "toy", 150, (8, 4), fast_hidden=64,
+                       fast_steps=300, fast_batch=10),
     # the shipped checkpoints' sizes (DESIGN.md presets): hours on 2 cores
     "cpu": FitPreset("cpu", 2000, 24, 100, 100, 0.1, "cpu", 3000, 1200, 16, "cpu", 500, (60, 40), 0.004),
     # the paper's sizes (GPU machines for the training stages)
@@ -89,7 +104,8 @@ FIT_PRESETS: dict[str, FitPreset] = {
 # seconds per unit on an unloaded 2-core machine: the CPU seconds the quick preset took per unit
 # (toy avatar, curly groom; the process's CPU time, all threads: an upper bound of the wall time on
 # 2 free cores); the plan scales them by the sizes, the progress lines by the stages measured so far
-_COST = {"avatar": 1.5e-4, "groom": 2e-4, "sim": 6.0e-6, "fast": 1.2e-6, "coarse": 0.12, "fine": 0.23, "render": 0.02,
+_COST = {"avatar": 1.5e-4, "groom": 2e-4, "sim": 6.0e-6, "fast": 3e-7, "fast_frame": 1.75e-3, "fast_motion": 3.5e-5,
+         "fast_width": 2.4e-9, "coarse": 0.12, "fine": 0.23, "render": 0.02,
          "appearance": 0.08, "eval": 2.0e-5}
 
 
@@ -118,9 +134,12 @@ class FitConfig:
         if self.preset not in FIT_PRESETS:
             raise FitError(f"unknown preset {self.preset!r}; choose from {', '.join(FIT_PRESETS)}")
         try:
-            return dataclasses.replace(FIT_PRESETS[self.preset], **self.overrides)
+            z = dataclasses.replace(FIT_PRESETS[self.preset], **self.overrides)
         except TypeError as e:
             raise FitError(f"bad preset override: {e}") from e
+        if z.fast_model not in ("latent", "linear"):
+            raise FitError(f"bad preset override: fast_model must be 'latent' or 'linear', got {z.fast_model!r}")
+        return z
 
 
 def _file_hash(path: Path) -> str:
@@ -192,8 +211,7 @@ class FitRun:
             "groom": ("fit the groom to the scalp, pick guides, remove baked hair", 5.0),
             "dataset": (f"settle + simulate {z.sequences} motions x {z.frames} frames of {z.guides} guides x {z.vertices}",
                         _COST["sim"] * pts * (z.settle_frames + z.sequences * z.frames) * 16 / 16),
-            "fast": (f"fit the fast model (rank {z.fast_rank}, {z.fast_history} motion frames) in closed form",
-                     2 + _COST["fast"] * pts * z.sequences * z.frames),
+            "fast": _fast_estimate(z, pts, n_test),
             "coarse": (f"train coarse ({z.stage1} model) {z.coarse_steps} steps", z.coarse_steps * _COST["coarse"] * s1(4096)),
             "fine": (f"train fine {z.fine_steps} steps", z.fine_steps * _COST["fine"] * s1(4096)),
             "appearance_data": (f"render {train_img + test_img} images at {rp.resolution} px", (train_img + test_img) * _COST["render"]
@@ -219,6 +237,19 @@ class FitRun:
         write_json(self.work / "plan.json", {"fingerprint": self.fingerprint, "config": dataclasses.asdict(self.cfg),
                                              "sizes": dataclasses.asdict(self.sizes), "stages": list(STAGES),
                                              "estimated_seconds": {s: v[1] for s, v in est.items()}})
+
+
+def _fast_estimate(z: FitPreset, points: int, n_test: int) -> tuple[str, float]:
+    """The fast stage's plan line and seconds: the basis and coefficients (~ points x frames), then for
+    the latent model its rollout steps (~ motions per step x frames, and the MLP's width squared;
+    independent of the strand count, the state being ``rank`` numbers)."""
+    base = 2 + _COST["fast"] * points * z.sequences * z.frames
+    if z.fast_model == "linear":
+        return f"fit the linear fast model (rank {z.fast_rank}, {z.fast_history} motion frames) in closed form", base
+    batch = min(z.fast_batch, max(1, z.sequences - n_test))
+    per_frame = _COST["fast_frame"] + batch * (_COST["fast_motion"] + _COST["fast_width"] * z.fast_hidden ** 2)
+    return (f"train the latent fast model (rank {z.fast_rank}, MLP {z.fast_hidden}) {z.fast_steps} rollout steps x {batch}",
+            base + z.fast_steps * z.frames * per_frame)
 
 
 def _cpu_seconds() -> float:

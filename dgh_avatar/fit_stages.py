@@ -134,20 +134,60 @@ def stage_dataset(run: FitRun) -> dict:
 
 
 # ---------------------------------------------------------------------- 4. the fast model
-def stage_fast(run: FitRun) -> dict:
-    """:func:`~dgh_avatar.train.distill.fit_fast_model` on the XPBD training frames themselves (the
-    quick preset's measurement: held-out L2 below the networks', from a fit of seconds)."""
-    from .train.distill import fit_fast_model, save_fast_checkpoint, simulation_frames
+FAST_RESUME = "fast.resume.pt"  # the latent fit's rollout-training state, under work/ (deleted once fast.pt is written)
+
+
+class _StopFast(Exception):
+    """Raised from the latent fit's step callback to stop it as a kill would (tests: ``stop_after``)."""
+
+
+def stage_fast(run: FitRun, stop_after: int | None = None) -> dict | None:
+    """The fast Stage I model fitted to the XPBD training frames themselves -> ``work/fast.pt``.
+
+    By default the latent model (:func:`~dgh_avatar.train.latent.fit_latent`), the SDK's shipped
+    Stage I model: on the shipped straight groom it is the better of the two held out (L2 0.337x rigid
+    against 0.384x for the linear pose-space model), because its fine stage carries the hair's own
+    state from frame to frame where the linear model only sees the last frames of head motion.
+    Resumable: the rollout training keeps its state in ``work/fast.resume.pt`` (every tenth of the
+    steps), so a killed run continues from it to the same weights. ``fast_model="linear"`` fits the
+    older model (:func:`~dgh_avatar.train.distill.fit_fast_model`, closed form, seconds).
+    ``stop_after``: stop the latent fit after that many rollout steps, leaving its resume state (tests)."""
     from .train.stage1 import load_geometry_data
 
     z = run.sizes
     data = load_geometry_data(run.work / "data", "train")
-    model, rep = fit_fast_model(data.canonical, simulation_frames(data, z.fast_history), rank=z.fast_rank,
-                                ridge=z.fast_ridge, motion_history=z.fast_history)
-    meta = {"groom_hash": data.groom_hash, "num_vertices": int(data.canonical.shape[1]), "fit": rep,
-            "made_by": "dgh fit (fast stage: fitted to the XPBD training motions)", "body": "the fit's voxelized avatar"}
-    save_fast_checkpoint(run.work / "fast.pt", model, meta)
-    return {k: rep[k] for k in ("frames", "rank", "explained_variance", "rms_displacement_m", "rms_fit_residual_m")}
+    meta = {"groom_hash": data.groom_hash, "num_vertices": int(data.canonical.shape[1]),
+            "made_by": "dgh fit (fast stage: fitted to the XPBD training motions)", "body": "the fit's voxelized avatar",
+            "trained_on": "XPBD frames (no teacher network)", "preset": z.name}
+    if z.fast_model == "linear":
+        from .train.distill import fit_fast_model, save_fast_checkpoint, simulation_frames
+
+        model, rep = fit_fast_model(data.canonical, simulation_frames(data, z.fast_history), rank=z.fast_rank,
+                                    ridge=z.fast_ridge, motion_history=z.fast_history)
+        save_fast_checkpoint(run.work / "fast.pt", model, {**meta, "fit": rep})
+        return {"model": "linear", **{k: rep[k] for k in ("frames", "rank", "explained_variance", "rms_displacement_m",
+                                                          "rms_fit_residual_m")}}
+    from .train.latent import LatentTrainConfig, fit_latent, save_latent_checkpoint
+
+    cfg = LatentTrainConfig(rank=z.fast_rank, hidden=z.fast_hidden, steps=z.fast_steps, batch=z.fast_batch,
+                            ridge=z.fast_coarse_ridge, save_every=max(1, min(100, z.fast_steps // 10)), seed=run.cfg.seed)
+    resume = run.work / FAST_RESUME
+
+    def on_step(step: int, _info: dict) -> None:
+        if stop_after is not None and step >= stop_after:
+            raise _StopFast
+
+    try:
+        model, rep = fit_latent(data, cfg, resume=resume, on_step=on_step,
+                                log=run.message if run.progress else (lambda _m: None))
+    except _StopFast:
+        return None
+    meta["bbox_diagonal"] = float(data.bbox_diagonal())  # the unit of the eval stage's L2
+    save_latent_checkpoint(run.work / "fast.pt", model, {**meta, "config": rep["config"], "fit": rep})
+    resume.unlink(missing_ok=True)  # after fast.pt is complete: a kill in between resumes at the last step
+    keys = ("rank", "explained_variance", "train_sequences", "frames", "train_rms_coarse_m", "train_rms_full_m")
+    return {"model": "latent", "hidden": z.fast_hidden, "steps": z.fast_steps, "batch": z.fast_batch,
+            **{k: rep[k] for k in keys}}
 
 
 # ---------------------------------------------------------------------- 5-6. Stage I

@@ -122,6 +122,65 @@ def test_other_settings_are_refused(inputs, tmp_path):
         FitRun(FitConfig(str(inputs / "avatar.ply"), str(inputs / "missing.data"), str(tmp_path / "o")))
     with pytest.raises(FitError, match="unknown preset"):
         FitRun(cfg_for(inputs, tmp_path / "o", preset="huge"))
+    with pytest.raises(FitError, match="fast_model must be 'latent' or 'linear'"):
+        FitRun(cfg_for(inputs, tmp_path / "o", overrides={"fast_model": "cubic"}))
+
+
+@pytest.mark.slow
+def test_fast_stage_fits_the_latent_model(reference):
+    """fast.pt is the latent model (the SDK's default Stage I model) with the fit's meta, read by
+    FastHairDynamics; on the motions it was fitted to it is far closer to the simulation than rigid hair."""
+    from dgh_avatar.fast import FastHairDynamics, load_fast_checkpoint
+    from dgh_avatar.models.latent import FORMAT as LATENT_FORMAT
+    from dgh_avatar.train.stage1 import load_geometry_data
+
+    out, _, lines = reference
+    assert "train the latent fast model (rank 8, MLP 16) 20 rollout steps x 2" in lines[0]
+    train = load_geometry_data(out / "work" / "data", "train")
+    ck = load_fast_checkpoint(out / "fast.pt")
+    assert ck["format"] == LATENT_FORMAT
+    meta = ck["meta"]
+    assert meta["groom_hash"] == train.groom_hash and meta["num_vertices"] == 8 and "dgh fit" in meta["made_by"]
+    assert meta["bbox_diagonal"] == pytest.approx(train.bbox_diagonal())
+    assert {k: meta["config"][k] for k in ("rank", "hidden", "steps", "batch", "ridge")} == {
+        "rank": 8, "hidden": 16, "steps": 20, "batch": 2, "ridge": 1e-3}
+    assert ck["state"]["has_fine"] and ck["state"]["hidden"] == 16
+    assert not (out / "work" / "fast.resume.pt").exists()  # deleted once fast.pt was written
+    assert json.loads((out / "work" / "done" / "fast.json").read_text())["model"] == "latent"
+    dyn = FastHairDynamics.from_checkpoint(out / "fast.pt", projection="none")
+    err, rigid = [], []
+    for s in train.sequences:
+        gt = np.asarray(s.positions)
+        err.append(np.linalg.norm(np.asarray(dyn.run(s.motion())) - gt, axis=-1).mean())
+        rigid.append(np.linalg.norm(np.stack([s.pose(t).apply(train.canonical) for t in range(len(s))]) - gt, axis=-1).mean())
+    assert np.mean(err) < 0.5 * np.mean(rigid), (err, rigid)
+    ev = json.loads((out / "eval.json").read_text())["methods"]
+    assert all(np.isfinite(ev[k]["l2"]) and ev[k]["l2"] > 0 for k in ("fast", "fast_projected"))
+    assert ev["fast_projected"]["penetration"] <= ev["fast"]["penetration"]
+
+
+@pytest.mark.slow
+def test_fast_stage_linear_model_on_request(inputs, reference, tmp_path):
+    """``fast_model="linear"`` still fits the older closed-form model, which FastHairDynamics reads too."""
+    import shutil
+
+    from dgh_avatar.fast import FastHairDynamics, load_fast_checkpoint
+    from dgh_avatar.fit_stages import stage_fast
+    from dgh_avatar.models.fast import FORMAT as LINEAR_FORMAT
+    from dgh_avatar.train.stage1 import load_geometry_data
+
+    ref, _, _ = reference
+    out = tmp_path / "model"
+    shutil.copytree(ref / "work" / "data", out / "work" / "data")
+    run = FitRun(cfg_for(inputs, out, overrides={"fast_model": "linear"}), message=quiet, progress=False)
+    assert "fit the linear fast model (rank 8, 4 motion frames) in closed form" in run.plan_text()
+    info = stage_fast(run)
+    assert info["model"] == "linear" and info["rank"] == 8
+    ck = load_fast_checkpoint(out / "work" / "fast.pt")
+    test = load_geometry_data(out / "work" / "data", "test")
+    assert ck["format"] == LINEAR_FORMAT and ck["meta"]["groom_hash"] == test.groom_hash
+    pts = FastHairDynamics.from_checkpoint(out / "work" / "fast.pt", projection="none").run(test.sequences[0].motion())
+    assert np.shape(pts) == np.shape(test.sequences[0].positions) and np.isfinite(pts).all()
 
 
 def _weights(path: Path) -> dict:
@@ -148,6 +207,9 @@ def test_every_stage_resumes_to_the_same_result(inputs, reference, tmp_path):
     shards[1].unlink()
     (done / "dataset.json").unlink()
     # training killed between steps (the trainers' own stop): a checkpoint to continue from
+    # the latent fast model's rollout training stopped between steps: its resume state to continue from
+    assert rerun(stage_hooks={"fast": {"stop_after": 5}}) == {"stopped_in": "fast"}
+    assert (out / "work" / "fast.resume.pt").is_file() and not (out / "work" / "fast.pt").exists()
     assert rerun(stage_hooks={"coarse": {"stop_after": 3}}) == {"stopped_in": "coarse"}
     assert rerun(stage_hooks={"fine": {"stop_after": 2}}) == {"stopped_in": "fine"}
     # renders cut short
@@ -168,6 +230,12 @@ def test_every_stage_resumes_to_the_same_result(inputs, reference, tmp_path):
         assert a.keys() == b.keys()
         for k in a:
             assert torch.equal(a[k], b[k]), (name, k)
+    fa, fb = (torch.load(d / "fast.pt", map_location="cpu", weights_only=True)["state"] for d in (ref, out))
+    assert fa.keys() == fb.keys() and fa["flow"].keys() == fb["flow"].keys()
+    for k in fa:
+        for a, b in (((fa[k][n], fb[k][n]) for n in fa[k]) if k == "flow" else [(fa[k], fb[k])]):
+            assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b, ("fast.pt", k)
+    assert not (out / "work" / "fast.resume.pt").exists()
     for rel in ("groom.npz", "collider.npz"):
         with np.load(ref / rel) as za, np.load(out / rel) as zb:
             assert za.files == zb.files

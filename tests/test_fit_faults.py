@@ -54,16 +54,22 @@ def _weights(path: Path) -> dict:
     return ck.get("model", ck.get("state"))
 
 
+def _same_state(a: dict, b: dict, where: str) -> None:
+    """Tensors bitwise, other values equal, nested dicts (the latent model's ``flow``) alike."""
+    assert a.keys() == b.keys(), where
+    for k in a:
+        if isinstance(a[k], dict):
+            _same_state(a[k], b[k], f"{where}/{k}")
+        elif isinstance(a[k], torch.Tensor):
+            assert torch.equal(a[k], b[k]), (where, k)
+        else:
+            assert a[k] == b[k], (where, k)
+
+
 def same_fit(ref: Path, out: Path) -> None:
     """The end result of two fits of the same command: bitwise / array-equal apart from timings."""
     for name in ("coarse.pt", "fine.pt", "appearance.pt", "fast.pt"):
-        a, b = _weights(ref / name), _weights(out / name)
-        assert a.keys() == b.keys(), name
-        for k in a:
-            if isinstance(a[k], torch.Tensor):
-                assert torch.equal(a[k], b[k]), (name, k)
-            else:
-                assert a[k] == b[k], (name, k)
+        _same_state(_weights(ref / name), _weights(out / name), name)
     for rel in ("groom.npz", "collider.npz", "work/avatar_sdf.npz", "work/data/canonical.npz"):
         same_arrays(ref / rel, out / rel)
     for shard in sorted((ref / "work" / "data" / "sequences").glob("*.npz")):
