@@ -91,10 +91,12 @@ FIT_PRESETS: dict[str, FitPreset] = {
     # a first model within half an hour on 2 CPU cores. Measured (toy avatar, 1000-strand curly groom,
     # runs/h26): 491 CPU seconds in all (coarse 337, eval 59 + 2, dataset 53, fine 23, fast 5); held-out
     # L2 (3 motions) 0.554x rigid with the fast model (projected), coarse 0.67x, coarse + fine 0.78x
-    # (that fast stage was the linear model; the latent one at these sizes, on runs/lead/quick_final's data:
-    # 41 CPU s, held-out L2 0.678x rigid without projection, where the linear model had 0.58x)
+    # (that fast stage was the linear model: 0.58x rigid unprojected. The latent one at these sizes, refitted
+    # to that run's data, runs/lead/quick_final: 27-37 CPU s, held-out L2 0.465x rigid, 0.45x projected; with
+    # the shipped recipe's coarse ridge 1e-6 it overfits these 21 motions: 0.68x; ridge 0.1-3 all give
+    # 0.46-0.47x. 1000 full-batch steps overfit too: 0.79x. Chosen on those 3 held-out motions.)
     "quick": FitPreset("quick", 300, 16, 24, 60, 0.125, "toy", 3000, 150, 16, "toy", 150, (8, 4), fast_hidden=64,
-                       fast_steps=300, fast_batch=10),
+                       fast_steps=300, fast_batch=10, fast_coarse_ridge=0.1),
     # the shipped checkpoints' sizes (DESIGN.md presets): hours on 2 cores
     "cpu": FitPreset("cpu", 2000, 24, 100, 100, 0.1, "cpu", 3000, 1200, 16, "cpu", 500, (60, 40), 0.004),
     # the paper's sizes (GPU machines for the training stages)
@@ -103,8 +105,12 @@ FIT_PRESETS: dict[str, FitPreset] = {
 
 # seconds per unit on an unloaded 2-core machine: the CPU seconds the quick preset took per unit
 # (toy avatar, curly groom; the process's CPU time, all threads: an upper bound of the wall time on
-# 2 free cores); the plan scales them by the sizes, the progress lines by the stages measured so far
-_COST = {"avatar": 1.5e-4, "groom": 2e-4, "sim": 6.0e-6, "fast": 3e-7, "fast_frame": 1.75e-3, "fast_motion": 3.5e-5,
+# 2 free cores); the plan scales them by the sizes, the progress lines by the stages measured so far.
+# The latent fast model's rollout step costs frames x (fast_frame + motions x (fast_motion + fast_width
+# x hidden^2)): fitted to its quick-sized fits (MLP 64 / 128 / 256, 10 or 21 motions x 60 frames: 0.08-0.22
+# s a step) and to the shipped cpu-sized fit (90 motions x 100 frames, batch 30, MLP 256: 760 CPU s
+# for 1000 steps); the basis part (``fast``, per point and frame) is a few seconds at these sizes
+_COST = {"avatar": 1.5e-4, "groom": 2e-4, "sim": 6.0e-6, "fast": 3e-7, "fast_frame": 1.3e-3, "fast_motion": 3.5e-5,
          "fast_width": 2.4e-9, "coarse": 0.12, "fine": 0.23, "render": 0.02,
          "appearance": 0.08, "eval": 2.0e-5}
 

@@ -150,7 +150,9 @@ def stage_fast(run: FitRun, stop_after: int | None = None) -> dict | None:
     state from frame to frame where the linear model only sees the last frames of head motion.
     Resumable: the rollout training keeps its state in ``work/fast.resume.pt`` (every tenth of the
     steps), so a killed run continues from it to the same weights. ``fast_model="linear"`` fits the
-    older model (:func:`~dgh_avatar.train.distill.fit_fast_model`, closed form, seconds).
+    older model (:func:`~dgh_avatar.train.distill.fit_fast_model`, closed form, seconds). The sizes
+    (rank, MLP width, steps, batch, coarse ridge) are the preset's: ``cpu`` is the shipped recipe, the
+    smaller presets regularise more, having far fewer motions to fit (see :data:`dgh_avatar.fit.FIT_PRESETS`).
     ``stop_after``: stop the latent fit after that many rollout steps, leaving its resume state (tests)."""
     from .train.stage1 import load_geometry_data
 
