@@ -25,8 +25,27 @@ LABELS = {"rigid": "Rigid hair (settled groom attached to the head)",
           "linear": "Pose-space linear fit (reference, not DGH)",
           "linear_motion": "Pose-space linear fit + 16 frames of head motion (reference, not DGH)",
           "linear_projected": "Pose-space linear fit + projection (reference)",
-          "linear_motion_projected": "Pose-space linear fit + head motion + projection (reference)"}
+          "linear_motion_projected": "Pose-space linear fit + head motion + projection (reference)",
+          "coarse_uncompacted_projected": "Ours coarse, the uncompacted model, + projection",
+          "full_uncompacted": "Ours full, the uncompacted model (every strand a guide, float32 basis)",
+          "full_uncompacted_projected": "Ours full, uncompacted, + projection",
+          "no_attention": "Ours w/o attention: fine stage from the hair state at t-1 only (same basis, uncompacted)",
+          "no_attention_projected": "Ours w/o attention + projection"}
 KEYS = ("l2", "chamfer", "flow", "penetration")
+
+
+def _ablation(methods: dict) -> dict | None:
+    """The paper's ablation order on one groom, from the measured rows: full < w/o attention < coarse
+    (L2, projected: the SDK's output; all three the uncompacted models on one basis), and w/o SDF (the full
+    model without its projection) penetrating most."""
+    need = ("full_uncompacted_projected", "no_attention_projected", "coarse_uncompacted_projected", "full", "no_attention")
+    if not all(k in methods for k in need):
+        return None
+    l2 = {k: methods[k]["l2"] for k in need[:3]}
+    pen = {k: methods[k]["penetration"] for k in ("full_uncompacted_projected", "no_attention_projected", "coarse_uncompacted_projected", "full")}
+    return {"l2": l2, "penetration": pen,
+            "full_lt_no_attention_lt_coarse": l2["full_uncompacted_projected"] < l2["no_attention_projected"] < l2["coarse_uncompacted_projected"],
+            "no_sdf_penetrates_most": pen["full"] == max(pen.values())}
 
 
 def main(argv=None) -> int:
@@ -38,6 +57,16 @@ def main(argv=None) -> int:
         style = f.stem[len("latent_"):]
         rep = json.loads(f.read_text())
         methods = {k: {m: v[m] for m in KEYS} for k, v in rep["rows"].items()}
+        # the ablation compares models on the same basis and guides: the uncompacted full model (the
+        # shipped file is its compacted copy; curly's report is the uncompacted model itself)
+        unc = rep.get("uncompacted_rows") or (rep["rows"] if not rep.get("compacted_from") else None)
+        if unc:
+            for k in ("full", "full_projected"):
+                methods[k.replace("full", "full_uncompacted")] = {m: unc[k][m] for m in KEYS}
+            methods["coarse_uncompacted_projected"] = {m: unc["coarse_projected"][m] for m in KEYS}
+        for k, v in (rep.get("no_attention_rows") or {}).items():
+            if k in ("full", "full_projected"):
+                methods[k.replace("full", "no_attention")] = {m: v[m] for m in KEYS}
         lin = ROOT / "results" / f"linear_reference_{style}_v2.json"
         if lin.exists():
             lr = json.loads(lin.read_text())
@@ -51,9 +80,11 @@ def main(argv=None) -> int:
                                     "full_chamfer_over_rigid": methods["full_projected"]["chamfer"] / methods["rigid"]["chamfer"],
                                     "full_flow_over_rigid": methods["full_projected"]["flow"] / methods["rigid"]["flow"]},
                          "fit": {k: fit.get(k) for k in ("rank", "explained_variance", "test_basis_residual_m", "cpu_seconds")},
-                         "skipped": {"no_attention": "the latent model has no attention (its fine stage reads the fed-back "
-                                                     "states directly)",
-                                     "no_sdf": "the latent model has no SDF loss; the raw rows are it without the SDF projection"}}
+                         "ablation": _ablation(methods),
+                         "notes": {"no_attention": "the paper's 'w/o atten.' (its appendix: the flow from V^{t-1} only): the "
+                                                   "fine stage sees the hair state at t-1 only (scripts/train_latent_stage1.py "
+                                                   "--states 1 --basis-from the full model)",
+                                   "no_sdf": "the latent model has no SDF loss; its raw rows are it without the SDF projection"}}
     if not grooms:
         print("no results/latent_<groom>.json: run scripts/train_latent_stage1.py first", file=sys.stderr)
         return 1
@@ -67,7 +98,7 @@ def main(argv=None) -> int:
     report = {"units": {"l2": "mean point distance / groom bounding-box diagonal", "chamfer": "symmetric Chamfer / diagonal",
                         "flow": "mean per-frame displacement error / diagonal", "penetration": "share of hair points inside the body",
                         "bbox_diagonal": "metres"},
-              "methods": top, "ratios": ratios, "grooms": grooms, "method_labels": {k: LABELS[k] for k in top},
+              "methods": top, "ratios": ratios, "ablation": _ablation(top), "grooms": grooms, "method_labels": {k: LABELS[k] for k in top},
               "protocol": "every held-out sequence x every frame (10 x 100 per groom), XPBD data of runs/data_v2",
               "command": "scripts/latent_tables.py (from scripts/train_latent_stage1.py reports)"}
     sys.path.insert(0, str(ROOT))
