@@ -78,7 +78,7 @@ def test_window_loop_presents_after_the_next_step(gl, frames, defer):  # noqa: F
 
     log = []
     app = offscreen_app(Recording(log), (96, 64), ctx=gl.ctx)
-    assert app.defer_display == DEFER_DISPLAY is False
+    assert app.defer_display == DEFER_DISPLAY is True
     app.defer_display = defer
     draw = app.renderer.splat
 

@@ -32,7 +32,7 @@ llvmpipe does in its own threads), and a window loop (:func:`run_window`) presen
 frame after the next step, just before the next draw (``render_frame(dt, before_draw=swap)``).
 But the display pass (composite + overlay into the target) samples the splat image, and llvmpipe makes
 the issuing thread wait for that image: the step starts only once the frame is rasterized. With
-``defer_display`` (:data:`DEFER_DISPLAY`, off) a frame's display pass is issued only after the next
+``defer_display`` (:data:`DEFER_DISPLAY`, on) a frame's display pass is issued only after the next
 frame's step and CPU prepare, so they overlap the rasterization. What the target holds is unchanged:
 reading it (``read_pixels``, ``screenshot``) or :meth:`ViewerApp.finish` issues a pending display pass
 and waits.
@@ -69,11 +69,12 @@ DEFAULT_EXTENT_ALPHA = 4.0 / 255.0
 # rasterizer threads, and a thread pool whose workers wait for a busy core to be scheduled stalls each
 # parallel region (measured beside a 2-thread process: the 2k-strand step 341 ms with 2 threads, 85 with 1)
 LIVE_STEP_THREADS = 1
-# ViewerApp.defer_display: off by default. The 2k-strand live frame's main thread stops waiting for the
-# rasterizer (blocked 73-249 ms a frame in the display pass, 3-30 ms deferred), but on the shared 2 cores
-# (load 3-9) frames were 10-15 % slower, with ~8 % more CPU, in 11 interleaved pairs of runs; an idle
-# machine, where the overlap could pay, was not to be had (benchmarks/bench_viewer.py --variants)
-DEFER_DISPLAY = False
+# ViewerApp.defer_display: on by default. The 2k-strand live frame's main thread stops waiting for the
+# rasterizer (blocked 73-249 ms a frame in the display pass, 3-30 ms deferred). On a near-idle machine
+# (load 1.1-1.6, benchmarks/bench_viewer.py --variants, 3 runs) frames took 194 / 129 / 136 ms deferred
+# against 224 / 231 / 172 ms not, which is the interactive case; on the shared 2 cores (load 3-9) they were
+# 10-15 % slower, with ~8 % more CPU, in 11 interleaved pairs: set it False on a machine that is busy
+DEFER_DISPLAY = True
 
 
 @contextmanager
