@@ -145,8 +145,8 @@ def stage_fast(run: FitRun, stop_after: int | None = None) -> dict | None:
     """The fast Stage I model fitted to the XPBD training frames themselves -> ``work/fast.pt``.
 
     By default the latent model (:func:`~dgh_avatar.train.latent.fit_latent`), the SDK's shipped
-    Stage I model: on the shipped straight groom it is the better of the two held out (L2 0.337x rigid
-    against 0.384x for the linear pose-space model), because its fine stage carries the hair's own
+    Stage I model: on the shipped straight groom it is the better of the two held out (L2 0.343x rigid,
+    the shipped file, against 0.384x for the linear pose-space model, both projected), because its fine stage carries the hair's own
     state from frame to frame where the linear model only sees the last frames of head motion.
     Resumable: the rollout training keeps its state in ``work/fast.resume.pt`` (every tenth of the
     steps), so a killed run continues from it to the same weights. ``fast_model="linear"`` fits the

@@ -38,14 +38,14 @@ def _ablation(methods: dict) -> dict | None:
     """The paper's ablation order on one groom, from the measured rows: full < w/o attention < coarse
     (L2, projected: the SDK's output; all three the uncompacted models on one basis), and w/o SDF (the full
     model without its projection) penetrating most."""
-    need = ("full_uncompacted_projected", "no_attention_projected", "coarse_uncompacted_projected", "full", "no_attention")
-    if not all(k in methods for k in need):
+    projected = ("full_uncompacted_projected", "no_attention_projected", "coarse_uncompacted_projected")
+    if not all(k in methods for k in projected + ("full_uncompacted",)):
         return None
-    l2 = {k: methods[k]["l2"] for k in need[:3]}
-    pen = {k: methods[k]["penetration"] for k in ("full_uncompacted_projected", "no_attention_projected", "coarse_uncompacted_projected", "full")}
+    l2 = {k: methods[k]["l2"] for k in projected}
+    pen = {k: methods[k]["penetration"] for k in projected + ("full_uncompacted",)}  # full_uncompacted: w/o SDF
     return {"l2": l2, "penetration": pen,
-            "full_lt_no_attention_lt_coarse": l2["full_uncompacted_projected"] < l2["no_attention_projected"] < l2["coarse_uncompacted_projected"],
-            "no_sdf_penetrates_most": pen["full"] == max(pen.values())}
+            "full_lt_no_attention_lt_coarse": l2[projected[0]] < l2[projected[1]] < l2[projected[2]],
+            "no_sdf_penetrates_most": pen["full_uncompacted"] == max(pen.values())}
 
 
 def main(argv=None) -> int:
